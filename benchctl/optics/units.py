@@ -1,0 +1,104 @@
+"""Parse physical quantities as people write them, once, at the edge (CLI and YAML).
+
+Every parser returns SI (metres, seconds, hertz, radians, metres per second) or a
+dimensionless count of lambda/D.  A bare number means the unit named by the field
+(`r0_m: 0.06`), a string may carry any unit of the same dimension (`r0_m: 6cm`).
+The pydantic-ready ``Annotated`` aliases at the bottom are what configs use.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from typing import Annotated
+
+from pydantic import BeforeValidator
+
+_NUMBER = r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?"
+_QUANTITY = re.compile(rf"^\s*({_NUMBER})\s*([^\d\s].*?)?\s*$")
+
+_LENGTH = {"m": 1.0, "cm": 1e-2, "mm": 1e-3, "um": 1e-6, "µm": 1e-6, "micron": 1e-6, "nm": 1e-9, "km": 1e3}
+_TIME = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "µs": 1e-6, "ns": 1e-9, "min": 60.0}
+_FREQUENCY = {"hz": 1.0, "khz": 1e3, "mhz": 1e6}
+_ANGLE_DEG = {"deg": 1.0, "°": 1.0, "degree": 1.0, "degrees": 1.0, "rad": 180.0 / math.pi, "arcmin": 1 / 60, "arcsec": 1 / 3600}
+_PHASE_RAD = {"rad": 1.0, "mrad": 1e-3, "wave": 2 * math.pi, "waves": 2 * math.pi, "deg": math.pi / 180}
+_SPEED = {"m/s": 1.0, "km/h": 1 / 3.6, "cm/s": 1e-2}
+_LAMBDA_OVER_D = {"lambda/d": 1.0, "λ/d": 1.0, "l/d": 1.0}
+
+
+class UnitError(ValueError):
+    """A quantity whose number or unit cannot be read; the message says what is accepted."""
+
+
+def _parse(value: object, units: dict[str, float], default_unit: str, what: str) -> float:
+    if isinstance(value, bool):
+        raise UnitError(f"{what}: expected a number or a string like '1{default_unit}', got {value!r}")
+    if isinstance(value, (int, float)):
+        return float(value) * units[default_unit]
+    if not isinstance(value, str):
+        raise UnitError(f"{what}: expected a number or a string like '1{default_unit}', got {value!r}")
+    match = _QUANTITY.match(value)
+    if not match:
+        raise UnitError(f"{what}: cannot read {value!r}; write a number with a unit, e.g. '1{default_unit}'")
+    number, unit = float(match.group(1)), (match.group(2) or default_unit).strip()
+    key = unit.replace(" ", "").lower() if unit.lower() not in units else unit.lower()
+    scale = units.get(key, units.get(unit))
+    if scale is None:
+        raise UnitError(f"{what}: unknown unit {unit!r} in {value!r}; use one of {', '.join(units)}")
+    return number * scale
+
+
+def parse_length_m(value: object) -> float:
+    """Length in metres from ``0.06``, ``'6cm'``, ``'60 mm'``, ``'550nm'``."""
+    return _parse(value, _LENGTH, "m", "length")
+
+
+def parse_time_s(value: object) -> float:
+    """Time in seconds from ``0.001``, ``'1ms'``, ``'250 us'``."""
+    return _parse(value, _TIME, "s", "time")
+
+
+def parse_frequency_hz(value: object) -> float:
+    """Frequency in hertz from ``250``, ``'250Hz'``, ``'1 kHz'``."""
+    return _parse(value, {k: v for k, v in _FREQUENCY.items()}, "hz", "frequency")
+
+
+def parse_angle_deg(value: object) -> float:
+    """Angle in degrees from ``0.5``, ``'0.5deg'``, ``'0.01 rad'``."""
+    return _parse(value, _ANGLE_DEG, "deg", "angle")
+
+
+def parse_phase_rad(value: object) -> float:
+    """Phase in radians from ``0.1``, ``'0.1rad'``, ``'0.02 waves'``."""
+    return _parse(value, _PHASE_RAD, "rad", "phase")
+
+
+def parse_speed_m_s(value: object) -> float:
+    """Speed in metres per second from ``5``, ``'5m/s'``, ``'18 km/h'``."""
+    return _parse(value, _SPEED, "m/s", "speed")
+
+
+def parse_lambda_over_d(value: object) -> float:
+    """Modulation radius in lambda/D from ``3``, ``'3 lambda/D'``, ``'3λ/D'``."""
+    return _parse(value, _LAMBDA_OVER_D, "lambda/d", "modulation radius")
+
+
+def parse_list(value: object, item_parser) -> list[float]:
+    """A comma-separated string (``'5,10m/s'``) or a list; a unit on the last item applies to all."""
+    if isinstance(value, str):
+        parts = [p.strip() for p in value.split(",") if p.strip()]
+        match = _QUANTITY.match(parts[-1]) if parts else None
+        unit = (match.group(2) or "") if match else ""
+        return [item_parser(p if _QUANTITY.match(p) and _QUANTITY.match(p).group(2) else f"{p}{unit}") for p in parts]
+    if isinstance(value, (list, tuple)):
+        return [item_parser(v) for v in value]
+    return [item_parser(value)]
+
+
+Length_m = Annotated[float, BeforeValidator(parse_length_m)]
+Time_s = Annotated[float, BeforeValidator(parse_time_s)]
+Frequency_hz = Annotated[float, BeforeValidator(parse_frequency_hz)]
+Angle_deg = Annotated[float, BeforeValidator(parse_angle_deg)]
+Phase_rad = Annotated[float, BeforeValidator(parse_phase_rad)]
+Speed_m_s = Annotated[float, BeforeValidator(parse_speed_m_s)]
+LambdaOverD = Annotated[float, BeforeValidator(parse_lambda_over_d)]

@@ -1,0 +1,27 @@
+"""Pupil geometry on a pixel grid."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def pixel_coordinates(n_px: int) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel-centre coordinates (y, x), each (n_px, n_px), in units of the pupil radius.
+
+    The grid is centred between the two middle pixels, so a pupil of even ``n_px`` is
+    symmetric and has no pixel on its axis (as on a camera).
+    """
+    c = (np.arange(n_px) + 0.5 - n_px / 2) / (n_px / 2)
+    return np.meshgrid(c, c, indexing="ij")
+
+
+def circular_pupil(n_px: int, obstruction: float = 0.0) -> np.ndarray:
+    """Boolean circular pupil (n_px, n_px) of diameter n_px, with an optional central
+    obstruction given as a fraction of the diameter."""
+    if n_px < 2:
+        raise ValueError(f"pupil needs at least 2 px across, got {n_px}")
+    if not 0.0 <= obstruction < 1.0:
+        raise ValueError(f"central obstruction must be in [0, 1), got {obstruction}")
+    y, x = pixel_coordinates(n_px)
+    r = np.hypot(x, y)
+    return (r <= 1.0) & (r >= obstruction)

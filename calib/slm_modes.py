@@ -26,10 +26,21 @@ class SLMModes:
         self.slm_pupil = circular_pupil(slm_pupil_px)
 
     def phase(self, coeffs: np.ndarray) -> np.ndarray:
+        return self.to_slm(self.grid_phase(coeffs))
+
+    def grid_phase(self, coeffs: np.ndarray) -> np.ndarray:
+        """(grid_px, grid_px) float32 phase of ``coeffs`` on the command grid, zero outside the pupil."""
         grid = np.zeros((self.grid_px, self.grid_px), np.float32)
         grid[self.basis.pupil] = self._matrix @ np.asarray(coeffs, np.float32)
+        return grid
+
+    def to_slm(self, grid: np.ndarray) -> np.ndarray:
+        """Upsample a command-grid phase (grid_px, grid_px) to the SLM pupil (d, d), zero outside it.
+
+        Only the pupil pixels of ``grid`` are used; any phase (turbulence plus correction) may be passed.
+        """
         if self.grid_px == self.slm_pupil_px:
-            return grid
+            return np.where(self.slm_pupil, grid, 0.0).astype(np.float32)
         out = resize(self._fill_edge(grid), (self.slm_pupil_px, self.slm_pupil_px), "linear")
         out[~self.slm_pupil] = 0.0
         return out
@@ -41,8 +52,8 @@ class SLMModes:
 
         inside = self.basis.pupil.astype(np.float32)
         ring = cv2.dilate(inside, np.ones((3, 3), np.uint8)).astype(bool) & ~self.basis.pupil
-        total = cv2.boxFilter(grid * inside, -1, (3, 3), normalize=False)
+        total = cv2.boxFilter(np.where(self.basis.pupil, grid, 0.0).astype(np.float32), -1, (3, 3), normalize=False)
         count = cv2.boxFilter(inside, -1, (3, 3), normalize=False)
-        filled = grid.copy()
+        filled = np.where(self.basis.pupil, grid, 0.0).astype(np.float32)
         filled[ring] = total[ring] / np.maximum(count[ring], 1)  # mean of the in-pupil neighbours
         return filled

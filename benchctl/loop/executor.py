@@ -1,0 +1,218 @@
+"""The loop executor: grab WFS → preprocess → estimate → control → SLM write → science → record.
+
+Frame k: both cameras see the SLM state written at the end of frame k−1 (turbulence k plus
+correction k); the command computed from that WFS frame is written together with turbulence
+k+1, so the loop has the usual one-frame delay. Every stage is timed; the per-frame latency
+is WFS grab start → SLM write done.
+
+Safety: when the loop is closed and the residual (simulated truth) grows past
+``divergence_residual_ratio`` × its open-loop level, or the command norm past
+``divergence_command_rad``, the loop opens, the SLM is flattened and the run ends as
+"diverged". Ctrl-C and device faults end the run cleanly: the recording is finalised and
+the SLM left flat by the bench's close().
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from benchctl.loop.controller import Integrator
+from benchctl.loop.truth import ModelGridTruth
+from benchctl.optics.psf import strehl_ratio
+from drivers.protocols import DeviceError, DeviceTimeout
+
+STAGES = ("grab", "preprocess", "estimate", "control", "slm_write", "science", "record")
+
+
+@dataclass(frozen=True)
+class LoopSettings:
+    frames: int = 1000
+    rate_hz: float = 250.0  # frame rate of the turbulence sequence (simulated time)
+    close_at_frame: int = 100
+    gain: float = 0.5
+    leak: float = 0.0
+    clip_rad: float = 10.0
+    divergence_residual_ratio: float = 1.5
+    divergence_command_rad: float = 50.0
+    divergence_min_closed_frames: int = 10
+    camera_timeout_s: float = 1.0
+    on_camera_timeout: str = "skip"  # "skip": hold the command and go on; "abort": end the run
+    max_consecutive_timeouts: int = 5
+    slm_phase_every: int = 10  # decimation of /slm/phase
+
+
+@dataclass
+class LoopResult:
+    """How the run ended: ``state`` completed | diverged | interrupted | fault; ``reason`` says why."""
+
+    frames_run: int = 0
+    state: str = "completed"
+    reason: str = ""
+    closed_at: int | None = None
+    strehl: list = field(default_factory=list)
+    residual_nm: list = field(default_factory=list)
+    latency_ms: list = field(default_factory=list)
+    frame_times_s: list = field(default_factory=list)
+    dropped_frames: int = 0
+    fitting_residual_nm: float | None = None
+    open_loop_residual_nm: float | None = None
+
+
+class LoopExecutor:
+    """Runs one loop on an opened bench.
+
+    ``preprocessor``: calib.preprocess.Preprocessor; ``reconstructor``: has ``estimate``;
+    ``slm_modes``: calib.slm_modes.SLMModes; ``turbulence``: ``phase(frame, n_px)`` on the
+    command grid or None (static bench aberrations only); ``psf_reference``: the
+    diffraction-limited science image; ``truth``: ModelGridTruth where the bench is simulated;
+    ``recorder``: sessions.writer.SessionWriter or None; ``on_frame(k, telemetry)`` for progress.
+    """
+
+    def __init__(self, bench, preprocessor, reconstructor, slm_modes, settings: LoopSettings, psf_reference: np.ndarray,
+                 turbulence=None, truth: ModelGridTruth | None = None, recorder=None, wavelength_m: float = 550e-9,
+                 on_frame=None):
+        self.bench, self.pre, self.rec, self.modes, self.s = bench, preprocessor, reconstructor, slm_modes, settings
+        self.turbulence, self.truth, self.recorder, self.on_frame = turbulence, truth, recorder, on_frame
+        self.psf_reference = psf_reference.astype(np.float64)
+        self.nm_per_rad = wavelength_m / (2 * math.pi) * 1e9
+        self.controller = Integrator(slm_modes.n_modes, settings.gain, settings.leak, settings.clip_rad)
+
+    def _turbulence_grid(self, k: int) -> np.ndarray:
+        g = self.modes.grid_px
+        if self.turbulence is None:
+            return np.zeros((g, g), np.float32)
+        return self.turbulence.phase(k, g)
+
+    def run(self) -> LoopResult:
+        s, bench, result = self.s, self.bench, LoopResult()
+        closed, open_loop_rms, consecutive_timeouts = False, [], 0
+        turb = self._turbulence_grid(0)
+        applied_grid = np.zeros_like(turb)  # correction phase now on the SLM (command grid)
+        bench.slm.write(self.modes.to_slm(turb))
+        wfs_frame = None
+        try:
+            for k in range(s.frames):
+                t = dict.fromkeys(STAGES, 0.0)
+                if k == s.close_at_frame:
+                    closed, result.closed_at = True, k
+                t0 = time.perf_counter()
+                try:
+                    wfs_frame = bench.wfs_camera.grab(s.camera_timeout_s)
+                    consecutive_timeouts = 0
+                except DeviceTimeout as exc:
+                    result.dropped_frames += 1
+                    consecutive_timeouts += 1
+                    if s.on_camera_timeout == "abort" or consecutive_timeouts > s.max_consecutive_timeouts:
+                        result.state, result.reason = "fault", f"WFS camera timed out at frame {k}: {exc}"
+                        break
+                    wfs_frame = None
+                t1 = time.perf_counter()
+                t["grab"] = t1 - t0
+                estimate = None
+                if wfs_frame is not None:
+                    signal = self.pre.signal(wfs_frame.data)
+                    t2 = time.perf_counter()
+                    t["preprocess"] = t2 - t1
+                    estimate = self.rec.estimate(signal)
+                    t3 = time.perf_counter()
+                    t["estimate"] = t3 - t2
+                    if closed:
+                        self.controller.update(estimate)
+                    t["control"] = time.perf_counter() - t3
+                command = self.controller.command
+                # What the cameras see now: turbulence k + correction written last frame.
+                seen_grid = turb + applied_grid
+                t4 = time.perf_counter()
+                science = bench.science_camera.grab(s.camera_timeout_s)
+                t5 = time.perf_counter()
+                t["science"] = t5 - t4
+                strehl = strehl_ratio(science.data, self.psf_reference)
+
+                residual_nm = turb_model = residual_model = None
+                if self.truth is not None:
+                    turb_model = self.truth.to_model(turb)
+                    residual_model = self.truth.to_model(seen_grid)
+                    residual_nm = self.truth.rms_rad(residual_model) * self.nm_per_rad
+                    if not closed:
+                        open_loop_rms.append(residual_nm)
+                command_norm = float(np.linalg.norm(command))
+
+                # Next SLM state: turbulence k+1 plus the new command.
+                t6 = time.perf_counter()
+                applied_grid = self.modes.grid_phase(command)
+                turb = self._turbulence_grid(k + 1)
+                bench.slm.write(self.modes.to_slm(turb + applied_grid))
+                t7 = time.perf_counter()
+                t["slm_write"] = t7 - t6
+                latency_ms = (t7 - t0) * 1e3
+
+                telemetry = {"frame": k, "t_s": k / s.rate_hz, "loop_closed": closed, "state": "closed" if closed else "open",
+                             "strehl": strehl, "residual_rms_nm": residual_nm,
+                             "timings_ms": {}, "latency_ms": latency_ms,
+                             "dropped_frames": result.dropped_frames + bench.wfs_camera.stats.drops,
+                             "command_norm_rad": command_norm}
+                if self.recorder is not None:
+                    self._record(k, wfs_frame, science, estimate, command, turb_model, residual_model, telemetry, t)
+                t["record"] = time.perf_counter() - t7
+                telemetry["timings_ms"] = {name: v * 1e3 for name, v in t.items()}
+
+                result.frames_run = k + 1
+                result.strehl.append(strehl)
+                result.residual_nm.append(residual_nm)
+                result.latency_ms.append(latency_ms)
+                result.frame_times_s.append(time.perf_counter())
+                if self.on_frame is not None:
+                    self.on_frame(k, telemetry)
+
+                why = self._diverged(k, closed, residual_nm, open_loop_rms, command_norm, result)
+                if why:
+                    result.state, result.reason = "diverged", why
+                    self.controller.reset()
+                    bench.slm.safe_state()
+                    break
+        except KeyboardInterrupt:
+            result.state, result.reason = "interrupted", f"interrupted by the user at frame {result.frames_run}"
+        except DeviceError as exc:
+            result.state, result.reason = "fault", f"device fault at frame {result.frames_run}: {exc}"
+        finally:
+            try:
+                bench.slm.safe_state()
+            except DeviceError:
+                pass  # the bench's close() tries again; the fault is already the result
+        result.dropped_frames += bench.wfs_camera.stats.drops
+        if open_loop_rms:
+            result.open_loop_residual_nm = float(np.mean(open_loop_rms))
+        return result
+
+    def _diverged(self, k, closed, residual_nm, open_loop_rms, command_norm, result) -> str:
+        s = self.s
+        if not closed or k - result.closed_at < s.divergence_min_closed_frames:
+            return ""
+        if command_norm > s.divergence_command_rad:
+            return f"command norm {command_norm:.1f} rad exceeds {s.divergence_command_rad} rad at frame {k}"
+        if residual_nm is not None and open_loop_rms:
+            bound = s.divergence_residual_ratio * float(np.mean(open_loop_rms))
+            if residual_nm > bound:
+                return f"residual {residual_nm:.0f} nm exceeds {bound:.0f} nm ({s.divergence_residual_ratio}x open loop) at frame {k}"
+        return ""
+
+    def _record(self, k, wfs_frame, science, estimate, command, turb_model, residual_model, telemetry, t):
+        rec, now = self.recorder, time.time_ns()
+        if wfs_frame is not None:
+            rec.write_image("/wfs/image", wfs_frame.data, now, str(k))
+        rec.write_image("/science/image", science.data, now, str(k))
+        if k % self.s.slm_phase_every == 0:
+            levels = self.bench.slm.levels[self.bench.slm.pupil_slices]
+            rec.write_image("/slm/phase", levels, now, str(k))
+        if estimate is not None:
+            rec.write_json("/loop/estimate", {"frame": k, "modes_rad": estimate.tolist()}, now)
+        rec.write_json("/loop/command", {"frame": k, "modes_rad": command.tolist()}, now)
+        if turb_model is not None:
+            rec.write_image("/sim/truth/turbulence", turb_model, now, str(k))
+            rec.write_image("/sim/truth/residual", residual_model, now, str(k))
+        telemetry = {**telemetry, "timings_ms": {name: v * 1e3 for name, v in t.items()}}
+        rec.write_json("/loop/telemetry", telemetry, now)

@@ -3,12 +3,14 @@
 Every parser returns SI (metres, seconds, hertz, radians, metres per second) or a
 dimensionless count of lambda/D.  A bare number means the unit named by the field
 (`r0_m: 0.06`), a string may carry any unit of the same dimension (`r0_m: 6cm`).
-The pydantic-ready ``Annotated`` aliases at the bottom are what configs use.
+The pydantic-ready ``Annotated`` aliases at the bottom are what configs use, and
+``argparse_type`` adapts a parser to a command-line option.
 """
 
 from __future__ import annotations
 
 import math
+import numbers
 import re
 from typing import Annotated
 
@@ -17,34 +19,49 @@ from pydantic import BeforeValidator
 _NUMBER = r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?"
 _QUANTITY = re.compile(rf"^\s*({_NUMBER})\s*([^\d\s].*?)?\s*$")
 
-_LENGTH = {"m": 1.0, "cm": 1e-2, "mm": 1e-3, "um": 1e-6, "µm": 1e-6, "micron": 1e-6, "nm": 1e-9, "km": 1e3}
-_TIME = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "µs": 1e-6, "ns": 1e-9, "min": 60.0}
-_FREQUENCY = {"hz": 1.0, "khz": 1e3, "mhz": 1e6}
+# Both micro signs: U+00B5 (keyboards) and U+03BC (Greek mu, what NFKC and macOS produce).
+_LENGTH = {"m": 1.0, "cm": 1e-2, "mm": 1e-3, "um": 1e-6, "µm": 1e-6, "μm": 1e-6, "micron": 1e-6,
+           "microns": 1e-6, "nm": 1e-9, "km": 1e3}
+_TIME = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "µs": 1e-6, "μs": 1e-6, "ns": 1e-9, "min": 60.0}
+_FREQUENCY = {"Hz": 1.0, "kHz": 1e3, "MHz": 1e6}
 _ANGLE_DEG = {"deg": 1.0, "°": 1.0, "degree": 1.0, "degrees": 1.0, "rad": 180.0 / math.pi, "arcmin": 1 / 60, "arcsec": 1 / 3600}
 _PHASE_RAD = {"rad": 1.0, "mrad": 1e-3, "wave": 2 * math.pi, "waves": 2 * math.pi, "deg": math.pi / 180}
 _SPEED = {"m/s": 1.0, "km/h": 1 / 3.6, "cm/s": 1e-2}
-_LAMBDA_OVER_D = {"lambda/d": 1.0, "λ/d": 1.0, "l/d": 1.0}
+_LAMBDA_OVER_D = {"lambda/D": 1.0, "λ/D": 1.0, "l/D": 1.0}
 
 
 class UnitError(ValueError):
     """A quantity whose number or unit cannot be read; the message says what is accepted."""
 
 
+def _scale(unit: str, units: dict[str, float]) -> float | None:
+    """Factor of ``unit``: its exact spelling, else ignoring case and inner spaces, except the
+    case of a leading m/M, which is milli against mega ('mHz' is not 'MHz')."""
+    if unit in units:
+        return units[unit]
+    compact = unit.replace(" ", "")
+    for name, scale in units.items():
+        if name.lower() == compact.lower() and (name[0] not in "mM" or name[0] == compact[0]):
+            return scale
+    return None
+
+
 def _parse(value: object, units: dict[str, float], default_unit: str, what: str) -> float:
-    if isinstance(value, bool):
-        raise UnitError(f"{what}: expected a number or a string like '1{default_unit}', got {value!r}")
-    if isinstance(value, (int, float)):
+    example = f"'1{default_unit}'"
+    # numbers.Real takes numpy scalars too; bool is an int to Python but never a quantity.
+    if isinstance(value, numbers.Real) and not isinstance(value, bool):
         return float(value) * units[default_unit]
     if not isinstance(value, str):
-        raise UnitError(f"{what}: expected a number or a string like '1{default_unit}', got {value!r}")
+        raise UnitError(f"{what}: expected a number or a string like {example}, got {value!r}")
     match = _QUANTITY.match(value)
     if not match:
-        raise UnitError(f"{what}: cannot read {value!r}; write a number with a unit, e.g. '1{default_unit}'")
+        raise UnitError(f"{what}: cannot read {value!r}; write a number with a unit, e.g. {example}")
     number, unit = float(match.group(1)), (match.group(2) or default_unit).strip()
-    key = unit.replace(" ", "").lower() if unit.lower() not in units else unit.lower()
-    scale = units.get(key, units.get(unit))
+    scale = _scale(unit, units)
     if scale is None:
-        raise UnitError(f"{what}: unknown unit {unit!r} in {value!r}; use one of {', '.join(units)}")
+        near = [name for name in units if name.lower() == unit.replace(" ", "").lower()]
+        hint = f" (m is milli, M is mega: did you mean {near[0]!r}?)" if near else ""
+        raise UnitError(f"{what}: unknown unit {unit!r} in {value!r}; use one of {', '.join(units)}{hint}")
     return number * scale
 
 
@@ -60,7 +77,7 @@ def parse_time_s(value: object) -> float:
 
 def parse_frequency_hz(value: object) -> float:
     """Frequency in hertz from ``250``, ``'250Hz'``, ``'1 kHz'``."""
-    return _parse(value, {k: v for k, v in _FREQUENCY.items()}, "hz", "frequency")
+    return _parse(value, _FREQUENCY, "Hz", "frequency")
 
 
 def parse_angle_deg(value: object) -> float:
@@ -80,7 +97,7 @@ def parse_speed_m_s(value: object) -> float:
 
 def parse_lambda_over_d(value: object) -> float:
     """Modulation radius in lambda/D from ``3``, ``'3 lambda/D'``, ``'3λ/D'``."""
-    return _parse(value, _LAMBDA_OVER_D, "lambda/d", "modulation radius")
+    return _parse(value, _LAMBDA_OVER_D, "lambda/D", "modulation radius")
 
 
 def parse_list(value: object, item_parser) -> list[float]:
@@ -93,6 +110,23 @@ def parse_list(value: object, item_parser) -> list[float]:
     if isinstance(value, (list, tuple)):
         return [item_parser(v) for v in value]
     return [item_parser(value)]
+
+
+def argparse_type(item_parser, positive: bool = False):
+    """An argparse ``type=`` from a parser above (``--r0 6cm`` → 0.06), its errors reported as
+    argparse usage errors with this module's message; ``positive`` also rejects values <= 0."""
+    from argparse import ArgumentTypeError
+
+    def parse(text: str) -> float:
+        try:
+            value = item_parser(text)
+        except UnitError as exc:
+            raise ArgumentTypeError(str(exc)) from None
+        if positive and not value > 0:
+            raise ArgumentTypeError(f"must be positive, got {text!r}")
+        return value
+
+    return parse
 
 
 Length_m = Annotated[float, BeforeValidator(parse_length_m)]

@@ -1,0 +1,469 @@
+"""Bench configuration: the YAML schema, loading with one-line errors, and the geometry hash.
+
+A bench config names the optics preset, the telescope, one driver per device (``slm``,
+``wfs_camera``, ``science_camera``) with that driver's own ``settings:``, the ``simulation:``
+section of the simulated twin, and the calibration and loop parameters. ``load_config``
+checks all of it, the drivers' settings and the simulation section included, before any
+device is opened; ``open_bench`` then builds the unopened devices.
+
+Quantities take units (``diameter_m: 1.5m``, ``rate_hz: 250Hz``; a bare number is in the unit
+the key names). Settings keys whose names end in ``_path``, ``_file`` or ``_dir`` are paths:
+relative ones are resolved against the config file's folder, and they are left out of the
+config hash (a path says where a file lives, not what the bench is). ``data_dir`` is the
+exception: it is relative to the working directory, since recordings belong to the run.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path, PurePosixPath, PureWindowsPath
+from typing import Annotated, Any, Literal, get_args
+
+import yaml
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from benchctl.optics.units import (
+    Frequency_hz,
+    Length_m,
+    Phase_rad,
+    parse_angle_deg,
+    parse_length_m,
+    parse_list,
+    parse_speed_m_s,
+)
+from drivers import registry
+from drivers.bench import ROLES as DEVICE_ROLES  # device key of a bench config → the driver kind it needs
+from drivers.bench import build_bench
+from drivers.protocols import DriverContext
+
+PATH_SUFFIXES = ("_path", "_file", "_dir")
+DEFAULT_CONFIG = "sim.yaml"
+
+
+class ConfigError(ValueError):
+    """A config that cannot be used; the message is one line naming the file, the key and the fix."""
+
+
+def _length_nm(value: object) -> float:
+    """Wavefront length in nm from a bare number (nm) or a length with a unit ('2um')."""
+    if isinstance(value, str):
+        try:
+            return float(value)
+        except ValueError:
+            return parse_length_m(value) * 1e9
+    return parse_length_m(value)  # a number: already nm; the parser only checks it is one
+
+
+Length_nm = Annotated[float, BeforeValidator(_length_nm)]
+Speeds_m_s = Annotated[list[Annotated[float, Field(ge=0, le=100)]],
+                       BeforeValidator(lambda v: parse_list(v, parse_speed_m_s))]
+Angles_deg = Annotated[list[Annotated[float, Field(ge=-360, le=360)]],
+                       BeforeValidator(lambda v: parse_list(v, parse_angle_deg))]
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class TelescopeConfig(_Strict):
+    diameter_m: Length_m = Field(1.5, gt=0, le=50, description="telescope pupil diameter, m (0 < D <= 50 m)")
+    wavelength_m: Length_m = Field(550e-9, ge=300e-9, le=3e-6, description="WFS wavelength, m (300 nm to 3 um); "
+                                                                           "model phases are rad at this wavelength")
+    central_obstruction: float = Field(0.0, ge=0, lt=1,
+                                       description="central obstruction, fraction of the diameter (0 <= x < 1)")
+
+
+class DeviceConfig(_Strict):
+    driver: str = Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.\-]*$",
+                        description="installed driver name, as `benchctl drivers list` shows it")
+    settings: dict[str, Any] = Field(default_factory=dict,
+                                     description="the driver's own settings, checked by the driver")
+
+    @field_validator("settings", mode="before")
+    @classmethod
+    def _empty_settings(cls, value: object) -> object:
+        return {} if value is None else value  # `settings:` with nothing under it
+
+
+class CalibrationConfig(_Strict):
+    modes: int = Field(209, ge=1, le=860, description="Noll modes j = 2 .. modes+1 to calibrate (1 to 860)")
+    amplitude_rad: Phase_rad = Field(0.1, gt=0, le=math.pi,
+                                     description="push-pull amplitude, rad rms per mode (0 < a <= pi)")
+    averages: int = Field(1, ge=1, le=1000, description="frames averaged per push and per pull (1 to 1000)")
+    settle_frames: int = Field(1, ge=0, le=1000, description="frames discarded after each SLM write (0 to 1000)")
+    method: Literal["tsvd", "tikhonov"] = Field("tsvd", description="reconstructor inversion: 'tsvd' or 'tikhonov'")
+    rcond: float = Field(1e-3, gt=0, lt=1,
+                         description="tsvd: singular values below rcond * s_max are dropped (0 < rcond < 1)")
+    tikhonov_alpha: float = Field(1e-2, gt=0, le=1e3,
+                                  description="tikhonov: regularisation alpha, relative to s_max (0 < alpha <= 1000)")
+
+
+class LoopConfig(_Strict):
+    gain: float = Field(0.5, gt=0, le=1, description="integrator gain (0 < g <= 1)")
+    leak: float = Field(0.0, ge=0, lt=1, description="integrator leak per frame (0 <= leak < 1)")
+    clip_rad: Phase_rad = Field(10.0, gt=0, le=1e3, description="per-mode command clip, rad rms (0 < clip <= 1000)")
+    close_at_frame: int = Field(100, ge=0, le=10**7, description="frame at which the loop closes")
+    frames: int = Field(1000, ge=1, le=10**7, description="frames per loop run (1 to 1e7)")
+    rate_hz: Frequency_hz = Field(250.0, gt=0, le=1e4, description="loop rate, Hz (0 < f <= 10 kHz)")
+    wind_speeds_m_s: Speeds_m_s = Field([5.0, 10.0], min_length=1, max_length=10,
+                                        description="frozen-flow layer speeds, m/s (one per layer, 0 to 100 m/s)")
+    wind_directions_deg: Angles_deg = Field([0.0, 90.0], min_length=1, max_length=10,
+                                            description="frozen-flow layer directions, deg (one per layer)")
+    L0_m: Length_m = Field(25.0, gt=0, le=1e4, description="turbulence outer scale, m (0 < L0 <= 10 km)")
+    divergence_residual_nm: Length_nm = Field(2000.0, gt=0, le=1e6,
+                                              description="open the loop when the residual rms passes this, nm")
+    divergence_command_rad: Phase_rad = Field(50.0, gt=0, le=1e4,
+                                              description="open the loop when the command norm passes this, rad")
+
+    @model_validator(mode="after")
+    def _one_direction_per_layer(self) -> "LoopConfig":
+        if len(self.wind_speeds_m_s) != len(self.wind_directions_deg):
+            raise ValueError(f"wind_speeds_m_s has {len(self.wind_speeds_m_s)} layers but wind_directions_deg has "
+                             f"{len(self.wind_directions_deg)}; give one direction per speed")
+        return self
+
+
+class BenchConfig(_Strict):
+    name: str = Field(min_length=1, max_length=100, description="bench name, written into calibrations and recordings")
+    preset: Literal["compact", "paper"] = Field(
+        "compact", description="model geometry: 'compact' (32 px sub-pupils) or 'paper' (68 px)")
+    telescope: TelescopeConfig = Field(default_factory=TelescopeConfig)
+    slm: DeviceConfig
+    wfs_camera: DeviceConfig
+    science_camera: DeviceConfig
+    simulation: dict[str, Any] | None = Field(
+        None, description="the simulated twin's settings (drivers.sim.light_path); absent for a real bench")
+    calibration: CalibrationConfig = Field(default_factory=CalibrationConfig)
+    loop: LoopConfig = Field(default_factory=LoopConfig)
+    data_dir: str = Field("benchctl-data", min_length=1, description="folder for calibrations, recordings and "
+                                                                     "plots, relative to the working directory")
+
+    def devices(self) -> dict[str, DeviceConfig]:
+        """The three devices by role ('slm', 'wfs_camera', 'science_camera')."""
+        return {role: getattr(self, role) for role in DEVICE_ROLES}
+
+
+@dataclass(frozen=True)
+class LoadedConfig:
+    """A validated config and where it came from.
+
+    ``config`` has each installed driver's settings and the simulation section replaced by
+    their validated form (defaults filled in, paths absolute). ``missing_drivers`` maps the
+    role of each device whose driver is not installed to the ``file:line`` of its key;
+    ``warnings`` holds one line per such device.
+    """
+
+    config: BenchConfig
+    source: str
+    config_dir: Path
+    warnings: tuple[str, ...] = ()
+    missing_drivers: dict[str, str] = field(default_factory=dict)
+
+    @property
+    def hash(self) -> str:
+        return config_hash(self.config)
+
+
+# -- loading ---------------------------------------------------------------------------------
+
+
+def load_config(path: str | Path | None = None) -> LoadedConfig:
+    """Read, validate and resolve a bench config; ``None`` is the packaged ``sim.yaml``.
+
+    Raises ``ConfigError`` (one line: file[:line]: key: problem; fix) for a missing file,
+    YAML syntax, unknown or duplicate keys, bad units, out-of-range values, a driver of the
+    wrong kind or one that fails to import, bad driver or simulation settings, and a device
+    wavelength (an SLM's LUT) other than the telescope's. A device whose driver is not
+    installed is a warning here (its settings cannot be checked) and an error in ``open_bench``.
+    """
+    source, config_dir, text = _read(path)
+    nodes = _compose(text, source)
+    data = yaml.safe_load(text)
+    if data is None:
+        raise ConfigError(f"{source}: the file is empty; start from `benchctl config show > {source}`")
+    if not isinstance(data, dict):
+        raise ConfigError(f"{source}:1: the top level must be a mapping of keys (name:, slm:, ...), "
+                          f"not a {type(data).__name__}")
+    errors = _Errors(source, nodes, data)
+    try:
+        config = BenchConfig.model_validate(data)
+    except ValidationError as exc:
+        raise errors.from_validation(exc, BenchConfig) from None
+
+    devices, warnings, missing = {}, [], {}
+    for role, device in config.devices().items():
+        settings = _resolve_paths(device.settings, config_dir)
+        checked = _check_device(role, device.driver, settings, errors)
+        if checked is None:
+            missing[role] = errors.where((role, "driver"))
+            warnings.append(f"{missing[role]}: {role}.driver: driver {device.driver!r} is not installed; "
+                            "its settings are not checked")
+        devices[role] = device.model_copy(update={"settings": checked if checked is not None else settings})
+
+    for role, device in devices.items():
+        if role not in missing:
+            _check_wavelength(role, device.settings, config.telescope.wavelength_m, errors)
+    simulation = config.simulation
+    if simulation is not None:
+        # The twin's optics follow the bench's model geometry unless the section says otherwise.
+        simulation = _check_simulation({"preset": config.preset, **simulation}, errors)
+    config = config.model_copy(update={**devices, "simulation": simulation})
+    return LoadedConfig(config, source, config_dir, tuple(warnings), missing)
+
+
+def _read(path: str | Path | None) -> tuple[str, Path, str]:
+    """(label for messages, folder relative paths resolve against, text)."""
+    if path is None:
+        from importlib.resources import as_file, files
+
+        with as_file(files("benchctl") / "configs" / DEFAULT_CONFIG) as packaged:
+            return f"{DEFAULT_CONFIG} (packaged)", packaged.parent, packaged.read_text(encoding="utf-8")
+    path = Path(path)
+    if path.is_dir():
+        raise ConfigError(f"{path}: is a folder; give the bench config's .yaml file")
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: config file not found; check the path, or leave the option out for the "
+                          f"default {DEFAULT_CONFIG}") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{path}: cannot read the config file ({exc}); "
+                          "check it is a readable UTF-8 YAML file") from None
+    return str(path), path.resolve().parent, text
+
+
+def _compose(text: str, source: str) -> yaml.Node | None:
+    """The YAML node tree (for line numbers); syntax errors and duplicate keys raise ConfigError."""
+    try:
+        root = yaml.compose(text, Loader=yaml.SafeLoader)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f"{source}:{mark.line + 1}" if mark is not None else source
+        problem = " ".join(str(getattr(exc, "problem", None) or exc).split())
+        raise ConfigError(f"{where}: YAML syntax error: {problem}; fix the indentation or quoting there") from None
+    _reject_duplicate_keys(root, source, ())
+    return root
+
+
+def _reject_duplicate_keys(node: yaml.Node | None, source: str, loc: tuple) -> None:
+    # PyYAML keeps the last of two equal keys silently; in a config that hides a typo or a merge slip.
+    if isinstance(node, yaml.MappingNode):
+        seen = set()
+        for key, value in node.value:
+            if key.value in seen:
+                dotted = ".".join(map(str, loc + (key.value,)))
+                raise ConfigError(f"{source}:{key.start_mark.line + 1}: {dotted}: duplicate key; keep one of them")
+            seen.add(key.value)
+            _reject_duplicate_keys(value, source, loc + (key.value,))
+    elif isinstance(node, yaml.SequenceNode):
+        for i, item in enumerate(node.value):
+            _reject_duplicate_keys(item, source, loc + (i,))
+
+
+def _is_path_key(key: str) -> bool:
+    return key.endswith(PATH_SUFFIXES)
+
+
+def _resolve_paths(settings: dict, config_dir: Path) -> dict:
+    """Settings with relative ``*_path``/``*_file``/``*_dir`` values joined to ``config_dir``."""
+    resolved = {}
+    for key, value in settings.items():
+        if isinstance(value, dict):
+            value = _resolve_paths(value, config_dir)
+        elif isinstance(value, str) and _is_path_key(key) and value:
+            # A Windows path (C:\...) is absolute where it is used, even when read on Linux.
+            expanded = Path(value).expanduser()
+            if not (expanded.is_absolute() or PureWindowsPath(value).drive or PurePosixPath(value).is_absolute()):
+                expanded = config_dir / expanded
+            value = str(expanded)
+        resolved[key] = value
+    return resolved
+
+
+def _check_device(role: str, driver: str, settings: dict, errors: "_Errors") -> dict | None:
+    """The driver's validated settings as plain data, or None when the driver is not installed."""
+    try:
+        cls = registry.load(driver)
+    except registry.UnknownDriverError:
+        return None
+    except registry.DriverLoadError as exc:
+        raise ConfigError(f"{errors.where((role, 'driver'))}: {role}.driver: {exc}; reinstall the package that "
+                          "provides it or pick another driver") from None
+    if cls.kind != DEVICE_ROLES[role]:
+        fitting = [name for name in registry.available() if _kind_of(name) == DEVICE_ROLES[role]]
+        raise ConfigError(f"{errors.where((role, 'driver'))}: {role}.driver: {driver!r} is a driver of kind "
+                          f"{cls.kind!r} but {role} needs kind {DEVICE_ROLES[role]!r}; "
+                          f"use one of: {', '.join(fitting) or 'none installed'}")
+    try:
+        validated = registry.validate_settings(driver, settings)
+    except ValidationError as exc:
+        raise errors.from_validation(exc, cls.Settings, prefix=(role, "settings")) from None
+    return validated.model_dump(mode="json")
+
+
+def _check_wavelength(role: str, settings: dict, wavelength_m: float, errors: "_Errors") -> None:
+    """A device calibrated for a wavelength (an SLM's LUT) must be at the WFS wavelength: model
+    phases are rad at ``telescope.wavelength_m`` and the SLM turns rad into levels at its own."""
+    device_m = settings.get("wavelength_m")
+    if isinstance(device_m, (int, float)) and not math.isclose(device_m, wavelength_m, rel_tol=1e-6):
+        loc = (role, "settings", "wavelength_m")
+        raise ConfigError(f"{errors.where(loc)}: {'.'.join(loc)}: {device_m * 1e9:g} nm differs from "
+                          f"telescope.wavelength_m {wavelength_m * 1e9:g} nm; set both to the wavelength of the light")
+
+
+def _kind_of(name: str) -> str | None:
+    try:
+        return registry.load(name).kind
+    except (registry.UnknownDriverError, registry.DriverLoadError):
+        return None
+
+
+def _check_simulation(simulation: dict, errors: "_Errors") -> dict:
+    from drivers.sim.light_path import SimulationSettings
+
+    try:
+        return SimulationSettings.model_validate(simulation).model_dump(mode="json")
+    except ValidationError as exc:
+        raise errors.from_validation(exc, SimulationSettings, prefix=("simulation",)) from None
+
+
+# -- one-line messages -----------------------------------------------------------------------
+
+
+class _Errors:
+    """Turns pydantic errors into one line: ``file:line: key.path: problem (got X); fix``."""
+
+    def __init__(self, source: str, nodes: yaml.Node | None, data: dict):
+        self.source, self.nodes, self.data = source, nodes, data
+
+    def where(self, loc: tuple) -> str:
+        """``file:line`` of the deepest key of ``loc`` present in the YAML."""
+        node, line = self.nodes, None
+        for part in loc:
+            if isinstance(node, yaml.MappingNode):
+                match = next(((k, v) for k, v in node.value if k.value == part), None)
+                if match is None:
+                    break
+                line, node = match[0].start_mark.line + 1, match[1]
+            elif isinstance(node, yaml.SequenceNode) and isinstance(part, int) and part < len(node.value):
+                node = node.value[part]
+                line = node.start_mark.line + 1
+            else:
+                break
+        return f"{self.source}:{line}" if line else self.source
+
+    def _raw(self, loc: tuple) -> object:
+        value = self.data
+        for part in loc:
+            try:
+                value = value[part]
+            except (KeyError, IndexError, TypeError):
+                return None
+        return value
+
+    def from_validation(self, exc: ValidationError, model: type[BaseModel], prefix: tuple = ()) -> ConfigError:
+        problems = exc.errors(include_url=False)
+        first = problems[0]
+        loc = prefix + tuple(first["loc"])
+        key = ".".join(map(str, loc)) or "(top level)"
+        kind, message = first["type"], first["msg"]
+        if kind == "extra_forbidden":
+            known = _known_keys(model, tuple(first["loc"])[:-1])
+            problem = f"unknown key {str(loc[-1])!r}"
+            fix = f"remove it or correct its spelling (keys here: {', '.join(known)})" if known else "remove it"
+        elif kind == "missing":
+            what = f"item {loc[-1]} is missing" if isinstance(loc[-1], int) else "required key is missing"
+            problem, fix = what, f"add it ({_description(model, first['loc']) or 'see the docs'})"
+        elif kind in ("model_type", "dict_type"):
+            known = _known_keys(model, tuple(first["loc"]))
+            problem = f"expected a mapping, got {self._raw(loc)!r}"
+            fix = f"write it as a mapping with the keys {', '.join(known or ['...'])}"
+        else:
+            problem = message.removeprefix("Value error, ").removeprefix("Assertion failed, ")
+            problem = problem[0].lower() + problem[1:]
+            raw = self._raw(loc)
+            if kind != "value_error" and not isinstance(raw, (dict, list)):
+                problem += f" (got {raw!r})"
+            description = _description(model, first["loc"])
+            # A value error's own message already says what to do; a bare bound does not.
+            fix = f"expected {description}" if description else (None if kind == "value_error" else "change the value")
+        more = f" [and {len(problems) - 1} more problem(s)]" if len(problems) > 1 else ""
+        return ConfigError(f"{self.where(loc)}: {key}: {problem}" + (f"; {fix}" if fix else "") + more)
+
+
+def _field_model(annotation: object) -> type[BaseModel] | None:
+    """The pydantic model inside an annotation (``Model``, ``Model | None``, ``Annotated[Model, ...]``)."""
+    if isinstance(annotation, type) and issubclass(annotation, BaseModel):
+        return annotation
+    for arg in get_args(annotation):
+        found = _field_model(arg)
+        if found is not None:
+            return found
+    return None
+
+
+def _walk(model: type[BaseModel] | None, loc: tuple):
+    """(model, field info) reached by following ``loc`` through nested models; list and
+    tuple indices stay on the field that holds the sequence."""
+    info = None
+    for part in loc:
+        if isinstance(part, int) and info is not None:
+            continue
+        if model is None or not isinstance(part, str) or part not in model.model_fields:
+            return None, None
+        info = model.model_fields[part]
+        model = _field_model(info.annotation)
+    return model, info
+
+
+def _known_keys(model: type[BaseModel], loc: tuple) -> list[str]:
+    inner, _ = _walk(model, loc) if loc else (model, None)
+    return list(inner.model_fields) if inner is not None else []
+
+
+def _description(model: type[BaseModel], loc: tuple) -> str | None:
+    _, info = _walk(model, tuple(loc))
+    return info.description if info is not None else None
+
+
+# -- hashing and building --------------------------------------------------------------------
+
+
+def _without_paths(settings: dict) -> dict:
+    return {k: (_without_paths(v) if isinstance(v, dict) else v) for k, v in settings.items() if not _is_path_key(k)}
+
+
+def config_hash(config: BenchConfig) -> str:
+    """sha256 (hex) of what a calibration depends on: preset, telescope, devices, simulation.
+
+    Stable across runs and machines: canonical JSON with sorted keys, and path settings left
+    out so moving the config folder keeps its calibrations valid.
+    """
+    geometry = {
+        "preset": config.preset,
+        "telescope": config.telescope.model_dump(mode="json"),
+        "devices": {role: {"driver": device.driver, "settings": _without_paths(device.settings)}
+                    for role, device in config.devices().items()},
+        "simulation": config.simulation,
+    }
+    canonical = json.dumps(geometry, sort_keys=True, separators=(",", ":"), allow_nan=False)
+    return hashlib.sha256(canonical.encode("utf-8")).hexdigest()
+
+
+def open_bench(loaded: LoadedConfig):
+    """The ``drivers.bench.Bench`` of a loaded config, devices built but not opened.
+
+    Raises ``ConfigError`` when a device's driver is not installed.
+    """
+    config = loaded.config
+    for role, where in loaded.missing_drivers.items():
+        driver = getattr(config, role).driver
+        installed = ", ".join(registry.available()) or "none"
+        raise ConfigError(f"{where}: {role}.driver: driver {driver!r} is not installed (installed: {installed}); "
+                          "install the package that provides it, or use a config with simulated devices (sim.yaml)")
+    devices = {role: (device.driver, device.settings) for role, device in config.devices().items()}
+    context = DriverContext(config_dir=str(loaded.config_dir), simulation=dict(config.simulation or {}), shared={})
+    return build_bench(devices, context)

@@ -1,0 +1,74 @@
+# The PULPOS bench (paper, sec. 4): a Meadowlark HSP1920 SLM as turbulence generator and
+# corrector, an Emergent HR-500-S-M camera behind the non-modulated PyWFS and another as the
+# science camera, a 635 nm fibre laser. No simulation: section, as nothing here is simulated.
+# Until the meadowlark-slm and genicam-camera drivers are installed, `benchctl config validate`
+# warns that their settings are not checked, and commands that open the bench refuse to run.
+# Relative paths (*_path, *_file, *_dir keys) are relative to this file's folder.
+
+name: pulpos                   # written into calibrations and recordings
+preset: paper                  # model geometry: 68 px sub-pupils, as the paper's networks
+
+telescope:
+  diameter_m: 1.5m             # the telescope the bench emulates: r0 is scaled to it (D/r0 = 25 at 6 cm)
+  wavelength_m: 635nm          # the fibre laser; model phases are radians at this wavelength
+  central_obstruction: 0       # the 5 mm aperture stop is unobstructed
+
+slm:
+  driver: meadowlark-slm       # Blink SDK through ctypes
+  settings:
+    sdk_path: 'C:\Program Files\Meadowlark Optics\Blink OverDrive Plus\SDK'  # folder holding Blink_C_wrapper
+    lut_file: luts/slm_at635.lut   # the panel's LUT at 635 nm (Meadowlark names it slm<serial>_at635.lut)
+    board: 1                   # Blink board index, 1-based
+    shape_px: [1152, 1920]     # (rows, cols) of the panel
+    pixel_pitch_m: 9.2um       # HSP1920 pixel pitch
+    bit_depth: 8               # bits per pixel of the images sent (the LUT maps them to 12-bit drive)
+    pupil_diameter_px: 560     # side of the square phase map the beam fills (the paper's 560 x 560)
+    wavelength_m: 635nm        # wavelength the LUT is calibrated for: must equal telescope.wavelength_m
+
+wfs_camera:
+  driver: genicam-camera       # GenICam/GenTL through Harvesters
+  settings:
+    # Emergent publishes no GenTL producer (reference/hardware.md, sec. 3): point this at the
+    # producer installed on the bench computer, or switch to an Emergent eSDK driver.
+    cti_file: /opt/EVT/eSDK/lib/EmergentGenTL.cti
+    serial: SERIAL-OF-WFS-CAMERA   # replace with the camera's DeviceSerialNumber
+    pixel_format: Mono8        # Mono8 (uint8) or Mono12 (uint16, LSB-aligned)
+    sensor_shape_px: [620, 812]    # (rows, cols) of the HR-500-S-M sensor
+    roi_shape_px: [620, 620]   # the square crop holding the four sub-pupils (110 px each)
+    roi_offset_px: [0, 96]     # (row, col) of the ROI's corner: centred, (812 - 620) / 2 = 96
+    exposure_s: 2ms            # exposure at open(); keep the brightest pupil pixel below saturation
+
+science_camera:
+  driver: genicam-camera
+  settings:
+    cti_file: /opt/EVT/eSDK/lib/EmergentGenTL.cti
+    serial: SERIAL-OF-SCIENCE-CAMERA   # replace with the camera's DeviceSerialNumber
+    pixel_format: Mono12       # 12-bit for the PSF's dynamic range (uint16, LSB-aligned)
+    sensor_shape_px: [620, 812]
+    roi_shape_px: [620, 620]
+    roi_offset_px: [0, 96]
+    exposure_s: 5ms            # the diffraction-limited peak must not saturate (Strehl uses the peak)
+
+calibration:
+  modes: 209                   # Noll j = 2 .. 210 by push-pull, as on the bench in the paper
+  amplitude_rad: 0.1           # push-pull amplitude per mode, rad rms at 635 nm
+  averages: 4                  # frames averaged per push and per pull: the bench frames are noisy
+  settle_frames: 1             # frames dropped after each SLM write (the SLM settles within one)
+  method: tsvd                 # reconstructor inversion: tsvd or tikhonov
+  rcond: 1.0e-3                # tsvd: drop singular values below rcond * s_max
+  tikhonov_alpha: 1.0e-2       # tikhonov: regularisation, relative to s_max
+
+loop:
+  gain: 0.3                    # the paper's bench gain
+  leak: 0                      # integrator leak per frame
+  clip_rad: 10                 # per-mode command clip, rad rms
+  close_at_frame: 100          # as in the paper
+  frames: 400                  # covers the paper's integrated PSF, frames 100 to 300
+  rate_hz: 10Hz                # the bench loop rate in the paper
+  wind_speeds_m_s: [5, 10]     # two frozen-flow layers written on the SLM
+  wind_directions_deg: [0, 90] # one direction per layer
+  L0_m: 25m                    # outer scale of the von Karman turbulence
+  divergence_residual_nm: 2000 # residual rms past which the loop opens and the SLM goes flat
+  divergence_command_rad: 50   # command norm past which the same happens
+
+data_dir: benchctl-data        # calibrations, recordings, plots; relative to the working directory

@@ -1,0 +1,70 @@
+# The simulated twin of the PULPOS bench: the default config of every benchctl command.
+# Non-modulated pyramid WFS on the compact (CPU-sized) model grid. Quantities take units
+# ("1.5m", "550nm", "250Hz"); a bare number is in the unit the key names.
+# `benchctl config show` prints this file with every default filled in.
+
+name: sim                      # written into calibrations and recordings
+preset: compact                # model geometry: compact (32 px sub-pupils) or paper (68 px)
+
+telescope:
+  diameter_m: 1.5m             # pupil diameter the turbulence is scaled to (the paper's 1.5 m)
+  wavelength_m: 550nm          # WFS wavelength; model phases are radians at this wavelength
+  central_obstruction: 0       # fraction of the diameter; the bench's pupil is unobstructed
+
+# One driver per device, by its installed name (`benchctl drivers list`); `settings:` are
+# the driver's own and are checked against its schema. The twins share one light path:
+# turbulence -> SLM -> PyWFS camera and science camera.
+slm:
+  driver: sim-slm              # Meadowlark HSP1920 geometry: 1152x1920 panel, 9.2 um, 560 px pupil
+  settings:
+    wavelength_m: 550nm        # wavelength of its (linear) LUT: must equal telescope.wavelength_m
+wfs_camera:
+  driver: sim-wfs-camera       # Emergent HR-500-S-M geometry: 620x812 sensor, 620x620 ROI, 110 px sub-pupils
+  settings:
+    exposure_s: 1ms            # exposure at open()
+    pixel_format: Mono8        # Mono8 (uint8) or Mono12 (uint16)
+science_camera:
+  driver: sim-science-camera   # images the PSF at simulation.science sampling
+  settings:
+    exposure_s: 1ms
+    pixel_format: Mono12       # uint16, LSB-aligned
+
+simulation:                    # the twin's physics; only simulated devices read it
+  # preset: compact            # the twin's optics grid; defaults to the bench's preset above
+  seed: 1                      # every random draw of the twin (noise) derives from it
+  modulation_lambda_over_d: 0  # PyWFS modulation radius; 0 is the paper's non-modulated PyWFS
+  misregistration:             # where the model frame lands on the WFS camera
+    shift_px: [0.0, 0.0]       # (dx, dy) shift of the pupil images, camera px
+    rotation_deg: 0.0          # rotation about the ROI centre
+    magnification: 1.0         # scale of the pupil images, 1 = nominal 110 px sub-pupils
+  source:
+    magnitude: null            # null: noiseless images; a magnitude (e.g. 5) adds photon noise
+    zero_point_photons_per_s: 1.0e10  # photons/s of a magnitude-0 source on each camera
+  latency_frames: 1            # SLM writes between a write and the cameras seeing it
+  science:
+    pad_factor: 4              # science camera px per lambda/D
+    crop_px: 128               # side of the science image, px (at most pad_factor x sub-pupil px)
+
+calibration:
+  modes: 209                   # Noll j = 2 .. 210, piston excluded (the paper's 209)
+  amplitude_rad: 0.1           # push-pull amplitude per mode, rad rms
+  averages: 1                  # frames averaged per push and per pull
+  settle_frames: 1             # frames dropped after each SLM write (one frame of latency)
+  method: tsvd                 # reconstructor inversion: tsvd or tikhonov
+  rcond: 1.0e-3                # tsvd: drop singular values below rcond * s_max
+  tikhonov_alpha: 1.0e-2       # tikhonov: regularisation, relative to s_max
+
+loop:
+  gain: 0.5                    # integrator gain (the paper's simulations)
+  leak: 0                      # integrator leak per frame
+  clip_rad: 10                 # per-mode command clip, rad rms
+  close_at_frame: 100          # open-loop frames before the loop closes
+  frames: 1000                 # frames per run
+  rate_hz: 250Hz               # loop rate (the paper's sequences)
+  wind_speeds_m_s: [5, 10]     # two frozen-flow layers (the paper's 5 and 10 m/s)
+  wind_directions_deg: [0, 90] # one direction per layer
+  L0_m: 25m                    # outer scale of the von Karman turbulence
+  divergence_residual_nm: 2000 # residual rms past which the loop opens and the SLM goes flat
+  divergence_command_rad: 50   # command norm past which the same happens
+
+data_dir: benchctl-data        # calibrations, recordings, plots; relative to the working directory

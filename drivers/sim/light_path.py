@@ -1,0 +1,255 @@
+"""The one simulated light path every twin of a bench shares: SLM → PyWFS camera and science camera.
+
+Optics: the SLM levels of the pupil region (d × d px) become the field exp(i·LUT[level]),
+area-averaged onto the preset's N × N model pupil (complex averaging, so phase wraps are
+exact and unresolved phase lowers the amplitude). The aperture is the model pupil, of which
+the SLM pupil region is the bounding square; light is at the SLM's LUT wavelength.
+
+- WFS: ``PyramidWFS`` (preset geometry, ``modulation_lambda_over_d``) gives the model frame
+  (F × F, sub-pupils N px), placed on the camera ROI by a similarity warp of scale
+  (camera sub-pupil px / N)·magnification, centred on the ROI centre, rotated about it and
+  shifted by ``misregistration.shift_px``.
+- Science: ``ImagingModel`` (``science.pad_factor`` px per λ/D) gives the PSF on a
+  ``crop_px`` grid; ``psf_reference()`` is its diffraction-limited PSF on that grid.
+
+Detector (``Detector``): photons = I·F0·10^(−0.4 Mag)·T_e, then Poisson (+ dark, read
+noise), ADU = gain·e⁻ + offset, rounded and saturated at the pixel format. With
+``source.magnitude: null`` the images are the noiseless expected values at magnitude 0.
+
+Time is a simulated clock (ns) advanced by every exposure; nothing sleeps. With
+``latency_frames`` = k the cameras see the SLM as it was k writes ago.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from typing import Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from benchctl.optics.noise import add_noise, photons
+from benchctl.optics.presets import get_preset
+from benchctl.optics.psf import ImagingModel
+from benchctl.optics.pywfs import PyramidWFS
+from benchctl.optics.resample import resize_field, similarity_transform, warp
+from benchctl.optics.units import Angle_deg, LambdaOverD
+from drivers.protocols import DeviceError, DriverContext
+
+SHARED_KEY = "sim.light_path"
+
+
+class Misregistration(BaseModel):
+    """Where the model frame lands on the WFS camera, relative to the nominal placement."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    shift_px: tuple[float, float] = Field((0.0, 0.0), description="(dx, dy) shift on the WFS camera, px")
+    rotation_deg: Angle_deg = Field(0.0, description="rotation about the ROI centre, deg: x' = x cosθ − y sinθ, "
+                                                     "y' = x sinθ + y cosθ in camera px (x right, y down)")
+    magnification: float = Field(1.0, gt=0, description="scale error of the pupil images, 1 = nominal")
+
+
+class Source(BaseModel):
+    """The star (or fibre laser) feeding both cameras."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    magnitude: float | None = Field(None, description="source magnitude; null = noiseless images at magnitude 0")
+    zero_point_photons_per_s: float = Field(1e10, gt=0, description="photons/s of a magnitude-0 source on a camera")
+
+
+class ScienceOptics(BaseModel):
+    """Sampling of the science camera."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    pad_factor: int = Field(4, ge=2, le=16, description="science px per λ/D")
+    crop_px: int = Field(128, ge=8, description="side of the science image, px (at most pad_factor·N)")
+
+
+class SimulationSettings(BaseModel):
+    """The bench YAML's ``simulation:`` section."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    preset: Literal["compact", "paper"] = Field("compact", description="model geometry (benchctl.optics.presets)")
+    seed: int = Field(0, ge=0, description="seed of every random draw of the simulated bench")
+    modulation_lambda_over_d: LambdaOverD = Field(0.0, ge=0, description="PyWFS modulation radius, λ/D "
+                                                                          "(accepts '3 lambda/D')")
+    misregistration: Misregistration = Field(default_factory=Misregistration)
+    source: Source = Field(default_factory=Source)
+    latency_frames: int = Field(0, ge=0, le=100, description="SLM writes between a write and the cameras seeing it")
+    science: ScienceOptics = Field(default_factory=ScienceOptics)
+
+
+class DetectorSettings(BaseModel):
+    """Detector fields of a simulated camera (mixed into its ``Settings``)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    gain_adu_per_e: float = Field(1.0, gt=0, description="conversion gain, ADU per electron")
+    offset_adu: float = Field(0.0, ge=0, description="bias added to every pixel, ADU")
+    read_noise_e: float = Field(0.0, ge=0, description="read noise, electrons rms (applied with a magnitude)")
+    dark_current_e_per_s: float = Field(0.0, ge=0, description="dark current, electrons per pixel per second")
+
+
+class Detector:
+    """Photons → electrons → ADU → pixel format for one camera; ``rng`` is its own stream."""
+
+    def __init__(self, settings: DetectorSettings, source: Source, max_adu: int, dtype, rng: np.random.Generator):
+        self.settings, self.source, self.max_adu, self.dtype, self.rng = settings, source, max_adu, dtype, rng
+
+    def photons_per_unit_flux(self, exposure_s: float) -> float:
+        """Expected photons in an exposure for an image of unit total flux."""
+        magnitude = self.source.magnitude if self.source.magnitude is not None else 0.0
+        return float(photons(1.0, magnitude, exposure_s, self.source.zero_point_photons_per_s))
+
+    def read_out(self, expected_e: np.ndarray, exposure_s: float) -> np.ndarray:
+        """Device image from expected photo-electrons per pixel (float32, overwritten)."""
+        s = self.settings
+        dark_e = s.dark_current_e_per_s * exposure_s
+        if self.source.magnitude is None:
+            electrons = expected_e
+            electrons += np.float32(dark_e)
+        else:
+            # The dark is a signal (dark frames show it), so it goes in before the draw.
+            electrons = add_noise(expected_e + np.float32(dark_e), self.rng, s.read_noise_e)
+        return self.to_adu(electrons, s.offset_adu)
+
+    def to_adu(self, electrons: np.ndarray, offset_adu: float) -> np.ndarray:
+        """Round ``gain·e⁻ + offset`` and saturate at the pixel format (``electrons`` overwritten)."""
+        electrons *= np.float32(self.settings.gain_adu_per_e)
+        electrons += np.float32(offset_adu)
+        np.clip(electrons, 0, self.max_adu, out=electrons)
+        np.rint(electrons, out=electrons)
+        return electrons.astype(self.dtype)
+
+
+class _Snapshot:
+    """One SLM frame as the light path holds it (pupil levels; None = never written, flat),
+    with what the cameras derived from it, computed once."""
+
+    __slots__ = ("levels", "field", "wfs_frame", "psf")
+
+    def __init__(self, levels: np.ndarray | None):
+        self.levels = levels
+        self.field = self.wfs_frame = self.psf = None
+
+
+class LightPath:
+    """Shared optics state of one simulated bench; get it with ``LightPath.shared(context)``."""
+
+    def __init__(self, settings: SimulationSettings):
+        self.settings = settings
+        self.preset = get_preset(settings.preset)
+        n = self.preset.subpupil_px
+        self.wfs = PyramidWFS(n, self.preset.fft_px, self.preset.separation_px, settings.modulation_lambda_over_d)
+        self.imaging = ImagingModel(self.wfs.pupil, settings.science.pad_factor, settings.science.crop_px)
+        self.clock_ns = 0
+        self._slm = None
+        self._lut_field: np.ndarray | None = None
+        self._slm_field: np.ndarray | None = None  # (d, d) scratch field, reused at every write
+        self._pupil_slices: tuple[slice, slice] | None = None
+        self._history: deque[_Snapshot] = deque([_Snapshot(None)] * (settings.latency_frames + 1),
+                                                maxlen=settings.latency_frames + 1)
+        self._science_camera = None
+
+    @classmethod
+    def shared(cls, context: DriverContext) -> "LightPath":
+        """The light path of the bench ``context`` belongs to, created on first use from
+        ``context.simulation`` (raises pydantic.ValidationError naming a bad key)."""
+        if SHARED_KEY not in context.shared:
+            context.shared[SHARED_KEY] = cls(SimulationSettings.model_validate(context.simulation or {}))
+        return context.shared[SHARED_KEY]
+
+    # -- devices register here ------------------------------------------------------------
+    def attach_slm(self, slm) -> None:
+        """The SLM twin whose writes the cameras see (one per bench)."""
+        if self._slm is not None and self._slm is not slm:
+            raise DeviceError(f"{type(slm).__name__} {slm.serial}: this simulated bench already has an SLM "
+                              f"({self._slm.serial}); give each bench its own DriverContext")
+        self._slm = slm
+        self._lut_field = np.exp(1j * slm.lut).astype(np.complex64)
+        self._pupil_slices = rows, cols = slm.pupil_slices
+        self._slm_field = np.empty((rows.stop - rows.start, cols.stop - cols.start), np.complex64)
+
+    def attach_science_camera(self, camera) -> None:
+        """The science twin whose detector ``psf_reference`` is expressed in."""
+        self._science_camera = camera
+
+    def slm_written(self, levels: np.ndarray) -> None:
+        """Record a level frame (rows, cols) the attached SLM now shows (copied)."""
+        self._history.append(_Snapshot(levels[self._pupil_slices].copy()))
+
+    def expose(self, exposure_s: float) -> int:
+        """Advance the simulated clock by one exposure; the device timestamp (ns) at its end."""
+        self.clock_ns += int(round(exposure_s * 1e9))
+        return self.clock_ns
+
+    # -- optics on the model grid ---------------------------------------------------------
+    def model_field(self) -> np.ndarray:
+        """(N, N) complex64 pupil field the cameras see now (``latency_frames`` writes ago)."""
+        snap = self._history[0]
+        if snap.field is None:
+            n = self.preset.subpupil_px
+            if snap.levels is None:
+                snap.field = np.ones((n, n), np.complex64)
+            else:
+                np.take(self._lut_field, snap.levels, out=self._slm_field, mode="clip")
+                snap.field = resize_field(self._slm_field, (n, n))
+            snap.field.flags.writeable = False
+        return snap.field
+
+    def wfs_model_frame(self) -> np.ndarray:
+        """(F, F) float32 PyWFS frame on the model grid, unit input flux."""
+        snap = self._history[0]
+        if snap.wfs_frame is None:
+            snap.wfs_frame = self.wfs.forward_field(self.model_field())
+            snap.wfs_frame.flags.writeable = False
+        return snap.wfs_frame
+
+    def science_psf(self) -> np.ndarray:
+        """(crop, crop) float32 science PSF, unit total flux over the full focal plane."""
+        snap = self._history[0]
+        if snap.psf is None:
+            snap.psf = self.imaging.psf_field(self.model_field())
+            snap.psf.flags.writeable = False
+        return snap.psf
+
+    @property
+    def science_shape(self) -> tuple[int, int]:
+        return (self.imaging.crop_px, self.imaging.crop_px)
+
+    # -- camera images --------------------------------------------------------------------
+    def wfs_transform(self, roi_shape_px: tuple[int, int], subpupil_diameter_px: float) -> np.ndarray:
+        """(2, 3) model-frame → camera-ROI map (x, y pixel centres) with the misregistration."""
+        m = self.settings.misregistration
+        f = self.preset.frame_px
+        h, w = roi_shape_px
+        scale = subpupil_diameter_px / self.preset.subpupil_px * m.magnification
+        return similarity_transform(scale, m.rotation_deg, ((f - 1) / 2, (f - 1) / 2),
+                                    ((w - 1) / 2 + m.shift_px[0], (h - 1) / 2 + m.shift_px[1]))
+
+    def wfs_image(self, transform: np.ndarray, roi_shape_px: tuple[int, int], detector: Detector,
+                  exposure_s: float) -> np.ndarray:
+        """WFS camera image (ROI shape, device dtype) of the current SLM state."""
+        # Photons per camera pixel: the model frame's, shared over the (scale²) pixels it covers.
+        area_px = abs(np.linalg.det(transform[:, :2]))
+        model = self.wfs_model_frame() * np.float32(detector.photons_per_unit_flux(exposure_s) / area_px)
+        return detector.read_out(warp(model, transform, roi_shape_px), exposure_s)
+
+    def science_image(self, detector: Detector, exposure_s: float) -> np.ndarray:
+        """Science camera image (``science_shape``, device dtype) of the current SLM state."""
+        return detector.read_out(self.science_psf() * np.float32(detector.photons_per_unit_flux(exposure_s)),
+                                 exposure_s)
+
+    def psf_reference(self) -> np.ndarray:
+        """Diffraction-limited PSF as the attached science camera records it, noiseless and
+        without offset (``strehl_ratio(image, reference, background=offset_adu)``)."""
+        camera = self._science_camera
+        if camera is None:
+            raise DeviceError("simulated light path: no science camera attached; open the science camera first")
+        detector = camera.detector
+        expected = self.imaging.reference * np.float32(detector.photons_per_unit_flux(camera.exposure_s))
+        return detector.to_adu(expected, 0.0)

@@ -44,6 +44,9 @@ COMMANDS: list[Command] = [
     Command("drivers", "benchctl.cli:DriversCommand", "list the installed device drivers"),
     Command("config", "benchctl.cli:ConfigCommand", "check a bench config or print it with its defaults"),
     Command("simulate", "benchctl.simulate", "one turbulent frame through the model PyWFS and science camera, as PNGs"),
+    Command("calibrate", "benchctl.calibrate", "dark, reference, pupil registration and push-pull interaction matrix"),
+    Command("close-loop", "benchctl.close_loop", "closed loop on the bench, recorded as an MCAP session"),
+    Command("replay", "benchctl.replay", "summary of a recorded session"),
 ]
 
 

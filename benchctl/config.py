@@ -47,17 +47,6 @@ class ConfigError(ValueError):
     """A config that cannot be used; the message is one line naming the file, the key and the fix."""
 
 
-def _length_nm(value: object) -> float:
-    """Wavefront length in nm from a bare number (nm) or a length with a unit ('2um')."""
-    if isinstance(value, str):
-        try:
-            return float(value)
-        except ValueError:
-            return parse_length_m(value) * 1e9
-    return parse_length_m(value)  # a number: already nm; the parser only checks it is one
-
-
-Length_nm = Annotated[float, BeforeValidator(_length_nm)]
 Speeds_m_s = Annotated[list[Annotated[float, Field(ge=0, le=100)]],
                        BeforeValidator(lambda v: parse_list(v, parse_speed_m_s))]
 Angles_deg = Annotated[list[Annotated[float, Field(ge=-360, le=360)]],
@@ -113,8 +102,9 @@ class LoopConfig(_Strict):
     wind_directions_deg: Angles_deg = Field([0.0, 90.0], min_length=1, max_length=10,
                                             description="frozen-flow layer directions, deg (one per layer)")
     L0_m: Length_m = Field(25.0, gt=0, le=1e4, description="turbulence outer scale, m (0 < L0 <= 10 km)")
-    divergence_residual_nm: Length_nm = Field(2000.0, gt=0, le=1e6,
-                                              description="open the loop when the residual rms passes this, nm")
+    divergence_residual_ratio: float = Field(
+        1.5, gt=1, le=100, description="simulated bench: open the loop when the residual rms passes this multiple "
+                                       "of its open-loop value (the truth is known only in simulation)")
     divergence_command_rad: Phase_rad = Field(50.0, gt=0, le=1e4,
                                               description="open the loop when the command norm passes this, rad")
 

@@ -104,3 +104,11 @@ class DriverContext:
     config_dir: str = "."
     simulation: dict = field(default_factory=dict)
     shared: dict = field(default_factory=dict)
+
+
+@runtime_checkable
+class PSFReference(Protocol):
+    """A science camera that can give the diffraction-limited PSF on its own pixel grid and
+    scale (noiseless, offset removed), so Strehl ratios can be computed from its images."""
+
+    def psf_reference(self) -> np.ndarray: ...

@@ -30,7 +30,8 @@ class FailingCamera:
 
 def assert_flat(bench: Bench):
     assert (bench.slm.levels == bench.slm.flat_level).all()
-    np.testing.assert_allclose(bench.slm.light_path.model_field(), 1.0, atol=1e-6)
+    np.testing.assert_allclose(bench.slm.light_path.model_field(), bench.slm.light_path.flat_field(), atol=1e-6)
+    assert np.abs(np.angle(bench.slm.light_path.model_field())).max() < 1e-6
 
 
 def test_exception_inside_with_leaves_the_slm_flat_and_everything_closed():

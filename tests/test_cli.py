@@ -77,7 +77,7 @@ def test_version(tmp_path):
 
 @pytest.mark.parametrize(("args", "fragment"), [
     ((), "no command given; choose one of drivers, config, simulate"),
-    (("calibrate",), "invalid choice: 'calibrate'"),
+    (("calbrate",), "invalid choice: 'calbrate'"),
     (("drivers",), "the following arguments are required: ACTION; see 'benchctl drivers --help'"),
     (("config", "validate"), "the following arguments are required: FILE"),
     (("simulate", "--r0", "abc"), "argument --r0: length: cannot read 'abc'"),

@@ -72,7 +72,7 @@ def test_every_field_has_a_default_but_the_bench_itself():
     assert (lp.gain, lp.leak, lp.clip_rad, lp.close_at_frame, lp.frames, lp.rate_hz) == (
         0.5, 0.0, 10.0, 100, 1000, 250.0)
     assert (lp.wind_speeds_m_s, lp.wind_directions_deg, lp.L0_m) == ([5.0, 10.0], [0.0, 90.0], 25.0)
-    assert (lp.divergence_residual_nm, lp.divergence_command_rad) == (2000.0, 50.0)
+    assert (lp.divergence_residual_ratio, lp.divergence_command_rad) == (1.5, 50.0)
     assert config.data_dir == "benchctl-data" and config.preset == "compact"
 
 
@@ -206,8 +206,6 @@ def test_wind_speeds_take_units_and_lists():
     base = yaml.safe_load(MINIMAL)
     config = BenchConfig.model_validate({**base, "loop": {"wind_speeds_m_s": "18, 36 km/h"}})
     assert config.loop.wind_speeds_m_s == pytest.approx([5.0, 10.0])
-    config = BenchConfig.model_validate({**base, "loop": {"divergence_residual_nm": "2um"}})
-    assert config.loop.divergence_residual_nm == pytest.approx(2000.0)
 
 
 def test_yaml_syntax_error_names_the_line(tmp_path):

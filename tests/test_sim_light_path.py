@@ -12,7 +12,7 @@ from benchctl.optics.presets import get_preset
 from benchctl.optics.psf import marechal_strehl, strehl_ratio
 from benchctl.optics.pupil import circular_pupil
 from benchctl.optics.pywfs import PyramidWFS
-from benchctl.optics.resample import resize_field
+from benchctl.optics.resample import resize, resize_field
 from drivers import registry
 from drivers.protocols import DriverContext
 from drivers.sim.light_path import SimulationSettings
@@ -47,7 +47,7 @@ def test_flat_slm_gives_four_equal_subpupils_where_the_geometry_puts_them(preset
     # scale 110/N · magnification, rotation about the ROI centre, then the shift.
     preset = get_preset(preset_name)
     n, f = preset.subpupil_px, preset.frame_px
-    model = PyramidWFS(n, preset.fft_px, preset.separation_px).forward(np.zeros((n, n)))
+    model = PyramidWFS(n, preset.fft_px, preset.separation_px).forward_field(aperture_on_model_grid(n))
     yy, xx = np.mgrid[0:f, 0:f].astype(float)
     c_model = (f - 1) / 2
     model_flux, model_centroids = quadrant_moments(
@@ -82,6 +82,12 @@ def test_flat_slm_gives_four_equal_subpupils_where_the_geometry_puts_them(preset
     assert image.sum() == pytest.approx(expected_photons, rel=5e-3)
 
 
+def aperture_on_model_grid(n: int) -> np.ndarray:
+    """Flat field through the aperture stop (the disc inscribed in the SLM pupil region),
+    area-averaged onto the n px model grid: rim pixels are partly lit."""
+    return resize(circular_pupil(D_SLM).astype(np.float32), (n, n)).astype(np.complex64)
+
+
 def test_phase_written_on_the_slm_is_the_phase_the_model_sees():
     smooth = zernike_phase(D_SLM, {2: 6.0, 4: 4.0, 7: 3.0, 11: 2.5})  # peaks beyond ±π: wraps
     y, x = np.mgrid[0:D_SLM, 0:D_SLM]
@@ -91,7 +97,7 @@ def test_phase_written_on_the_slm_is_the_phase_the_model_sees():
         bench.slm.write(phase)
         seen = bench.slm.light_path.model_field()
     n = get_preset("compact").subpupil_px
-    expected = resize_field(np.exp(1j * phase), (n, n))
+    expected = resize_field(circular_pupil(D_SLM) * np.exp(1j * phase), (n, n))  # the stop is on the SLM
     pupil = circular_pupil(n)
     error = np.angle(seen * np.conj(expected))[pupil]
     assert np.sqrt(np.mean(error**2)) < 0.02  # 8-bit steps of 0.025 rad, averaged over ~300 SLM px
@@ -138,7 +144,7 @@ def test_photon_noise_is_poisson_times_gain():
     # And the mean is the magnitude's photon count: F0 · 10^(−0.4 m) · T_e · (frame flux).
     preset = get_preset("compact")
     n = preset.subpupil_px
-    model_flux = PyramidWFS(n, preset.fft_px, preset.separation_px).forward(np.zeros((n, n))).sum()
+    model_flux = PyramidWFS(n, preset.fft_px, preset.separation_px).forward_field(aperture_on_model_grid(n)).sum()
     assert signal.sum() / gain == pytest.approx(model_flux * photons(1.0, magnitude, exposure_s, 1e10), rel=0.01)
 
 
@@ -176,7 +182,7 @@ def test_science_strehl_of_a_small_defocus_is_marechal():
     assert strehl == pytest.approx(marechal_strehl(sigma_rad), rel=0.02)
 
 
-def test_latency_of_one_frame_shows_the_previous_write():
+def test_latency_of_one_frame_shows_the_previous_state_for_one_frame():
     tilt = zernike_phase(D_SLM, {2: 2.0})
     coma = zernike_phase(D_SLM, {7: 1.0})
     delayed, direct = sim_bench({"latency_frames": 1}), sim_bench()
@@ -189,6 +195,10 @@ def test_latency_of_one_frame_shows_the_previous_write():
         assert not np.array_equal(tilt_image, flat_image)
         delayed.slm.write(coma)
         assert np.array_equal(delayed.wfs_camera.grab().data, tilt_image)
+        # Settling counts WFS frames, not writes: one more frame and the coma shows, as a
+        # calibration's settle frame expects.
+        direct.slm.write(coma)
+        assert np.array_equal(delayed.wfs_camera.grab().data, direct.wfs_camera.grab().data)
 
 
 def test_device_clock_advances_by_each_exposure():
@@ -225,6 +235,6 @@ def test_modulation_setting_reaches_the_pyramid():
     bench = sim_bench({"modulation_lambda_over_d": "3 lambda/D"})
     preset = get_preset("compact")
     n = preset.subpupil_px
-    independent = PyramidWFS(n, preset.fft_px, preset.separation_px, 3.0).forward(np.zeros((n, n)))
+    independent = PyramidWFS(n, preset.fft_px, preset.separation_px, 3.0).forward_field(aperture_on_model_grid(n))
     with bench:
         np.testing.assert_allclose(bench.slm.light_path.wfs_model_frame(), independent, rtol=1e-5, atol=1e-9)

@@ -22,7 +22,8 @@ wfs_camera:
   driver: sim-wfs-camera       # Emergent HR-500-S-M geometry: 620x812 sensor, 620x620 ROI, 110 px sub-pupils
   settings:
     exposure_s: 1ms            # exposure at open()
-    pixel_format: Mono8        # Mono8 (uint8) or Mono12 (uint16)
+    pixel_format: Mono12       # Mono12 (uint16); Mono8 steps are ~4 % of the pupil level,
+                               # larger than the signal of a 0.1 rad push-pull
 science_camera:
   driver: sim-science-camera   # images the PSF at simulation.science sampling
   settings:
@@ -64,7 +65,7 @@ loop:
   wind_speeds_m_s: [5, 10]     # two frozen-flow layers (the paper's 5 and 10 m/s)
   wind_directions_deg: [0, 90] # one direction per layer
   L0_m: 25m                    # outer scale of the von Karman turbulence
-  divergence_residual_nm: 2000 # residual rms past which the loop opens and the SLM goes flat
+  divergence_residual_ratio: 1.5 # sim: open the loop, SLM flat, when the residual passes 1.5x its open-loop rms
   divergence_command_rad: 50   # command norm past which the same happens
 
 data_dir: benchctl-data        # calibrations, recordings, plots; relative to the working directory

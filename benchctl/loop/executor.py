@@ -24,6 +24,7 @@ from benchctl.loop.controller import Integrator
 from benchctl.loop.truth import ModelGridTruth
 from benchctl.optics.psf import strehl_ratio
 from drivers.protocols import DeviceError, DeviceTimeout
+from sessions.summary import INTEGRATION_FRAMES
 
 STAGES = ("grab", "preprocess", "estimate", "control", "slm_write", "science", "record")
 
@@ -60,6 +61,7 @@ class LoopResult:
     dropped_frames: int = 0
     fitting_residual_nm: float | None = None
     open_loop_residual_nm: float | None = None
+    integrated_science: np.ndarray | None = None  # sum of science images over the integration window
 
 
 class LoopExecutor:
@@ -131,12 +133,17 @@ class LoopExecutor:
                 t5 = time.perf_counter()
                 t["science"] = t5 - t4
                 strehl = strehl_ratio(science.data, self.psf_reference)
+                if closed and k - result.closed_at < INTEGRATION_FRAMES:
+                    data = science.data.astype(np.float64)
+                    result.integrated_science = data if result.integrated_science is None else result.integrated_science + data
 
                 residual_nm = turb_model = residual_model = None
                 if self.truth is not None:
-                    turb_model = self.truth.to_model(turb)
-                    residual_model = self.truth.to_model(seen_grid)
-                    residual_nm = self.truth.rms_rad(residual_model) * self.nm_per_rad
+                    turb_model, _ = self.truth.to_model(turb)
+                    residual_model, weight = self.truth.to_model(seen_grid)
+                    residual_nm = self.truth.weighted_rms(residual_model, weight) * self.nm_per_rad
+                    if k == 0:
+                        result.fitting_residual_nm = self.truth.fitting_residual_rad(turb) * self.nm_per_rad
                     if not closed:
                         open_loop_rms.append(residual_nm)
                 command_norm = float(np.linalg.norm(command))

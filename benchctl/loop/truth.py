@@ -10,39 +10,59 @@ from benchctl.optics.resample import resize
 
 
 class ModelGridTruth:
-    """Pupil-weighted area average of command-grid phases (g, g) onto the model pupil (n, n).
+    """Command-grid phases (g, g) seen on the model pupil grid (n, n).
 
-    ``rms_rad(phase_n)`` is the piston-removed rms over the model pupil; ``fitting_residual``
-    removes the best combination of the SLM modes as the model grid sees them.
+    ``to_model`` gives each model pixel the mean phase of the command-grid pixels it covers
+    (pupil-weighted, unwrapped) and a weight: its illuminated fraction times the coherence
+    |⟨exp(i(φ − φ̄))⟩|² of the light inside it. A rim pixel half outside the stop carries half
+    the light; a pixel whose phase varies by radians inside it sends its light out of the
+    core, where neither the WFS nor the PSF peak sees its mean phase. ``rms_rad`` is the
+    piston-removed, weighted rms; ``fitting_residual_rad`` removes the best weighted fit by
+    the SLM modes as the model grid sees them.
     """
 
     def __init__(self, grid_pupil: np.ndarray, model_px: int, slm_modes):
         self.model_pupil = circular_pupil(model_px)
         self._grid_pupil = grid_pupil.astype(np.float32)
-        shape = (model_px, model_px)
-        self._weight = resize(self._grid_pupil, shape)
-        self._ok = self.model_pupil & (self._weight > 0)
-        self._shape = shape
+        self._shape = (model_px, model_px)
+        self._area = resize(self._grid_pupil, self._shape)
+        self._ok = self.model_pupil & (self._area > 0)
         self._slm_modes = slm_modes
         self._fit_matrix = None
 
-    def to_model(self, grid_phase: np.ndarray) -> np.ndarray:
-        """(n, n) float32, NaN outside the model pupil."""
-        out = np.full(self._shape, np.nan, np.float32)
-        avg = resize(grid_phase * self._grid_pupil, self._shape)
-        out[self._ok] = avg[self._ok] / self._weight[self._ok]
-        return out
+    def to_model(self, grid_phase: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(phase, weight), each (n, n) float32; phase NaN and weight 0 outside the model pupil."""
+        p, area, ok = self._grid_pupil, self._area[self._ok], self._ok
+        mean = resize(grid_phase * p, self._shape)[ok] / area
+        cos = resize(np.cos(grid_phase) * p, self._shape)[ok] / area
+        sin = resize(np.sin(grid_phase) * p, self._shape)[ok] / area
+        phase = np.full(self._shape, np.nan, np.float32)
+        weight = np.zeros(self._shape, np.float32)
+        phase[ok] = mean
+        weight[ok] = area * (cos**2 + sin**2)
+        return phase, weight
 
-    def rms_rad(self, phase_model: np.ndarray) -> float:
-        return float(np.nanstd(phase_model))
+    @staticmethod
+    def weighted_rms(phase: np.ndarray, weight: np.ndarray) -> float:
+        ok = weight > 0
+        values, w = phase[ok].astype(np.float64), weight[ok].astype(np.float64)
+        mean = (w * values).sum() / w.sum()
+        return float(np.sqrt((w * (values - mean) ** 2).sum() / w.sum()))
 
-    def fitting_residual_rad(self, phase_model: np.ndarray) -> float:
-        """rms of ``phase_model`` after removing its least-squares fit by the SLM modes."""
+    def rms_rad(self, grid_phase: np.ndarray) -> float:
+        return self.weighted_rms(*self.to_model(grid_phase))
+
+    def fitting_residual_rad(self, grid_phase: np.ndarray) -> float:
+        """rms of the phase after removing its weighted least-squares fit by the SLM modes."""
+        phase, weight = self.to_model(grid_phase)
         if self._fit_matrix is None:
-            n = self._slm_modes.n_modes
-            cols = [self.to_model(self._slm_modes.grid_phase(np.eye(n, dtype=np.float32)[j]))[self._ok] for j in range(n)]
-            self._fit_matrix = np.stack(cols, axis=1).astype(np.float64)
-        values = phase_model[self._ok].astype(np.float64)
+            eye = np.eye(self._slm_modes.n_modes, dtype=np.float32)
+            self._fit_matrix = np.stack([self.to_model(self._slm_modes.grid_phase(row))[0][self._ok] for row in eye],
+                                        axis=1).astype(np.float64)
+        values = phase[self._ok].astype(np.float64)
+        sw = np.sqrt(weight[self._ok].astype(np.float64))
         design = np.column_stack([self._fit_matrix, np.ones_like(values)])
-        coef, *_ = np.linalg.lstsq(design, values, rcond=None)
-        return float(np.std(values - design @ coef))
+        coef, *_ = np.linalg.lstsq(design * sw[:, None], values * sw, rcond=None)
+        residual = np.full(phase.shape, np.nan)
+        residual[self._ok] = values - design @ coef
+        return self.weighted_rms(residual, weight)

@@ -47,5 +47,10 @@ def resize(image: np.ndarray, out_shape: tuple[int, int], interpolation: str = "
 
 def resize_field(field: np.ndarray, out_shape: tuple[int, int]) -> np.ndarray:
     """Area-average a complex field (h, w) to (H, W): unresolved phase lowers the amplitude,
-    and phase wraps are handled (averaging exp(iφ), not φ)."""
-    return (resize(field.real, out_shape) + 1j * resize(field.imag, out_shape)).astype(np.complex64)
+    and phase wraps are handled (averaging exp(iφ), not φ). complex64 out."""
+    import cv2
+
+    # A complex64 array is an (h, w, 2) float32 image to cv2: one pass for both parts.
+    pairs = np.ascontiguousarray(field, np.complex64).view(np.float32).reshape(field.shape + (2,))
+    out = cv2.resize(pairs, (out_shape[1], out_shape[0]), interpolation=_INTERPOLATION["area"])
+    return np.ascontiguousarray(out).view(np.complex64).reshape(out_shape)

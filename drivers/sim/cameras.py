@@ -64,13 +64,15 @@ class _SimCamera(CameraBase):
 class SimWFSCameraSettings(_SimCameraSettings):
     """Emergent HR-500-S-M as on the bench: 620 × 812 sensor, centred 620 × 620 ROI, 110 px sub-pupils."""
 
-    pixel_format: Literal["Mono8", "Mono12"] = Field("Mono8", description="Mono8 → uint8, Mono12 → uint16")
+    # Mono12 by default: Mono8 steps are ~4 % of the pupil level, larger than the signal of a
+    # 0.1 rad push-pull, and would set the calibration's accuracy instead of the optics.
+    pixel_format: Literal["Mono8", "Mono12"] = Field("Mono12", description="Mono8 → uint8, Mono12 → uint16")
     serial: str = Field("SIM-WFS", description="serial number the twin reports")
     sensor_shape_px: tuple[int, int] = Field((620, 812), description="(rows, cols) of the sensor, px")
     roi_shape_px: tuple[int, int] = Field((620, 620), description="(rows, cols) of the centred ROI read out, px")
     subpupil_diameter_px: float = Field(110.0, gt=0, description="sub-pupil image diameter on the camera, px")
-    # A flat SLM at 1 ms and magnitude 0 then peaks near 180 of 255 ADU (mean ≈ 25 in the pupils).
-    gain_adu_per_e: float = Field(0.15, gt=0, description="conversion gain, ADU per electron")
+    # A flat SLM at 1 ms and magnitude 0 then peaks near 2400 of 4095 ADU (mean ≈ 330 in the pupils).
+    gain_adu_per_e: float = Field(2.0, gt=0, description="conversion gain, ADU per electron")
 
     @model_validator(mode="after")
     def _roi_fits(self) -> "SimWFSCameraSettings":
@@ -122,3 +124,7 @@ class SimScienceCamera(_SimCamera):
 
     def _render(self) -> np.ndarray:
         return self.light_path.science_image(self.detector, self.exposure_s)
+
+    def psf_reference(self) -> np.ndarray:
+        """Diffraction-limited image (shape, float) at the current exposure (``PSFReference``)."""
+        return self.light_path.psf_reference().astype(np.float64)

@@ -2,8 +2,12 @@
 
 Optics: the SLM levels of the pupil region (d × d px) become the field exp(i·LUT[level]),
 area-averaged onto the preset's N × N model pupil (complex averaging, so phase wraps are
-exact and unresolved phase lowers the amplitude). The aperture is the model pupil, of which
-the SLM pupil region is the bounding square; light is at the SLM's LUT wavelength.
+exact and unresolved phase lowers the amplitude). The aperture stop is imaged on the SLM as
+the disc inscribed in the pupil region: the field is cut by it at the SLM's resolution, so
+a model pixel on the pupil rim carries the phase of its illuminated part only (cutting on
+the coarse model grid instead biases rim pixels towards the flat SLM around the pupil:
+3 % tip gain loss and 10 % cross-talk into other modes at N = 32). Light is at the SLM's
+LUT wavelength.
 
 - WFS: ``PyramidWFS`` (preset geometry, ``modulation_lambda_over_d``) gives the model frame
   (F × F, sub-pupils N px), placed on the camera ROI by a similarity warp of scale
@@ -17,7 +21,8 @@ noise), ADU = gain·e⁻ + offset, rounded and saturated at the pixel format. Wi
 ``source.magnitude: null`` the images are the noiseless expected values at magnitude 0.
 
 Time is a simulated clock (ns) advanced by every exposure; nothing sleeps. With
-``latency_frames`` = k the cameras see the SLM as it was k writes ago.
+``latency_frames`` = k the SLM settles slowly: for the first k WFS frames after a write the
+cameras still see the state before it (calibration's ``settle_frames`` discards them).
 """
 
 from __future__ import annotations
@@ -31,6 +36,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from benchctl.optics.noise import add_noise, photons
 from benchctl.optics.presets import get_preset
 from benchctl.optics.psf import ImagingModel
+from benchctl.optics.pupil import circular_pupil
 from benchctl.optics.pywfs import PyramidWFS
 from benchctl.optics.resample import resize_field, similarity_transform, warp
 from benchctl.optics.units import Angle_deg, LambdaOverD
@@ -79,7 +85,8 @@ class SimulationSettings(BaseModel):
                                                                           "(accepts '3 lambda/D')")
     misregistration: Misregistration = Field(default_factory=Misregistration)
     source: Source = Field(default_factory=Source)
-    latency_frames: int = Field(0, ge=0, le=100, description="SLM writes between a write and the cameras seeing it")
+    latency_frames: int = Field(0, ge=0, le=100, description="WFS frames after an SLM write that still show the "
+                                                             "previous state (liquid-crystal settling)")
     science: ScienceOptics = Field(default_factory=ScienceOptics)
 
 
@@ -149,10 +156,14 @@ class LightPath:
         self.clock_ns = 0
         self._slm = None
         self._lut_field: np.ndarray | None = None
-        self._slm_field: np.ndarray | None = None  # (d, d) scratch field, reused at every write
+        self._slm_field: np.ndarray | None = None
+        self._flat_field: np.ndarray | None = None  # (d, d) scratch field, reused at every write
         self._pupil_slices: tuple[slice, slice] | None = None
-        self._history: deque[_Snapshot] = deque([_Snapshot(None)] * (settings.latency_frames + 1),
-                                                maxlen=settings.latency_frames + 1)
+        # (snapshot, WFS frames taken before it was written); the newest one at least
+        # ``latency_frames`` WFS frames old is what the cameras see.
+        self._wfs_frames = 0
+        self._history: deque[tuple[_Snapshot, int]] = deque([(_Snapshot(None), -10**9)],
+                                                            maxlen=settings.latency_frames + 2)
         self._science_camera = None
 
     @classmethod
@@ -173,6 +184,10 @@ class LightPath:
         self._lut_field = np.exp(1j * slm.lut).astype(np.complex64)
         self._pupil_slices = rows, cols = slm.pupil_slices
         self._slm_field = np.empty((rows.stop - rows.start, cols.stop - cols.start), np.complex64)
+        self._aperture = circular_pupil(rows.stop - rows.start).astype(np.float32)
+        n = self.preset.subpupil_px
+        self._flat_field = resize_field(self._aperture.astype(np.complex64), (n, n))
+        self._flat_field.flags.writeable = False
 
     def attach_science_camera(self, camera) -> None:
         """The science twin whose detector ``psf_reference`` is expressed in."""
@@ -180,7 +195,7 @@ class LightPath:
 
     def slm_written(self, levels: np.ndarray) -> None:
         """Record a level frame (rows, cols) the attached SLM now shows (copied)."""
-        self._history.append(_Snapshot(levels[self._pupil_slices].copy()))
+        self._history.append((_Snapshot(levels[self._pupil_slices].copy()), self._wfs_frames))
 
     def expose(self, exposure_s: float) -> int:
         """Advance the simulated clock by one exposure; the device timestamp (ns) at its end."""
@@ -189,21 +204,35 @@ class LightPath:
 
     # -- optics on the model grid ---------------------------------------------------------
     def model_field(self) -> np.ndarray:
-        """(N, N) complex64 pupil field the cameras see now (``latency_frames`` writes ago)."""
-        snap = self._history[0]
+        """(N, N) complex64 pupil field the cameras see now."""
+        snap = self._visible()
         if snap.field is None:
             n = self.preset.subpupil_px
             if snap.levels is None:
-                snap.field = np.ones((n, n), np.complex64)
+                snap.field = self.flat_field()
             else:
                 np.take(self._lut_field, snap.levels, out=self._slm_field, mode="clip")
+                self._slm_field *= self._aperture
                 snap.field = resize_field(self._slm_field, (n, n))
             snap.field.flags.writeable = False
         return snap.field
 
+    def flat_field(self) -> np.ndarray:
+        """(N, N) complex64 field of a flat SLM through the aperture stop (rim pixels partly lit)."""
+        if self._flat_field is None:
+            n = self.preset.subpupil_px
+            return np.ones((n, n), np.complex64)  # no SLM attached: the stop is the model pupil
+        return self._flat_field
+
+    def _visible(self) -> _Snapshot:
+        for snap, frames_before in reversed(self._history):
+            if self._wfs_frames - frames_before >= self.settings.latency_frames:
+                return snap
+        return self._history[0][0]
+
     def wfs_model_frame(self) -> np.ndarray:
         """(F, F) float32 PyWFS frame on the model grid, unit input flux."""
-        snap = self._history[0]
+        snap = self._visible()
         if snap.wfs_frame is None:
             snap.wfs_frame = self.wfs.forward_field(self.model_field())
             snap.wfs_frame.flags.writeable = False
@@ -211,7 +240,7 @@ class LightPath:
 
     def science_psf(self) -> np.ndarray:
         """(crop, crop) float32 science PSF, unit total flux over the full focal plane."""
-        snap = self._history[0]
+        snap = self._visible()
         if snap.psf is None:
             snap.psf = self.imaging.psf_field(self.model_field())
             snap.psf.flags.writeable = False
@@ -237,7 +266,9 @@ class LightPath:
         # Photons per camera pixel: the model frame's, shared over the (scale²) pixels it covers.
         area_px = abs(np.linalg.det(transform[:, :2]))
         model = self.wfs_model_frame() * np.float32(detector.photons_per_unit_flux(exposure_s) / area_px)
-        return detector.read_out(warp(model, transform, roi_shape_px), exposure_s)
+        image = detector.read_out(warp(model, transform, roi_shape_px), exposure_s)
+        self._wfs_frames += 1
+        return image
 
     def science_image(self, detector: Detector, exposure_s: float) -> np.ndarray:
         """Science camera image (``science_shape``, device dtype) of the current SLM state."""
@@ -251,5 +282,6 @@ class LightPath:
         if camera is None:
             raise DeviceError("simulated light path: no science camera attached; open the science camera first")
         detector = camera.detector
-        expected = self.imaging.reference * np.float32(detector.photons_per_unit_flux(camera.exposure_s))
+        flat_psf = self.imaging.psf_field(self.flat_field())
+        expected = flat_psf * np.float32(detector.photons_per_unit_flux(camera.exposure_s))
         return detector.to_adu(expected, 0.0)

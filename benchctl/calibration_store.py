@@ -1,0 +1,49 @@
+"""Where calibrations live (``<data_dir>/calibrations/``), how the right one is found for a
+bench, and the plan a bench config implies."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from benchctl.optics.presets import get_preset
+from calib.calibration_file import CalibrationError, check_compatible, load_calibration
+from calib.procedure import CalibrationPlan
+
+
+def data_dir(loaded) -> Path:
+    """The config's data folder, relative to the working directory (never inside the package)."""
+    return Path.cwd() / loaded.config.data_dir
+
+
+def calibrations_dir(loaded) -> Path:
+    return data_dir(loaded) / "calibrations"
+
+
+def plan_from_config(loaded, **overrides) -> CalibrationPlan:
+    """The calibration plan of a loaded bench config; ``overrides`` (not None) replace config values."""
+    cfg = loaded.config
+    c = cfg.calibration
+    values = dict(n_modes=c.modes, amplitude_rad=c.amplitude_rad, averages=c.averages, settle_frames=c.settle_frames,
+                  method=c.method, rcond=c.rcond, tikhonov_alpha=c.tikhonov_alpha)
+    values.update({k: v for k, v in overrides.items() if v is not None})
+    # The registration template needs the sensor's modulation: the twin's is in its
+    # simulation section; the real PULPOS pyramid is not modulated.
+    modulation = float((cfg.simulation or {}).get("modulation_lambda_over_d", 0.0))
+    return CalibrationPlan(preset=get_preset(cfg.preset), wavelength_m=cfg.telescope.wavelength_m,
+                           template_modulation_lambda_over_d=modulation, config_hash=loaded.hash, **values)
+
+
+def find_calibration(loaded, geometry: dict):
+    """The newest calibration under the data folder made with this config (same hash) and
+    geometry, or None. Unreadable files are skipped: they are not this bench's."""
+    folder = calibrations_dir(loaded)
+    if not folder.is_dir():
+        return None
+    for path in sorted(folder.glob("*.npz"), key=lambda p: p.stat().st_mtime, reverse=True):
+        try:
+            cal = load_calibration(path)
+        except CalibrationError:
+            continue
+        if cal.metadata.get("config_hash") == loaded.hash and not check_compatible(cal, geometry):
+            return path
+    return None

@@ -1,0 +1,107 @@
+"""``benchctl close-loop``: the paper's loop on the bench, recorded as an MCAP session.
+
+Turbulence (frozen-flow layers, r0 at 550 nm) and the wrapped correction are written on the
+SLM together, as on the PULPOS bench. On the simulated bench a missing calibration is made
+first; on a real bench it must exist. The run ends with a summary (the same fields as
+``benchctl replay``) and exit status 0 (completed), 3 (diverged: loop opened, SLM flat),
+130 (interrupted) or 1 (device fault); the recording is finalised in every case.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from benchctl.optics.units import argparse_type, parse_frequency_hz, parse_length_m, parse_list, parse_speed_m_s
+
+EXIT = {"completed": 0, "diverged": 3, "interrupted": 130, "fault": 1}
+
+
+def _int(minimum: int):
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"must be at least {minimum}, got {value}")
+        return value
+    return parse
+
+
+def _float(lo: float, hi: float):
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+        if not lo <= value <= hi:
+            raise argparse.ArgumentTypeError(f"must be in [{lo}, {hi}], got {value}")
+        return value
+    return parse
+
+
+def _wind(text: str) -> list[float]:
+    try:
+        speeds = parse_list(text, parse_speed_m_s)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    if not speeds or any(v < 0 for v in speeds):
+        raise argparse.ArgumentTypeError(f"wind speeds must be 0 or more, got {text!r}")
+    return speeds
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--r0", type=argparse_type(parse_length_m, positive=True), required=True, metavar="LENGTH",
+                        help="Fried parameter at 550 nm: 6cm, 0.06, 60mm")
+    parser.add_argument("--config", metavar="FILE", help="bench config (default: the packaged sim.yaml)")
+    parser.add_argument("--reconstructor", default="linear", help="estimator: linear (default)")
+    parser.add_argument("--gain", type=_float(1e-6, 1.0), help="integrator gain (default: the config's)")
+    parser.add_argument("--leak", type=_float(0.0, 0.999), help="integrator leak per frame")
+    parser.add_argument("--frames", type=_int(1), help="frames to run")
+    parser.add_argument("--close-at", type=_int(0), help="frame at which the loop closes")
+    noise = parser.add_mutually_exclusive_group()
+    noise.add_argument("--snr", type=_float(1e-3, 1e6), help="WFS signal-to-noise ratio (paper's definition; simulated bench)")
+    noise.add_argument("--mag", type=_float(-30, 40), help="source magnitude (simulated bench)")
+    parser.add_argument("--wind", type=_wind, metavar="SPEEDS", help="layer speeds, e.g. 5,10m/s; 0 = frozen turbulence")
+    parser.add_argument("--rate", type=argparse_type(parse_frequency_hz, positive=True), metavar="FREQ",
+                        help="loop rate of the turbulence sequence, e.g. 250Hz")
+    parser.add_argument("--calibration", type=Path, metavar="FILE", help="calibration file (default: newest matching one)")
+    parser.add_argument("--out", type=Path, metavar="FILE", help="recording (default: <data_dir>/recordings/<stamp>.mcap)")
+    parser.add_argument("--seed", type=_int(0), help="turbulence seed (default: the config's simulation seed or 0)")
+    parser.add_argument("--no-record", action="store_true", help="run without recording")
+    parser.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+
+
+def run(args: argparse.Namespace) -> int:
+    from benchctl.closed_loop_session import LoopRequest, run_session
+
+    request = LoopRequest(r0_550_m=args.r0, config=args.config, reconstructor=args.reconstructor, gain=args.gain,
+                          leak=args.leak, frames=args.frames, close_at=args.close_at, snr=args.snr, magnitude=args.mag,
+                          wind_m_s=args.wind, rate_hz=args.rate, calibration=args.calibration, out=args.out,
+                          seed=args.seed, record=not args.no_record)
+    outcome = run_session(request, log=print, progress=True)
+    summary = outcome.summary
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(format_summary(summary))
+    if outcome.path is not None:
+        print(f"recording: {outcome.path}")
+    if outcome.result.state != "completed":
+        print(f"benchctl: error: loop {outcome.result.state}: {outcome.result.reason}; the SLM was left flat"
+              + (f" and the recording {outcome.path} is complete up to that frame" if outcome.path else ""))
+    return EXIT[outcome.result.state]
+
+
+def format_summary(summary: dict) -> str:
+    def fmt(v):
+        if v is None:
+            return "n/a"
+        if isinstance(v, float):
+            return f"{v:.4g}"
+        return str(v)
+
+    width = max(len(k) for k in summary)
+    return "\n".join(f"{k:<{width}}  {fmt(v)}" for k, v in summary.items())

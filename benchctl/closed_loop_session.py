@@ -1,0 +1,237 @@
+"""One closed-loop session: config → calibration → turbulence → loop → MCAP recording → summary."""
+
+from __future__ import annotations
+
+import io
+import math
+import sys
+from dataclasses import dataclass, replace
+from datetime import datetime, timezone
+from pathlib import Path
+
+import numpy as np
+
+from benchctl.calibration_store import data_dir, find_calibration, plan_from_config
+from benchctl.config import LoadedConfig, load_config, open_bench
+from benchctl.loop.executor import LoopExecutor, LoopResult, LoopSettings
+from benchctl.loop.truth import ModelGridTruth
+from benchctl.optics.noise import flux_scale_for_snr
+from benchctl.optics.psf import strehl_ratio
+from benchctl.reconstructors import make_reconstructor
+from benchctl.turbulence import TurbulenceSequence, TurbulenceSpec
+from calib.calibration_file import CalibrationError, check_compatible, check_registration, load_calibration
+from calib.procedure import bench_geometry, current_registration, preprocessor_for
+from calib.slm_modes import SLMModes
+
+
+@dataclass(frozen=True)
+class LoopRequest:
+    """What the user asked for; None means "the config's value"."""
+
+    r0_550_m: float
+    config: str | Path | None = None
+    reconstructor: str = "linear"
+    gain: float | None = None
+    leak: float | None = None
+    frames: int | None = None
+    close_at: int | None = None
+    snr: float | None = None
+    magnitude: float | None = None
+    wind_m_s: list[float] | None = None
+    rate_hz: float | None = None
+    calibration: Path | None = None
+    out: Path | None = None
+    seed: int | None = None
+    record: bool = True
+    compression: str = "zstd"
+
+
+@dataclass
+class SessionOutcome:
+    result: LoopResult
+    summary: dict
+    path: Path | None
+    calibration_path: Path
+
+
+def with_simulation(loaded: LoadedConfig, **source) -> LoadedConfig:
+    """A copy of ``loaded`` whose simulated source has ``source`` fields replaced."""
+    sim = dict(loaded.config.simulation or {})
+    sim["source"] = {**sim.get("source", {}), **source}
+    return replace(loaded, config=loaded.config.model_copy(update={"simulation": sim}))
+
+
+def magnitude_for_snr(loaded: LoadedConfig, first_phase_slm: np.ndarray, snr: float) -> float:
+    """Source magnitude at which the WFS camera image of ``first_phase_slm`` has the paper's
+    SNR = σ(I)/σ(I − I_noisy), from the noiseless magnitude-0 image and the camera's read noise."""
+    noiseless = with_simulation(loaded, magnitude=None)
+    cam_settings = noiseless.config.wfs_camera.settings
+    with open_bench(noiseless) as bench:
+        bench.slm.write(first_phase_slm)
+        adu = bench.wfs_camera.grab().data.astype(np.float64)
+    gain = float(cam_settings.get("gain_adu_per_e", 1.0))
+    electrons = (adu - float(cam_settings.get("offset_adu", 0.0))) / gain
+    scale = flux_scale_for_snr(electrons, snr, float(cam_settings.get("read_noise_e", 0.0)))
+    return float(-2.5 * math.log10(scale))
+
+
+def _resolve_calibration(loaded, request, bench, plan, log) -> Path | None:
+    """The calibration to use, or None where the simulated bench should be calibrated first."""
+    if request.calibration is not None:
+        return request.calibration
+    found = find_calibration(loaded, bench_geometry(bench, plan))
+    if found is not None:
+        return found
+    if loaded.config.simulation is None:
+        raise CalibrationError("no calibration for this bench under "
+                               f"{data_dir(loaded) / 'calibrations'}; run 'benchctl calibrate --config ...' first")
+    return None
+
+
+def run_session(request: LoopRequest, log=print, progress: bool = False) -> SessionOutcome:
+    loaded = load_config(request.config)
+    for warning in loaded.warnings:
+        log(f"benchctl: warning: {warning}")
+    cfg = loaded.config
+    simulated = cfg.simulation is not None
+    if (request.snr is not None or request.magnitude is not None) and not simulated:
+        raise ValueError("--snr and --mag set the simulated source; on a real bench the source is what it is")
+    lc = cfg.loop
+    frames = request.frames or lc.frames
+    close_at = lc.close_at_frame if request.close_at is None else request.close_at
+    wind = request.wind_m_s if request.wind_m_s is not None else lc.wind_speeds_m_s
+    directions = lc.wind_directions_deg if len(lc.wind_directions_deg) == len(wind) else [0.0] * len(wind)
+    rate = request.rate_hz or lc.rate_hz
+    seed = request.seed if request.seed is not None else int((cfg.simulation or {}).get("seed", 0))
+    spec = TurbulenceSpec(r0_550_m=request.r0_550_m, wavelength_m=cfg.telescope.wavelength_m,
+                          diameter_m=cfg.telescope.diameter_m, wind_speeds_m_s=tuple(wind),
+                          wind_directions_deg=tuple(directions), L0_m=lc.L0_m, rate_hz=rate, frames=frames, seed=seed)
+    plan = plan_from_config(loaded)
+    turbulence = TurbulenceSequence(spec)
+
+    cal_path = _resolve_calibration(loaded, request, open_bench(loaded), plan, log)  # geometry only: not opened
+    if cal_path is None:
+        from benchctl.calibrate import calibrate_bench
+
+        log("no calibration of this bench yet: calibrating the simulated bench first")
+        cal_path = calibrate_bench(loaded, log=log)
+    cal = load_calibration(cal_path)
+
+    if request.magnitude is not None:
+        loaded = with_simulation(loaded, magnitude=request.magnitude)
+    elif request.snr is not None:
+        rows, _ = open_bench(loaded).slm.pupil_slices
+        modes_probe = SLMModes(rows.stop - rows.start, cal.metadata["n_modes"], cal.metadata["mode_grid_px"])
+        magnitude = magnitude_for_snr(loaded, modes_probe.to_slm(turbulence.phase(0, modes_probe.grid_px)), request.snr)
+        log(f"source magnitude {magnitude:.2f} gives WFS SNR {request.snr:g}")
+        loaded = with_simulation(loaded, magnitude=magnitude)
+
+    settings = LoopSettings(frames=frames, rate_hz=rate, close_at_frame=close_at,
+                            gain=request.gain if request.gain is not None else lc.gain,
+                            leak=request.leak if request.leak is not None else lc.leak,
+                            clip_rad=lc.clip_rad, divergence_residual_ratio=lc.divergence_residual_ratio,
+                            divergence_command_rad=lc.divergence_command_rad)
+    with open_bench(loaded) as bench:
+        problems = check_compatible(cal, bench_geometry(bench, plan))
+        if problems:
+            raise CalibrationError(f"{cal_path}: calibration does not match this bench: {'; '.join(problems)}; "
+                                   "recalibrate with 'benchctl calibrate'")
+        drift, problems = check_registration(cal, current_registration(bench, plan, cal.dark))
+        if problems:
+            raise CalibrationError(f"{cal_path}: the pupils moved since calibration: {'; '.join(problems)}; "
+                                   "recalibrate with 'benchctl calibrate'")
+        log(f"calibration {cal.id}: registration drift {drift['shift_px']:.3f} px, {drift['rotation_deg']:+.3f} deg")
+
+        rows, _ = bench.slm.pupil_slices
+        modes = SLMModes(rows.stop - rows.start, cal.metadata["n_modes"], cal.metadata["mode_grid_px"])
+        psf_reference = _psf_reference(bench)
+        truth = ModelGridTruth(modes.basis.pupil, plan.preset.subpupil_px, modes) if simulated else None
+        recorder, path = None, None
+        if request.record:
+            from sessions.writer import SessionWriter
+
+            path = request.out or data_dir(loaded) / "recordings" / (
+                f"{datetime.now(timezone.utc):%Y%m%dT%H%M%SZ}-r0-{request.r0_550_m * 100:g}cm-{request.reconstructor}.mcap")
+            path.parent.mkdir(parents=True, exist_ok=True)
+            metadata = _metadata(loaded, cal, request, settings, spec, plan)
+            recorder = SessionWriter(path, metadata, compression=request.compression)
+        bar = _progress(frames) if progress else None
+
+        def on_frame(k, telemetry):
+            if bar is not None:
+                bar.update(1)
+                if k % 25 == 0:
+                    bar.set_postfix(state=telemetry["state"], SR=f"{telemetry['strehl']:.3f}", refresh=False)
+
+        executor = LoopExecutor(bench, preprocessor_for(cal), make_reconstructor(request.reconstructor, cal), modes,
+                                settings, psf_reference, turbulence=turbulence, truth=truth, recorder=recorder,
+                                wavelength_m=cfg.telescope.wavelength_m, on_frame=on_frame)
+        try:
+            if recorder is not None:
+                recorder.open()
+                recorder.attach("calibration.npz", Path(cal_path).read_bytes(), "application/octet-stream", 0)
+                buffer = io.BytesIO()
+                np.save(buffer, psf_reference)
+                recorder.attach("psf_reference.npy", buffer.getvalue(), "application/x-npy", 0)
+            result = executor.run()
+        finally:
+            if bar is not None:
+                bar.close()
+            if recorder is not None:
+                recorder.close()
+    return SessionOutcome(result, live_summary(result, request, settings, psf_reference), path, Path(cal_path))
+
+
+def _psf_reference(bench) -> np.ndarray:
+    from drivers.protocols import PSFReference
+
+    if not isinstance(bench.science_camera, PSFReference):
+        raise ValueError(f"science camera {bench.science_camera.serial} gives no diffraction-limited reference PSF; "
+                         "a real science camera needs one measured or modelled on its pixel grid")
+    return np.asarray(bench.science_camera.psf_reference(), np.float64)
+
+
+def _progress(total: int):
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc="close-loop", unit="frame", dynamic_ncols=True, file=sys.stderr, mininterval=0.5)
+
+
+def _metadata(loaded, cal, request, settings, spec, plan) -> dict:
+    import mcap
+
+    import benchctl
+
+    return {"config": loaded.config.model_dump(mode="json"), "config_source": loaded.source,
+            "calibration_id": cal.id, "reconstructor": request.reconstructor, "gain": settings.gain,
+            "leak": settings.leak, "r0_m": request.r0_550_m, "close_frame": settings.close_at_frame,
+            "frames": settings.frames, "rate_hz": settings.rate_hz, "wind_speeds_m_s": list(spec.wind_speeds_m_s),
+            "wind_directions_deg": list(spec.wind_directions_deg), "seed": spec.seed, "snr": request.snr,
+            "magnitude": (loaded.config.simulation or {}).get("source", {}).get("magnitude"),
+            "wavelength_m": loaded.config.telescope.wavelength_m,
+            "pupil_pixel_scale_m": loaded.config.telescope.diameter_m / plan.preset.subpupil_px,
+            "simulated": loaded.config.simulation is not None,
+            "versions": {"benchctl": benchctl.__version__, "numpy": np.__version__, "mcap": getattr(mcap, "__version__", "?"),
+                         "python": sys.version.split()[0]}}
+
+
+def live_summary(result: LoopResult, request: LoopRequest, settings: LoopSettings, psf_reference: np.ndarray) -> dict:
+    """The replay summary's fields, from the values the loop computed as it ran."""
+    closed = result.closed_at
+    strehl = result.strehl[closed:] if closed is not None else []
+    residual = [r for r in (result.residual_nm[closed:] if closed is not None else []) if r is not None]
+    times = result.frame_times_s
+    return {
+        "frames": result.frames_run, "closed_at": closed, "r0_m": request.r0_550_m,
+        "reconstructor": request.reconstructor, "gain": settings.gain,
+        "strehl_mean_closed": float(np.mean(strehl)) if strehl else None,
+        "residual_rms_nm_mean_closed": float(np.mean(residual)) if residual else None,
+        "loop_rate_hz": (len(times) - 1) / (times[-1] - times[0]) if len(times) > 1 and times[-1] > times[0] else None,
+        "latency_ms_p50": float(np.percentile(result.latency_ms, 50)) if result.latency_ms else None,
+        "latency_ms_p99": float(np.percentile(result.latency_ms, 99)) if result.latency_ms else None,
+        "dropped_frames": result.dropped_frames,
+        "strehl_integrated": (strehl_ratio(result.integrated_science, psf_reference)
+                              if result.integrated_science is not None else None),
+        "fitting_residual_nm": result.fitting_residual_nm, "open_loop_residual_nm": result.open_loop_residual_nm,
+        "state": result.state, "reason": result.reason,
+    }

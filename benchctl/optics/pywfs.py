@@ -6,6 +6,12 @@ is the phase mask exp(i·2π·s·(|u|+|v|)/M) with s the half separation of the 
 the detector sees I = |IFFT(mask·FFT(E))|², cropped to the four sub-pupils and binned.
 Modulation of r λ/D averages K tilted copies (K ≥ 2πr, a multiple of 4), computed as one batch.
 
+The mask is separable, exp(i·2π·s·|u|/M)·exp(i·2π·s·|v|/M), so IFFT2(mask·FFT2(·)) is the
+circulant 1-D operator T = IFFT·diag(a)·FFT applied to rows and columns. Only the N pupil
+columns of the zero-padded field are non-zero and only the F detector rows are kept, so the
+forward model is evaluated exactly as T_c·E·T_cᵀ with T_c the (F, N) block of T: two small
+matrix products instead of two (M, M) FFTs (same numbers to float32 rounding).
+
 Intensities are photons per unit input flux: a frame sums to ≤ 1 (light diffracted outside
 the crop is lost, as on a detector).
 """
@@ -45,7 +51,7 @@ class PyramidWFS:
     def __init__(self, n_pupil: int, fft_px: int | None = None, separation_px: int | None = None,
                  modulation_lambda_over_d: float = 0.0, n_modulation_points: int | None = None,
                  binning: int = 1, obstruction: float = 0.0, half_pixel_centring: bool = True,
-                 chunk_elements: int = 2**23):
+                 chunk_elements: int = 2**20):
         self.n_pupil = n_pupil
         self.binning = binning
         n = n_pupil * binning
@@ -75,12 +81,21 @@ class PyramidWFS:
         tilts = np.exp(2j * np.pi * radius_px * (np.cos(angles)[:, None, None] * xx + np.sin(angles)[:, None, None] * yy) / m)
         self._pupil_field = (amplitude * half * (tilts if k > 1 else 1.0)).astype(np.complex64).reshape(k, n, n)
 
-        u = np.fft.fftfreq(m, 1.0 / m) - shift  # apex where the phasor put the PSF centre
+        # Focal coordinate of each FFT sample measured from the apex (where the phasor put the
+        # PSF centre), taken on the M consecutive samples centred on the apex, so the periodic
+        # focal field is a square stop symmetric about the apex: u in {-(M-1)/2 … (M-1)/2} with
+        # centring, {-M/2 … M/2-1} without (there |−M/2| = M/2 makes it symmetric too).
+        u = (idx - shift + m / 2) % m - m / 2
         s = (self.separation_px * binning) / 2
-        self._mask = np.exp(2j * np.pi * s * (np.abs(u)[:, None] + np.abs(u)[None, :]) / m).astype(np.complex64)
+        a = np.exp(2j * np.pi * s * np.abs(u) / m)  # the mask is outer(a, a): separable
         c = m // 2
         half_frame = self.frame_px * binning // 2
         self._crop = (slice(c - half_frame, c + half_frame),) * 2
+        # T_c = rows (detector crop) × columns (pupil) of IFFT·diag(a)·FFT on the padded axis.
+        columns = np.zeros((m, n))
+        columns[lo + np.arange(n), np.arange(n)] = 1.0
+        t = np.fft.ifft(a[:, None] * np.fft.fft(columns, axis=0), axis=0)[self._crop[0]]
+        self._propagator = {np.complex64: t.astype(np.complex64), np.complex128: t}
         self._torch_cache: dict = {}
 
     # -- geometry -------------------------------------------------------------------------
@@ -130,24 +145,31 @@ class PyramidWFS:
         f = self.frame_px
         return xp_sum(frames.reshape(frames.shape[:-2] + (f, b, f, b)))
 
-    def _forward_numpy(self, field: np.ndarray) -> np.ndarray:
-        from scipy import fft
+    def _chunk_size(self) -> int:
+        """Frames per chunk: the largest intermediate (K·F·F complex per frame) stays near
+        ``chunk_elements`` (2**20: 8 MB in complex64, cache-sized; larger is slower)."""
+        k, f = self.modulation_points, self._propagator[np.complex64].shape[0]
+        return max(1, self._chunk_elements // (k * f * max(f, self._n)))
 
+    def _forward_numpy(self, field: np.ndarray) -> np.ndarray:
         batch_shape = field.shape[:-2]
         flat = field.reshape((-1,) + field.shape[-2:])
-        k, m, n, lo = self.modulation_points, self.fft_px, self._n, self._lo
-        per_item = k * m * m
-        step = max(1, self._chunk_elements // per_item)
-        out = np.empty((flat.shape[0],) + (self.frame_px * self.binning,) * 2, np.float32)
-        padded = np.zeros((min(step, flat.shape[0]), k, m, m), np.complex64)
+        k, n = self.modulation_points, self._n
+        t = self._propagator[np.complex64]  # numpy path: complex64 throughout (see forward)
+        f = t.shape[0]
+        step = self._chunk_size()
+        out = np.empty((flat.shape[0], f, f), np.float32)
+        pupil_field = self._pupil_field.transpose(1, 0, 2)[:, None]  # (N, 1, K, N)
         for start in range(0, flat.shape[0], step):
             chunk = flat[start : start + step]
-            buf = padded[: len(chunk)]
-            buf[..., lo : lo + n, lo : lo + n] = chunk[:, None] * self._pupil_field
-            focal = fft.fft2(buf, workers=-1, overwrite_x=False)
-            focal *= self._mask
-            det = fft.ifft2(focal, workers=-1, overwrite_x=True)[..., self._crop[0], self._crop[1]]
-            out[start : start + len(chunk)] = (det.real**2 + det.imag**2).mean(axis=1)
+            b = len(chunk)
+            # Fields laid out (row, item, point, col) so that both products are single GEMMs
+            # (numpy's stacked matmul does not use BLAS well for these shapes).
+            fields = chunk.transpose(1, 0, 2)[:, :, None, :] * pupil_field  # (N, B, K, N)
+            cols = (t @ fields.reshape(n, -1)).reshape(f * b * k, n)  # T_c·E, rows (F, B, K)
+            det = cols @ t.T  # T_c·E·T_cᵀ, (F·B·K, F)
+            intensity = (det.real**2 + det.imag**2).reshape(f, b, k, f).mean(axis=2)
+            out[start : start + b] = intensity.transpose(1, 0, 2)
         out = self._bin(out, lambda a: a.sum(axis=(-3, -1)))
         return out.reshape(batch_shape + out.shape[-2:])
 
@@ -156,28 +178,29 @@ class PyramidWFS:
 
         key = (str(device), dtype)
         if key not in self._torch_cache:
-            cdtype = torch.complex64 if dtype == torch.float32 else torch.complex128
+            double = dtype == torch.float64
+            cdtype = torch.complex128 if double else torch.complex64
+            t = self._propagator[np.complex128 if double else np.complex64]
             self._torch_cache[key] = (torch.as_tensor(self._pupil_field, device=device).to(cdtype),
-                                      torch.as_tensor(self._mask, device=device).to(cdtype))
+                                      torch.as_tensor(t, device=device).to(cdtype))
         return self._torch_cache[key]
 
     def _forward_torch(self, field):
         import torch
 
-        real_dtype = torch.float32 if field.dtype == torch.complex64 else torch.float64
-        field0, mask = self._torch_constants(field.device, real_dtype)
+        real_dtype = torch.float64 if field.dtype == torch.complex128 else torch.float32
+        field0, t = self._torch_constants(field.device, real_dtype)
         batch_shape = field.shape[:-2]
         flat = field.reshape((-1,) + tuple(field.shape[-2:]))
-        k, m, n, lo = self.modulation_points, self.fft_px, self._n, self._lo
-        pad = (lo, m - lo - n, lo, m - lo - n)
-        step = max(1, self._chunk_elements // (k * m * m))
+        k, n, f = self.modulation_points, self._n, t.shape[0]
+        step = self._chunk_size()
         frames = []
         for start in range(0, flat.shape[0], step):
             chunk = flat[start : start + step]
-            padded = torch.nn.functional.pad(chunk[:, None] * field0, pad)
-            det = torch.fft.ifft2(torch.fft.fft2(padded) * mask)
-            det = det[..., self._crop[0], self._crop[1]]
-            frames.append((det.real**2 + det.imag**2).mean(dim=1))
+            fields = (chunk[:, None] * field0).reshape(-1, n, n)
+            det = torch.matmul(t, torch.matmul(fields, t.T))  # T_c·E·T_cᵀ
+            intensity = (det.real**2 + det.imag**2).reshape(len(chunk), k, f, f)
+            frames.append(intensity.mean(dim=1))
         out = torch.cat(frames)
         out = self._bin(out, lambda a: a.sum(dim=(-3, -1)))
         return out.reshape(tuple(batch_shape) + tuple(out.shape[-2:]))

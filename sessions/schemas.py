@@ -24,11 +24,13 @@ LOOP_TELEMETRY = "/loop/telemetry"
 # outside the pupil.
 TRUTH_TURBULENCE = "/sim/truth/turbulence"
 TRUTH_RESIDUAL = "/sim/truth/residual"
+# Light carried by each model pixel (illuminated fraction × coherence), the weights of the residual rms.
+TRUTH_WEIGHT = "/sim/truth/weight"
 
 SESSION_METADATA = "benchctl.session"
 PSF_REFERENCE = "psf_reference.npy"  # diffraction-limited science PSF, same grid as /science/image
 
-IMAGE_TOPICS = frozenset({WFS_IMAGE, SCIENCE_IMAGE, SLM_PHASE, TRUTH_TURBULENCE, TRUTH_RESIDUAL})
+IMAGE_TOPICS = frozenset({WFS_IMAGE, SCIENCE_IMAGE, SLM_PHASE, TRUTH_TURBULENCE, TRUTH_RESIDUAL, TRUTH_WEIGHT})
 DEFAULT_DROPPABLE = frozenset({SLM_PHASE})
 
 IMAGE_SCHEMA_NAME = RawImage.DESCRIPTOR.full_name  # "foxglove.RawImage"

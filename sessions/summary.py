@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 
 from benchctl.optics.psf import strehl_ratio
+from benchctl.optics.pupil import weighted_rms
 from sessions import schemas
 from sessions.reader import ImageMessage, SessionReader, SessionReadError
 
@@ -42,7 +43,8 @@ def summarize(reader: SessionReader) -> dict[str, Any]:
     nm_per_rad = None
     residuals_nm: list[float] = []
 
-    topics = [schemas.LOOP_TELEMETRY, schemas.SCIENCE_IMAGE, schemas.TRUTH_RESIDUAL]
+    pending_residual: dict[int, np.ndarray] = {}
+    topics = [schemas.LOOP_TELEMETRY, schemas.SCIENCE_IMAGE, schemas.TRUTH_RESIDUAL, schemas.TRUTH_WEIGHT]
     for message in reader.messages(topics):
         if not isinstance(message, ImageMessage):
             if frames == 0:
@@ -63,10 +65,14 @@ def summarize(reader: SessionReader) -> dict[str, Any]:
                 if integrated is None:
                     integrated = np.zeros(message.array.shape, np.float64)
                 integrated += message.array
-        else:
+        elif message.topic == schemas.TRUTH_RESIDUAL:
+            pending_residual[frame] = message.array
+        else:  # the weights follow the residual of their frame
             if nm_per_rad is None:
                 nm_per_rad = _metadata(reader, "wavelength_m") / (2 * math.pi) * 1e9
-            residuals_nm.append(float(np.nanstd(message.array)) * nm_per_rad)
+            residual = pending_residual.pop(frame, None)
+            if residual is not None:
+                residuals_nm.append(weighted_rms(residual, message.array) * nm_per_rad)
 
     p50, p99 = np.percentile(latencies_ms, [50, 99]) if latencies_ms else (None, None)
     return {

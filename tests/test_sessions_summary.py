@@ -56,12 +56,22 @@ def counts(psf: np.ndarray) -> np.ndarray:
     return np.round(psf * (PEAK_COUNTS / MODEL.reference.max())).astype(np.uint16)
 
 
+DARK_PIXELS = 4  # pupil pixels that carry no light: their (huge) phase must not count
+
+
 def residual_frame(rms_rad: float) -> np.ndarray:
     values = np.full(PUPIL.shape, np.nan, np.float32)
-    inside = np.flatnonzero(PUPIL)  # an even count: half +a, half -a, mean 0, rms a
+    inside = np.flatnonzero(PUPIL)[DARK_PIXELS:]  # an even count: half +a, half -a, mean 0, rms a
     values.flat[inside[: inside.size // 2]] = rms_rad
     values.flat[inside[inside.size // 2:]] = -rms_rad
+    values.flat[np.flatnonzero(PUPIL)[:DARK_PIXELS]] = 100.0
     return values
+
+
+def weight_frame() -> np.ndarray:
+    weights = PUPIL.astype(np.float32)
+    weights.flat[np.flatnonzero(PUPIL)[:DARK_PIXELS]] = 0.0
+    return weights
 
 
 def residual_rms_rad(frame: int) -> float:
@@ -89,6 +99,7 @@ def write_session(path, truth: bool = True, metadata: dict = METADATA) -> dict[f
             assert writer.write_image(schemas.SCIENCE_IMAGE, images[sigma], t_ns, frame)
             if truth:
                 assert writer.write_image(schemas.TRUTH_RESIDUAL, residual_frame(residual_rms_rad(frame)), t_ns, frame)
+                assert writer.write_image(schemas.TRUTH_WEIGHT, weight_frame(), t_ns, frame)
             assert writer.write_json(schemas.LOOP_TELEMETRY, {
                 "frame": frame, "t_s": 123.0,  # a loop clock that must not be used for the rate
                 "loop_closed": frame >= CLOSE_FRAME, "state": "closed", "strehl": 0.0,

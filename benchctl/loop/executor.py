@@ -23,6 +23,7 @@ import numpy as np
 from benchctl.loop.controller import Integrator
 from benchctl.loop.truth import ModelGridTruth
 from benchctl.optics.psf import strehl_ratio
+from benchctl.optics.pupil import weighted_rms
 from drivers.protocols import DeviceError, DeviceTimeout
 from sessions.summary import INTEGRATION_FRAMES
 
@@ -137,11 +138,11 @@ class LoopExecutor:
                     data = science.data.astype(np.float64)
                     result.integrated_science = data if result.integrated_science is None else result.integrated_science + data
 
-                residual_nm = turb_model = residual_model = None
+                residual_nm = turb_model = residual_model = weight = None
                 if self.truth is not None:
                     turb_model, _ = self.truth.to_model(turb)
                     residual_model, weight = self.truth.to_model(seen_grid)
-                    residual_nm = self.truth.weighted_rms(residual_model, weight) * self.nm_per_rad
+                    residual_nm = weighted_rms(residual_model, weight) * self.nm_per_rad
                     if k == 0:
                         result.fitting_residual_nm = self.truth.fitting_residual_rad(turb) * self.nm_per_rad
                     if not closed:
@@ -163,7 +164,7 @@ class LoopExecutor:
                              "dropped_frames": result.dropped_frames + bench.wfs_camera.stats.drops,
                              "command_norm_rad": command_norm}
                 if self.recorder is not None:
-                    self._record(k, wfs_frame, science, estimate, command, turb_model, residual_model, telemetry, t)
+                    self._record(k, wfs_frame, science, estimate, command, turb_model, residual_model, weight, telemetry, t)
                 t["record"] = time.perf_counter() - t7
                 telemetry["timings_ms"] = {name: v * 1e3 for name, v in t.items()}
 
@@ -207,7 +208,7 @@ class LoopExecutor:
                 return f"residual {residual_nm:.0f} nm exceeds {bound:.0f} nm ({s.divergence_residual_ratio}x open loop) at frame {k}"
         return ""
 
-    def _record(self, k, wfs_frame, science, estimate, command, turb_model, residual_model, telemetry, t):
+    def _record(self, k, wfs_frame, science, estimate, command, turb_model, residual_model, weight, telemetry, t):
         rec, now = self.recorder, time.time_ns()
         if wfs_frame is not None:
             rec.write_image("/wfs/image", wfs_frame.data, now, str(k))
@@ -221,5 +222,6 @@ class LoopExecutor:
         if turb_model is not None:
             rec.write_image("/sim/truth/turbulence", turb_model, now, str(k))
             rec.write_image("/sim/truth/residual", residual_model, now, str(k))
+            rec.write_image("/sim/truth/weight", weight, now, str(k))
         telemetry = {**telemetry, "timings_ms": {name: v * 1e3 for name, v in t.items()}}
         rec.write_json("/loop/telemetry", telemetry, now)

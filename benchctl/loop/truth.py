@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from benchctl.optics.pupil import circular_pupil
+from benchctl.optics.pupil import circular_pupil, weighted_rms
 from benchctl.optics.resample import resize
 
 
@@ -42,15 +42,8 @@ class ModelGridTruth:
         weight[ok] = area * (cos**2 + sin**2)
         return phase, weight
 
-    @staticmethod
-    def weighted_rms(phase: np.ndarray, weight: np.ndarray) -> float:
-        ok = weight > 0
-        values, w = phase[ok].astype(np.float64), weight[ok].astype(np.float64)
-        mean = (w * values).sum() / w.sum()
-        return float(np.sqrt((w * (values - mean) ** 2).sum() / w.sum()))
-
     def rms_rad(self, grid_phase: np.ndarray) -> float:
-        return self.weighted_rms(*self.to_model(grid_phase))
+        return weighted_rms(*self.to_model(grid_phase))
 
     def fitting_residual_rad(self, grid_phase: np.ndarray) -> float:
         """rms of the phase after removing its weighted least-squares fit by the SLM modes."""
@@ -65,4 +58,4 @@ class ModelGridTruth:
         coef, *_ = np.linalg.lstsq(design * sw[:, None], values * sw, rcond=None)
         residual = np.full(phase.shape, np.nan)
         residual[self._ok] = values - design @ coef
-        return self.weighted_rms(residual, weight)
+        return weighted_rms(residual, weight)

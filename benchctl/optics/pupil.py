@@ -25,3 +25,12 @@ def circular_pupil(n_px: int, obstruction: float = 0.0) -> np.ndarray:
     y, x = pixel_coordinates(n_px)
     r = np.hypot(x, y)
     return (r <= 1.0) & (r >= obstruction)
+
+
+def weighted_rms(phase: np.ndarray, weight: np.ndarray) -> float:
+    """Piston-removed rms of ``phase`` over the pixels with ``weight`` > 0, each weighted
+    (e.g. by the light it carries); same units as ``phase``."""
+    ok = np.asarray(weight) > 0
+    values, w = np.asarray(phase, np.float64)[ok], np.asarray(weight, np.float64)[ok]
+    mean = (w * values).sum() / w.sum()
+    return float(np.sqrt((w * (values - mean) ** 2).sum() / w.sum()))

@@ -119,7 +119,7 @@ class LoopConfig(_Strict):
 class BenchConfig(_Strict):
     name: str = Field(min_length=1, max_length=100, description="bench name, written into calibrations and recordings")
     preset: Literal["compact", "paper"] = Field(
-        "compact", description="model geometry: 'compact' (32 px sub-pupils) or 'paper' (68 px)")
+        "compact", description="model geometry: 'compact' (40 px sub-pupils) or 'paper' (68 px)")
     telescope: TelescopeConfig = Field(default_factory=TelescopeConfig)
     slm: DeviceConfig
     wfs_camera: DeviceConfig

@@ -219,15 +219,17 @@ def test_simulate_config_error_is_one_line(tmp_path):
 def test_snapshot_images_look_like_a_pyramid_sensor():
     from scipy.ndimage import binary_erosion
 
+    from benchctl.optics.presets import get_preset
     from benchctl.optics.pywfs import PyramidWFS
     from benchctl.simulate import snapshot
 
     loaded = load_config(None)
-    sensor = PyramidWFS(32, 128)
+    preset = get_preset(loaded.config.simulation["preset"])
+    sensor = PyramidWFS(preset.subpupil_px, preset.fft_px)
     weak = snapshot(loaded.config, loaded.config.simulation, 1.5, 3.0, seed=1)
     strong = snapshot(loaded.config, loaded.config.simulation, 0.06, 3.0, seed=1)
     for shot in (weak, strong):
-        assert shot.frames[0.0].shape == shot.frames[3.0].shape == (64, 64)
+        assert shot.frames[0.0].shape == shot.frames[3.0].shape == (preset.frame_px, preset.frame_px)
         assert np.isnan(shot.phase_rad[~shot.pupil]).all() and np.isfinite(shot.phase_rad[shot.pupil]).all()
         assert shot.psf.sum() == pytest.approx(1.0, rel=1e-3)  # the whole focal plane, unit flux
     # Weak turbulence, modulated: four pupils of about equal flux, dark outside them.
@@ -243,7 +245,7 @@ def test_snapshot_images_look_like_a_pyramid_sensor():
     def roughness(image):
         return np.abs(np.diff(image, axis=1))[pairs].mean() / image[inside].mean()
 
-    flat = sensor.forward(np.zeros((32, 32)))
+    flat = sensor.forward(np.zeros((preset.subpupil_px, preset.subpupil_px)))
     assert roughness(strong.frames[0.0]) > 4 * roughness(flat)
     assert roughness(strong.frames[0.0]) > roughness(strong.frames[3.0])  # modulation smooths the speckle
     assert strong.strehl < 0.1 < weak.strehl

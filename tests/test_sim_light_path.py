@@ -148,15 +148,16 @@ def test_photon_noise_is_poisson_times_gain():
     assert signal.sum() / gain == pytest.approx(model_flux * photons(1.0, magnitude, exposure_s, 1e10), rel=0.01)
 
 
-def test_bright_source_saturates_at_the_pixel_format():
-    bench = sim_bench({"source": {"magnitude": -6.0}})
+@pytest.mark.parametrize("pixel_format, dtype, full_scale", [("Mono8", np.uint8, 255), ("Mono12", np.uint16, 4095)])
+def test_bright_source_saturates_at_the_pixel_format(pixel_format, dtype, full_scale):
+    bench = sim_bench({"source": {"magnitude": -6.0}}, wfs={"pixel_format": pixel_format})
     with bench:
         image = bench.wfs_camera.grab().data
-    assert image.dtype == np.uint8
-    assert image.max() == 255
-    # Pupil interiors are far above full well: clipped at 255, never wrapped to small values.
+    assert image.dtype == dtype
+    assert image.max() == full_scale
+    # Pupil interiors are far above full well: clipped at full scale, never wrapped to small values.
     centre = image[310 - 55 - 20: 310 - 55 + 20, 310 - 55 - 20: 310 - 55 + 20]
-    assert (centre == 255).all()
+    assert (centre == full_scale).all()
 
 
 def test_science_camera_of_a_flat_slm_is_the_reference():

@@ -1,0 +1,201 @@
+"""The closed loop and its MCAP session, end to end on the simulated bench: the recording
+reads back with the mcap library with every topic, replay recomputes the loop's own summary,
+a killed run stays readable, device faults are survived or end cleanly, divergence opens
+the loop, and nothing is lost."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from mcap.reader import make_reader
+
+from benchctl.closed_loop_session import LoopRequest, run_session
+from sessions.reader import SessionReader
+from sessions.summary import summarize
+
+CONFIGS = Path(__file__).resolve().parents[1] / "benchctl" / "configs"
+FRAMES, CLOSE_AT = 40, 10
+PRE_LOOP_WFS_GRABS = 11  # the registration check before the loop: 1 settle + 10 reference frames
+
+
+def bench_config(tmp_path: Path, **device_settings) -> Path:
+    """sim.yaml with extra settings merged into devices (e.g. wfs_camera={"faults": ...})."""
+    config = yaml.safe_load((CONFIGS / "sim.yaml").read_text())
+    for role, settings in device_settings.items():
+        config[role].setdefault("settings", {}).update(settings)
+    path = tmp_path / "bench.yaml"
+    path.write_text(yaml.safe_dump(config))
+    return path
+
+
+@pytest.fixture
+def workdir(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    return tmp_path
+
+
+def calibration_of_clean_bench(workdir) -> Path:
+    """A calibration of the fault-free twin: a faulty device must fail the loop, not its calibration."""
+    from benchctl.calibrate import calibrate_bench
+    from benchctl.config import load_config
+
+    return calibrate_bench(load_config(None), plots=False, log=lambda *a: None)
+
+
+def run(workdir, **changes):
+    request = LoopRequest(**{"r0_550_m": 0.1, "frames": FRAMES, "close_at": CLOSE_AT, **changes})
+    return run_session(request, log=lambda *a: None)
+
+
+def test_recording_has_every_topic_with_its_schema_and_count(workdir):
+    outcome = run(workdir)
+    assert outcome.result.state == "completed"
+    with open(outcome.path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        channels = {c.topic: c for c in summary.channels.values()}
+        schemas = {c.topic: summary.schemas[c.schema_id] for c in channels.values()}
+        counts = {channels_by_id.topic: n for channels_by_id, n in
+                  ((summary.channels[cid], n) for cid, n in summary.statistics.channel_message_counts.items())}
+        metadata = {m.name: m.metadata for m in reader.iter_metadata()}
+        attachments = {a.name: a.data for a in reader.iter_attachments()}
+    images = ["/wfs/image", "/science/image", "/slm/phase", "/sim/truth/turbulence", "/sim/truth/residual",
+              "/sim/truth/weight"]
+    for topic in images:
+        assert schemas[topic].name == "foxglove.RawImage" and channels[topic].message_encoding == "protobuf"
+    for topic in ("/loop/estimate", "/loop/command", "/loop/telemetry"):
+        assert channels[topic].message_encoding == "json" and schemas[topic].encoding == "jsonschema"
+    for topic in ("/wfs/image", "/science/image", "/loop/estimate", "/loop/command", "/loop/telemetry",
+                  "/sim/truth/turbulence", "/sim/truth/residual", "/sim/truth/weight"):
+        assert counts[topic] == FRAMES, topic
+    assert counts["/slm/phase"] == len(range(0, FRAMES, 10))  # decimated by 10
+    session = {k: json.loads(v) for k, v in metadata["benchctl.session"].items()}
+    assert session["close_frame"] == CLOSE_AT and session["r0_m"] == 0.1 and session["reconstructor"] == "linear"
+    assert session["calibration_id"] == outcome.calibration_path.stem
+    assert set(attachments) == {"calibration.npz", "psf_reference.npy"}
+    assert attachments["calibration.npz"] == outcome.calibration_path.read_bytes()
+    with SessionReader(outcome.path) as session_reader:
+        wfs = next(m for m in session_reader.messages(["/wfs/image"]))
+    assert wfs.array.dtype == np.uint16 and wfs.array.shape == (620, 620)
+
+
+def test_replay_recomputes_the_summary_the_loop_printed(workdir):
+    outcome = run(workdir)
+    with SessionReader(outcome.path) as reader:
+        replayed = summarize(reader)
+    live = outcome.summary
+    for key in ("frames", "closed_at", "r0_m", "reconstructor", "gain", "dropped_frames"):
+        assert replayed[key] == live[key], key
+    for key in ("strehl_mean_closed", "strehl_integrated", "residual_rms_nm_mean_closed", "latency_ms_p50",
+                "latency_ms_p99"):
+        assert replayed[key] == pytest.approx(live[key], rel=1e-4), key
+    # Host-clock rate of the recorded telemetry vs the loop's own clock: same run, same frames.
+    assert replayed["loop_rate_hz"] == pytest.approx(live["loop_rate_hz"], rel=0.2)
+
+
+def test_cli_close_loop_then_replay_json(workdir):
+    env = {**os.environ, "PYTHONWARNINGS": "ignore"}
+    done = subprocess.run([sys.executable, "-m", "benchctl", "close-loop", "--r0", "10cm", "--frames", "30",
+                           "--close-at", "10", "--json"], capture_output=True, text=True, env=env, timeout=300)
+    assert done.returncode == 0, done.stderr
+    lines = done.stdout.strip().splitlines()
+    live = json.loads(next(line for line in lines if line.startswith("{")))
+    path = next(line.split(": ", 1)[1] for line in lines if line.startswith("recording: "))
+    replay = subprocess.run([sys.executable, "-m", "benchctl", "replay", path, "--json"], capture_output=True,
+                            text=True, env=env, timeout=120)
+    assert replay.returncode == 0, replay.stderr
+    replayed = json.loads(replay.stdout)
+    for key in ("frames", "closed_at", "r0_m", "reconstructor", "gain", "strehl_mean_closed",
+                "residual_rms_nm_mean_closed", "loop_rate_hz", "latency_ms_p50", "latency_ms_p99",
+                "dropped_frames", "strehl_integrated"):
+        assert key in replayed
+    assert replayed["strehl_integrated"] == pytest.approx(live["strehl_integrated"], rel=1e-4)
+
+
+def test_a_run_killed_mid_recording_replays_its_complete_chunks(workdir):
+    script = ("from benchctl.closed_loop_session import LoopRequest, run_session\n"
+              "run_session(LoopRequest(r0_550_m=0.1, frames=5000, close_at=10), log=lambda *a: None)\n")
+    child = subprocess.Popen([sys.executable, "-c", script], cwd=workdir)
+    recordings = workdir / "benchctl-data" / "recordings"
+    deadline = time.monotonic() + 240
+    while time.monotonic() < deadline:
+        files = list(recordings.glob("*.mcap")) if recordings.is_dir() else []
+        if files and files[0].stat().st_size > 8 * 2**20:  # a few chunks written
+            break
+        time.sleep(0.2)
+    child.send_signal(signal.SIGKILL)
+    child.wait()
+    assert files, "the child never started recording"
+    with SessionReader(files[0]) as reader:
+        assert reader.truncated
+        frames = [int(m.frame_id) for m in reader.messages(["/wfs/image"])]
+        summary = summarize(reader)
+    assert frames and frames == list(range(len(frames)))
+    assert summary["frames"] >= len(frames) - 1 and summary["truncated"]
+
+
+def test_a_camera_timeout_is_survived_and_counted(workdir):
+    timeout_grab = PRE_LOOP_WFS_GRABS + 20
+    config = bench_config(workdir, wfs_camera={"faults": {"timeout_at_frames": [timeout_grab]}})
+    outcome = run(workdir, config=config, calibration=calibration_of_clean_bench(workdir))
+    assert outcome.result.state == "completed"
+    assert outcome.summary["dropped_frames"] == 1
+    with SessionReader(outcome.path) as reader:
+        counts = {topic: n for topic, (_, n) in reader.topics().items()}
+        telemetry = [m.data for m in reader.messages(["/loop/telemetry"])]
+    assert counts["/loop/telemetry"] == FRAMES and counts["/wfs/image"] == FRAMES - 1  # the lost frame is not invented
+    assert telemetry[-1]["dropped_frames"] == 1
+
+
+def test_an_slm_write_error_ends_the_run_cleanly_with_nothing_lost(workdir):
+    # SLM writes: open's flat (0), the registration check's flat (1), the first turbulence
+    # frame (2), then one per loop frame: write 2 + 25 fails during frame 24.
+    config = bench_config(workdir, slm={"faults": {"write_error_at_writes": [27]}})
+    outcome = run(workdir, config=config, calibration=calibration_of_clean_bench(workdir))
+    result = outcome.result
+    assert result.state == "fault" and "frame" in result.reason
+    with SessionReader(outcome.path) as reader:
+        assert not reader.truncated
+        frames = [m.data["frame"] for m in reader.messages(["/loop/telemetry"])]
+    assert frames == list(range(result.frames_run))  # every frame the loop finished is on disk
+    assert 0 < result.frames_run < FRAMES
+
+
+def test_divergence_opens_the_loop_and_flattens_the_slm(workdir):
+    from _drivers_fixtures import sim_bench
+    from benchctl.loop.executor import LoopExecutor, LoopSettings
+    from benchctl.loop.truth import ModelGridTruth
+    from benchctl.reconstructors import LinearReconstructor
+    from benchctl.turbulence import TurbulenceSequence, TurbulenceSpec
+    from calib.procedure import CalibrationPlan, calibrate, preprocessor_for
+    from calib.slm_modes import SLMModes
+    from benchctl.optics.presets import get_preset
+
+    preset = get_preset("compact")
+    bench = sim_bench({"latency_frames": 1})
+    with bench:
+        cal = calibrate(bench, CalibrationPlan(preset=preset, wavelength_m=550e-9, reference_frames=2),
+                        log=lambda *a: None)
+        modes = SLMModes(560, preset.n_modes)
+        turbulence = TurbulenceSequence(TurbulenceSpec(0.1, 550e-9, 1.5, (0.0,), (0.0,), frames=60))
+        # With two frames of delay (the SLM settles for one frame, the loop adds one) an
+        # integrator is stable only below gain 1: at 1.9 the commands grow until the
+        # saturating non-modulated sensor bounds them near 25 rad; the bound is set below.
+        settings = LoopSettings(frames=60, close_at_frame=5, gain=1.9, divergence_command_rad=15.0)
+        executor = LoopExecutor(bench, preprocessor_for(cal), LinearReconstructor(cal.reconstructor), modes, settings,
+                                bench.science_camera.psf_reference(), turbulence=turbulence,
+                                truth=ModelGridTruth(modes.basis.pupil, preset.subpupil_px, modes))
+        result = executor.run()
+        assert result.state == "diverged" and "command norm" in result.reason
+        assert result.frames_run < 60
+        assert (bench.slm.levels == bench.slm.flat_level).all()
+        assert not executor.controller.command.any()

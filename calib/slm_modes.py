@@ -24,6 +24,7 @@ class SLMModes:
         from benchctl.optics.pupil import circular_pupil
 
         self.slm_pupil = circular_pupil(slm_pupil_px)
+        self._ring: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
     def phase(self, coeffs: np.ndarray) -> np.ndarray:
         return self.to_slm(self.grid_phase(coeffs))
@@ -47,13 +48,32 @@ class SLMModes:
 
     def _fill_edge(self, grid: np.ndarray) -> np.ndarray:
         # Bilinear upsampling mixes in the zeros outside the pupil; extend the edge values by
-        # one pixel first so the pupil rim keeps its phase.
-        import cv2
-
-        inside = self.basis.pupil.astype(np.float32)
-        ring = cv2.dilate(inside, np.ones((3, 3), np.uint8)).astype(bool) & ~self.basis.pupil
-        total = cv2.boxFilter(np.where(self.basis.pupil, grid, 0.0).astype(np.float32), -1, (3, 3), normalize=False)
-        count = cv2.boxFilter(inside, -1, (3, 3), normalize=False)
+        # one pixel first (each ring pixel: the mean of its in-pupil 3x3 neighbours) so the
+        # pupil rim keeps its phase.
+        if self._ring is None:
+            self._ring = _rim_fill_operator(self.basis.pupil)
+        ring_index, neighbours, counts = self._ring
         filled = np.where(self.basis.pupil, grid, 0.0).astype(np.float32)
-        filled[ring] = total[ring] / np.maximum(count[ring], 1)  # mean of the in-pupil neighbours
+        flat = filled.reshape(-1)
+        flat[ring_index] = flat[neighbours].sum(axis=1) / counts
         return filled
+
+
+def _rim_fill_operator(pupil: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For the pixels just outside ``pupil`` (8-connected): their flat indices (r,), the flat
+    indices of their 3x3 neighbourhood (r, 9; outside-pupil ones point at a zero pixel of the
+    ring itself, so they add nothing), and the number of in-pupil neighbours (r,) float32."""
+    n_rows, n_cols = pupil.shape
+    padded = np.pad(pupil, 1)
+    near = np.zeros_like(pupil)
+    for dy in (-1, 0, 1):
+        for dx in (-1, 0, 1):
+            near |= padded[1 + dy: 1 + dy + n_rows, 1 + dx: 1 + dx + n_cols]
+    rows, cols = np.nonzero(near & ~pupil)
+    neighbours, counts = [], []
+    for r, c in zip(rows, cols):
+        idx = [(r + dy) * n_cols + (c + dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1)
+               if 0 <= r + dy < n_rows and 0 <= c + dx < n_cols and pupil[r + dy, c + dx]]
+        counts.append(len(idx))
+        neighbours.append(idx + [r * n_cols + c] * (9 - len(idx)))
+    return rows * n_cols + cols, np.array(neighbours), np.array(counts, np.float32)

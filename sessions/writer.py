@@ -380,6 +380,8 @@ def _jsonable(value: Any) -> Any:
     if isinstance(value, Mapping):
         return {key: _jsonable(item) for key, item in value.items()}
     if isinstance(value, np.ndarray):
+        if value.dtype.kind in "iub" or (value.dtype.kind == "f" and np.isfinite(value).all()):
+            return value.tolist()  # already plain JSON values: skip the per-element walk
         value = value.tolist()
     if isinstance(value, (list, tuple)):
         return [_jsonable(item) for item in value]

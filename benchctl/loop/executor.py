@@ -217,8 +217,8 @@ class LoopExecutor:
             levels = self.bench.slm.levels[self.bench.slm.pupil_slices]
             rec.write_image("/slm/phase", levels, now, str(k))
         if estimate is not None:
-            rec.write_json("/loop/estimate", {"frame": k, "modes_rad": estimate.tolist()}, now)
-        rec.write_json("/loop/command", {"frame": k, "modes_rad": command.tolist()}, now)
+            rec.write_json("/loop/estimate", {"frame": k, "modes_rad": estimate}, now)
+        rec.write_json("/loop/command", {"frame": k, "modes_rad": command}, now)
         if turb_model is not None:
             rec.write_image("/sim/truth/turbulence", turb_model, now, str(k))
             rec.write_image("/sim/truth/residual", residual_model, now, str(k))

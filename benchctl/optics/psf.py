@@ -27,16 +27,31 @@ class ImagingModel:
 
     def psf_field(self, pupil_field: np.ndarray) -> np.ndarray:
         """PSF of a complex pupil field (..., n, n), amplitude ≤ 1 (1 = full transmission)."""
-        from scipy import fft
+        field = self._amplitude * pupil_field
+        if 2 * self.crop_px < self.m:  # a crop much smaller than the grid: matrix DFT
+            focal = self._dft @ field @ self._dft.T
+        else:
+            from scipy import fft
 
-        field = np.zeros(pupil_field.shape[:-2] + (self.m, self.m), np.complex64)
-        field[..., : self.n, : self.n] = self._amplitude * pupil_field
-        # Phasor-free centring: shifting the padded pupil to the corner and fftshift-ing
-        # the result puts the zero frequency at pixel M/2 exactly.
-        focal = fft.fftshift(fft.fft2(field, workers=-1), axes=(-2, -1))
-        intensity = (focal.real**2 + focal.imag**2).astype(np.float32) / self.m**2
-        lo = self.m // 2 - self.crop_px // 2
-        return intensity[..., lo : lo + self.crop_px, lo : lo + self.crop_px]
+            padded = np.zeros(field.shape[:-2] + (self.m, self.m), np.complex64)
+            padded[..., : self.n, : self.n] = field
+            # Phasor-free centring: the padded pupil in the corner and an fftshift put the
+            # zero frequency at pixel M/2 exactly, as the matrix DFT does.
+            lo = self.m // 2 - self.crop_px // 2
+            focal = fft.fftshift(fft.fft2(padded), axes=(-2, -1))[..., lo : lo + self.crop_px, lo : lo + self.crop_px]
+        return (focal.real**2 + focal.imag**2).astype(np.float32) / self.m**2
+
+    @property
+    def _dft(self) -> np.ndarray:
+        """(crop, n) complex64 rows of the M-point DFT that land in the crop, fftshift-ed:
+        the padded FFT's zero frequency on pixel M/2 of the M grid, evaluated only on the
+        crop (a matrix product costs crop·n·(n + crop), far less than an M × M FFT)."""
+        if getattr(self, "_dft_matrix", None) is None:
+            lo = self.m // 2 - self.crop_px // 2
+            u = np.arange(lo, lo + self.crop_px) - self.m // 2
+            x = np.arange(self.n)
+            self._dft_matrix = np.exp(-2j * np.pi * np.outer(u, x) / self.m).astype(np.complex64)
+        return self._dft_matrix
 
 
 def strehl_ratio(image: np.ndarray, reference: np.ndarray, background: float = 0.0) -> float:

@@ -427,7 +427,8 @@ def _without_paths(settings: dict) -> dict:
 
 
 def config_hash(config: BenchConfig) -> str:
-    """sha256 (hex) of what a calibration depends on: preset, telescope, devices, simulation.
+    """sha256 (hex) of what a calibration depends on: preset, telescope, devices, simulation,
+    and the calibration settings themselves (a changed rcond or amplitude needs a new file).
 
     Stable across runs and machines: canonical JSON with sorted keys, and path settings left
     out so moving the config folder keeps its calibrations valid.
@@ -438,6 +439,7 @@ def config_hash(config: BenchConfig) -> str:
         "devices": {role: {"driver": device.driver, "settings": _without_paths(device.settings)}
                     for role, device in config.devices().items()},
         "simulation": config.simulation,
+        "calibration": config.calibration.model_dump(mode="json"),
     }
     canonical = json.dumps(geometry, sort_keys=True, separators=(",", ":"), allow_nan=False)
     return hashlib.sha256(canonical.encode("utf-8")).hexdigest()

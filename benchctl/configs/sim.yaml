@@ -4,7 +4,7 @@
 # `benchctl config show` prints this file with every default filled in.
 
 name: sim                      # written into calibrations and recordings
-preset: compact                # model geometry: compact (32 px sub-pupils) or paper (68 px)
+preset: compact                # model geometry: compact (40 px sub-pupils) or paper (68 px)
 
 telescope:
   diameter_m: 1.5m             # pupil diameter the turbulence is scaled to (the paper's 1.5 m)

@@ -48,6 +48,11 @@ class ModelGridTruth:
     def fitting_residual_rad(self, grid_phase: np.ndarray) -> float:
         """rms of the phase after removing its weighted least-squares fit by the SLM modes."""
         phase, weight = self.to_model(grid_phase)
+        return weighted_rms(self.fit_residual(phase, weight), weight)
+
+    def fit_residual(self, phase: np.ndarray, weight: np.ndarray) -> np.ndarray:
+        """(n, n) model-grid ``phase`` minus its ``weight``-ed least-squares fit by the SLM
+        modes (and piston) as the model grid sees them; NaN outside the model pupil."""
         if self._fit_matrix is None:
             eye = np.eye(self._slm_modes.n_modes, dtype=np.float32)
             self._fit_matrix = np.stack([self.to_model(self._slm_modes.grid_phase(row))[0][self._ok] for row in eye],
@@ -58,4 +63,4 @@ class ModelGridTruth:
         coef, *_ = np.linalg.lstsq(design * sw[:, None], values * sw, rcond=None)
         residual = np.full(phase.shape, np.nan)
         residual[self._ok] = values - design @ coef
-        return weighted_rms(residual, weight)
+        return residual

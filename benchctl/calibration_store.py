@@ -33,9 +33,19 @@ def plan_from_config(loaded, **overrides) -> CalibrationPlan:
                            template_modulation_lambda_over_d=modulation, config_hash=loaded.hash, **values)
 
 
-def find_calibration(loaded, geometry: dict):
+def _same_plan(recorded: dict, plan: CalibrationPlan | None) -> bool:
+    """A calibration made with other calibration settings (modes, amplitude, averages,
+    inversion) is not the one the config asks for, even on the same bench."""
+    if plan is None:
+        return True
+    keys = ("n_modes", "amplitude_rad", "averages", "settle_frames", "method", "rcond", "tikhonov_alpha", "mode_grid_px")
+    return all(recorded.get(k) == getattr(plan, k) for k in keys)
+
+
+def find_calibration(loaded, geometry: dict, plan: CalibrationPlan | None = None):
     """The newest calibration under the data folder made with this config (same hash) and
-    geometry, or None. Unreadable files are skipped: they are not this bench's."""
+    geometry, and, given ``plan``, with the same calibration settings; or None. Unreadable
+    files are skipped: they are not this bench's."""
     folder = calibrations_dir(loaded)
     if not folder.is_dir():
         return None
@@ -44,6 +54,7 @@ def find_calibration(loaded, geometry: dict):
             cal = load_calibration(path)
         except CalibrationError:
             continue
-        if cal.metadata.get("config_hash") == loaded.hash and not check_compatible(cal, geometry):
+        if (cal.metadata.get("config_hash") == loaded.hash and not check_compatible(cal, geometry)
+                and _same_plan(cal.metadata.get("plan", {}), plan)):
             return path
     return None

@@ -79,7 +79,7 @@ def _resolve_calibration(loaded, request, bench, plan, log) -> Path | None:
     """The calibration to use, or None where the simulated bench should be calibrated first."""
     if request.calibration is not None:
         return request.calibration
-    found = find_calibration(loaded, bench_geometry(bench, plan))
+    found = find_calibration(loaded, bench_geometry(bench, plan), plan)
     if found is not None:
         return found
     if loaded.config.simulation is None:
@@ -88,7 +88,9 @@ def _resolve_calibration(loaded, request, bench, plan, log) -> Path | None:
     return None
 
 
-def run_session(request: LoopRequest, log=print, progress: bool = False) -> SessionOutcome:
+def run_session(request: LoopRequest, log=print, progress: bool = False, on_frame=None) -> SessionOutcome:
+    """Run the loop a request describes (calibrating a simulated bench first if it has no
+    calibration yet). ``on_frame(k, telemetry)``, if given, sees every frame's telemetry."""
     loaded = load_config(request.config)
     for warning in loaded.warnings:
         log(f"benchctl: warning: {warning}")
@@ -157,7 +159,11 @@ def run_session(request: LoopRequest, log=print, progress: bool = False) -> Sess
             recorder = SessionWriter(path, metadata, compression=request.compression)
         bar = _progress(frames) if progress else None
 
+        user_on_frame = on_frame
+
         def on_frame(k, telemetry):
+            if user_on_frame is not None:
+                user_on_frame(k, telemetry)
             if bar is not None:
                 bar.update(1)
                 if k % 25 == 0:

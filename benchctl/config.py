@@ -104,7 +104,7 @@ class LoopConfig(_Strict):
     L0_m: Length_m = Field(25.0, gt=0, le=1e4, description="turbulence outer scale, m (0 < L0 <= 10 km)")
     divergence_residual_ratio: float = Field(
         1.5, gt=1, le=100, description="simulated bench: open the loop when the residual rms passes this multiple "
-                                       "of its open-loop value (the truth is known only in simulation)")
+                                       "of the uncorrected turbulence rms of the same frame (the truth is known only in simulation)")
     divergence_command_rad: Phase_rad = Field(50.0, gt=0, le=1e4,
                                               description="open the loop when the command norm passes this, rad")
 
@@ -204,21 +204,33 @@ def load_config(path: str | Path | None = None) -> LoadedConfig:
     return LoadedConfig(config, source, config_dir, tuple(warnings), missing)
 
 
+def _packaged_names() -> list[str]:
+    from importlib.resources import files
+
+    return sorted(p.name.removesuffix(".yaml") for p in (files("benchctl") / "configs").iterdir()
+                  if p.name.endswith(".yaml"))
+
+
 def _read(path: str | Path | None) -> tuple[str, Path, str]:
     """(label for messages, folder relative paths resolve against, text)."""
-    if path is None:
-        from importlib.resources import as_file, files
+    from importlib.resources import as_file, files
 
-        with as_file(files("benchctl") / "configs" / DEFAULT_CONFIG) as packaged:
-            return f"{DEFAULT_CONFIG} (packaged)", packaged.parent, packaged.read_text(encoding="utf-8")
+    packaged_name = DEFAULT_CONFIG if path is None else f"{Path(path).stem}.yaml"
+    packaged = files("benchctl") / "configs" / packaged_name
+    # A bare name ("sim-modulated") that is not a file here means the packaged config.
+    if path is None or (not Path(path).exists() and Path(path).parent == Path(".")
+                        and Path(path).name in (packaged_name, Path(path).stem) and packaged.is_file()):
+        with as_file(packaged) as file:
+            return f"{packaged_name} (packaged)", file.parent, file.read_text(encoding="utf-8")
     path = Path(path)
     if path.is_dir():
         raise ConfigError(f"{path}: is a folder; give the bench config's .yaml file")
     try:
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
-        raise ConfigError(f"{path}: config file not found; check the path, or leave the option out for the "
-                          f"default {DEFAULT_CONFIG}") from None
+        raise ConfigError(f"{path}: config file not found; check the path, name a packaged config "
+                          f"({', '.join(_packaged_names())}), or leave the option out for the default "
+                          f"{DEFAULT_CONFIG}") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise ConfigError(f"{path}: cannot read the config file ({exc}); "
                           "check it is a readable UTF-8 YAML file") from None
@@ -427,8 +439,7 @@ def _without_paths(settings: dict) -> dict:
 
 
 def config_hash(config: BenchConfig) -> str:
-    """sha256 (hex) of what a calibration depends on: preset, telescope, devices, simulation,
-    and the calibration settings themselves (a changed rcond or amplitude needs a new file).
+    """sha256 (hex) of what a calibration depends on: preset, telescope, devices, simulation.
 
     Stable across runs and machines: canonical JSON with sorted keys, and path settings left
     out so moving the config folder keeps its calibrations valid.
@@ -439,7 +450,6 @@ def config_hash(config: BenchConfig) -> str:
         "devices": {role: {"driver": device.driver, "settings": _without_paths(device.settings)}
                     for role, device in config.devices().items()},
         "simulation": config.simulation,
-        "calibration": config.calibration.model_dump(mode="json"),
     }
     canonical = json.dumps(geometry, sort_keys=True, separators=(",", ":"), allow_nan=False)
     return hashlib.sha256(canonical.encode("utf-8")).hexdigest()

@@ -199,3 +199,19 @@ def test_divergence_opens_the_loop_and_flattens_the_slm(workdir):
         assert result.frames_run < 60
         assert (bench.slm.levels == bench.slm.flat_level).all()
         assert not executor.controller.command.any()
+
+
+def test_a_calibration_with_other_settings_is_not_reused(workdir):
+    import dataclasses
+
+    from benchctl.calibration_store import find_calibration, plan_from_config
+    from benchctl.config import load_config, open_bench
+    from calib.procedure import bench_geometry
+
+    loaded = load_config(None)
+    made = calibration_of_clean_bench(workdir)
+    plan = plan_from_config(loaded)
+    geometry = bench_geometry(open_bench(loaded), plan)
+    assert find_calibration(loaded, geometry, plan) == made
+    assert find_calibration(loaded, geometry, dataclasses.replace(plan, rcond=0.1)) is None
+    assert find_calibration(loaded, geometry, dataclasses.replace(plan, amplitude_rad=0.05)) is None

@@ -226,8 +226,21 @@ def test_duplicate_key(tmp_path):
 def test_missing_file(tmp_path):
     with pytest.raises(ConfigError) as caught:
         load_config(tmp_path / "nope.yaml")
-    assert str(caught.value) == (f"{tmp_path / 'nope.yaml'}: config file not found; check the path, or leave the "
-                                 "option out for the default sim.yaml")
+    assert str(caught.value) == (f"{tmp_path / 'nope.yaml'}: config file not found; check the path, name a "
+                                 "packaged config (pulpos, sim, sim-modulated), or leave the option out for the "
+                                 "default sim.yaml")
+
+
+def test_a_bare_name_is_a_packaged_config_and_a_local_file_wins(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert load_config("sim-modulated").config.name == "sim-modulated"
+    assert load_config("sim-modulated.yaml").source == "sim-modulated.yaml (packaged)"
+    local = yaml.safe_load((CONFIGS / "sim.yaml").read_text())
+    local["name"] = "my-bench"
+    (tmp_path / "sim.yaml").write_text(yaml.safe_dump(local))
+    assert load_config("sim.yaml").config.name == "my-bench"
+    with pytest.raises(ConfigError, match="config file not found"):
+        load_config("configs/sim-modulated.yaml")  # a path, not a name: never the packaged file
 
 
 def test_empty_file_and_wrong_top_level(tmp_path):

@@ -44,7 +44,7 @@ def frozen_loop(tmp_path, monkeypatch, d_over_r0: float, modulation: float, fram
     tmp_path.mkdir(parents=True, exist_ok=True)
     monkeypatch.chdir(tmp_path)
     request = LoopRequest(r0_550_m=D_M / d_over_r0, config=config_with_modulation(tmp_path, modulation),
-                          frames=frames, close_at=100, wind_m_s=[0.0, 0.0], gain=0.5)
+                          frames=frames, close_at=100, wind_m_s=[0.0, 0.0], gain=0.5, leak=0.0)
     outcome = run_session(request, log=lambda *a: None)
     maps: dict[str, dict[int, np.ndarray]] = {"turbulence": {}, "residual": {}, "weight": {}}
     strehl = {}

@@ -68,7 +68,7 @@ loop:
   wind_speeds_m_s: [5, 10]     # two frozen-flow layers written on the SLM
   wind_directions_deg: [0, 90] # one direction per layer
   L0_m: 25m                    # outer scale of the von Karman turbulence
-  divergence_residual_ratio: 1.5 # sim: open the loop, SLM flat, when the residual passes 1.5x its open-loop rms
+  divergence_residual_ratio: 1.5 # sim: open the loop, SLM flat, when the residual passes 1.5x the turbulence of that frame
   divergence_command_rad: 50   # command norm past which the same happens
 
 data_dir: benchctl-data        # calibrations, recordings, plots; relative to the working directory

@@ -138,9 +138,10 @@ class LoopExecutor:
                     data = science.data.astype(np.float64)
                     result.integrated_science = data if result.integrated_science is None else result.integrated_science + data
 
-                residual_nm = turb_model = residual_model = weight = None
+                residual_nm = turbulence_nm = turb_model = residual_model = weight = None
                 if self.truth is not None:
-                    turb_model, _ = self.truth.to_model(turb)
+                    turb_model, turb_weight = self.truth.to_model(turb)
+                    turbulence_nm = weighted_rms(turb_model, turb_weight) * self.nm_per_rad
                     residual_model, weight = self.truth.to_model(seen_grid)
                     residual_nm = weighted_rms(residual_model, weight) * self.nm_per_rad
                     if k == 0:
@@ -176,7 +177,7 @@ class LoopExecutor:
                 if self.on_frame is not None:
                     self.on_frame(k, telemetry)
 
-                why = self._diverged(k, closed, residual_nm, open_loop_rms, command_norm, result)
+                why = self._diverged(k, closed, residual_nm, turbulence_nm, command_norm, result)
                 if why:
                     result.state, result.reason = "diverged", why
                     self.controller.reset()
@@ -196,10 +197,22 @@ class LoopExecutor:
             result.open_loop_residual_nm = float(np.mean(open_loop_rms))
         return result
 
-    def _diverged(self, k, closed, residual_nm, open_loop_rms, command_norm, result) -> str:
+    def _diverged(self, k, closed, residual_nm, turbulence_nm, command_norm, result) -> str:
+        # The residual is compared with this frame's turbulence, not with the open-loop mean:
+        # at D/r0 ~ 25 the turbulence rms itself wanders by 50 % over a few hundred frames
+        # (tip-tilt of a 25 m outer scale), and a loop is diverging when its correction adds
+        # aberration, whatever the turbulence does meanwhile.
         s = self.s
         if not closed or k - result.closed_at < s.divergence_min_closed_frames:
             return ""
+        if command_norm > s.divergence_command_rad:
+            return f"command norm {command_norm:.1f} rad exceeds {s.divergence_command_rad} rad at frame {k}"
+        if residual_nm is not None and turbulence_nm:
+            bound = s.divergence_residual_ratio * turbulence_nm
+            if residual_nm > bound:
+                return (f"residual {residual_nm:.0f} nm exceeds {s.divergence_residual_ratio}x the uncorrected "
+                        f"turbulence ({turbulence_nm:.0f} nm) at frame {k}")
+        return ""
         if command_norm > s.divergence_command_rad:
             return f"command norm {command_norm:.1f} rad exceeds {s.divergence_command_rad} rad at frame {k}"
         if residual_nm is not None and open_loop_rms:

@@ -119,6 +119,11 @@ def run_session(request: LoopRequest, log=print, progress: bool = False, on_fram
         cal_path = calibrate_bench(loaded, log=log)
     cal = load_calibration(cal_path)
 
+    if request.magnitude is not None or request.snr is not None:
+        # A lab checks the pupils with the source as calibrated (bright): at SNR < 1 the
+        # registration cannot be fitted on the dimmed source's frames.
+        with open_bench(loaded) as bench:
+            _check_registration(bench, cal, cal_path, plan, log)
     if request.magnitude is not None:
         loaded = with_simulation(loaded, magnitude=request.magnitude)
     elif request.snr is not None:
@@ -138,12 +143,8 @@ def run_session(request: LoopRequest, log=print, progress: bool = False, on_fram
         if problems:
             raise CalibrationError(f"{cal_path}: calibration does not match this bench: {'; '.join(problems)}; "
                                    "recalibrate with 'benchctl calibrate'")
-        drift, problems = check_registration(cal, current_registration(bench, plan, cal.dark))
-        if problems:
-            raise CalibrationError(f"{cal_path}: the pupils moved since calibration: {'; '.join(problems)}; "
-                                   "recalibrate with 'benchctl calibrate'")
-        log(f"calibration {cal.id}: registration drift {drift['shift_px']:.3f} px, {drift['rotation_deg']:+.3f} deg")
-
+        if request.magnitude is None and request.snr is None:
+            _check_registration(bench, cal, cal_path, plan, log)
         rows, _ = bench.slm.pupil_slices
         modes = SLMModes(rows.stop - rows.start, cal.metadata["n_modes"], cal.metadata["mode_grid_px"])
         psf_reference = _psf_reference(bench)
@@ -186,6 +187,14 @@ def run_session(request: LoopRequest, log=print, progress: bool = False, on_fram
             if recorder is not None:
                 recorder.close()
     return SessionOutcome(result, live_summary(result, request, settings, psf_reference), path, Path(cal_path))
+
+
+def _check_registration(bench, cal, cal_path, plan, log) -> None:
+    drift, problems = check_registration(cal, current_registration(bench, plan, cal.dark))
+    if problems:
+        raise CalibrationError(f"{cal_path}: the pupils moved since calibration: {'; '.join(problems)}; "
+                               "recalibrate with 'benchctl calibrate'")
+    log(f"calibration {cal.id}: registration drift {drift['shift_px']:.3f} px, {drift['rotation_deg']:+.3f} deg")
 
 
 def _psf_reference(bench) -> np.ndarray:

@@ -239,3 +239,15 @@ def test_modulation_setting_reaches_the_pyramid():
     independent = PyramidWFS(n, preset.fft_px, preset.separation_px, 3.0).forward_field(aperture_on_model_grid(n))
     with bench:
         np.testing.assert_allclose(bench.slm.light_path.wfs_model_frame(), independent, rtol=1e-5, atol=1e-9)
+
+
+@pytest.mark.parametrize("photon_noise", [False, True])
+def test_science_camera_sees_photon_noise_only_when_asked(photon_noise):
+    """The paper's SNR is the WFS's; its Strehl is that of the PSF. With a faint source the
+    WFS twin is noisy either way, the science twin only with ``science.photon_noise``."""
+    bench = sim_bench({"source": {"magnitude": 6.0}, "science": {"photon_noise": photon_noise}})
+    with bench:
+        science = [bench.science_camera.grab().data.astype(float) for _ in range(2)]
+        wfs = [bench.wfs_camera.grab().data.astype(float) for _ in range(2)]
+    assert np.abs(wfs[0] - wfs[1]).max() > 0
+    assert (np.abs(science[0] - science[1]).max() > 0) == photon_noise

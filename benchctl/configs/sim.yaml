@@ -45,6 +45,7 @@ simulation:                    # the twin's physics; only simulated devices read
   science:
     pad_factor: 4              # science camera px per lambda/D
     crop_px: 128               # side of the science image, px (at most pad_factor x sub-pupil px)
+    photon_noise: false        # false: noiseless science PSF at any magnitude (SNR is the WFS's)
 
 calibration:
   modes: 209                   # Noll j = 2 .. 210, piston excluded (the paper's 209)

@@ -31,10 +31,14 @@ class _SimCamera(CameraBase):
     def __init__(self, settings: _SimCameraSettings, context: DriverContext):
         super().__init__(settings, context)
         self.light_path = LightPath.shared(context)
-        self.detector = Detector(settings, self.light_path.settings.source, self.max_adu, self.dtype,
+        self.detector = Detector(settings, self._source(), self.max_adu, self.dtype,
                                  np.random.default_rng([self.light_path.settings.seed, self._rng_stream]))
         self._faults = CameraFaultInjector(settings.faults, f"{type(self).__name__} {settings.serial}")
         self._previous: np.ndarray | None = None
+
+    def _source(self):
+        """The source as this camera sees it."""
+        return self.light_path.settings.source
 
     @property
     def serial(self) -> str:
@@ -117,6 +121,13 @@ class SimScienceCamera(_SimCamera):
     @property
     def shape(self) -> tuple[int, int]:
         return self.light_path.science_shape
+
+    def _source(self):
+        source = self.light_path.settings.source
+        if self.light_path.settings.science.photon_noise:
+            return source
+        # Noiseless: a magnitude-0 flux (the Strehl does not depend on it) and no noise.
+        return source.model_copy(update={"magnitude": None})
 
     def _open_device(self) -> None:
         super()._open_device()

@@ -72,6 +72,9 @@ class ScienceOptics(BaseModel):
 
     pad_factor: int = Field(4, ge=2, le=16, description="science px per λ/D")
     crop_px: int = Field(128, ge=8, description="side of the science image, px (at most pad_factor·N)")
+    photon_noise: bool = Field(False, description="false: the science image is the noiseless PSF whatever the source "
+                                                  "magnitude (the paper's SNR is the WFS's; its Strehl is of the PSF); "
+                                                  "true: the science camera sees the source's photon noise too")
 
 
 class SimulationSettings(BaseModel):

@@ -16,9 +16,10 @@ from benchctl.config import LoadedConfig, load_config, open_bench
 from benchctl.loop.executor import LoopExecutor, LoopResult, LoopSettings
 from benchctl.loop.truth import ModelGridTruth
 from benchctl.optics.noise import flux_scale_for_snr
-from benchctl.optics.psf import strehl_ratio
+from benchctl.optics.psf import peak_strehl
 from benchctl.reconstructors import make_reconstructor
 from benchctl.turbulence import TurbulenceSequence, TurbulenceSpec
+from sessions.summary import INTEGRATION_FRAMES
 from calib.calibration_file import CalibrationError, check_compatible, check_registration, load_calibration
 from calib.procedure import bench_geometry, current_registration, preprocessor_for
 from calib.slm_modes import SLMModes
@@ -245,7 +246,8 @@ def live_summary(result: LoopResult, request: LoopRequest, settings: LoopSetting
         "latency_ms_p50": float(np.percentile(result.latency_ms, 50)) if result.latency_ms else None,
         "latency_ms_p99": float(np.percentile(result.latency_ms, 99)) if result.latency_ms else None,
         "dropped_frames": result.dropped_frames,
-        "strehl_integrated": (strehl_ratio(result.integrated_science, psf_reference)
+        "strehl_integrated": (peak_strehl(result.integrated_science, psf_reference,
+                                          frames=min(INTEGRATION_FRAMES, result.frames_run - closed))
                               if result.integrated_science is not None else None),
         "fitting_residual_nm": result.fitting_residual_nm, "open_loop_residual_nm": result.open_loop_residual_nm,
         "state": result.state, "reason": result.reason,

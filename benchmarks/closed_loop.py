@@ -9,11 +9,12 @@ Paper comparison (Weinberger et al. 2024, sec. 4): two frozen-flow layers at 5 a
 sampled at 250 Hz, D/r0 = 15 and 150 (r0 = 10 cm and 1 cm at 550 nm, D = 1.5 m), PyWFS
 modulation 0, 3, 5, 12 λ/D, WFS SNR 9.04, 1.41, 0.57 (the paper's definition; the source
 magnitude that gives it is solved for), gain 0.5, loop closed at frame 100, compact preset,
-linear reconstructor from a noiseless push-pull calibration of each modulation. Columns:
+linear reconstructor from a noiseless push-pull calibration of each modulation, integrator
+leak 0.01 (the sim default; see sim.yaml) and the paper's one-frame loop delay. Columns:
 mean Strehl and mean residual over frames 100 … end (a run the divergence safety opens is
 averaged up to where it stopped, and says so). PNG: benchmarks/results/closed_loop_strehl.png.
 
-Timings: frozen-flow run of 600 frames, no noise, non-modulated, for each preset, recording
+Timings: 600 frames of the default two-layer turbulence, no noise, non-modulated, each preset, recording
 on and off; loop rate (frames / wall time) and p50/p99 of each stage's time per frame from
 the loop's own telemetry. JSON: benchmarks/results/closed_loop.json.
 """
@@ -56,7 +57,7 @@ def paper_case(folder: Path, d_over_r0: float, modulation: float, snr: float, fr
     from benchctl.closed_loop_session import LoopRequest, run_session
 
     request = LoopRequest(r0_550_m=D_M / d_over_r0, config=_config(folder, modulation=modulation), frames=frames,
-                          close_at=100, gain=0.5, leak=0.0, snr=snr, record=False)
+                          close_at=100, gain=0.5, snr=snr, record=False)
     outcome = run_session(request, log=lambda *a: None)
     r = outcome.result
     closed = slice(100, r.frames_run)

@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from benchctl.optics.psf import strehl_ratio
+from benchctl.optics.psf import peak_strehl
 from benchctl.optics.pupil import weighted_rms
 from sessions import schemas
 from sessions.reader import ImageMessage, SessionReader, SessionReadError
@@ -39,7 +39,7 @@ def summarize(reader: SessionReader) -> dict[str, Any]:
     dropped_frames = None
     reference = None
     strehls: list[float] = []
-    integrated = None
+    integrated, n_integrated = None, 0
     nm_per_rad = None
     residuals_nm: list[float] = []
 
@@ -60,11 +60,12 @@ def summarize(reader: SessionReader) -> dict[str, Any]:
         if message.topic == schemas.SCIENCE_IMAGE:
             if reference is None:
                 reference = _psf_reference(reader, message.array.shape)
-            strehls.append(strehl_ratio(message.array, reference))
+            strehls.append(peak_strehl(message.array, reference))
             if frame < closed_at + INTEGRATION_FRAMES:
                 if integrated is None:
                     integrated = np.zeros(message.array.shape, np.float64)
                 integrated += message.array
+                n_integrated += 1
         elif message.topic == schemas.TRUTH_RESIDUAL:
             pending_residual[frame] = message.array
         else:  # the weights follow the residual of their frame
@@ -82,7 +83,7 @@ def summarize(reader: SessionReader) -> dict[str, Any]:
         "reconstructor": _metadata(reader, "reconstructor"),
         "gain": _metadata(reader, "gain"),
         "strehl_mean_closed": _mean(strehls),
-        "strehl_integrated": strehl_ratio(integrated, reference) if integrated is not None else None,
+        "strehl_integrated": peak_strehl(integrated, reference, n_integrated) if integrated is not None else None,
         "residual_rms_nm_mean_closed": _mean(residuals_nm),
         "loop_rate_hz": (frames - 1) / ((last_ns - first_ns) * 1e-9) if last_ns > first_ns else None,
         "latency_ms_p50": _float(p50),

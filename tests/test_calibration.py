@@ -117,13 +117,13 @@ def test_recovery_under_photon_noise_is_photon_limited_and_within_one_percent_wh
     magnitude 0 gives ≈ 9e6, at which the same recovery is ≈ 20 % off, photon-limited).
 
     Physics asserted independently of the pipeline: with photon noise only, the error of a
-    linear estimator scales as N_ph^(−1/2), so 100× the photons gives 10× less error (±25 %:
-    three draws of a 209-mode error norm, each ≈ 7 % uncertain, and the 1 % noise-free floor
-    shrinks the ratio slightly). And at that level the < 1 % of the noise-free test holds."""
-    dim = noisy_recovery_error(-2.5)
-    bright = noisy_recovery_error(-7.5)
-    assert dim / bright == pytest.approx(10.0, rel=0.25)
-    assert bright < 0.01
+    linear estimator scales as N_ph^(−1/2), so 10× the photons (magnitude 0 → −2.5) gives
+    √10 × less error (±20 %: three draws of a 209-mode error norm, each ≈ 7 % uncertain;
+    measured 3.4). Both levels are far above the noise-free error (0.3 %), which would
+    otherwise shrink the ratio. And at the bright level the < 1 % of the noise-free test
+    holds (measured 0.8 %)."""
+    assert noisy_recovery_error(0.0) / noisy_recovery_error(-2.5) == pytest.approx(np.sqrt(10), rel=0.2)
+    assert noisy_recovery_error(-7.5) < 0.01
 
 
 def test_calibration_carries_its_geometry_and_round_trips(fine_slm_calibration, tmp_path):

@@ -6,9 +6,11 @@ modulated holds).
 
 The residual of a converged loop is taken on the pupil minus its outermost ring of model
 pixels. That ring is lit only in part by the SLM's 560 px aperture (2-3 % of the light) and the
-linear loop lets its phase drift there by tens of radians over hundreds of frames while the
-Strehl barely moves (measured: SR 0.852 at frame 120, 0.834 at 400, at D/r0 = 15): the sensor
-sees that light too little to hold it. The full-pupil figures are printed for the record.
+linear loop lets its phase drift there by tens of radians over hundreds of frames (measured
+at D/r0 = 15, no leak: full-pupil residual 46 nm at frame 150, 84 nm at 199, 225 nm at 400,
+while the inner pupil stays at the fitting residual): the sensor sees that light too little to
+hold it, and it costs ~15 % of the Strehl. The sim configs' leak of 0.01 bounds it (~95 nm).
+The full-pupil figures are printed for the record.
 """
 
 from __future__ import annotations
@@ -79,9 +81,13 @@ def test_frozen_d_r0_15_modulated_loop_converges_to_the_fitting_residual(tmp_pat
     # the sensor sees, and the rms is taken on the inner pixels only; far below would be a bug.
     assert 0.9 * fitting_nm < np.mean(converged) < 1.15 * fitting_nm
     assert max(converged) < 1.15 * fitting_nm
-    # The science camera agrees: Strehl near the Maréchal value of the fitting residual.
+    # The science camera (max PSF / max diffraction-limited PSF): below the Maréchal value of
+    # the fitting residual, which nothing beats, and within 20 % of it: the drifting rim ring
+    # scatters its light out of the core (measured 0.86x of Maréchal over frames 150-200).
     sr = np.mean([strehl[k] for k in range(150, 200)])
-    assert sr > 0.9 * np.exp(-(fitting_nm / NM_PER_RAD) ** 2)
+    marechal = np.exp(-(fitting_nm / NM_PER_RAD) ** 2)
+    print(f"SR {sr:.3f}, Maréchal of the fitting residual {marechal:.3f}")
+    assert 0.8 * marechal < sr < marechal
 
 
 def _inner_residuals(maps, frames):

@@ -15,7 +15,8 @@ from benchctl.optics.noise import (
     photons,
     snr,
 )
-from benchctl.optics.psf import ImagingModel, marechal_strehl, strehl_ratio
+from benchctl.optics.psf import ImagingModel, marechal_strehl, peak_strehl, strehl_ratio
+from benchctl.optics.pupil import circular_pupil
 from benchctl.optics.pywfs import PyramidWFS
 from benchctl.optics.zernike import zernike_basis
 
@@ -144,3 +145,22 @@ def test_strehl_is_at_equal_flux(imaging):
     # A uniform background given to the function is removed before normalising.
     assert strehl_ratio(1e4 * image + 3.0, model.reference, background=3.0) == pytest.approx(sr, rel=1e-4)
     assert strehl_ratio(np.zeros_like(image), model.reference) == 0.0
+
+
+def test_peak_strehl_stays_right_when_the_psf_spills_out_of_the_crop():
+    """A seeing-limited PSF wider than the camera crop: the crop-normalised ratio is inflated
+    (the flux that left the crop is missing from its denominator), the peak ratio at the
+    reference's flux is the Strehl of the full focal plane."""
+    n = 64
+    full = ImagingModel(circular_pupil(n), pad_factor=4)  # whole focal plane
+    cropped = ImagingModel(circular_pupil(n), pad_factor=4, crop_px=32)  # ±4 λ/D
+    rng = np.random.default_rng(3)
+    y, x = np.mgrid[:n, :n] / n
+    phase = sum(rng.normal(0, 2.0 / (k + 1)) * np.cos(2 * np.pi * (k * x + (k % 5) * y) + rng.uniform(0, 6.3))
+                for k in range(1, 15))
+    truth = strehl_ratio(full.psf(phase), full.reference)  # full plane: flux normalisation is exact
+    assert peak_strehl(cropped.psf(phase), cropped.reference) == pytest.approx(truth, rel=1e-4)
+    assert strehl_ratio(cropped.psf(phase), cropped.reference) > 1.3 * truth
+    # Frames summed: the same SR per frame, and the background subtracted from each.
+    two = 2 * cropped.psf(phase) + 5.0
+    assert peak_strehl(two, cropped.reference, frames=2, background=2.5) == pytest.approx(truth, rel=1e-4)

@@ -124,8 +124,7 @@ def test_summary_of_a_synthetic_session_matches_independent_values(tmp_path):
     assert summary["strehl_mean_closed"] == pytest.approx(expected_mean, rel=2e-3)
     assert summary["strehl_mean_closed"] == pytest.approx(marechal_mean, rel=1e-2)
     # The window holds only identical frames, so its sum has the single frame's SR.
-    single = (images[SIGMA_WINDOW].max() / images[SIGMA_WINDOW].sum()) / (
-        counts(MODEL.reference).max() / counts(MODEL.reference).astype(np.float64).sum())
+    single = images[SIGMA_WINDOW].max() / counts(MODEL.reference).max()  # max PSF / max reference, same flux
     assert summary["strehl_integrated"] == pytest.approx(single, rel=1e-12)
     assert summary["strehl_integrated"] == pytest.approx(window, rel=2e-3)
     assert summary["strehl_integrated"] == pytest.approx(math.exp(-SIGMA_WINDOW**2), rel=1e-2)
@@ -151,7 +150,7 @@ def test_short_run_integrates_the_frames_it_has_and_real_bench_has_no_residual(t
     assert summary["residual_rms_nm_mean_closed"] is None
     assert summary["strehl_mean_closed"] == pytest.approx(exact_strehl(defocus(SIGMA_LATE)), rel=2e-3)
     reference = counts(MODEL.reference).astype(np.float64)
-    single = (images[SIGMA_LATE].max() / images[SIGMA_LATE].sum()) / (reference.max() / reference.sum())
+    single = images[SIGMA_LATE].max() / reference.max()
     assert summary["strehl_integrated"] == pytest.approx(single, rel=1e-12)
 
 

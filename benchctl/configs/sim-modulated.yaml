@@ -25,4 +25,10 @@ science_camera:
 simulation:                    # the twin's physics; only simulated devices read it
   seed: 1                      # every random draw of the twin (noise) derives from it
   modulation_lambda_over_d: 3 lambda/D  # circular modulation radius of the PyWFS
-  latency_frames: 1            # SLM writes between a write and the cameras seeing it
+  latency_frames: 0            # WFS frames after an SLM write that still show the old state: 0 is
+                               # the paper's one-frame loop delay (and its bench at 10 Hz, where the
+                               # SLM settles within a frame); 1 doubles the delay (SR 0.23 -> 0.11 at
+                               # D/r0 = 15, 5 lambda/D, 5 and 10 m/s; measured)
+
+loop:
+  leak: 0.01                   # integrator leak per frame (see sim.yaml: holds the pupil rim)

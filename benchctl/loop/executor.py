@@ -22,7 +22,7 @@ import numpy as np
 
 from benchctl.loop.controller import Integrator
 from benchctl.loop.truth import ModelGridTruth
-from benchctl.optics.psf import strehl_ratio
+from benchctl.optics.psf import peak_strehl
 from benchctl.optics.pupil import weighted_rms
 from drivers.protocols import DeviceError, DeviceTimeout
 from sessions.summary import INTEGRATION_FRAMES
@@ -133,7 +133,7 @@ class LoopExecutor:
                 science = bench.science_camera.grab(s.camera_timeout_s)
                 t5 = time.perf_counter()
                 t["science"] = t5 - t4
-                strehl = strehl_ratio(science.data, self.psf_reference)
+                strehl = peak_strehl(science.data, self.psf_reference)
                 if closed and k - result.closed_at < INTEGRATION_FRAMES:
                     data = science.data.astype(np.float64)
                     result.integrated_science = data if result.integrated_science is None else result.integrated_science + data

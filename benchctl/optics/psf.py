@@ -68,6 +68,19 @@ def strehl_ratio(image: np.ndarray, reference: np.ndarray, background: float = 0
     return float((img.max() / total) / (ref.max() / ref.sum()))
 
 
+def peak_strehl(image: np.ndarray, reference: np.ndarray, frames: int = 1, background: float = 0.0) -> float:
+    """SR = (max I − background) / (frames · max I_ref): the paper's max PSF / max
+    diffraction-limited PSF, for ``image`` the sum of ``frames`` exposures taken with the
+    reference's source flux and exposure time.
+
+    Unlike ``strehl_ratio`` it does not renormalise by the flux inside the image, so it stays
+    right when the PSF spills out of the camera's crop (seeing-limited at D/r0 ≳ crop in λ/D,
+    where a crop-normalised ratio can exceed 1).
+    """
+    peak = float(np.max(np.asarray(image, np.float64))) - background * frames
+    return max(peak, 0.0) / (frames * float(np.max(reference)))
+
+
 def marechal_strehl(rms_rad: float) -> float:
     """Extended Maréchal approximation exp(-sigma^2), sigma in rad rms."""
     return float(np.exp(-rms_rad**2))

@@ -7,25 +7,15 @@ import argparse
 import time
 from pathlib import Path
 
-from benchctl.optics.units import argparse_type, parse_phase_rad
-
-
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
-    return value
+from benchctl.optics.units import argparse_type, parse_phase_rad, whole_number
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", metavar="FILE", help="bench config (default: the packaged sim.yaml)")
-    parser.add_argument("--modes", type=_positive_int, help="Noll modes j = 2 .. modes+1 (default: the config's, 209)")
+    parser.add_argument("--modes", type=whole_number(1), help="Noll modes j = 2 .. modes+1 (default: the config's, 209)")
     parser.add_argument("--amplitude", type=argparse_type(parse_phase_rad, positive=True), metavar="PHASE",
                         help="push-pull amplitude per mode: 0.1rad, 0.1 (default: the config's)")
-    parser.add_argument("--averages", type=_positive_int, help="frames averaged per push and per pull")
+    parser.add_argument("--averages", type=whole_number(1), help="frames averaged per push and per pull")
     parser.add_argument("--out", type=Path, metavar="FILE", help="calibration file (default: <data_dir>/calibrations/<id>.npz)")
     parser.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
 

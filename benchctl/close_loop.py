@@ -13,33 +13,10 @@ import argparse
 import json
 from pathlib import Path
 
-from benchctl.optics.units import argparse_type, parse_frequency_hz, parse_length_m, parse_list, parse_speed_m_s
+from benchctl.optics.units import (argparse_type, number_in, parse_frequency_hz, parse_length_m, parse_list,
+                                   parse_speed_m_s, whole_number)
 
 EXIT = {"completed": 0, "diverged": 3, "interrupted": 130, "fault": 1}
-
-
-def _int(minimum: int):
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-        if value < minimum:
-            raise argparse.ArgumentTypeError(f"must be at least {minimum}, got {value}")
-        return value
-    return parse
-
-
-def _float(lo: float, hi: float):
-    def parse(text: str) -> float:
-        try:
-            value = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-        if not lo <= value <= hi:
-            raise argparse.ArgumentTypeError(f"must be in [{lo}, {hi}], got {value}")
-        return value
-    return parse
 
 
 def _wind(text: str) -> list[float]:
@@ -57,19 +34,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="Fried parameter at 550 nm: 6cm, 0.06, 60mm")
     parser.add_argument("--config", metavar="FILE", help="bench config (default: the packaged sim.yaml)")
     parser.add_argument("--reconstructor", default="linear", help="estimator: linear (default)")
-    parser.add_argument("--gain", type=_float(1e-6, 1.0), help="integrator gain (default: the config's)")
-    parser.add_argument("--leak", type=_float(0.0, 0.999), help="integrator leak per frame")
-    parser.add_argument("--frames", type=_int(1), help="frames to run")
-    parser.add_argument("--close-at", type=_int(0), help="frame at which the loop closes")
+    parser.add_argument("--gain", type=number_in(1e-6, 1.0), help="integrator gain (default: the config's)")
+    parser.add_argument("--leak", type=number_in(0.0, 0.999), help="integrator leak per frame")
+    parser.add_argument("--frames", type=whole_number(1), help="frames to run")
+    parser.add_argument("--close-at", type=whole_number(0), help="frame at which the loop closes")
     noise = parser.add_mutually_exclusive_group()
-    noise.add_argument("--snr", type=_float(1e-3, 1e6), help="WFS signal-to-noise ratio (paper's definition; simulated bench)")
-    noise.add_argument("--mag", type=_float(-30, 40), help="source magnitude (simulated bench)")
+    noise.add_argument("--snr", type=number_in(1e-3, 1e6), help="WFS signal-to-noise ratio (paper's definition; simulated bench)")
+    noise.add_argument("--mag", type=number_in(-30, 40), help="source magnitude (simulated bench)")
     parser.add_argument("--wind", type=_wind, metavar="SPEEDS", help="layer speeds, e.g. 5,10m/s; 0 = frozen turbulence")
     parser.add_argument("--rate", type=argparse_type(parse_frequency_hz, positive=True), metavar="FREQ",
                         help="loop rate of the turbulence sequence, e.g. 250Hz")
     parser.add_argument("--calibration", type=Path, metavar="FILE", help="calibration file (default: newest matching one)")
     parser.add_argument("--out", type=Path, metavar="FILE", help="recording (default: <data_dir>/recordings/<stamp>.mcap)")
-    parser.add_argument("--seed", type=_int(0), help="turbulence seed (default: the config's simulation seed or 0)")
+    parser.add_argument("--seed", type=whole_number(0), help="turbulence seed (default: the config's simulation seed or 0)")
     parser.add_argument("--no-record", action="store_true", help="run without recording")
     parser.add_argument("--json", action="store_true", help="print the summary as one JSON object")
 

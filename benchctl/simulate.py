@@ -20,21 +20,11 @@ from pathlib import Path
 
 import numpy as np
 
-from benchctl.optics.units import argparse_type, parse_lambda_over_d, parse_length_m
+from benchctl.optics.units import argparse_type, parse_lambda_over_d, parse_length_m, whole_number
 
 DEFAULT_R0_M = 0.06
 DEFAULT_MODULATION_LAMBDA_OVER_D = 3.0
 SCREEN_OVERSIZE = 4  # screen side / pupil side: keeps the FFT screen's periodicity off the pupil
-
-
-def _seed(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be 0 or more, got {value}")
-    return value
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -44,7 +34,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--modulation", type=argparse_type(parse_lambda_over_d, positive=True), metavar="RADIUS",
                         help="radius of the modulated image: 3lambda/D or 3 (default: the config's modulation, "
                              f"or {DEFAULT_MODULATION_LAMBDA_OVER_D:g} lambda/D when the bench is not modulated)")
-    parser.add_argument("--seed", type=_seed, help="seed of the phase screen (default: the config's simulation seed)")
+    parser.add_argument("--seed", type=whole_number(0), help="seed of the phase screen (default: the config's simulation seed)")
     parser.add_argument("--out", metavar="DIR", type=Path, help="output folder (default: <data_dir>/simulate)")
 
 

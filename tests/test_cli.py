@@ -84,7 +84,7 @@ def test_version(tmp_path):
     (("simulate", "--r0", "6 furlongs"), "unknown unit 'furlongs'"),
     (("simulate", "--r0", "0cm"), "argument --r0: must be positive, got '0cm'"),
     (("simulate", "--modulation", "3 rad"), "argument --modulation: modulation radius: unknown unit 'rad'"),
-    (("simulate", "--seed", "-1"), "argument --seed: must be 0 or more"),
+    (("simulate", "--seed", "-1"), "argument --seed: must be at least 0"),
     (("simulate", "--bogus"), "unrecognized arguments: --bogus"),
 ])
 def test_usage_errors_are_one_line_with_status_2(tmp_path, args, fragment):

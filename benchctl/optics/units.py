@@ -136,3 +136,35 @@ Angle_deg = Annotated[float, BeforeValidator(parse_angle_deg)]
 Phase_rad = Annotated[float, BeforeValidator(parse_phase_rad)]
 Speed_m_s = Annotated[float, BeforeValidator(parse_speed_m_s)]
 LambdaOverD = Annotated[float, BeforeValidator(parse_lambda_over_d)]
+
+
+def whole_number(minimum: int):
+    """An argparse ``type=`` for an int of at least ``minimum``."""
+    from argparse import ArgumentTypeError
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+        if value < minimum:
+            raise ArgumentTypeError(f"must be at least {minimum}, got {value}")
+        return value
+
+    return parse
+
+
+def number_in(lo: float, hi: float):
+    """An argparse ``type=`` for a float in [lo, hi]."""
+    from argparse import ArgumentTypeError
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise ArgumentTypeError(f"expected a number, got {text!r}") from None
+        if not lo <= value <= hi:
+            raise ArgumentTypeError(f"must be in [{lo}, {hi}], got {value}")
+        return value
+
+    return parse

@@ -22,6 +22,7 @@ from benchctl.turbulence import TurbulenceSequence, TurbulenceSpec
 from sessions.summary import INTEGRATION_FRAMES
 from calib.calibration_file import CalibrationError, check_compatible, check_registration, load_calibration
 from calib.procedure import bench_geometry, current_registration, preprocessor_for
+from calib.registration import CameraToModel
 from calib.slm_modes import SLMModes
 
 
@@ -62,9 +63,13 @@ def with_simulation(loaded: LoadedConfig, **source) -> LoadedConfig:
     return replace(loaded, config=loaded.config.model_copy(update={"simulation": sim}))
 
 
-def magnitude_for_snr(loaded: LoadedConfig, first_phase_slm: np.ndarray, snr: float) -> float:
-    """Source magnitude at which the WFS camera image of ``first_phase_slm`` has the paper's
-    SNR = σ(I)/σ(I − I_noisy), from the noiseless magnitude-0 image and the camera's read noise."""
+def magnitude_for_snr(loaded: LoadedConfig, cal, first_phase_slm: np.ndarray, snr: float) -> float:
+    """Source magnitude at which the WFS image of ``first_phase_slm`` has the paper's SNR =
+    σ(I)/σ(I − I_noisy), I being the detector image at the model's resolution (the paper's
+    268 px frame; here the frame the reconstructor sees). The camera's noiseless magnitude-0
+    image is resampled onto that frame by the calibration's registration, and each model pixel
+    collects the photons (and read noise) of the camera pixels it covers: measured on the
+    camera's own pixels, the same magnitude reads (110 / 40) ≈ 2.8x lower at compact."""
     noiseless = with_simulation(loaded, magnitude=None)
     cam_settings = noiseless.config.wfs_camera.settings
     with open_bench(noiseless) as bench:
@@ -72,7 +77,12 @@ def magnitude_for_snr(loaded: LoadedConfig, first_phase_slm: np.ndarray, snr: fl
         adu = bench.wfs_camera.grab().data.astype(np.float64)
     gain = float(cam_settings.get("gain_adu_per_e", 1.0))
     electrons = (adu - float(cam_settings.get("offset_adu", 0.0))) / gain
-    scale = flux_scale_for_snr(electrons, snr, float(cam_settings.get("read_noise_e", 0.0)))
+    registration = cal.registration
+    camera_px_per_model_px = (2 * registration.radius_px / cal.metadata["subpupil_px"]) ** 2
+    resampler = CameraToModel(registration, electrons.shape)
+    model_electrons = resampler.apply(electrons).astype(np.float64) * camera_px_per_model_px
+    read_noise_e = float(cam_settings.get("read_noise_e", 0.0)) * math.sqrt(camera_px_per_model_px)
+    scale = flux_scale_for_snr(model_electrons, snr, read_noise_e)
     return float(-2.5 * math.log10(scale))
 
 
@@ -130,7 +140,7 @@ def run_session(request: LoopRequest, log=print, progress: bool = False, on_fram
     elif request.snr is not None:
         rows, _ = open_bench(loaded).slm.pupil_slices
         modes_probe = SLMModes(rows.stop - rows.start, cal.metadata["n_modes"], cal.metadata["mode_grid_px"])
-        magnitude = magnitude_for_snr(loaded, modes_probe.to_slm(turbulence.phase(0, modes_probe.grid_px)), request.snr)
+        magnitude = magnitude_for_snr(loaded, cal, modes_probe.to_slm(turbulence.phase(0, modes_probe.grid_px)), request.snr)
         log(f"source magnitude {magnitude:.2f} gives WFS SNR {request.snr:g}")
         loaded = with_simulation(loaded, magnitude=magnitude)
 

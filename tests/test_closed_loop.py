@@ -215,3 +215,36 @@ def test_a_calibration_with_other_settings_is_not_reused(workdir):
     assert find_calibration(loaded, geometry, plan) == made
     assert find_calibration(loaded, geometry, dataclasses.replace(plan, rcond=0.1)) is None
     assert find_calibration(loaded, geometry, dataclasses.replace(plan, amplitude_rad=0.05)) is None
+
+
+@pytest.mark.parametrize("target", [9.04, 0.57])
+def test_snr_is_the_papers_on_the_model_resolution_frame(workdir, target):
+    """--snr S picks the magnitude at which the WFS frame, at the model detector's resolution
+    (each model pixel the sum of the camera pixels it covers), has σ(I)/σ(I − I_noisy) = S.
+    Checked independently of the loop's resampler: noisy frames of the twin at that magnitude,
+    binned by exact pixel areas (OpenCV INTER_AREA) from the 2 x 110 px square of the four
+    sub-pupils (centred in the 620 px ROI) onto the 80 px model frame. Within 15 %: the
+    magnitude is solved on the loop's resampled frame, whose bilinear footprint softens the
+    pupil edges and so lowers σ(I) a little (measured: +12 % at both levels here)."""
+    import cv2
+
+    from benchctl.closed_loop_session import magnitude_for_snr, with_simulation
+    from benchctl.config import load_config, open_bench
+    from calib.calibration_file import load_calibration
+
+    loaded = load_config(None)
+    cal = load_calibration(calibration_of_clean_bench(workdir))
+    phase = np.zeros((560, 560), np.float32)
+    magnitude = magnitude_for_snr(loaded, cal, phase, target)
+
+    def model_frames(config, n):
+        with open_bench(config) as bench:
+            bench.slm.write(phase)
+            frames = [bench.wfs_camera.grab().data.astype(np.float32)[200:420, 200:420] for _ in range(n)]
+        return [cv2.resize(f, (80, 80), interpolation=cv2.INTER_AREA).astype(np.float64) for f in frames]
+
+    clean = model_frames(with_simulation(loaded, magnitude=None), 1)[0]
+    noisy = model_frames(with_simulation(loaded, magnitude=magnitude), 4)
+    flux = 10 ** (-0.4 * magnitude)  # the noiseless frame is at magnitude 0
+    measured = [np.std(clean * flux) / np.std(clean * flux - frame) for frame in noisy]
+    assert np.mean(measured) == pytest.approx(target, rel=0.15)

@@ -76,6 +76,9 @@ def main() -> None:
     args = parser.parse_args()
     machine = machine_description()
     cases = [("compact", 1)] if args.quick else [("compact", 1), ("compact", 4), ("paper", 1), ("paper", 4)]
+    # One untimed run first: the Zernike basis, FFT plans and imports are built once per
+    # process, and the first row should not carry them.
+    run_one("compact", 1)
     rows = []
     for preset, averages in cases:
         rows.append(run_one(preset, averages))

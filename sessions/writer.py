@@ -1,54 +1,56 @@
-"""Non-blocking MCAP session recorder: the loop enqueues, a writer thread serialises and writes.
+"""Non-blocking MCAP session recorder: the loop copies each message into shared memory, a
+writer process serialises, compresses and writes it.
 
-The producer calls (``write_image``, ``write_json``, ``attach``) only copy their input and
-``put_nowait`` it on a bounded queue; protobuf/JSON serialisation, compression and file I/O
-all run on the writer thread. When the queue is past its soft limit, messages of droppable
-topics are dropped; when it is full, any message is dropped; both are counted in ``stats``.
-Each chunk is flushed to the OS as soon as it is complete, so a process killed mid-run
-(SIGKILL) leaves every complete chunk readable (``sessions.reader``). Power loss can still
-lose what the OS had not yet written to disk.
+The producer calls (``write_image``, ``write_json``, ``attach``) copy their input into a
+shared-memory ring (``sessions.ring``) and announce it with one byte on a pipe: a memcpy, a
+small pickle and a write(2), 30-80 us a call in the closed loop. Protobuf/JSON
+serialisation, chunk compression and file I/O (~2 ms of CPU a frame of the simulated bench)
+run in the writer process (``sessions.writer_process``), outside the loop's GIL, which gives
+each record's space back once it has taken it. When the ring is past its soft limit (in
+messages or bytes), messages of droppable topics are dropped; a message that does not fit is
+dropped; both are counted in ``stats``. The writer process still needs CPU time: on a 2-core
+machine whose loop keeps both cores busy, recording slows the loop by the time it takes.
+
+Each chunk is flushed to the OS as soon as it is complete. If the loop process dies without
+``close()`` (SIGKILL, a crash), the writer process writes every message it was handed,
+flushes the open chunk and exits without a summary, so the file reads as cut short
+(``sessions.reader``) and holds all the loop had handed over. If both die, every complete
+chunk stays readable. Power loss can still lose what the OS had not yet written to disk.
+
+``open()`` starts the writer process by fork+exec of this Python (never a bare fork, unsafe
+in a process with torch/OpenMP threads) in its own session, so a Ctrl-C at the terminal does
+not reach it (and it ignores SIGINT): the loop decides when the session ends. ``open()``
+returns once that process has written the file header, 0.1-0.2 s after it was started (a fresh
+interpreter importing numpy, mcap and protobuf). POSIX only.
 """
 
 from __future__ import annotations
 
 import json
-import math
+import mmap
 import os
-import queue
+import pickle
+import subprocess
 import sys
+import tempfile
 import threading
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
-from typing import IO, Any, NamedTuple
+from multiprocessing.connection import Connection
+from typing import Any
 
 import numpy as np
-from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
-from google.protobuf.timestamp_pb2 import Timestamp
-from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
 
-from sessions import schemas
+from sessions import schemas, writer_process
+from sessions.ring import RingWriter, buffer_bytes
+from sessions.writer_process import (COMPRESSION, FAILED, FINISH, PAYLOAD_BYTES, RECORD, STATS_BYTES, WRITTEN,
+                                     jsonable)
 
-_COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
-# Bytes a Message record adds to its payload inside a chunk: opcode, length, channel id,
-# sequence, log and publish times.
-_MESSAGE_RECORD_OVERHEAD = 1 + 8 + 2 + 4 + 8 + 8
-_STOP = object()
-
-
-def _varint(value: int) -> bytes:
-    """Protobuf base-128 varint."""
-    out = bytearray()
-    while value > 0x7F:
-        out.append(value & 0x7F | 0x80)
-        value >>= 7
-    out.append(value)
-    return bytes(out)
-
-
-# RawImage.data is appended to the other fields as its own length-delimited field (protobuf
-# parsers take fields in any order): one copy of the pixels instead of three, which for a
-# 620 x 620 mono16 frame cuts the writer's time holding the GIL from ~160 to ~20 us.
-_DATA_TAG = _varint(RawImage.DESCRIPTOR.fields_by_name["data"].number << 3 | 2)
+_PACKAGE_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+# The writer process's whole program: the package root goes first on its path, so it runs
+# this sessions package whatever its working directory holds.
+_CHILD = "import sys; sys.path.insert(0, sys.argv[1]); from sessions.writer_process import main; main(sys.argv[2:])"
+_PICKLE = pickle.HIGHEST_PROTOCOL
 
 
 class SessionWriteError(RuntimeError):
@@ -60,8 +62,8 @@ class WriterStats:
     """Counters since ``open()``.
 
     ``written``: messages handed to the MCAP writer; ``dropped_droppable``: messages of
-    droppable topics dropped (queue past its soft limit, or full); ``dropped_essential``:
-    other messages and attachments dropped because the queue was full; ``bytes``: serialised
+    droppable topics dropped (ring past its soft limit, or full); ``dropped_essential``:
+    other messages and attachments dropped because the ring was full; ``bytes``: serialised
     message payload bytes written, before chunk compression.
     """
 
@@ -71,40 +73,21 @@ class WriterStats:
     bytes: int = 0
 
 
-class _Image(NamedTuple):
-    topic: str
-    log_time_ns: int
-    frame_id: str
-    encoding: str
-    array: np.ndarray
-
-
-class _Json(NamedTuple):
-    topic: str
-    log_time_ns: int
-    value: Any
-
-
-class _Attachment(NamedTuple):
-    name: str
-    media_type: str
-    log_time_ns: int
-    data: bytes
-
-
 class SessionWriter:
     """Records one session to ``path`` (a new ``.mcap`` file; an existing file is refused).
 
     ``metadata`` becomes the ``benchctl.session`` metadata record, each value JSON-encoded
     (MCAP metadata values are strings). ``compression``: "zstd", "lz4" or "none", applied per
-    chunk; ``chunk_size_bytes``: uncompressed chunk size, which bounds what a crash loses;
-    ``queue_size``: messages the queue holds (memory ~ queue_size x largest image);
-    ``droppable_topics``: topics dropped first under back-pressure, once the queue holds
-    ``soft_limit`` x queue_size messages.
+    chunk; ``chunk_size_bytes``: uncompressed chunk size, which bounds what a crash of both
+    processes loses; ``queue_size``: messages the ring holds at most; ``buffer_bytes``: size of
+    the shared-memory ring (a 620 x 620 mono16 frame takes 0.77 MB); ``droppable_topics``:
+    topics dropped first under back-pressure, once the ring holds ``soft_limit`` x queue_size
+    messages or ``soft_limit`` x buffer_bytes bytes.
 
-    The constructor does no I/O and starts no thread: ``open()`` / ``with`` does. The producer
-    methods are meant for the loop thread; each returns True if the message was queued and
-    False if it was dropped, and raises ``SessionWriteError`` if the writer thread has failed.
+    The constructor does no I/O and starts nothing: ``open()`` / ``with`` does. The producer
+    methods are meant for the loop thread (a lock makes them safe from several); each returns
+    True if the message was queued and False if it was dropped, and raises
+    ``SessionWriteError`` if the writer process has failed.
     """
 
     def __init__(
@@ -116,79 +99,148 @@ class SessionWriter:
         queue_size: int = 512,
         droppable_topics: Iterable[str] = schemas.DEFAULT_DROPPABLE,
         soft_limit: float = 0.5,
+        buffer_bytes: int = 64 * 1024 * 1024,
     ):
         self.path = os.fspath(path)
-        if compression not in _COMPRESSION:
-            raise ValueError(f"compression must be one of {sorted(_COMPRESSION)}, got {compression!r}")
+        if compression not in COMPRESSION:
+            raise ValueError(f"compression must be one of {sorted(COMPRESSION)}, got {compression!r}")
         if chunk_size_bytes < 1:
             raise ValueError(f"chunk_size_bytes must be positive, got {chunk_size_bytes}")
         if queue_size < 2:
             raise ValueError(f"queue_size must be at least 2, got {queue_size}")
         if not 0.0 < soft_limit <= 1.0:
             raise ValueError(f"soft_limit must be in (0, 1], got {soft_limit}")
-        self._metadata = _encode_metadata(metadata)
-        self._compression = _COMPRESSION[compression]
-        self._chunk_size = chunk_size_bytes
+        if buffer_bytes < 64 * 1024:
+            raise ValueError(f"buffer_bytes must be at least 64 KiB, got {buffer_bytes}")
+        self._session = (_encode_metadata(metadata), compression, chunk_size_bytes)
         self._droppable = frozenset(droppable_topics)
-        self._soft_cap = max(1, int(queue_size * soft_limit))
-        self._queue: queue.Queue = queue.Queue(maxsize=queue_size)
-        self._drop_lock = threading.Lock()
+        self._queue_size = queue_size
+        self._soft_count = max(1, int(queue_size * soft_limit))
+        self._buffer_bytes = buffer_bytes
+        self._soft_bytes = int(buffer_bytes * soft_limit)
+        self._lock = threading.Lock()  # one producer call at a time, and close() between them
         self._dropped_droppable = 0
         self._dropped_essential = 0
-        self._written = 0
-        self._bytes = 0
-        self._file: IO[bytes] | None = None
-        self._mcap: Writer | None = None
-        self._thread: threading.Thread | None = None
-        self._channels: dict[str, int] = {}  # these three: writer thread only
-        self._schema_ids: dict[str, int] = {}
-        self._chunk_bytes = 0
-        self._error: Exception | None = None
+        self._final: tuple[int, int] = (0, 0)  # written, bytes: what close() read last
+        self._process: subprocess.Popen | None = None
+        self._shared: mmap.mmap | None = None
+        self._view: memoryview | None = None
+        self._stats: memoryview | None = None
+        self._ring: RingWriter | None = None
+        self._wake = -1
+        self._results: Connection | None = None
+        self._error: tuple[str, BaseException | None] | None = None  # message, cause
         self._error_reported = False
         self._closed = False
 
     # -- lifecycle (caller thread) ----------------------------------------------------------
 
     def open(self) -> SessionWriter:
-        """Create the file, write header and metadata, flush them, start the writer thread."""
-        if self._thread is not None or self._closed:
+        """Create the file, start the writer process and wait until it has written and
+        flushed the header and metadata."""
+        if self._process is not None or self._closed:
             raise SessionWriteError(f"{self.path}: a SessionWriter opens once; make a new one for another session")
         try:
-            self._file = open(self.path, "xb")
+            file = open(self.path, "xb")
         except FileExistsError:
             raise SessionWriteError(f"{self.path}: file exists; record each session to a new file") from None
         except OSError as exc:
             raise SessionWriteError(f"{self.path}: cannot create the session file ({exc.strerror})") from exc
-        try:
-            # Chunks are finished by _write_message (and flushed), never by mcap itself.
-            self._mcap = Writer(self._file, chunk_size=sys.maxsize, compression=self._compression)
-            self._mcap.start(profile="", library=f"benchctl.sessions {LIBRARY_IDENTIFIER}")
-            self._mcap.add_metadata(schemas.SESSION_METADATA, self._metadata)
-            self._file.flush()
-        except OSError as exc:
-            self._file.close()
-            raise SessionWriteError(f"{self.path}: cannot write the session header ({exc})") from exc
-        self._thread = threading.Thread(target=self._run, name="benchctl-session-writer", daemon=True)
-        self._thread.start()
+        with file:  # the writer process has its own descriptor of it
+            self._start(file.fileno())
         return self
 
-    def close(self) -> None:
-        """Drain the queue, finish the file (summary, footer) and join the writer thread.
+    def _start(self, file_fd: int) -> None:
+        size = STATS_BYTES + buffer_bytes(self._buffer_bytes)
+        wake_read, self._wake = os.pipe()
+        result_read, result_write = os.pipe()
+        self._results = Connection(result_read, writable=False)
+        shared_fd = -1
+        try:
+            try:
+                shared_fd = _shared_memory(size)
+                self._shared = mmap.mmap(shared_fd, size)
+                self._view = memoryview(self._shared)
+                self._stats = self._view[:STATS_BYTES].cast("Q")
+                self._ring = RingWriter(self._view[STATS_BYTES:])
+                self._queue_session()
+                os.set_blocking(self._wake, False)  # from now on a full pipe drops a message, never waits
+                fds = (shared_fd, wake_read, result_write, file_fd)
+                self._process = subprocess.Popen([sys.executable, "-c", _CHILD, _PACKAGE_ROOT, *map(str, fds)],
+                                                 pass_fds=fds, stdin=subprocess.DEVNULL, start_new_session=True)
+            finally:
+                for fd in (shared_fd, wake_read, result_write):
+                    if fd >= 0:
+                        os.close(fd)
+            message = self._results.recv()
+        except BaseException as exc:  # EOFError: it exited before reporting; or a Ctrl-C while waiting
+            code = self._shutdown()
+            self._process = None  # as if never opened: close() has nothing to do
+            if isinstance(exc, EOFError):
+                raise SessionWriteError(f"{self.path}: the session writer process exited (code {code}) before "
+                                        "writing the header; its error is on stderr") from None
+            if isinstance(exc, OSError):
+                raise SessionWriteError(f"{self.path}: cannot start the session writer process ({exc})") from exc
+            raise
+        if message[0] != "ready":
+            self._shutdown()
+            self._process = None
+            _, name, text, cause = message
+            raise SessionWriteError(f"{self.path}: cannot write the session header ({name}: {text})") from _cause(cause)
 
-        Idempotent. Raises ``SessionWriteError`` if the writer thread failed and no producer
+    def _queue_session(self) -> None:
+        """The first record: what the writer process needs to write the header."""
+        head = pickle.dumps(self._session, _PICKLE)
+        record = self._ring.reserve(writer_process.record_bytes(head, 0))
+        if record is None:
+            raise SessionWriteError(f"{self.path}: the session metadata ({len(head)} bytes pickled) does not fit "
+                                    f"buffer_bytes={self._buffer_bytes}")
+        writer_process.pack_head(record, head)
+        self._ring.commit()
+        os.write(self._wake, RECORD)
+
+    def close(self) -> None:
+        """Let the writer process write what is queued and finish the file (summary, footer);
+        wait for it to exit.
+
+        Idempotent. Raises ``SessionWriteError`` if the writer process failed and no producer
         call has reported it yet.
         """
-        if self._closed:
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+        if self._process is None:
             return
-        self._closed = True
-        if self._thread is None:
-            return
-        # The writer thread keeps consuming even after a failure, so this put cannot hang.
-        self._queue.put(_STOP)
-        self._thread.join()
+        try:
+            os.set_blocking(self._wake, True)
+            os.write(self._wake, FINISH)
+        except BrokenPipeError:
+            pass  # already gone: its exit code tells
+        code = self._shutdown()
+        if code != 0 and self._error is None:
+            self._died(code)
         if self._error is not None and not self._error_reported:
             self._error_reported = True
-            raise self._write_error() from self._error
+            raise SessionWriteError(self._error[0]) from self._error[1]
+
+    def _shutdown(self) -> int | None:
+        """Close the wake-up pipe, take what the writer process sent until it exits and free
+        the shared memory; its exit code (None if it never started)."""
+        os.close(self._wake)
+        while True:
+            try:
+                self._take_message(self._results.recv())
+            except EOFError:
+                break
+        self._results.close()
+        code = self._process.wait() if self._process is not None else None
+        with self._lock:  # against a concurrent ``stats``
+            if self._stats is not None:
+                self._final = (self._stats[WRITTEN], self._stats[PAYLOAD_BYTES])
+            # Unmapped with the last view of it, which an exception's traceback may still hold.
+            self._ring = self._stats = self._view = self._shared = None
+        return code
 
     def __enter__(self) -> SessionWriter:
         return self.open()
@@ -198,7 +250,15 @@ class SessionWriter:
 
     @property
     def stats(self) -> WriterStats:
-        return WriterStats(self._written, self._dropped_droppable, self._dropped_essential, self._bytes)
+        with self._lock:
+            stats = self._stats  # None before open() and after close()
+            written, nbytes = self._final if stats is None else (stats[WRITTEN], stats[PAYLOAD_BYTES])
+            return WriterStats(written, self._dropped_droppable, self._dropped_essential, nbytes)
+
+    @property
+    def pid(self) -> int | None:
+        """Process id of the writer process, from ``open()`` until ``close()``; else None."""
+        return self._process.pid if self._process is not None and not self._closed else None
 
     # -- producer API (loop thread) ---------------------------------------------------------
 
@@ -227,108 +287,109 @@ class SessionWriter:
         dtype = schemas.ENCODING_DTYPES[encoding]
         if array.dtype.kind != dtype.kind or (array.dtype.itemsize != dtype.itemsize and encoding != "32FC1"):
             raise ValueError(f"{topic}: a {array.dtype} array cannot be written as {encoding}; convert it first")
-        self._check_alive()
-        # Copy now: the loop reuses its frame buffers.
-        return self._put(_Image(topic, log_time_ns, str(frame_id), encoding, np.array(array, dtype, order="C")), topic)
+        head = ("image", topic, log_time_ns, str(frame_id), encoding, *array.shape)
+        return self._put(topic, head, array, dtype)
 
     def write_json(self, topic: str, data: Mapping[str, Any], log_time_ns: int) -> bool:
         """Queue a JSON message (telemetry, estimate, command; see ``schemas.JSON_SCHEMAS``).
 
-        Dicts, lists and arrays inside ``data`` are copied; numpy scalars and arrays are
-        accepted; non-finite floats are written as null (JSON has no NaN).
+        ``data`` is copied (pickled); numpy scalars and arrays are accepted; non-finite floats
+        are written as null (JSON has no NaN). A value that cannot be pickled raises ValueError.
         """
         if topic not in schemas.JSON_SCHEMAS:
             raise ValueError(f"{topic!r} is not a JSON topic; JSON topics: {sorted(schemas.JSON_SCHEMAS)}")
-        self._check_alive()
-        return self._put(_Json(topic, log_time_ns, _snapshot(data)), topic)
+        return self._put(topic, ("json", topic, log_time_ns, _plain(data)), None, None)
 
     def attach(self, name: str, data: bytes, media_type: str, log_time_ns: int) -> bool:
-        """Queue an attachment (e.g. the calibration file, ``psf_reference.npy``)."""
-        self._check_alive()
-        return self._put(_Attachment(name, media_type, log_time_ns, bytes(data)), None)
+        """Queue an attachment (e.g. the calibration file, ``psf_reference.npy``); one larger
+        than the ring is dropped."""
+        return self._put(None, ("attachment", name, media_type, log_time_ns), bytes(data), None)
+
+    def _put(self, topic: str | None, head: tuple, payload: np.ndarray | bytes | None, dtype: np.dtype | None) -> bool:
+        """Copy one record into the ring and announce it; False if it was dropped."""
+        try:
+            head_bytes = pickle.dumps(head, _PICKLE)
+        except Exception as exc:  # pickle raises TypeError, AttributeError or PicklingError
+            raise ValueError(f"{topic}: the message cannot be recorded ({type(exc).__name__}: {exc}); "
+                             "give plain dicts, lists, numbers, strings and arrays") from exc
+        if payload is None:
+            nbytes = 0
+        elif dtype is None:
+            nbytes = len(payload)
+        else:
+            nbytes = payload.size * dtype.itemsize
+        droppable = topic in self._droppable
+        with self._lock:
+            self._check_alive()
+            ring = self._ring
+            pending = ring.pending
+            if droppable and (pending >= self._soft_count or ring.used_bytes >= self._soft_bytes):
+                return self._drop(droppable)
+            record = ring.reserve(writer_process.record_bytes(head_bytes, nbytes)) if pending < self._queue_size else None
+            if record is None:
+                self._check_running()  # a dead writer process shows as a ring that stays full
+                return self._drop(droppable)
+            body = writer_process.pack_head(record, head_bytes)
+            if dtype is not None:  # the copy, cast to the encoding's dtype, straight into the ring
+                np.copyto(np.frombuffer(body, dtype).reshape(payload.shape), payload)
+            elif nbytes:
+                body[:] = payload
+            try:
+                os.write(self._wake, RECORD)
+            except BlockingIOError:  # more wake-ups pending than the pipe holds: uncommitted, so dropped
+                return self._drop(droppable)
+            except BrokenPipeError:  # its end of the pipe closes only when it exits
+                self._died(self._process.wait())
+                self._check_alive()
+            ring.commit()
+            return True
+
+    def _drop(self, droppable: bool) -> bool:
+        if droppable:
+            self._dropped_droppable += 1
+        else:
+            self._dropped_essential += 1
+        return False
 
     def _check_alive(self) -> None:
+        if self._error is None and self._stats is not None and self._stats[FAILED]:
+            self._take_message(self._results.recv())  # sent before the flag was set
         if self._error is not None:
             self._error_reported = True
-            raise self._write_error() from self._error
-        if self._thread is None or self._closed:
+            raise SessionWriteError(self._error[0]) from self._error[1]
+        if self._process is None or self._closed:
             raise SessionWriteError(f"{self.path}: session writer is not open; call open() or use it in a with block")
 
-    def _put(self, item: object, topic: str | None) -> bool:
-        droppable = topic in self._droppable
-        if droppable and self._queue.qsize() >= self._soft_cap:
-            self._count_drop(droppable)
-            return False
-        try:
-            self._queue.put_nowait(item)
-        except queue.Full:
-            self._count_drop(droppable)
-            return False
-        return True
+    def _check_running(self) -> None:
+        code = self._process.poll()
+        if code is not None:
+            self._died(code)
+            self._check_alive()
 
-    def _count_drop(self, droppable: bool) -> None:
-        with self._drop_lock:
-            if droppable:
-                self._dropped_droppable += 1
-            else:
-                self._dropped_essential += 1
+    def _died(self, code: int) -> None:
+        self._error = (f"{self.path}: the session writer process died (exit code {code}); the file may be cut short",
+                       None)
 
-    def _write_error(self) -> SessionWriteError:
-        cause = self._error
-        return SessionWriteError(f"{self.path}: session writer thread failed: {type(cause).__name__}: {cause}")
+    def _take_message(self, message: tuple) -> None:
+        if message[0] == "error" and self._error is None:
+            _, name, text, cause = message
+            self._error = (f"{self.path}: session writer process failed: {name}: {text}", _cause(cause))
 
-    # -- writer thread ----------------------------------------------------------------------
 
-    def _run(self) -> None:
-        while True:
-            item = self._queue.get()
-            if item is _STOP:
-                break
-            if self._error is not None:
-                continue  # keep draining so producers and close() never block on a dead writer
-            try:
-                self._write(item)
-            except Exception as exc:  # re-raised on the caller's thread
-                self._error = exc
-        # Finish even after a failed message, so the file stays complete up to it.
-        try:
-            try:
-                self._mcap.finish()
-            finally:
-                self._file.close()
-        except Exception as exc:
-            if self._error is None:
-                self._error = exc
+def _shared_memory(size: int) -> int:
+    """A descriptor of ``size`` bytes of anonymous shared memory, freed with the last process
+    that holds it, so a killed session leaves nothing behind (no name in /dev/shm)."""
+    if hasattr(os, "memfd_create"):
+        fd = os.memfd_create("benchctl-session-ring")
+    else:  # macOS: an unlinked temporary file
+        with tempfile.TemporaryFile() as file:
+            fd = os.dup(file.fileno())
+    os.ftruncate(fd, size)
+    return fd
 
-    def _write(self, item: object) -> None:
-        if isinstance(item, _Image):
-            self._write_message(item.topic, item.log_time_ns, _serialise_image(item))
-        elif isinstance(item, _Json):
-            data = json.dumps(_jsonable(item.value), allow_nan=False, separators=(",", ":")).encode()
-            self._write_message(item.topic, item.log_time_ns, data)
-        else:
-            self._mcap.add_attachment(item.log_time_ns, item.log_time_ns, item.name, item.media_type, item.data)
-            self._file.flush()
 
-    def _write_message(self, topic: str, log_time_ns: int, data: bytes) -> None:
-        channel_id = self._channels.get(topic)
-        if channel_id is None:
-            channel_id = self._register(topic)
-        self._mcap.add_message(channel_id, log_time_ns, data, log_time_ns)
-        self._written += 1
-        self._bytes += len(data)
-        self._chunk_bytes += len(data) + _MESSAGE_RECORD_OVERHEAD
-        if self._chunk_bytes >= self._chunk_size:
-            self._mcap.flush()  # finishes the chunk and flushes the file
-            self._chunk_bytes = 0
-
-    def _register(self, topic: str) -> int:
-        spec = schemas.channel_schema(topic)
-        schema_id = self._schema_ids.get(spec.name)
-        if schema_id is None:  # one schema record per schema, shared by its topics
-            schema_id = self._schema_ids[spec.name] = self._mcap.register_schema(spec.name, spec.encoding, spec.data)
-        channel_id = self._channels[topic] = self._mcap.register_channel(topic, spec.message_encoding, schema_id)
-        return channel_id
+def _cause(pickled: bytes | None) -> BaseException | None:
+    return pickle.loads(pickled) if pickled is not None else None
 
 
 def _encode_metadata(metadata: Mapping[str, Any]) -> dict[str, str]:
@@ -337,7 +398,7 @@ def _encode_metadata(metadata: Mapping[str, Any]) -> dict[str, str]:
         if not isinstance(key, str):
             raise ValueError(f"session metadata keys must be str, got {key!r}")
         try:
-            encoded[key] = json.dumps(_jsonable(value), allow_nan=False)
+            encoded[key] = json.dumps(jsonable(value), allow_nan=False)
         except (TypeError, ValueError) as exc:
             raise ValueError(f"session metadata {key!r} is not JSON-serialisable ({exc})") from exc
     return encoded
@@ -350,43 +411,11 @@ def _infer_encoding(topic: str, dtype: np.dtype) -> str:
     raise ValueError(f"{topic}: no image encoding for dtype {dtype}; use uint8, uint16 or float32")
 
 
-def _serialise_image(image: _Image) -> bytes:
-    height, width = image.array.shape
-    seconds, nanos = divmod(image.log_time_ns, 1_000_000_000)
-    fields = RawImage(
-        timestamp=Timestamp(seconds=seconds, nanos=nanos),
-        frame_id=image.frame_id,
-        width=width,
-        height=height,
-        encoding=image.encoding,
-        step=width * image.array.itemsize,
-    ).SerializeToString()
-    return b"".join((fields, _DATA_TAG, _varint(image.array.nbytes), image.array.data))
-
-
-def _snapshot(value: Any) -> Any:
-    """Copy the mutable containers and arrays a producer may reuse after the call."""
+def _plain(value: Any) -> Any:
+    """Mappings as dicts and tuples as lists, so that what is pickled needs no class the writer
+    process might not import (a Mapping defined in ``__main__``); arrays are left to pickle."""
     if isinstance(value, Mapping):
-        return {key: _snapshot(item) for key, item in value.items()}
+        return {key: _plain(item) for key, item in value.items()}
     if isinstance(value, (list, tuple)):
-        return [_snapshot(item) for item in value]
-    if isinstance(value, np.ndarray):
-        return value.copy()
-    return value
-
-
-def _jsonable(value: Any) -> Any:
-    """Plain JSON values: numpy to Python, non-finite floats to None."""
-    if isinstance(value, Mapping):
-        return {key: _jsonable(item) for key, item in value.items()}
-    if isinstance(value, np.ndarray):
-        if value.dtype.kind in "iub" or (value.dtype.kind == "f" and np.isfinite(value).all()):
-            return value.tolist()  # already plain JSON values: skip the per-element walk
-        value = value.tolist()
-    if isinstance(value, (list, tuple)):
-        return [_jsonable(item) for item in value]
-    if isinstance(value, np.generic):
-        value = value.item()
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
+        return [_plain(item) for item in value]
     return value

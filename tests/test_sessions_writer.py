@@ -1,15 +1,18 @@
 """SessionWriter: round trip through the raw mcap reader and ours, back-pressure, copies,
-error reporting and file lifecycle."""
+error reporting, file lifecycle, and the writer process: its lifetime, signals, a killed loop
+process, a killed writer process."""
 
 from __future__ import annotations
 
 import io
 import json
 import os
+import signal
 import subprocess
 import sys
 import threading
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -173,21 +176,23 @@ def test_each_compression_is_applied_to_chunks_and_reads_back(tmp_path, compress
     np.testing.assert_array_equal(np.stack(wfs), np.stack([f[schemas.WFS_IMAGE] for f in frames]))
 
 
-def _hold(writer: SessionWriter) -> tuple[threading.Event, threading.Event]:
-    """Make the writer thread stop inside its first write until ``release`` is set.
+@contextmanager
+def _stopped(writer: SessionWriter):
+    """Hold the writer process still (SIGSTOP, waiting until it has stopped) for the block,
+    so nothing leaves the ring meanwhile; SIGCONT after it."""
+    os.kill(writer.pid, signal.SIGSTOP)
+    os.waitpid(writer.pid, os.WUNTRACED)  # reports the stop; the process is not reaped
+    try:
+        yield
+    finally:
+        os.kill(writer.pid, signal.SIGCONT)
 
-    Returns (entered, release): ``entered`` is set once the thread holds its first item.
-    """
-    entered, release = threading.Event(), threading.Event()
-    write = writer._write
 
-    def held_write(item):
-        entered.set()
-        release.wait()
-        write(item)
-
-    writer._write = held_write
-    return entered, release
+def _until(condition, what: str) -> None:
+    deadline = time.monotonic() + 30
+    while not condition():
+        assert time.monotonic() < deadline, f"timed out waiting until {what}"
+        time.sleep(0.001)
 
 
 def _telemetry(frame: int) -> dict:
@@ -197,14 +202,13 @@ def _telemetry(frame: int) -> dict:
 def test_full_queue_drops_droppable_topics_first_and_never_blocks_the_producer(tmp_path):
     path = tmp_path / "overflow.mcap"
     writer = SessionWriter(path, METADATA, queue_size=10, soft_limit=0.5)  # soft limit: 5 queued
-    entered, release = _hold(writer)
     slm = np.zeros((4, 4), np.uint8)
     with writer:
         assert writer.write_json(schemas.LOOP_TELEMETRY, _telemetry(0), 0)
-        assert entered.wait(10), "writer thread never took the first message"
+        _until(lambda: writer.stats.written == 1, "the writer process took the first message")
         results: dict[str, list[bool]] = {}
 
-        def produce():  # the writer thread is held, so nothing leaves the queue meanwhile
+        def produce():  # the writer process is stopped, so nothing leaves the ring meanwhile
             frame = iter(range(1, 100))
             results["slm_below_soft"] = [writer.write_image(schemas.SLM_PHASE, slm, 0, 0) for _ in range(2)]
             results["essential_1"] = [writer.write_json(schemas.LOOP_TELEMETRY, _telemetry(next(frame)), 0) for _ in range(3)]
@@ -213,17 +217,17 @@ def test_full_queue_drops_droppable_topics_first_and_never_blocks_the_producer(t
             results["essential_full"] = [writer.write_json(schemas.LOOP_TELEMETRY, _telemetry(next(frame)), 0) for _ in range(3)]
             results["slm_full"] = [writer.write_image(schemas.SLM_PHASE, slm, 0, 0)]
 
-        producer = threading.Thread(target=produce)
-        producer.start()
-        producer.join(30)
-        assert not producer.is_alive(), "a producer call blocked on the full queue"
-        assert not release.is_set() and writer.stats.written == 0  # all of it while the writer was held
-        assert results == {
-            "slm_below_soft": [True, True], "essential_1": [True] * 3, "slm_above_soft": [False] * 4,
-            "essential_2": [True] * 5, "essential_full": [False] * 3, "slm_full": [False],
-        }
-        assert (writer.stats.dropped_droppable, writer.stats.dropped_essential) == (5, 3)
-        release.set()
+        with _stopped(writer):
+            producer = threading.Thread(target=produce)
+            producer.start()
+            producer.join(30)
+            assert not producer.is_alive(), "a producer call blocked on the full queue"
+            assert writer.stats.written == 1  # all of it while the writer process was stopped
+            assert results == {
+                "slm_below_soft": [True, True], "essential_1": [True] * 3, "slm_above_soft": [False] * 4,
+                "essential_2": [True] * 5, "essential_full": [False] * 3, "slm_full": [False],
+            }
+            assert (writer.stats.dropped_droppable, writer.stats.dropped_essential) == (5, 3)
     assert writer.stats.written == 1 + 2 + 3 + 5
     with SessionReader(path) as reader:
         assert reader.topics() == {schemas.LOOP_TELEMETRY: ("benchctl.loop.Telemetry", 9),
@@ -235,21 +239,19 @@ def test_full_queue_drops_droppable_topics_first_and_never_blocks_the_producer(t
 def test_inputs_are_copied_on_enqueue(tmp_path):
     path = tmp_path / "copies.mcap"
     writer = SessionWriter(path, METADATA)
-    entered, release = _hold(writer)
     image = np.arange(12, dtype=np.uint16).reshape(3, 4)
     modes = np.array([0.1, 0.2, 0.3])
     telemetry = {"frame": 1, "timings_ms": {"grab": 0.5}, "latency_ms": 1.0, "dropped_frames": 0}
     with writer:
         writer.write_json(schemas.LOOP_TELEMETRY, _telemetry(0), 0)
-        assert entered.wait(10)
-        writer.write_image(schemas.WFS_IMAGE, image, 1, 1)
-        writer.write_json(schemas.LOOP_COMMAND, {"frame": 1, "modes_rad": modes}, 1)
-        writer.write_json(schemas.LOOP_TELEMETRY, telemetry, 1)
-        image[:] = 0  # the loop reuses its buffers before the writer gets to them
-        modes[:] = 0.0
-        telemetry["frame"] = 2
-        telemetry["timings_ms"]["grab"] = 99.0
-        release.set()
+        with _stopped(writer):
+            writer.write_image(schemas.WFS_IMAGE, image, 1, 1)
+            writer.write_json(schemas.LOOP_COMMAND, {"frame": 1, "modes_rad": modes}, 1)
+            writer.write_json(schemas.LOOP_TELEMETRY, telemetry, 1)
+            image[:] = 0  # the loop reuses its buffers before the writer gets to them
+            modes[:] = 0.0
+            telemetry["frame"] = 2
+            telemetry["timings_ms"]["grab"] = 99.0
     with SessionReader(path) as reader:
         messages = list(reader.messages())
     np.testing.assert_array_equal(messages[1].array, np.arange(12).reshape(3, 4))
@@ -270,17 +272,15 @@ def test_numpy_values_and_non_finite_floats_become_plain_json(tmp_path):
                             "dropped_frames": 0, "loop_closed": True}
 
 
-def test_writer_thread_failure_is_raised_from_the_next_producer_call(tmp_path):
+def test_writer_process_failure_is_raised_from_the_next_producer_call(tmp_path):
     path = tmp_path / "bad.mcap"
     writer = SessionWriter(path, METADATA)
-    entered, release = _hold(writer)
     with writer:
-        writer.write_json(schemas.LOOP_TELEMETRY, {"frame": 0, "bad": object()}, 0)  # fails on the writer thread
-        assert entered.wait(10)
-        writer.write_json(schemas.LOOP_TELEMETRY, _telemetry(1), 1)  # queued behind it, before it failed
-        release.set()
+        with _stopped(writer):
+            writer.write_json(schemas.LOOP_TELEMETRY, {"frame": 0, "bad": object()}, 0)  # fails in the writer process
+            writer.write_json(schemas.LOOP_TELEMETRY, _telemetry(1), 1)  # queued behind it, before it failed
         with pytest.raises(SessionWriteError) as caught:
-            for _ in range(10_000):  # until the writer thread has failed (well under 10 s)
+            for _ in range(10_000):  # until the writer process has failed (well under 10 s)
                 writer.write_json(schemas.LOOP_TELEMETRY, _telemetry(2), 2)
                 time.sleep(0.001)
     message = str(caught.value)
@@ -290,7 +290,7 @@ def test_writer_thread_failure_is_raised_from_the_next_producer_call(tmp_path):
         assert reader.truncated is False and reader.topics() == {}
 
 
-def test_writer_thread_failure_is_raised_from_close(tmp_path):
+def test_writer_process_failure_is_raised_from_close(tmp_path):
     path = tmp_path / "bad_close.mcap"
     writer = SessionWriter(path, METADATA).open()
     writer.write_json(schemas.LOOP_TELEMETRY, {"frame": 0, "bad": {1, 2}}, 0)
@@ -300,15 +300,16 @@ def test_writer_thread_failure_is_raised_from_close(tmp_path):
 
 
 CHILD_DISK_FULL = r"""
-import resource, signal, sys
+import resource, sys
 import numpy as np
 from sessions import schemas
 from sessions.writer import SessionWriteError, SessionWriter
 
 path = sys.argv[1]
-signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # past the limit, writes fail with EFBIG instead
-resource.setrlimit(resource.RLIMIT_FSIZE, (64 * 1024, resource.RLIM_INFINITY))
 writer = SessionWriter(path, {"close_frame": 0}, compression="none", chunk_size_bytes=16 * 1024).open()
+# The limit on the writer process only (it writes the file; the shared memory is a file too,
+# and must stay larger). Python ignores SIGXFSZ, so past the limit writes fail with EFBIG.
+resource.prlimit(writer.pid, resource.RLIMIT_FSIZE, (64 * 1024, resource.RLIM_INFINITY))
 image = np.ones((64, 64), np.uint16)
 try:
     for frame in range(10**6):
@@ -321,7 +322,7 @@ sys.exit("no SessionWriteError")
 """
 
 
-def test_disk_error_on_the_writer_thread_is_raised_to_the_producer(tmp_path):
+def test_disk_error_in_the_writer_process_is_raised_to_the_producer(tmp_path):
     # A real I/O error (file size limit, like a full disk) in a child process, so the
     # limit cannot touch pytest's own files.
     path = tmp_path / "full.mcap"
@@ -341,10 +342,11 @@ def test_open_refuses_a_missing_directory_and_an_existing_file(tmp_path):
     assert existing.read_bytes() == b"keep me"
 
 
-def test_constructor_does_no_io_and_starts_no_thread(tmp_path):
+def test_constructor_does_no_io_and_starts_nothing(tmp_path):
     threads = threading.active_count()
     writer = SessionWriter(tmp_path / "later.mcap", METADATA)
     assert not (tmp_path / "later.mcap").exists() and threading.active_count() == threads
+    assert writer.pid is None  # no writer process either
     with pytest.raises(SessionWriteError, match="not open"):
         writer.write_json(schemas.LOOP_TELEMETRY, _telemetry(0), 0)
 
@@ -394,3 +396,114 @@ def test_foxglove_raw_image_class_parses_what_the_writer_stores(tmp_path):
     image = RawImage.FromString(message.data)
     assert (image.width, image.height, image.encoding, image.step, image.frame_id) == (2, 2, "mono16", 4, "7")
     assert image.data == bytes([1, 0, 2, 0, 3, 0, 2, 1])  # little-endian uint16
+
+
+def test_a_full_ring_drops_at_once_and_droppable_topics_past_its_soft_limit(tmp_path):
+    path = tmp_path / "ring.mcap"
+    image = np.ones((64, 64), np.uint16)  # 8 KiB: fewer than 8 fit a 64 KiB ring
+    slm = np.zeros((4, 4), np.uint8)
+    with SessionWriter(path, METADATA, queue_size=1000, buffer_bytes=64 * 1024, soft_limit=0.5) as writer:
+        with _stopped(writer):  # so the ring only fills
+            wfs, slm_kept = [], []
+            for frame in range(20):
+                wfs.append(writer.write_image(schemas.WFS_IMAGE, image * frame, frame, frame))
+                slm_kept.append(writer.write_image(schemas.SLM_PHASE, slm, frame, frame))
+            accepted = wfs.index(False)
+            assert 4 <= accepted < 8 and not any(wfs[accepted:])  # full: each call returned False at once
+            # Past half the ring (4 images of 8 KiB and their heads) the small droppable ones go.
+            assert slm_kept == [True] * 3 + [False] * 17
+            assert (writer.stats.dropped_essential, writer.stats.dropped_droppable) == (20 - accepted, 17)
+    with SessionReader(path) as reader:
+        frames = [int(m.frame_id) for m in reader.messages([schemas.WFS_IMAGE])]
+    assert frames == list(range(accepted))
+
+
+def test_writer_process_runs_from_open_to_close(tmp_path):
+    writer = SessionWriter(tmp_path / "life.mcap", METADATA)
+    with writer:
+        pid = writer.pid
+        os.kill(pid, 0)  # running
+    assert writer.pid is None
+    with pytest.raises(ProcessLookupError):
+        os.kill(pid, 0)  # exited, and reaped by close()
+
+
+def test_sigint_does_not_stop_the_writer_process(tmp_path):
+    path = tmp_path / "sigint.mcap"
+    with SessionWriter(path, METADATA) as writer:
+        writer.write_json(schemas.LOOP_TELEMETRY, _telemetry(0), 0)
+        os.kill(writer.pid, signal.SIGINT)  # delivered before it can exit: it exits only after close()
+        for frame in range(1, 20):
+            assert writer.write_json(schemas.LOOP_TELEMETRY, _telemetry(frame), frame)
+    with SessionReader(path) as reader:  # close() raised nothing: it finished the file and exited 0
+        assert reader.truncated is False
+        assert [m.data["frame"] for m in reader.messages()] == list(range(20))
+
+
+CHILD_CTRL_C = r"""
+import os, signal, sys, time
+from sessions import schemas
+from sessions.writer import SessionWriter
+
+with SessionWriter(sys.argv[1], {"close_frame": 0}) as writer:
+    for frame in range(40):
+        if frame == 20:
+            try:  # Ctrl-C at a terminal: SIGINT to each process of its foreground process group
+                os.killpg(0, signal.SIGINT)
+                time.sleep(30)
+                sys.exit("no KeyboardInterrupt")
+            except KeyboardInterrupt:
+                pass  # what the closed loop does: stop, then close the recording
+        writer.write_json(schemas.LOOP_TELEMETRY, {"frame": frame}, frame)
+assert writer.stats.written == 40, writer.stats
+"""
+
+
+def test_ctrl_c_to_the_process_group_leaves_the_recording_to_the_loop(tmp_path):
+    path = tmp_path / "ctrl_c.mcap"
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    child = subprocess.run([sys.executable, "-c", CHILD_CTRL_C, str(path)], env=env, capture_output=True, text=True,
+                           timeout=60, start_new_session=True)  # its own process group, so pytest gets no SIGINT
+    assert child.returncode == 0, child.stderr
+    with SessionReader(path) as reader:
+        assert reader.truncated is False
+        assert [m.data["frame"] for m in reader.messages()] == list(range(40))
+
+
+CHILD_KILLED_WITH_AN_OPEN_CHUNK = r"""
+import os, signal, sys
+import numpy as np
+from sessions import schemas
+from sessions.writer import SessionWriter
+
+writer = SessionWriter(sys.argv[1], {"close_frame": 0}, chunk_size_bytes=64 * 2**20).open()  # no chunk completes
+for frame in range(50):
+    writer.write_image(schemas.WFS_IMAGE, np.full((64, 64), frame, np.uint16), frame, frame)
+    writer.write_json(schemas.LOOP_TELEMETRY, {"frame": frame}, frame)
+os.kill(os.getpid(), signal.SIGKILL)
+"""
+
+
+def test_the_loop_process_killed_loses_nothing_it_handed_over(tmp_path):
+    path = tmp_path / "killed.mcap"
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    # run() returns once the writer process, which shares the script's stdout and stderr, has exited.
+    child = subprocess.run([sys.executable, "-c", CHILD_KILLED_WITH_AN_OPEN_CHUNK, str(path)], env=env,
+                           capture_output=True, text=True, timeout=60)
+    assert child.returncode == -signal.SIGKILL, child.stderr
+    with SessionReader(path) as reader:
+        assert reader.truncated is True  # no summary: the file says the session was cut short
+        images = [(int(m.frame_id), m.array) for m in reader.messages([schemas.WFS_IMAGE])]
+        telemetry = [m.data["frame"] for m in reader.messages([schemas.LOOP_TELEMETRY])]
+    assert [frame for frame, _ in images] == telemetry == list(range(50))
+    assert all(np.all(array == frame) for frame, array in images)
+
+
+def test_a_killed_writer_process_is_reported_by_the_next_producer_call(tmp_path):
+    writer = SessionWriter(tmp_path / "dead.mcap", METADATA).open()
+    os.kill(writer.pid, signal.SIGKILL)
+    with pytest.raises(SessionWriteError, match=r"dead.mcap: the session writer process died \(exit code -9\)"):
+        for frame in range(10_000):  # until it has exited (well under 10 s)
+            writer.write_json(schemas.LOOP_TELEMETRY, _telemetry(frame), frame)
+            time.sleep(0.001)
+    writer.close()  # reported once

@@ -10,6 +10,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from benchctl.calibration_store import data_dir, find_calibration, plan_from_config
 from benchctl.config import LoadedConfig, load_config, open_bench
@@ -191,7 +192,11 @@ def run_session(request: LoopRequest, log=print, progress: bool = False, on_fram
                 buffer = io.BytesIO()
                 np.save(buffer, psf_reference)
                 recorder.attach("psf_reference.npy", buffer.getvalue(), "application/x-npy", 0)
-            result = executor.run()
+            # One BLAS thread for the loop: its matrices are small, and on a 2-core machine an
+            # idle OpenBLAS worker spins on the core the recording process needs (measured:
+            # recording cost 35 % with the default threads, 8 % with one).
+            with threadpool_limits(limits=1, user_api="blas"):
+                result = executor.run()
         finally:
             if bar is not None:
                 bar.close()

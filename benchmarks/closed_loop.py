@@ -14,7 +14,8 @@ leak 0.01 (the sim default; see sim.yaml) and the paper's one-frame loop delay. 
 mean Strehl and mean residual over frames 100 … end (a run the divergence safety opens is
 averaged up to where it stopped, and says so). PNG: benchmarks/results/closed_loop_strehl.png.
 
-Timings: 600 frames of the default two-layer turbulence, no noise, non-modulated, each preset, recording
+Timings (each case run three times, interleaved; the median run is reported; --timings-only
+keeps the last paper comparison in the JSON): 600 frames of the default two-layer turbulence, no noise, non-modulated, each preset, recording
 on and off; loop rate (frames / wall time) and p50/p99 of each stage's time per frame from
 the loop's own telemetry. JSON: benchmarks/results/closed_loop.json.
 """
@@ -82,7 +83,7 @@ def timing_case(folder: Path, preset: str, record: bool, frames: int) -> dict:
             stages["latency"].append(telemetry["latency_ms"])
 
     request = LoopRequest(r0_550_m=0.1, config=_config(folder, preset=preset), frames=frames, close_at=100,
-                          record=record, out=folder / f"{preset}-{record}.mcap" if record else None)
+                          record=record, out=folder / f"{preset}-{time.time_ns()}.mcap" if record else None)
     outcome = run_session(request, log=lambda *a: None, on_frame=on_frame)
     times = np.asarray(outcome.result.frame_times_s)
     row = {"preset": preset, "recording": record, "frames": outcome.result.frames_run,
@@ -126,6 +127,7 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=1000, help="frames per paper-comparison run (default 1000)")
     parser.add_argument("--timing-frames", type=int, default=600, help="frames per timing run (default 600)")
     parser.add_argument("--timings-only", action="store_true", help="skip the paper comparison")
+    parser.add_argument("--timing-repeats", type=int, default=3, help="runs per timing case; the median is kept")
     args = parser.parse_args()
     machine = machine_description()
     work = Path(tempfile.mkdtemp(prefix="benchctl-bench-"))
@@ -145,8 +147,17 @@ def main() -> None:
                                         ("strehl_mean", "SR"), ("residual_nm_mean", "residual nm"),
                                         ("open_loop_nm", "open nm"), ("fitting_nm", "fit nm"),
                                         ("state", "state"), ("frames_run", "frames")]))
-    timing_rows = [timing_case(work, preset, record, args.timing_frames)
-                   for preset in ("compact", "paper") for record in (False, True)]
+    # Each case three times, interleaved, and the median run kept: on a shared 2-core VM one
+    # run can lose a third of its rate to a neighbour (seen here).
+    runs: dict[tuple[str, bool], list[dict]] = {}
+    for _ in range(args.timing_repeats):
+        for preset in ("compact", "paper"):
+            for record in (False, True):
+                runs.setdefault((preset, record), []).append(timing_case(work, preset, record, args.timing_frames))
+    timing_rows = []
+    for key, rows in runs.items():
+        rows = sorted(rows, key=lambda r: r["rate_hz"])
+        timing_rows.append({**rows[len(rows) // 2], "rate_hz_runs": [r["rate_hz"] for r in rows]})
     for preset in ("compact", "paper"):
         off, on = (next(r for r in timing_rows if r["preset"] == preset and r["recording"] is rec) for rec in (False, True))
         on["recording_cost"] = 1 - on["rate_hz"] / off["rate_hz"]
@@ -154,6 +165,12 @@ def main() -> None:
     columns = [("preset", "preset"), ("recording", "rec"), ("rate_hz", "rate Hz"), ("recording_cost", "rec cost")]
     columns += [(f"{name}_{q}_ms", f"{name} {q}") for name in (*STAGES, "latency") for q in ("p50", "p99")]
     print(format_table(timing_rows, columns))
+    if args.timings_only and (RESULTS_DIR / "closed_loop.json").exists():  # keep the last paper comparison
+        import json
+
+        previous = json.loads((RESULTS_DIR / "closed_loop.json").read_text())["results"]
+        paper_rows = [{**r, "strehl": previous["strehl_curves"][f"{r['d_over_r0']}/{r['modulation']:g}/{r['snr']}"]}
+                      for r in previous["paper_comparison"]]
     results = {"paper_comparison": [{k: v for k, v in r.items() if k != "strehl"} for r in paper_rows],
                "strehl_curves": {f"{r['d_over_r0']}/{r['modulation']:g}/{r['snr']}": r["strehl"] for r in paper_rows},
                "timings": timing_rows}

@@ -30,7 +30,6 @@ from benchctl.optics.units import (
     Length_m,
     Phase_rad,
     parse_angle_deg,
-    parse_length_m,
     parse_list,
     parse_speed_m_s,
 )

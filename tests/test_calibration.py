@@ -5,8 +5,6 @@ calibration that does not fit the bench, and the calibration file's own checks."
 from __future__ import annotations
 
 import dataclasses
-import json
-import zipfile
 
 import numpy as np
 import pytest

@@ -213,13 +213,6 @@ class LoopExecutor:
                 return (f"residual {residual_nm:.0f} nm exceeds {s.divergence_residual_ratio}x the uncorrected "
                         f"turbulence ({turbulence_nm:.0f} nm) at frame {k}")
         return ""
-        if command_norm > s.divergence_command_rad:
-            return f"command norm {command_norm:.1f} rad exceeds {s.divergence_command_rad} rad at frame {k}"
-        if residual_nm is not None and open_loop_rms:
-            bound = s.divergence_residual_ratio * float(np.mean(open_loop_rms))
-            if residual_nm > bound:
-                return f"residual {residual_nm:.0f} nm exceeds {bound:.0f} nm ({s.divergence_residual_ratio}x open loop) at frame {k}"
-        return ""
 
     def _record(self, k, wfs_frame, science, estimate, command, turb_model, residual_model, weight, telemetry, t):
         rec, now = self.recorder, time.time_ns()

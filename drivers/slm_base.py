@@ -83,8 +83,8 @@ class SLMBase(abc.ABC):
         self._lut: np.ndarray | None = None  # read at open() (or first use), not here: no I/O
         self._is_open = False
         self._outside_dirty = False  # a full-frame write left non-flat levels outside the pupil
-        self._bins_f = np.empty((d, d), np.float32)
-        self._bins = np.empty((d, d), np.int32)
+        self._bins_f = np.empty((d, d), np.float64)
+        self._bins = np.empty((d, d), np.int64)
 
     # -- hardware hooks -------------------------------------------------------------------
     @property
@@ -236,13 +236,9 @@ class SLMBase(abc.ABC):
         modulo the power-of-two table size is the wrap to [0, 2π); pupil-sized writes reuse
         preallocated buffers, which halves the cost at 200 Hz."""
         pupil = phase.shape == self._pupil_shape
-        # float32 bins lose nothing against the float32 phases the loop writes (and keep an 8-bit
-        # panel's bins exact to ±2.5e4 rad); floor, not truncation, puts negative phases in the
-        # right bin, and the power-of-two mask wraps two's-complement negatives.
-        bins_f = np.multiply(phase, np.float32(self._bins_per_rad), out=self._bins_f if pupil else None,
-                             dtype=np.float32)
-        np.floor(bins_f, out=bins_f)
-        bins = self._bins if pupil else np.empty(phase.shape, np.int32)
+        bins_f = np.multiply(phase, self._bins_per_rad, out=self._bins_f if pupil else None, dtype=np.float64)
+        bins_f += self._bin_offset  # keeps phases > −2^20·2π rad positive, so truncation is floor
+        bins = self._bins if pupil else np.empty(phase.shape, np.int64)
         bins[...] = bins_f
         bins &= self._level_table.size - 1
         np.take(self._level_table, bins, out=out, mode="clip")
@@ -258,6 +254,7 @@ class SLMBase(abc.ABC):
         # Phase 0 must show the truly nearest level, not that of the first bin's centre.
         self._level_table[0] = self._flat_level_of(lut)
         self._bins_per_rad = n_bins / TWO_PI
+        self._bin_offset = float(n_bins * 2**20)
         self._levels.fill(self._level_table[0])
         self._lut = lut
 

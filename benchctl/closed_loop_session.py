@@ -20,7 +20,6 @@ from benchctl.optics.noise import flux_scale_for_snr
 from benchctl.optics.psf import peak_strehl
 from benchctl.reconstructors import make_reconstructor
 from benchctl.turbulence import TurbulenceSequence, TurbulenceSpec
-from sessions.summary import INTEGRATION_FRAMES
 from calib.calibration_file import CalibrationError, check_compatible, check_registration, load_calibration
 from calib.procedure import bench_geometry, current_registration, preprocessor_for
 from calib.registration import CameraToModel
@@ -172,11 +171,9 @@ def run_session(request: LoopRequest, log=print, progress: bool = False, on_fram
             recorder = SessionWriter(path, metadata, compression=request.compression)
         bar = _progress(frames) if progress else None
 
-        user_on_frame = on_frame
-
-        def on_frame(k, telemetry):
-            if user_on_frame is not None:
-                user_on_frame(k, telemetry)
+        def each_frame(k, telemetry):
+            if on_frame is not None:
+                on_frame(k, telemetry)
             if bar is not None:
                 bar.update(1)
                 if k % 25 == 0:
@@ -184,7 +181,7 @@ def run_session(request: LoopRequest, log=print, progress: bool = False, on_fram
 
         executor = LoopExecutor(bench, preprocessor_for(cal), make_reconstructor(request.reconstructor, cal), modes,
                                 settings, psf_reference, turbulence=turbulence, truth=truth, recorder=recorder,
-                                wavelength_m=cfg.telescope.wavelength_m, on_frame=on_frame)
+                                wavelength_m=cfg.telescope.wavelength_m, on_frame=each_frame)
         try:
             if recorder is not None:
                 recorder.open()
@@ -261,8 +258,7 @@ def live_summary(result: LoopResult, request: LoopRequest, settings: LoopSetting
         "latency_ms_p50": float(np.percentile(result.latency_ms, 50)) if result.latency_ms else None,
         "latency_ms_p99": float(np.percentile(result.latency_ms, 99)) if result.latency_ms else None,
         "dropped_frames": result.dropped_frames,
-        "strehl_integrated": (peak_strehl(result.integrated_science, psf_reference,
-                                          frames=min(INTEGRATION_FRAMES, result.frames_run - closed))
+        "strehl_integrated": (peak_strehl(result.integrated_science, psf_reference, frames=result.integrated_frames)
                               if result.integrated_science is not None else None),
         "fitting_residual_nm": result.fitting_residual_nm, "open_loop_residual_nm": result.open_loop_residual_nm,
         "state": result.state, "reason": result.reason,

@@ -63,13 +63,10 @@ def _rim_fill_operator(pupil: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.nd
     """For the pixels just outside ``pupil`` (8-connected): their flat indices (r,), the flat
     indices of their 3x3 neighbourhood (r, 9; outside-pupil ones point at a zero pixel of the
     ring itself, so they add nothing), and the number of in-pupil neighbours (r,) float32."""
+    from scipy.ndimage import binary_dilation
+
     n_rows, n_cols = pupil.shape
-    padded = np.pad(pupil, 1)
-    near = np.zeros_like(pupil)
-    for dy in (-1, 0, 1):
-        for dx in (-1, 0, 1):
-            near |= padded[1 + dy: 1 + dy + n_rows, 1 + dx: 1 + dx + n_cols]
-    rows, cols = np.nonzero(near & ~pupil)
+    rows, cols = np.nonzero(binary_dilation(pupil, np.ones((3, 3), bool)) & ~pupil)
     neighbours, counts = [], []
     for r, c in zip(rows, cols):
         idx = [(r + dy) * n_cols + (c + dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1)

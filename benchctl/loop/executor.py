@@ -63,6 +63,7 @@ class LoopResult:
     fitting_residual_nm: float | None = None
     open_loop_residual_nm: float | None = None
     integrated_science: np.ndarray | None = None  # sum of science images over the integration window
+    integrated_frames: int = 0  # how many images that sum holds
 
 
 class LoopExecutor:
@@ -137,6 +138,7 @@ class LoopExecutor:
                 if closed and k - result.closed_at < INTEGRATION_FRAMES:
                     data = science.data.astype(np.float64)
                     result.integrated_science = data if result.integrated_science is None else result.integrated_science + data
+                    result.integrated_frames += 1
 
                 residual_nm = turbulence_nm = turb_model = residual_model = weight = None
                 if self.truth is not None:

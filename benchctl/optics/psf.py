@@ -20,6 +20,13 @@ class ImagingModel:
         self.m = int(round(pad_factor * self.n))
         self.crop_px = min(crop_px or self.m, self.m)
         self._amplitude = self.pupil.astype(np.float32) / np.sqrt(self.pupil.sum())
+        # A crop much smaller than the M grid is computed as a matrix DFT: the rows of the
+        # M-point DFT that land in the crop, fftshift-ed (zero frequency on pixel M/2 of the M
+        # grid), at crop·n·(n + crop) operations instead of an M × M FFT.
+        self._dft = None
+        if 2 * self.crop_px < self.m:
+            u = np.arange(self.crop_px) - self.crop_px // 2
+            self._dft = np.exp(-2j * np.pi * np.outer(u, np.arange(self.n)) / self.m).astype(np.complex64)
         self.reference = self.psf(np.zeros(pupil.shape, np.float32))  # diffraction-limited
 
     def psf(self, phase_rad: np.ndarray) -> np.ndarray:
@@ -28,7 +35,7 @@ class ImagingModel:
     def psf_field(self, pupil_field: np.ndarray) -> np.ndarray:
         """PSF of a complex pupil field (..., n, n), amplitude ≤ 1 (1 = full transmission)."""
         field = self._amplitude * pupil_field
-        if 2 * self.crop_px < self.m:  # a crop much smaller than the grid: matrix DFT
+        if self._dft is not None:
             focal = self._dft @ field @ self._dft.T
         else:
             from scipy import fft
@@ -40,18 +47,6 @@ class ImagingModel:
             lo = self.m // 2 - self.crop_px // 2
             focal = fft.fftshift(fft.fft2(padded), axes=(-2, -1))[..., lo : lo + self.crop_px, lo : lo + self.crop_px]
         return (focal.real**2 + focal.imag**2).astype(np.float32) / self.m**2
-
-    @property
-    def _dft(self) -> np.ndarray:
-        """(crop, n) complex64 rows of the M-point DFT that land in the crop, fftshift-ed:
-        the padded FFT's zero frequency on pixel M/2 of the M grid, evaluated only on the
-        crop (a matrix product costs crop·n·(n + crop), far less than an M × M FFT)."""
-        if getattr(self, "_dft_matrix", None) is None:
-            lo = self.m // 2 - self.crop_px // 2
-            u = np.arange(lo, lo + self.crop_px) - self.m // 2
-            x = np.arange(self.n)
-            self._dft_matrix = np.exp(-2j * np.pi * np.outer(u, x) / self.m).astype(np.complex64)
-        return self._dft_matrix
 
 
 def strehl_ratio(image: np.ndarray, reference: np.ndarray, background: float = 0.0) -> float:

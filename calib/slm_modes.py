@@ -20,10 +20,10 @@ class SLMModes:
     def __init__(self, slm_pupil_px: int, n_modes: int, grid_px: int = 128):
         self.slm_pupil_px, self.n_modes, self.grid_px = slm_pupil_px, n_modes, grid_px
         self.basis = zernike_basis(grid_px, j_max=n_modes + 1)
-        self._matrix = self.basis.matrix.astype(np.float32)
         from benchctl.optics.pupil import circular_pupil
 
         self.slm_pupil = circular_pupil(slm_pupil_px)
+        self._slm_pupil_f32 = self.slm_pupil.astype(np.float32)  # a product is 2x faster than a masked store
         self._ring: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
     def phase(self, coeffs: np.ndarray) -> np.ndarray:
@@ -31,9 +31,7 @@ class SLMModes:
 
     def grid_phase(self, coeffs: np.ndarray) -> np.ndarray:
         """(grid_px, grid_px) float32 phase of ``coeffs`` on the command grid, zero outside the pupil."""
-        grid = np.zeros((self.grid_px, self.grid_px), np.float32)
-        grid[self.basis.pupil] = self._matrix @ np.asarray(coeffs, np.float32)
-        return grid
+        return self.basis.phase_map(coeffs)
 
     def to_slm(self, grid: np.ndarray) -> np.ndarray:
         """Upsample a command-grid phase (grid_px, grid_px) to the SLM pupil (d, d), zero outside it.
@@ -43,7 +41,7 @@ class SLMModes:
         if self.grid_px == self.slm_pupil_px:
             return np.where(self.slm_pupil, grid, 0.0).astype(np.float32)
         out = resize(self._fill_edge(grid), (self.slm_pupil_px, self.slm_pupil_px), "linear")
-        out[~self.slm_pupil] = 0.0
+        out *= self._slm_pupil_f32
         return out
 
     def _fill_edge(self, grid: np.ndarray) -> np.ndarray:

@@ -144,6 +144,27 @@ def test_project_and_reconstruct_are_inverse_and_unit_rms():
     assert np.allclose((modes[:, b.pupil] ** 2).mean(axis=1), 1.0)
 
 
+@pytest.mark.parametrize("n_px, j_max, obstruction", [(128, 210, 0.0), (64, 210, 0.0), (20, 210, 0.0),
+                                                       (48, 51, 0.0), (64, 120, 0.3)])
+def test_phase_map_is_the_matrix_reconstruction(n_px, j_max, obstruction):
+    # The product-of-Legendre form must give what the QR basis matrix gives (exact linear
+    # algebra: each orthonormalised mode is a polynomial of degree <= its radial order),
+    # for a full set of orders (210), a partial last order (51, 120) and an annulus.
+    b = zernike_basis(n_px, j_max, obstruction=obstruction)
+    c = np.random.default_rng(n_px).standard_normal(b.n_modes)
+    expected = b.reconstruct(c)
+    got = b.phase_map(c)
+    assert got.dtype == np.float32 and np.all(got[~b.pupil] == 0)
+    rms = np.sqrt(np.mean(expected[b.pupil] ** 2))
+    assert np.abs(got - expected).max() < 1e-6 * rms * np.sqrt(b.n_modes)
+
+
+def test_phase_map_refuses_a_pupil_too_coarse_for_its_modes():
+    b = ZernikeBasis(circular_pupil(16), j_max=210)  # 208 pupil pixels for 209 modes
+    with pytest.raises(ValueError, match="not resolved as polynomials.*finer grid or fewer modes"):
+        b.phase_map(np.zeros(b.n_modes))
+
+
 def test_basis_options_and_cache():
     assert zernike_basis(32, 50) is zernike_basis(32, 50)
     with_piston = ZernikeBasis(circular_pupil(16), j_max=10, j_min=1)

@@ -6,7 +6,7 @@ coefficient vector in rad is directly the rms phase of each mode.
 
 from __future__ import annotations
 
-from functools import lru_cache
+from functools import cached_property, lru_cache
 from math import factorial
 
 import numpy as np
@@ -51,7 +51,8 @@ class ZernikeBasis:
     """Modes j = j_min … j_max on a boolean pupil (n, n).
 
     ``matrix`` is (n_valid, n_modes) with ``matrix.T @ matrix / n_valid == I``;
-    ``modes`` is (n_modes, n, n) with zeros outside the pupil.
+    ``modes`` is (n_modes, n, n) with zeros outside the pupil; ``phase_map`` is
+    ``reconstruct`` for one coefficient vector, evaluated as a product of small matrices.
     """
 
     def __init__(self, pupil: np.ndarray, j_max: int = 210, j_min: int = 2):
@@ -81,6 +82,45 @@ class ZernikeBasis:
     def project(self, phase: np.ndarray) -> np.ndarray:
         """Coefficients (..., n_modes) in rad rms of phase (..., n, n) in rad."""
         return phase[..., self.pupil] @ self._pinv.T
+
+    def phase_map(self, coeffs: np.ndarray) -> np.ndarray:
+        """Phase (n, n) float32 in rad from coefficients (n_modes,); zero outside the pupil.
+
+        Every mode up to radial order n_max is a polynomial of degree <= n_max in (x, y), so the
+        map is L · A · Lᵀ with L (n, n_max+1) Legendre polynomials of the pixel coordinates and
+        A = reshape(T · coeffs): 0.05 ms at n = 128 and 209 modes instead of the 0.3-0.5 ms of
+        ``matrix @ coeffs``, which streams 11 MB of float32 from memory every frame. Float64
+        throughout: the polynomials grow large in the corners outside the pupil, where they
+        cancel.
+        """
+        legendre_px, coefficients, inside = self._tensor_form
+        k = legendre_px.shape[1]
+        a = (coefficients @ np.asarray(coeffs, np.float64)).reshape(k, k)
+        out = (legendre_px @ a @ legendre_px.T).astype(np.float32)
+        out *= inside
+        return out
+
+    @cached_property
+    def _tensor_form(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(L, T, pupil): L (n, k) Legendre P_0 … P_{k-1} at the pixel coordinates, T (k·k,
+        n_modes) each mode's coefficients of P_p(y)·P_q(x) at row p·k + q (zero where p + q
+        >= k), and the pupil as float32 (n, n)."""
+        from numpy.polynomial import legendre
+
+        k = max(noll_to_nm(int(j))[0] for j in self.j) + 1
+        n = self.pupil.shape[0]
+        legendre_px = legendre.legvander(pixel_coordinates(n)[1][0], k - 1)
+        rows, cols = np.nonzero(self.pupil)
+        pq = [(p, q) for p in range(k) for q in range(k - p)]
+        design = np.stack([legendre_px[rows, p] * legendre_px[cols, q] for p, q in pq], axis=1)
+        fit, *_ = np.linalg.lstsq(design, self.matrix, rcond=None)
+        error = np.abs(design @ fit - self.matrix).max()
+        if error > 1e-6:  # a pupil too coarse for the modes' degree makes the design singular
+            raise ValueError(f"{self.n_modes} Zernike modes on a {n} px pupil are not resolved as polynomials "
+                             f"(fit error {error:.1e}); use a finer grid or fewer modes")
+        coefficients = np.zeros((k * k, self.n_modes))
+        coefficients[[p * k + q for p, q in pq]] = fit
+        return legendre_px, coefficients, self.pupil.astype(np.float32)
 
     def reconstruct(self, coeffs: np.ndarray) -> np.ndarray:
         """Phase (..., n, n) in rad from coefficients (..., n_modes); zero outside the pupil."""

@@ -88,11 +88,13 @@ def aperture_on_model_grid(n: int) -> np.ndarray:
     return resize(circular_pupil(D_SLM).astype(np.float32), (n, n)).astype(np.complex64)
 
 
-def test_phase_written_on_the_slm_is_the_phase_the_model_sees():
+@pytest.mark.parametrize("bit_depth", [8, 12])
+def test_phase_written_on_the_slm_is_the_phase_the_model_sees(bit_depth):
+    # 8-bit levels (uint8) and 12-bit levels (uint16) take different lookups to the field.
     smooth = zernike_phase(D_SLM, {2: 6.0, 4: 4.0, 7: 3.0, 11: 2.5})  # peaks beyond ±π: wraps
     y, x = np.mgrid[0:D_SLM, 0:D_SLM]
     phase = smooth + 2 * np.pi * ((x > D_SLM / 3).astype(int) - 2 * (y > D_SLM / 2))  # whole-wave steps
-    bench = sim_bench()
+    bench = sim_bench(slm={"bit_depth": bit_depth})
     with bench:
         bench.slm.write(phase)
         seen = bench.slm.light_path.model_field()
@@ -100,7 +102,9 @@ def test_phase_written_on_the_slm_is_the_phase_the_model_sees():
     expected = resize_field(circular_pupil(D_SLM) * np.exp(1j * phase), (n, n))  # the stop is on the SLM
     pupil = circular_pupil(n)
     error = np.angle(seen * np.conj(expected))[pupil]
-    assert np.sqrt(np.mean(error**2)) < 0.02  # 8-bit steps of 0.025 rad, averaged over ~300 SLM px
+    # Rounding to levels 2π/2^bits apart errs by step/√12 rms per SLM pixel (7.1 mrad at 8
+    # bits, 0.44 at 12); a model pixel averages ~200 of them, which can only lower it.
+    assert np.sqrt(np.mean(error**2)) < 2 * np.pi / 2**bit_depth / np.sqrt(12)
 
 
 @pytest.mark.parametrize("columns", [1, 2])

@@ -30,6 +30,7 @@ from __future__ import annotations
 from collections import deque
 from typing import Literal
 
+import cv2
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -38,7 +39,7 @@ from benchctl.optics.presets import get_preset
 from benchctl.optics.psf import ImagingModel
 from benchctl.optics.pupil import circular_pupil
 from benchctl.optics.pywfs import PyramidWFS
-from benchctl.optics.resample import resize_field, similarity_transform, warp
+from benchctl.optics.resample import resize, resize_field, similarity_transform, warp
 from benchctl.optics.units import Angle_deg, LambdaOverD
 from drivers.protocols import DeviceError, DriverContext
 
@@ -186,7 +187,10 @@ class LightPath:
         self._slm = slm
         self._lut_field = np.exp(1j * slm.lut).astype(np.complex64)
         self._pupil_slices = rows, cols = slm.pupil_slices
-        self._slm_field = np.empty((rows.stop - rows.start, cols.stop - cols.start), np.complex64)
+        shape = (rows.stop - rows.start, cols.stop - cols.start)
+        self._slm_field = np.empty(shape, np.complex64)
+        self._slm_planes = (np.empty(shape, np.float32), np.empty(shape, np.float32))  # real, imaginary
+        self._lut_parts = (np.ascontiguousarray(self._lut_field.real), np.ascontiguousarray(self._lut_field.imag))
         self._aperture = circular_pupil(rows.stop - rows.start).astype(np.float32)
         n = self.preset.subpupil_px
         self._flat_field = resize_field(self._aperture.astype(np.complex64), (n, n))
@@ -211,14 +215,26 @@ class LightPath:
         snap = self._visible()
         if snap.field is None:
             n = self.preset.subpupil_px
-            if snap.levels is None:
-                snap.field = self.flat_field()
-            else:
-                np.take(self._lut_field, snap.levels, out=self._slm_field, mode="clip")
-                self._slm_field *= self._aperture
-                snap.field = resize_field(self._slm_field, (n, n))
+            snap.field = self.flat_field() if snap.levels is None else self._field_of(snap.levels, n)
             snap.field.flags.writeable = False
         return snap.field
+
+    def _field_of(self, levels: np.ndarray, n: int) -> np.ndarray:
+        """(n, n) complex64: the field exp(i·LUT[level]) of SLM pupil levels (d, d), cut by the
+        aperture stop and area-averaged."""
+        if levels.dtype != np.uint8:
+            np.take(self._lut_field, levels, out=self._slm_field, mode="clip")
+            self._slm_field *= self._aperture
+            return resize_field(self._slm_field, (n, n))
+        # 8-bit levels: cv2.LUT reads them straight into float32 real and imaginary planes,
+        # where np.take widens the indices to int64 and gathers complex pairs: 0.45 against
+        # 0.9 ms a frame for the 560 px pupil (measured in the loop).
+        for plane, table in zip(self._slm_planes, self._lut_parts):
+            cv2.LUT(levels, table, dst=plane)
+            plane *= self._aperture
+        field = np.empty((n, n), np.complex64)
+        field.real, field.imag = (resize(plane, (n, n)) for plane in self._slm_planes)
+        return field
 
     def flat_field(self) -> np.ndarray:
         """(N, N) complex64 field of a flat SLM through the aperture stop (rim pixels partly lit)."""

@@ -1,12 +1,14 @@
 """Non-blocking MCAP session recorder: the loop copies each message into shared memory, a
 writer process serialises, compresses and writes it.
 
-The producer calls (``write_image``, ``write_json``, ``attach``) copy their input into a
-shared-memory ring (``sessions.ring``) and announce it with one byte on a pipe: a memcpy, a
-small pickle and a write(2), 30-80 us a call in the closed loop. Protobuf/JSON
-serialisation, chunk compression and file I/O (~2 ms of CPU a frame of the simulated bench)
-run in the writer process (``sessions.writer_process``), outside the loop's GIL, which gives
-each record's space back once it has taken it. When the ring is past its soft limit (in
+The producer calls (``write_image``, ``write_json``, ``write_messages``, ``attach``) copy
+their input into a shared-memory ring (``sessions.ring``) as one record and announce it with
+one byte on a pipe: a memcpy, a small pickle and a write(2), 20-40 us a record in the closed
+loop besides the copy; ``write_messages`` makes one record of a whole loop frame (0.25 ms a
+frame of the compact sim bench, most of it the 0.77 MB WFS image). Protobuf/JSON
+serialisation, chunk compression (zstd level 1) and file I/O (~2 ms of CPU a frame of the
+simulated bench) run in the writer process (``sessions.writer_process``), outside the loop's
+GIL, which gives each record's space back once it has taken it. When the ring is past its soft limit (in
 messages or bytes), messages of droppable topics are dropped; a message that does not fit is
 dropped; both are counted in ``stats``. The writer process still needs CPU time: on a 2-core
 machine whose loop keeps both cores busy, recording slows the loop by the time it takes.
@@ -79,10 +81,10 @@ class SessionWriter:
     ``metadata`` becomes the ``benchctl.session`` metadata record, each value JSON-encoded
     (MCAP metadata values are strings). ``compression``: "zstd", "lz4" or "none", applied per
     chunk; ``chunk_size_bytes``: uncompressed chunk size, which bounds what a crash of both
-    processes loses; ``queue_size``: messages the ring holds at most; ``buffer_bytes``: size of
-    the shared-memory ring (a 620 x 620 mono16 frame takes 0.77 MB); ``droppable_topics``:
-    topics dropped first under back-pressure, once the ring holds ``soft_limit`` x queue_size
-    messages or ``soft_limit`` x buffer_bytes bytes.
+    processes loses; ``queue_size``: records (producer calls) the ring holds at most;
+    ``buffer_bytes``: size of the shared-memory ring (a 620 x 620 mono16 frame takes 0.77 MB);
+    ``droppable_topics``: topics dropped first under back-pressure, once the ring holds
+    ``soft_limit`` x queue_size records or ``soft_limit`` x buffer_bytes bytes.
 
     The constructor does no I/O and starts nothing: ``open()`` / ``with`` does. The producer
     methods are meant for the loop thread (a lock makes them safe from several); each returns
@@ -276,19 +278,7 @@ class SessionWriter:
         32FC1; an explicit 32FC1 also accepts any float dtype (cast to float32 in the copy).
         ``frame_id`` is the loop frame number.
         """
-        if topic not in schemas.IMAGE_TOPICS:
-            raise ValueError(f"{topic!r} is not an image topic; image topics: {sorted(schemas.IMAGE_TOPICS)}")
-        array = np.asarray(array)
-        if array.ndim != 2:
-            raise ValueError(f"{topic}: images are 2-D (height, width), got shape {array.shape}")
-        encoding = encoding or _infer_encoding(topic, array.dtype)
-        if encoding not in schemas.ENCODING_DTYPES:
-            raise ValueError(f"{topic}: encoding must be one of {sorted(schemas.ENCODING_DTYPES)}, got {encoding!r}")
-        dtype = schemas.ENCODING_DTYPES[encoding]
-        if array.dtype.kind != dtype.kind or (array.dtype.itemsize != dtype.itemsize and encoding != "32FC1"):
-            raise ValueError(f"{topic}: a {array.dtype} array cannot be written as {encoding}; convert it first")
-        head = ("image", topic, log_time_ns, str(frame_id), encoding, *array.shape)
-        return self._put(topic, head, array, dtype)
+        return self.write_messages(log_time_ns, images=[(topic, array, frame_id, encoding)])
 
     def write_json(self, topic: str, data: Mapping[str, Any], log_time_ns: int) -> bool:
         """Queue a JSON message (telemetry, estimate, command; see ``schemas.JSON_SCHEMAS``).
@@ -296,59 +286,87 @@ class SessionWriter:
         ``data`` is copied (pickled); numpy scalars and arrays are accepted; non-finite floats
         are written as null (JSON has no NaN). A value that cannot be pickled raises ValueError.
         """
-        if topic not in schemas.JSON_SCHEMAS:
-            raise ValueError(f"{topic!r} is not a JSON topic; JSON topics: {sorted(schemas.JSON_SCHEMAS)}")
-        return self._put(topic, ("json", topic, log_time_ns, _plain(data)), None, None)
+        return self.write_messages(log_time_ns, json_messages=[(topic, data)])
+
+    def write_messages(self, log_time_ns: int, images: Iterable[tuple] = (),
+                       json_messages: Iterable[tuple[str, Mapping[str, Any]]] = ()) -> bool:
+        """Queue several messages stamped ``log_time_ns`` as one record of the ring: one loop
+        frame's topics for one pickle, one reservation and one wake-up byte. ``images``:
+        (topic, array, frame_id[, encoding]) as ``write_image``; ``json_messages``: (topic,
+        data) as ``write_json``. All are queued or none; they count as droppable only if every
+        topic is. Each call into this writer runs on a cache the loop's own arrays have just
+        evicted, ~20-40 us in the closed loop however small the message, so the per-message
+        calls of one frame cost several times one batch (measured).
+        """
+        items: list[tuple] = []
+        arrays: list[tuple[np.ndarray, np.dtype]] = []
+        for image in images:
+            item, array, dtype = _image_item(log_time_ns, *image)
+            items.append(item)
+            arrays.append((array, dtype))
+        for topic, data in json_messages:
+            if topic not in schemas.JSON_SCHEMAS:
+                raise ValueError(f"{topic!r} is not a JSON topic; JSON topics: {sorted(schemas.JSON_SCHEMAS)}")
+            items.append(("json", topic, _plain(data)))
+        if not items:
+            raise ValueError("write_messages: no images and no JSON messages given")
+        topics = [item[1] for item in items]
+        droppable = all(topic in self._droppable for topic in topics)
+        return self._put(", ".join(topics), ("messages", log_time_ns, items), arrays, droppable, len(items))
 
     def attach(self, name: str, data: bytes, media_type: str, log_time_ns: int) -> bool:
         """Queue an attachment (e.g. the calibration file, ``psf_reference.npy``); one larger
         than the ring is dropped."""
-        return self._put(None, ("attachment", name, media_type, log_time_ns), bytes(data), None)
+        return self._put(f"attachment {name}", ("attachment", name, media_type, log_time_ns), bytes(data), False, 1)
 
-    def _put(self, topic: str | None, head: tuple, payload: np.ndarray | bytes | None, dtype: np.dtype | None) -> bool:
-        """Copy one record into the ring and announce it; False if it was dropped."""
+    def _put(self, what: str, head: tuple, payload: list[tuple[np.ndarray, np.dtype]] | bytes, droppable: bool,
+             count: int) -> bool:
+        """Copy one record into the ring and announce it; False if it was dropped. ``payload``:
+        the images' (array, encoding dtype), each copied 8-aligned after the head, or bytes;
+        ``count``: messages it holds."""
         try:
             head_bytes = pickle.dumps(head, _PICKLE)
         except Exception as exc:  # pickle raises TypeError, AttributeError or PicklingError
-            raise ValueError(f"{topic}: the message cannot be recorded ({type(exc).__name__}: {exc}); "
+            raise ValueError(f"{what}: the message cannot be recorded ({type(exc).__name__}: {exc}); "
                              "give plain dicts, lists, numbers, strings and arrays") from exc
-        if payload is None:
-            nbytes = 0
-        elif dtype is None:
+        if isinstance(payload, bytes):
             nbytes = len(payload)
         else:
-            nbytes = payload.size * dtype.itemsize
-        droppable = topic in self._droppable
+            nbytes = sum(writer_process.aligned(array.size * dtype.itemsize) for array, dtype in payload)
         with self._lock:
             self._check_alive()
             ring = self._ring
             pending = ring.pending
             if droppable and (pending >= self._soft_count or ring.used_bytes >= self._soft_bytes):
-                return self._drop(droppable)
+                return self._drop(droppable, count)
             record = ring.reserve(writer_process.record_bytes(head_bytes, nbytes)) if pending < self._queue_size else None
             if record is None:
                 self._check_running()  # a dead writer process shows as a ring that stays full
-                return self._drop(droppable)
+                return self._drop(droppable, count)
             body = writer_process.pack_head(record, head_bytes)
-            if dtype is not None:  # the copy, cast to the encoding's dtype, straight into the ring
-                np.copyto(np.frombuffer(body, dtype).reshape(payload.shape), payload)
-            elif nbytes:
-                body[:] = payload
+            if isinstance(payload, bytes):
+                body[:nbytes] = payload
+            else:
+                offset = 0
+                for array, dtype in payload:  # the copy, cast to the encoding's dtype, straight into the ring
+                    size = array.size * dtype.itemsize
+                    np.copyto(np.frombuffer(body[offset:offset + size], dtype).reshape(array.shape), array)
+                    offset += writer_process.aligned(size)
             try:
                 os.write(self._wake, RECORD)
             except BlockingIOError:  # more wake-ups pending than the pipe holds: uncommitted, so dropped
-                return self._drop(droppable)
+                return self._drop(droppable, count)
             except BrokenPipeError:  # its end of the pipe closes only when it exits
                 self._died(self._process.wait())
                 self._check_alive()
             ring.commit()
             return True
 
-    def _drop(self, droppable: bool) -> bool:
+    def _drop(self, droppable: bool, count: int) -> bool:
         if droppable:
-            self._dropped_droppable += 1
+            self._dropped_droppable += count
         else:
-            self._dropped_essential += 1
+            self._dropped_essential += count
         return False
 
     def _check_alive(self) -> None:
@@ -402,6 +420,23 @@ def _encode_metadata(metadata: Mapping[str, Any]) -> dict[str, str]:
         except (TypeError, ValueError) as exc:
             raise ValueError(f"session metadata {key!r} is not JSON-serialisable ({exc})") from exc
     return encoded
+
+
+def _image_item(log_time_ns: int, topic: str, array: np.ndarray, frame_id: str | int,
+                encoding: str | None = None) -> tuple[tuple, np.ndarray, np.dtype]:
+    """(record item, array, encoding dtype) of one image, checked as ``write_image`` states."""
+    if topic not in schemas.IMAGE_TOPICS:
+        raise ValueError(f"{topic!r} is not an image topic; image topics: {sorted(schemas.IMAGE_TOPICS)}")
+    array = np.asarray(array)
+    if array.ndim != 2:
+        raise ValueError(f"{topic}: images are 2-D (height, width), got shape {array.shape}")
+    encoding = encoding or _infer_encoding(topic, array.dtype)
+    if encoding not in schemas.ENCODING_DTYPES:
+        raise ValueError(f"{topic}: encoding must be one of {sorted(schemas.ENCODING_DTYPES)}, got {encoding!r}")
+    dtype = schemas.ENCODING_DTYPES[encoding]
+    if array.dtype.kind != dtype.kind or (array.dtype.itemsize != dtype.itemsize and encoding != "32FC1"):
+        raise ValueError(f"{topic}: a {array.dtype} array cannot be written as {encoding}; convert it first")
+    return ("image", topic, str(frame_id), encoding, *array.shape), array, dtype
 
 
 def _infer_encoding(topic: str, dtype: np.dtype) -> str:

@@ -6,9 +6,10 @@ ring), the read end of the wake-up pipe (one ``RECORD`` byte per record committe
 ring, then one ``FINISH`` byte from ``close()``), the write end of the result pipe and the new
 session file. A record is its head's length (``_HEAD_LENGTH``), the head pickled, padding to
 8 bytes and the payload. Heads: ``(metadata, compression, chunk_size)`` for the first record,
-then ``("image", topic, log_time_ns, frame_id, encoding, height, width)`` (payload: the
-pixels), ``("json", topic, log_time_ns, value)`` or ``("attachment", name, media_type,
-log_time_ns)`` (payload: its bytes).
+then ``("messages", log_time_ns, items)``, items being ``("image", topic, frame_id, encoding,
+height, width)`` (its pixels in the payload, each image 8-aligned after the one before) and
+``("json", topic, value)``, or ``("attachment", name, media_type, log_time_ns)`` (payload:
+its bytes).
 
 Here run the protobuf/JSON serialisation, chunk compression and file I/O. The first failure
 is sent back as ``("error", type name, message, pickled exception or None)``, then flagged
@@ -35,6 +36,7 @@ from collections.abc import Mapping
 from multiprocessing.connection import Connection
 from typing import IO, Any
 
+import mcap.writer
 import numpy as np
 from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 from google.protobuf.timestamp_pb2 import Timestamp
@@ -44,6 +46,11 @@ from sessions import schemas
 from sessions.ring import RingReader
 
 COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
+# zstd level of the chunks. mcap's Writer calls ``zstandard.compress`` (level 3) and takes no
+# level; level 1 compresses a recorded closed-loop chunk (WFS and science images) twice as
+# fast, 1.0 against 0.5 GB/s, for a ratio of 10.8 against 11.1: 0.6 ms less CPU a compact
+# sim-bench frame in this process (1.7 -> 1.1 ms, profiled over 800 frames).
+ZSTD_LEVEL = 1
 RECORD, FINISH = b"\0", b"\1"
 BATCH_S = 0.005  # pause between batches of records (see _batches)
 # Shared counters in front of the ring, native uint64, written here only: messages handed to
@@ -75,8 +82,13 @@ def unpack_record(record: memoryview) -> tuple[tuple, memoryview]:
     return head, record[_payload_offset(length):]
 
 
+def aligned(size: int) -> int:
+    """``size`` rounded up to 8 bytes: where the next image of a record starts, so pixels are aligned."""
+    return -(-size // 8) * 8
+
+
 def _payload_offset(head_length: int) -> int:
-    return -(-(_HEAD_LENGTH.size + head_length) // 8) * 8  # 8-aligned, so pixels are aligned
+    return aligned(_HEAD_LENGTH.size + head_length)
 
 
 def _varint(value: int) -> bytes:
@@ -94,9 +106,30 @@ def _varint(value: int) -> bytes:
 _DATA_TAG = _varint(RawImage.DESCRIPTOR.fields_by_name["data"].number << 3 | 2)
 
 
+class LevelledZstd:
+    """Stands in for the ``zstandard`` module inside ``mcap.writer`` (see ZSTD_LEVEL): its one
+    call there, ``compress(data)``, at ``level``."""
+
+    def __init__(self, level: int):
+        import zstandard
+
+        self._compressor = zstandard.ZstdCompressor(level=level)
+
+    def compress(self, data: bytes) -> bytes:
+        return self._compressor.compress(data)
+
+
+def use_zstd_level(level: int) -> None:
+    """Have mcap's Writer compress chunks at ``level`` in this process (nothing to do where
+    zstandard is not installed: mcap then refuses zstd itself)."""
+    if mcap.writer.zstandard is not None:
+        mcap.writer.zstandard = LevelledZstd(level)
+
+
 def main(argv: list[str]) -> None:
     """Entry point: ``argv`` holds the four descriptors (shared memory, wake-up, result, file)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    use_zstd_level(ZSTD_LEVEL)
     shared_fd, wake_fd, result_fd, file_fd = (int(arg) for arg in argv)
     results = Connection(result_fd, readable=False)
     shared = memoryview(mmap.mmap(shared_fd, 0))  # unmapped when the process exits
@@ -149,14 +182,21 @@ class _Session:
             self._start(*head)
         elif self._failed:
             return  # only released, so the producer never waits on a failed writer
-        elif kind == "image":
-            _, topic, log_time_ns, frame_id, encoding, height, width = head
-            self._write_message(topic, log_time_ns, _serialise_image(log_time_ns, frame_id, encoding, height, width,
-                                                                     payload))
-        elif kind == "json":
-            _, topic, log_time_ns, value = head
-            data = json.dumps(jsonable(value), allow_nan=False, separators=(",", ":")).encode()
-            self._write_message(topic, log_time_ns, data)
+        elif kind == "messages":
+            _, log_time_ns, items = head
+            offset = 0
+            for item in items:
+                if item[0] == "image":
+                    _, topic, frame_id, encoding, height, width = item
+                    size = height * width * schemas.ENCODING_DTYPES[encoding].itemsize
+                    pixels = payload[offset:offset + size]
+                    offset += aligned(size)
+                    self._write_message(topic, log_time_ns,
+                                        _serialise_image(log_time_ns, frame_id, encoding, height, width, pixels))
+                else:
+                    _, topic, value = item
+                    data = json.dumps(jsonable(value), allow_nan=False, separators=(",", ":")).encode()
+                    self._write_message(topic, log_time_ns, data)
         else:
             _, name, media_type, log_time_ns = head
             self._mcap.add_attachment(log_time_ns, log_time_ns, name, media_type, bytes(payload))

@@ -78,26 +78,33 @@ def _log_time(frame: int) -> int:
     return 1_700_000_000_000_000_000 + frame * 4_000_000
 
 
-def _write_session(path: Path, frames: list[dict], attachments: dict[str, bytes], **options) -> SessionWriter:
+def _write_session(path: Path, frames: list[dict], attachments: dict[str, bytes], bundled: bool = False,
+                   **options) -> SessionWriter:
+    """Each frame's messages one call each, or (``bundled``) in one ``write_messages`` call."""
     writer = SessionWriter(path, METADATA, **options)
     with writer:
         for name, data in attachments.items():
             writer.attach(name, data, "application/octet-stream", _log_time(0))
         for frame, messages in enumerate(frames):
-            for topic, value in messages.items():
-                if topic in schemas.IMAGE_TOPICS:
-                    assert writer.write_image(topic, value, _log_time(frame), frame)
-                else:
-                    assert writer.write_json(topic, value, _log_time(frame))
+            images = [(topic, value, frame) for topic, value in messages.items() if topic in schemas.IMAGE_TOPICS]
+            json_messages = [(topic, value) for topic, value in messages.items() if topic not in schemas.IMAGE_TOPICS]
+            if bundled:
+                assert writer.write_messages(_log_time(frame), images, json_messages)
+                continue
+            for topic, value, frame_id in images:
+                assert writer.write_image(topic, value, _log_time(frame), frame_id)
+            for topic, value in json_messages:
+                assert writer.write_json(topic, value, _log_time(frame))
     return writer
 
 
-def test_round_trip_through_raw_mcap_and_session_reader(tmp_path):
+@pytest.mark.parametrize("bundled", [False, True], ids=["one_call_per_message", "one_call_per_frame"])
+def test_round_trip_through_raw_mcap_and_session_reader(tmp_path, bundled):
     rng = np.random.default_rng(1)
     frames = _frames(rng)
     attachments = {schemas.PSF_REFERENCE: _npy(rng.random((12, 10))), "calibration.npz": bytes(range(256)) * 3}
     path = tmp_path / "run.mcap"
-    writer = _write_session(path, frames, attachments, chunk_size_bytes=2048)
+    writer = _write_session(path, frames, attachments, bundled=bundled, chunk_size_bytes=2048)
     topics = list(frames[0])
     assert writer.stats.written == N_FRAMES * len(topics)
     assert writer.stats.dropped_droppable == writer.stats.dropped_essential == 0
@@ -174,6 +181,29 @@ def test_each_compression_is_applied_to_chunks_and_reads_back(tmp_path, compress
     with SessionReader(path) as reader:
         wfs = [m.array for m in reader.messages([schemas.WFS_IMAGE])]
     np.testing.assert_array_equal(np.stack(wfs), np.stack([f[schemas.WFS_IMAGE] for f in frames]))
+
+
+def test_chunks_are_zstd_at_the_writer_level(tmp_path):
+    # zstd output is deterministic for a level: each recorded chunk must be its own content
+    # compressed at ZSTD_LEVEL (and differ from mcap's default level 3 on chunks this size).
+    import zstandard
+    from mcap.records import Chunk
+    from mcap.stream_reader import StreamReader
+
+    from sessions.writer_process import ZSTD_LEVEL
+
+    rng = np.random.default_rng(3)
+    frames = [{schemas.WFS_IMAGE: (rng.poisson(40.0, (200, 200)) * np.hypot(*np.mgrid[-1:1:200j, -1:1:200j]) ** 2)
+               .astype(np.uint16)} for _ in range(6)]
+    path = tmp_path / "level.mcap"
+    _write_session(path, frames, {}, chunk_size_bytes=200_000)
+    with open(path, "rb") as file:
+        chunks = [r for r in StreamReader(file, emit_chunks=True).records if isinstance(r, Chunk)]
+    assert len(chunks) >= 2
+    for chunk in chunks:
+        content = zstandard.ZstdDecompressor().decompress(chunk.data)
+        assert chunk.data == zstandard.ZstdCompressor(level=ZSTD_LEVEL).compress(content)
+        assert chunk.data != zstandard.ZstdCompressor(level=3).compress(content)
 
 
 @contextmanager
@@ -416,6 +446,47 @@ def test_a_full_ring_drops_at_once_and_droppable_topics_past_its_soft_limit(tmp_
     with SessionReader(path) as reader:
         frames = [int(m.frame_id) for m in reader.messages([schemas.WFS_IMAGE])]
     assert frames == list(range(accepted))
+
+
+def test_a_frame_of_messages_is_queued_or_dropped_whole_and_droppable_only_if_all_its_topics_are(tmp_path):
+    path = tmp_path / "bundles.mcap"
+    image = np.ones((64, 64), np.uint16)  # 8 KiB
+    slm = np.zeros((4, 4), np.uint8)
+    with SessionWriter(path, METADATA, queue_size=1000, buffer_bytes=64 * 1024, soft_limit=0.25) as writer:
+        with _stopped(writer):
+            # Past the soft limit (16 KiB): a bundle holding only droppable topics goes, one
+            # holding an essential topic too is kept; when the ring is full a bundle is dropped
+            # whole and every message in it counted.
+            assert writer.write_messages(0, [(schemas.WFS_IMAGE, image, 0), (schemas.WFS_IMAGE, image, 1)])
+            assert writer.write_messages(1, [(schemas.SLM_PHASE, slm, 1)], [(schemas.LOOP_TELEMETRY, _telemetry(1))])
+            assert not writer.write_messages(2, [(schemas.SLM_PHASE, slm, 2), (schemas.SLM_PHASE, slm, 3)])
+            assert writer.stats.dropped_droppable == 2
+            kept = [writer.write_messages(3 + k, [(schemas.WFS_IMAGE, image, 3 + k)],
+                                          [(schemas.LOOP_TELEMETRY, _telemetry(3 + k))]) for k in range(8)]
+            accepted = kept.index(False)
+            assert 1 <= accepted < 6 and not any(kept[accepted:])
+            assert writer.stats.dropped_essential == 2 * (8 - accepted)
+    with SessionReader(path) as reader:
+        counts = {topic: count for topic, (_, count) in reader.topics().items()}
+        telemetry = [m.data["frame"] for m in reader.messages([schemas.LOOP_TELEMETRY])]
+    assert counts == {schemas.WFS_IMAGE: 2 + accepted, schemas.SLM_PHASE: 1, schemas.LOOP_TELEMETRY: 1 + accepted}
+    assert telemetry == [1, *range(3, 3 + accepted)]  # nothing of a dropped frame was written
+
+
+def test_a_bad_message_in_a_frame_queues_none_of_it(tmp_path):
+    path = tmp_path / "bad-bundle.mcap"
+    with SessionWriter(path, METADATA) as writer:
+        with pytest.raises(ValueError, match="no images and no JSON"):
+            writer.write_messages(0)
+        with pytest.raises(ValueError, match="not a JSON topic"):
+            writer.write_messages(0, [(schemas.SCIENCE_IMAGE, np.zeros((2, 2), np.uint16), 0)], [(schemas.WFS_IMAGE, {})])
+        with pytest.raises(ValueError, match="2-D"):
+            writer.write_messages(0, [(schemas.SCIENCE_IMAGE, np.zeros(4, np.uint16), 0)], [(schemas.LOOP_TELEMETRY, {})])
+        with pytest.raises(ValueError, match="cannot be recorded"):
+            writer.write_messages(0, json_messages=[(schemas.LOOP_TELEMETRY, {"f": lambda: 0})])
+        assert writer.stats.dropped_essential == 0
+    with SessionReader(path) as reader:
+        assert list(reader.messages()) == []
 
 
 def test_writer_process_runs_from_open_to_close(tmp_path):

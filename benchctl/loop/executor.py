@@ -217,19 +217,20 @@ class LoopExecutor:
         return ""
 
     def _record(self, k, wfs_frame, science, estimate, command, turb_model, residual_model, weight, telemetry, t):
-        rec, now = self.recorder, time.time_ns()
+        # One record for the frame's essential topics; the decimated SLM levels on their own,
+        # so that back-pressure can drop them alone.
+        rec, now, frame_id = self.recorder, time.time_ns(), str(k)
+        images = [("/science/image", science.data, frame_id)]
         if wfs_frame is not None:
-            rec.write_image("/wfs/image", wfs_frame.data, now, str(k))
-        rec.write_image("/science/image", science.data, now, str(k))
+            images.insert(0, ("/wfs/image", wfs_frame.data, frame_id))
+        if turb_model is not None:
+            images += [("/sim/truth/turbulence", turb_model, frame_id), ("/sim/truth/residual", residual_model, frame_id),
+                       ("/sim/truth/weight", weight, frame_id)]
+        messages = [("/loop/command", {"frame": k, "modes_rad": command}),
+                    ("/loop/telemetry", {**telemetry, "timings_ms": {name: v * 1e3 for name, v in t.items()}})]
+        if estimate is not None:
+            messages.insert(0, ("/loop/estimate", {"frame": k, "modes_rad": estimate}))
+        rec.write_messages(now, images, messages)
         if k % self.s.slm_phase_every == 0:
             levels = self.bench.slm.levels[self.bench.slm.pupil_slices]
-            rec.write_image("/slm/phase", levels, now, str(k))
-        if estimate is not None:
-            rec.write_json("/loop/estimate", {"frame": k, "modes_rad": estimate}, now)
-        rec.write_json("/loop/command", {"frame": k, "modes_rad": command}, now)
-        if turb_model is not None:
-            rec.write_image("/sim/truth/turbulence", turb_model, now, str(k))
-            rec.write_image("/sim/truth/residual", residual_model, now, str(k))
-            rec.write_image("/sim/truth/weight", weight, now, str(k))
-        telemetry = {**telemetry, "timings_ms": {name: v * 1e3 for name, v in t.items()}}
-        rec.write_json("/loop/telemetry", telemetry, now)
+            rec.write_image("/slm/phase", levels, now, frame_id)

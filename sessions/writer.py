@@ -446,9 +446,18 @@ def _infer_encoding(topic: str, dtype: np.dtype) -> str:
     raise ValueError(f"{topic}: no image encoding for dtype {dtype}; use uint8, uint16 or float32")
 
 
+_SCALARS = (int, float, str, type(None))
+
+
 def _plain(value: Any) -> Any:
-    """Mappings as dicts and tuples as lists, so that what is pickled needs no class the writer
-    process might not import (a Mapping defined in ``__main__``); arrays are left to pickle."""
+    """Mappings as dicts, tuples as lists and numeric arrays as nested lists, so that what is
+    pickled needs no class the writer process might not import (a Mapping defined in
+    ``__main__``); a list of floats also pickles several times faster than an ndarray, whose
+    pickling goes through Python-level reduce hooks."""
+    if isinstance(value, _SCALARS):  # first: most values are, and this test is cheaper than the ABC's
+        return value
+    if isinstance(value, np.ndarray) and value.dtype.kind in "biuf":
+        return value.tolist()
     if isinstance(value, Mapping):
         return {key: _plain(item) for key, item in value.items()}
     if isinstance(value, (list, tuple)):

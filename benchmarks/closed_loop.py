@@ -14,16 +14,21 @@ leak 0.01 (the sim default; see sim.yaml) and the paper's one-frame loop delay. 
 mean Strehl and mean residual over frames 100 … end (a run the divergence safety opens is
 averaged up to where it stopped, and says so). PNG: benchmarks/results/closed_loop_strehl.png.
 
-Timings (each case run three times, interleaved; the median run is reported; --timings-only
-keeps the last paper comparison in the JSON): 600 frames of the default two-layer turbulence, no noise, non-modulated, each preset, recording
-on and off; loop rate (frames / wall time) and p50/p99 of each stage's time per frame from
-the loop's own telemetry. JSON: benchmarks/results/closed_loop.json.
+Timings (--timings-only keeps the last paper comparison in the JSON): 800 frames of the
+default two-layer turbulence at D/r0 = 3 (weak enough that the non-modulated loop stays
+closed for every frame; the work per frame does not depend on r0), no noise, non-modulated,
+each preset, recording off and on, run as adjacent pairs (order alternating) five times; loop
+rate (frames / wall time, past the first 50), the recording cost of each pair (1 - rate on /
+rate off; the median pair is reported, so a neighbour's load on this shared VM hits both
+runs of a pair alike), p50/p99 of each stage's time per frame from the loop's own telemetry,
+and the writer process's CPU time per frame. JSON: benchmarks/results/closed_loop.json.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import statistics
 import sys
 import tempfile
 import time
@@ -37,7 +42,7 @@ D_M = 1.5
 D_OVER_R0 = (15, 150)
 MODULATIONS = (0.0, 3.0, 5.0, 12.0)
 SNRS = (9.04, 1.41, 0.57)
-STAGES = ("grab", "preprocess", "estimate", "control", "slm_write", "science")
+STAGES = ("grab", "preprocess", "estimate", "control", "slm_write", "science", "record")
 
 
 def _config(folder: Path, preset: str = "compact", modulation: float = 0.0) -> Path:
@@ -69,7 +74,12 @@ def paper_case(folder: Path, d_over_r0: float, modulation: float, snr: float, fr
             "strehl": [float(x) for x in r.strehl]}
 
 
+TIMING_R0_M = 0.5  # D/r0 = 3
+
+
 def timing_case(folder: Path, preset: str, record: bool, frames: int) -> dict:
+    import resource
+
     import numpy as np
 
     from benchctl.closed_loop_session import LoopRequest, run_session
@@ -82,12 +92,18 @@ def timing_case(folder: Path, preset: str, record: bool, frames: int) -> dict:
                 stages[name].append(telemetry["timings_ms"].get(name, 0.0))
             stages["latency"].append(telemetry["latency_ms"])
 
-    request = LoopRequest(r0_550_m=0.1, config=_config(folder, preset=preset), frames=frames, close_at=100,
+    request = LoopRequest(r0_550_m=TIMING_R0_M, config=_config(folder, preset=preset), frames=frames, close_at=100,
                           record=record, out=folder / f"{preset}-{time.time_ns()}.mcap" if record else None)
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     outcome = run_session(request, log=lambda *a: None, on_frame=on_frame)
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
     times = np.asarray(outcome.result.frame_times_s)
-    row = {"preset": preset, "recording": record, "frames": outcome.result.frames_run,
-           "rate_hz": float((len(times) - 51) / (times[-1] - times[50]))}
+    frames_run = outcome.result.frames_run
+    # The whole writer process, its start-up included, over the frames it recorded.
+    writer_s = after.ru_utime + after.ru_stime - before.ru_utime - before.ru_stime
+    row = {"preset": preset, "recording": record, "frames": frames_run, "state": outcome.result.state,
+           "rate_hz": float((len(times) - 51) / (times[-1] - times[50])),
+           "writer_cpu_ms_per_frame": 1e3 * writer_s / frames_run if record else None}
     for name, values in stages.items():
         row[f"{name}_p50_ms"] = float(np.percentile(values, 50))
         row[f"{name}_p99_ms"] = float(np.percentile(values, 99))
@@ -125,9 +141,10 @@ def plot(rows: list[dict], path: Path) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=1000, help="frames per paper-comparison run (default 1000)")
-    parser.add_argument("--timing-frames", type=int, default=600, help="frames per timing run (default 600)")
+    parser.add_argument("--timing-frames", type=int, default=800, help="frames per timing run (default 800)")
     parser.add_argument("--timings-only", action="store_true", help="skip the paper comparison")
-    parser.add_argument("--timing-repeats", type=int, default=3, help="runs per timing case; the median is kept")
+    parser.add_argument("--timing-repeats", type=int, default=5,
+                        help="recording off/on pairs per preset; the median run and pair are kept (default 5)")
     args = parser.parse_args()
     machine = machine_description()
     work = Path(tempfile.mkdtemp(prefix="benchctl-bench-"))
@@ -147,22 +164,29 @@ def main() -> None:
                                         ("strehl_mean", "SR"), ("residual_nm_mean", "residual nm"),
                                         ("open_loop_nm", "open nm"), ("fitting_nm", "fit nm"),
                                         ("state", "state"), ("frames_run", "frames")]))
-    # Each case three times, interleaved, and the median run kept: on a shared 2-core VM one
-    # run can lose a third of its rate to a neighbour (seen here).
+    # Recording off and on as adjacent pairs, the order alternating: on a shared 2-core VM one
+    # run can lose a third of its rate to a neighbour (seen here), and a pair's ratio is what
+    # the recording costs.
     runs: dict[tuple[str, bool], list[dict]] = {}
-    for _ in range(args.timing_repeats):
+    costs: dict[str, list[float]] = {}
+    for repeat in range(args.timing_repeats):
         for preset in ("compact", "paper"):
-            for record in (False, True):
-                runs.setdefault((preset, record), []).append(timing_case(work, preset, record, args.timing_frames))
+            pair = {}
+            for record in ((False, True) if repeat % 2 == 0 else (True, False)):
+                pair[record] = timing_case(work, preset, record, args.timing_frames)
+                runs.setdefault((preset, record), []).append(pair[record])
+            costs.setdefault(preset, []).append(1 - pair[True]["rate_hz"] / pair[False]["rate_hz"])
     timing_rows = []
-    for key, rows in runs.items():
-        rows = sorted(rows, key=lambda r: r["rate_hz"])
-        timing_rows.append({**rows[len(rows) // 2], "rate_hz_runs": [r["rate_hz"] for r in rows]})
-    for preset in ("compact", "paper"):
-        off, on = (next(r for r in timing_rows if r["preset"] == preset and r["recording"] is rec) for rec in (False, True))
-        on["recording_cost"] = 1 - on["rate_hz"] / off["rate_hz"]
+    for (preset, record), rows in runs.items():
+        median = sorted(rows, key=lambda r: r["rate_hz"])[len(rows) // 2]
+        row = {**median, "rate_hz_runs": [r["rate_hz"] for r in rows]}
+        if record:
+            row["recording_cost"] = statistics.median(costs[preset])
+            row["recording_cost_runs"] = costs[preset]
+        timing_rows.append(row)
     print(f"\nLoop rate and latency ({machine['cpu_model']}, {machine['usable_cores']} cores)\n")
-    columns = [("preset", "preset"), ("recording", "rec"), ("rate_hz", "rate Hz"), ("recording_cost", "rec cost")]
+    columns = [("preset", "preset"), ("recording", "rec"), ("rate_hz", "rate Hz"), ("recording_cost", "rec cost"),
+               ("writer_cpu_ms_per_frame", "writer CPU ms")]
     columns += [(f"{name}_{q}_ms", f"{name} {q}") for name in (*STAGES, "latency") for q in ("p50", "p99")]
     print(format_table(timing_rows, columns))
     if args.timings_only and (RESULTS_DIR / "closed_loop.json").exists():  # keep the last paper comparison

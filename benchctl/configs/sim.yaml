@@ -63,7 +63,10 @@ loop:
   gain: 0.5                    # integrator gain (the paper's simulations)
   leak: 0.01                   # integrator leak per frame: without it the partly seen rim ring of the
                                # pupil drifts without bound (static D/r0 = 15: 47 nm at frame 150,
-                               # 225 nm at 400); with 0.01 it levels off near 95 nm
+                               # 225 nm at 400); with 0.01 it levels off near 95 nm. Why: mode
+                               # combinations living in the outer 5 % of the radius, which the
+                               # sensor sees around a flat wavefront but hardly in closed loop
+                               # (README, "Pupil rim")
   clip_rad: 10                 # per-mode command clip, rad rms
   close_at_frame: 100          # open-loop frames before the loop closes
   frames: 1000                 # frames per run

@@ -199,7 +199,16 @@ def run_session(request: LoopRequest, log=print, progress: bool = False, on_fram
                 bar.close()
             if recorder is not None:
                 recorder.close()
+                _report_drops(recorder.stats, path, log)
     return SessionOutcome(result, live_summary(result, request, settings, psf_reference), path, Path(cal_path))
+
+
+def _report_drops(stats, path: Path, log) -> None:
+    """Say what the recording lost to back-pressure (the writer process fell behind the loop)."""
+    if stats.dropped_essential or stats.dropped_droppable:
+        log(f"benchctl: warning: {path}: the recording dropped {stats.dropped_essential + stats.dropped_droppable} "
+            f"messages ({stats.dropped_droppable} of them the decimated /slm/phase): the writer fell behind the loop "
+            "or a message did not fit its buffer; record at a lower frame rate or to a faster disk")
 
 
 def _check_registration(bench, cal, cal_path, plan, log) -> None:

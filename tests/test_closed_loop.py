@@ -156,6 +156,26 @@ def test_a_camera_timeout_is_survived_and_counted(workdir):
     assert telemetry[-1]["dropped_frames"] == 1
 
 
+def test_messages_the_recording_drops_are_reported(workdir, monkeypatch):
+    import sessions.writer
+
+    class SmallRing(sessions.writer.SessionWriter):  # a ring smaller than one 0.77 MB WFS frame
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs, buffer_bytes=600 * 1024)
+
+    monkeypatch.setattr(sessions.writer, "SessionWriter", SmallRing)
+    lines = []
+    outcome = run_session(LoopRequest(r0_550_m=0.1, frames=FRAMES, close_at=CLOSE_AT), log=lines.append)
+    assert outcome.result.state == "completed"
+    (warning,) = [line for line in lines if "dropped" in line]
+    # Each frame's bundle holds the WFS image, so every one is dropped: 8 messages a frame
+    # (WFS, science, 3 truth maps, estimate, command, telemetry), and the calibration attachment
+    # (its 5056 x 209 interaction matrix alone is 4 MB); /slm/phase (0.31 MB) is recorded alone.
+    assert f"dropped {8 * FRAMES + 1} messages (0 of them the decimated /slm/phase)" in warning
+    with SessionReader(outcome.path) as reader:
+        assert {topic: n for topic, (_, n) in reader.topics().items()} == {"/slm/phase": FRAMES // 10}
+
+
 def test_an_slm_write_error_ends_the_run_cleanly_with_nothing_lost(workdir):
     # SLM writes: open's flat (0), the registration check's flat (1), the first turbulence
     # frame (2), then one per loop frame: write 2 + 25 fails during frame 24.

@@ -52,6 +52,16 @@ def test_poisson_noise_mean_and_variance():
     assert np.all(draw == np.round(draw)) and draw.min() >= 0
 
 
+def test_unlit_pixels_stay_dark_and_the_lit_ones_get_numpys_poisson_draw():
+    expected = np.zeros((64, 48))
+    expected[10:30, 5:40] = np.random.default_rng(1).random((20, 35)) * 50
+    draw = add_noise(expected, np.random.default_rng(7))
+    np.testing.assert_array_equal(draw, np.random.default_rng(7).poisson(expected))  # the same stream, whole frame
+    assert draw.dtype == np.float32 and np.all(draw[expected == 0] == 0)
+    with pytest.raises(ValueError):
+        add_noise(-expected, np.random.default_rng(7))  # a negative expectation is an error, not a dark pixel
+
+
 def test_read_noise_and_dark_add_their_variance_and_dark_is_subtracted():
     rng = np.random.default_rng(1)
     expected = np.full(200_000, 20.0)

@@ -16,7 +16,12 @@ def photons(intensity: np.ndarray, magnitude: float, exposure_s: float, zero_poi
 
 def add_noise(expected: np.ndarray, rng: np.random.Generator, read_noise_e: float = 0.0, dark_e: float = 0.0) -> np.ndarray:
     """One noisy exposure (electrons, float32): Poisson(expected + dark) − dark + N(0, read_noise)."""
-    out = rng.poisson(np.asarray(expected, np.float64) + dark_e).astype(np.float32)
+    lam = np.asarray(expected, np.float64) + dark_e
+    # Poisson(0) is 0 and numpy draws nothing for it, so drawing the other pixels only gives the
+    # same numbers: 4.6x faster on the WFS ROI, whose pupil images light an eighth of it.
+    out = np.zeros(lam.shape, np.float32)
+    drawn = lam != 0
+    out[drawn] = rng.poisson(lam[drawn])
     if dark_e:
         out -= np.float32(dark_e)
     if read_noise_e:

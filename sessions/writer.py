@@ -8,10 +8,11 @@ loop besides the copy; ``write_messages`` makes one record of a whole loop frame
 frame of the compact sim bench, most of it the 0.77 MB WFS image). Protobuf/JSON
 serialisation, chunk compression (zstd level 1) and file I/O (~2 ms of CPU a frame of the
 simulated bench) run in the writer process (``sessions.writer_process``), outside the loop's
-GIL, which gives each record's space back once it has taken it. When the ring is past its soft limit (in
-messages or bytes), messages of droppable topics are dropped; a message that does not fit is
-dropped; both are counted in ``stats``. The writer process still needs CPU time: on a 2-core
-machine whose loop keeps both cores busy, recording slows the loop by the time it takes.
+GIL, which gives each record's space back once it has taken it. When the ring is past its
+soft limit (in records or bytes), records of droppable topics only are dropped; a record that
+does not fit is dropped; the messages of both are counted in ``stats``. The writer process
+still needs CPU time: on a 2-core machine whose loop keeps both cores busy, recording slows
+the loop by the time it takes.
 
 Each chunk is flushed to the OS as soon as it is complete. If the loop process dies without
 ``close()`` (SIGKILL, a crash), the writer process writes every message it was handed,
@@ -301,7 +302,7 @@ class SessionWriter:
         items: list[tuple] = []
         arrays: list[tuple[np.ndarray, np.dtype]] = []
         for image in images:
-            item, array, dtype = _image_item(log_time_ns, *image)
+            item, array, dtype = _image_item(*image)
             items.append(item)
             arrays.append((array, dtype))
         for topic, data in json_messages:
@@ -422,7 +423,7 @@ def _encode_metadata(metadata: Mapping[str, Any]) -> dict[str, str]:
     return encoded
 
 
-def _image_item(log_time_ns: int, topic: str, array: np.ndarray, frame_id: str | int,
+def _image_item(topic: str, array: np.ndarray, frame_id: str | int,
                 encoding: str | None = None) -> tuple[tuple, np.ndarray, np.dtype]:
     """(record item, array, encoding dtype) of one image, checked as ``write_image`` states."""
     if topic not in schemas.IMAGE_TOPICS:

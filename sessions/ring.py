@@ -26,10 +26,11 @@ _WRAP = 2**64 - 1
 
 def buffer_bytes(capacity: int) -> int:
     """Bytes of shared memory for a ring of ``capacity`` bytes of records (rounded up to 8)."""
-    return _COUNTERS * _WORD + _padded(capacity)
+    return _COUNTERS * _WORD + padded(capacity)
 
 
-def _padded(size: int) -> int:
+def padded(size: int) -> int:
+    """``size`` rounded up to 8 bytes (records, and the payloads that share one, stay aligned)."""
     return -(-size // _WORD) * _WORD
 
 
@@ -66,7 +67,7 @@ class RingWriter(_Ring):
         """A view of ``size`` bytes for the next record, or None if the ring lacks the room now
         (or ever: a record larger than the capacity). Until ``commit`` nothing is published, and
         the next ``reserve`` reuses the same space."""
-        need = _WORD + _padded(size)
+        need = _WORD + padded(size)
         offset = self._head % self.capacity
         skip = self.capacity - offset if offset + need > self.capacity else 0
         if self._head + skip + need - self._counters[0] > self.capacity:
@@ -102,7 +103,7 @@ class RingReader(_Ring):
             start += self.capacity - offset
             offset = 0
             size = self._words[0]
-        self._record_end = start + _WORD + _padded(size)
+        self._record_end = start + _WORD + padded(size)
         return self._space[offset + _WORD: offset + _WORD + size]
 
     def release(self) -> None:

@@ -45,7 +45,7 @@ from typing import Any
 import numpy as np
 
 from sessions import schemas, writer_process
-from sessions.ring import RingWriter, buffer_bytes
+from sessions.ring import RingWriter, buffer_bytes, padded
 from sessions.writer_process import (COMPRESSION, FAILED, FINISH, PAYLOAD_BYTES, RECORD, STATS_BYTES, WRITTEN,
                                      jsonable)
 
@@ -333,7 +333,7 @@ class SessionWriter:
         if isinstance(payload, bytes):
             nbytes = len(payload)
         else:
-            nbytes = sum(writer_process.aligned(array.size * dtype.itemsize) for array, dtype in payload)
+            nbytes = sum(padded(array.size * dtype.itemsize) for array, dtype in payload)
         with self._lock:
             self._check_alive()
             ring = self._ring
@@ -352,7 +352,7 @@ class SessionWriter:
                 for array, dtype in payload:  # the copy, cast to the encoding's dtype, straight into the ring
                     size = array.size * dtype.itemsize
                     np.copyto(np.frombuffer(body[offset:offset + size], dtype).reshape(array.shape), array)
-                    offset += writer_process.aligned(size)
+                    offset += padded(size)
             try:
                 os.write(self._wake, RECORD)
             except BlockingIOError:  # more wake-ups pending than the pipe holds: uncommitted, so dropped

@@ -43,7 +43,7 @@ from google.protobuf.timestamp_pb2 import Timestamp
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
 
 from sessions import schemas
-from sessions.ring import RingReader
+from sessions.ring import RingReader, padded
 
 COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
 # zstd level of the chunks. mcap's Writer calls ``zstandard.compress`` (level 3) and takes no
@@ -82,13 +82,8 @@ def unpack_record(record: memoryview) -> tuple[tuple, memoryview]:
     return head, record[_payload_offset(length):]
 
 
-def aligned(size: int) -> int:
-    """``size`` rounded up to 8 bytes: where the next image of a record starts, so pixels are aligned."""
-    return -(-size // 8) * 8
-
-
 def _payload_offset(head_length: int) -> int:
-    return aligned(_HEAD_LENGTH.size + head_length)
+    return padded(_HEAD_LENGTH.size + head_length)  # 8-aligned, so pixels are aligned
 
 
 def _varint(value: int) -> bytes:
@@ -190,7 +185,7 @@ class _Session:
                     _, topic, frame_id, encoding, height, width = item
                     size = height * width * schemas.ENCODING_DTYPES[encoding].itemsize
                     pixels = payload[offset:offset + size]
-                    offset += aligned(size)
+                    offset += padded(size)
                     self._write_message(topic, log_time_ns,
                                         _serialise_image(log_time_ns, frame_id, encoding, height, width, pixels))
                 else:

@@ -159,10 +159,16 @@ def test_phase_map_is_the_matrix_reconstruction(n_px, j_max, obstruction):
     assert np.abs(got - expected).max() < 1e-6 * rms * np.sqrt(b.n_modes)
 
 
-def test_phase_map_refuses_a_pupil_too_coarse_for_its_modes():
-    b = ZernikeBasis(circular_pupil(16), j_max=210)  # 208 pupil pixels for 209 modes
-    with pytest.raises(ValueError, match="not resolved as polynomials.*finer grid or fewer modes"):
-        b.phase_map(np.zeros(b.n_modes))
+@pytest.mark.parametrize("n_px, j_max", [(16, 210), (128, 406)])
+def test_phase_map_is_the_matrix_reconstruction_where_the_polynomial_form_is_not_resolved(n_px, j_max):
+    # 208 pupil pixels for 209 modes; 405 modes on 128 px, where the polynomials' fit in the
+    # corners is too ill-conditioned to reproduce the basis: the matrix product is used.
+    b = ZernikeBasis(circular_pupil(n_px), j_max=j_max)
+    c = np.random.default_rng(n_px).standard_normal(b.n_modes)
+    expected = b.reconstruct(c)
+    got = b.phase_map(c)
+    assert got.dtype == np.float32 and np.all(got[~b.pupil] == 0)
+    np.testing.assert_allclose(got, expected, rtol=1e-6, atol=1e-5)
 
 
 def test_basis_options_and_cache():

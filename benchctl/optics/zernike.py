@@ -91,8 +91,12 @@ class ZernikeBasis:
         A = reshape(T · coeffs): 0.05 ms at n = 128 and 209 modes instead of the 0.3-0.5 ms of
         ``matrix @ coeffs``, which streams 11 MB of float32 from memory every frame. Float64
         throughout: the polynomials grow large in the corners outside the pupil, where they
-        cancel.
+        cancel. Where that form does not reproduce the basis (high orders on a coarse pupil:
+        above ~250 modes at n = 128 the fit in the corners is too ill-conditioned), it is
+        ``reconstruct``.
         """
+        if self._tensor_form is None:
+            return self.reconstruct(coeffs).astype(np.float32)
         legendre_px, coefficients, inside = self._tensor_form
         k = legendre_px.shape[1]
         a = (coefficients @ np.asarray(coeffs, np.float64)).reshape(k, k)
@@ -101,10 +105,10 @@ class ZernikeBasis:
         return out
 
     @cached_property
-    def _tensor_form(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _tensor_form(self) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
         """(L, T, pupil): L (n, k) Legendre P_0 … P_{k-1} at the pixel coordinates, T (k·k,
         n_modes) each mode's coefficients of P_p(y)·P_q(x) at row p·k + q (zero where p + q
-        >= k), and the pupil as float32 (n, n)."""
+        >= k), and the pupil as float32 (n, n); None where L·T misses the basis by > 1e-6."""
         from numpy.polynomial import legendre
 
         k = max(noll_to_nm(int(j))[0] for j in self.j) + 1
@@ -114,10 +118,8 @@ class ZernikeBasis:
         pq = [(p, q) for p in range(k) for q in range(k - p)]
         design = np.stack([legendre_px[rows, p] * legendre_px[cols, q] for p, q in pq], axis=1)
         fit, *_ = np.linalg.lstsq(design, self.matrix, rcond=None)
-        error = np.abs(design @ fit - self.matrix).max()
-        if error > 1e-6:  # a pupil too coarse for the modes' degree makes the design singular
-            raise ValueError(f"{self.n_modes} Zernike modes on a {n} px pupil are not resolved as polynomials "
-                             f"(fit error {error:.1e}); use a finer grid or fewer modes")
+        if np.abs(design @ fit - self.matrix).max() > 1e-6:
+            return None
         coefficients = np.zeros((k * k, self.n_modes))
         coefficients[[p * k + q for p, q in pq]] = fit
         return legendre_px, coefficients, self.pupil.astype(np.float32)

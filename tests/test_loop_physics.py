@@ -7,13 +7,13 @@ modulated holds).
 The residual of a converged loop is taken on the pupil minus its outermost ring of model
 pixels. That ring is lit only in part by the SLM's 560 px aperture (2-3 % of the light) and the
 linear loop lets its phase drift there by tens of radians over hundreds of frames (measured
-at D/r0 = 15, no leak: full-pupil residual 46 nm at frame 150, 84 nm at 199, 225 nm at 400,
+at D/r0 = 15, no leak: full-pupil residual 46 nm at frame 150, 84 nm at 199, 222 nm at 400,
 while the inner pupil stays at the fitting residual). The drift runs along combinations of the
 209 modes whose phase lies in the outer 5 % of the radius (98 % of its energy there): the
 sensor sees them around a flat wavefront (gain 0.96) but hardly in closed loop (0.2 with the
 turbulence on, 0 once the rim phase has grown), while the uncorrected turbulence keeps a
 constant estimate along them, which the integrator integrates (README, "Pupil rim"). The
-sim configs' leak of 0.01 bounds it (~95 nm). The full-pupil figures are printed for the record.
+sim configs' leak of 0.01 bounds it (~94 nm). The full-pupil figures are printed for the record.
 """
 
 from __future__ import annotations

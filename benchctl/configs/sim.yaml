@@ -62,8 +62,8 @@ calibration:
 loop:
   gain: 0.5                    # integrator gain (the paper's simulations)
   leak: 0.01                   # integrator leak per frame: without it the partly seen rim ring of the
-                               # pupil drifts without bound (static D/r0 = 15: 47 nm at frame 150,
-                               # 225 nm at 400); with 0.01 it levels off near 95 nm. Why: mode
+                               # pupil drifts without bound (static D/r0 = 15: 46 nm at frame 150,
+                               # 222 nm at 400); with 0.01 it levels off near 94 nm. Why: mode
                                # combinations living in the outer 5 % of the radius, which the
                                # sensor sees around a flat wavefront but hardly in closed loop
                                # (README, "Pupil rim")

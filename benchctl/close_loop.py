@@ -10,7 +10,7 @@ first; on a real bench it must exist. The run ends with a summary (the same fiel
 from __future__ import annotations
 
 import argparse
-import json
+import sys
 from pathlib import Path
 
 from benchctl.optics.units import (argparse_type, number_in, parse_frequency_hz, parse_length_m, parse_list,
@@ -33,7 +33,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--r0", type=argparse_type(parse_length_m, positive=True), required=True, metavar="LENGTH",
                         help="Fried parameter at 550 nm: 6cm, 0.06, 60mm")
     parser.add_argument("--config", metavar="FILE", help="bench config (default: the packaged sim.yaml)")
-    parser.add_argument("--reconstructor", default="linear", help="estimator: linear (default)")
+    parser.add_argument("--reconstructor", metavar="NAME",
+                        help="estimator, an installed reconstructor: linear, truth (simulated bench only) or a "
+                             "plugin's (default: the config's loop.reconstructor.name)")
+    parser.add_argument("--checkpoint", type=Path, metavar="FILE",
+                        help="the estimator's model file (default: the config's loop.reconstructor.checkpoint)")
     parser.add_argument("--gain", type=number_in(1e-6, 1.0), help="integrator gain (default: the config's)")
     parser.add_argument("--leak", type=number_in(0.0, 0.999), help="integrator leak per frame")
     parser.add_argument("--frames", type=whole_number(1), help="frames to run")
@@ -53,32 +57,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from benchctl.closed_loop_session import LoopRequest, run_session
+    from benchctl.report import format_summary, strict_json
 
-    request = LoopRequest(r0_550_m=args.r0, config=args.config, reconstructor=args.reconstructor, gain=args.gain,
+    request = LoopRequest(r0_550_m=args.r0, config=args.config, reconstructor=args.reconstructor,
+                          checkpoint=args.checkpoint, gain=args.gain,
                           leak=args.leak, frames=args.frames, close_at=args.close_at, snr=args.snr, magnitude=args.mag,
                           wind_m_s=args.wind, rate_hz=args.rate, calibration=args.calibration, out=args.out,
                           seed=args.seed, record=not args.no_record)
-    outcome = run_session(request, log=print, progress=True)
-    summary = outcome.summary
+    # With --json stdout is the summary object alone; every other line goes to stderr.
+    log = (lambda *parts: print(*parts, file=sys.stderr)) if args.json else print
+    outcome = run_session(request, log=log, progress=True)
+    summary = {**outcome.summary, "recording": str(outcome.path) if outcome.path is not None else None}
     if args.json:
-        print(json.dumps(summary))
+        print(strict_json(summary))
     else:
         print(format_summary(summary))
-    if outcome.path is not None:
-        print(f"recording: {outcome.path}")
     if outcome.result.state != "completed":
         print(f"benchctl: error: loop {outcome.result.state}: {outcome.result.reason}; the SLM was left flat"
-              + (f" and the recording {outcome.path} is complete up to that frame" if outcome.path else ""))
+              + (f" and the recording {outcome.path} is complete up to that frame" if outcome.path else ""),
+              file=sys.stderr)
     return EXIT[outcome.result.state]
-
-
-def format_summary(summary: dict) -> str:
-    def fmt(v):
-        if v is None:
-            return "n/a"
-        if isinstance(v, float):
-            return f"{v:.4g}"
-        return str(v)
-
-    width = max(len(k) for k in summary)
-    return "\n".join(f"{k:<{width}}  {fmt(v)}" for k, v in summary.items())

@@ -15,10 +15,10 @@ from threadpoolctl import threadpool_limits
 from benchctl.calibration_store import data_dir, find_calibration, plan_from_config
 from benchctl.config import LoadedConfig, load_config, open_bench
 from benchctl.loop.executor import LoopExecutor, LoopResult, LoopSettings
-from benchctl.loop.truth import ModelGridTruth
+from benchctl.loop.truth import ModelGridTruth, WavefrontTruth
 from benchctl.optics.noise import flux_scale_for_snr
 from benchctl.optics.psf import peak_strehl
-from benchctl.reconstructors import make_reconstructor
+from benchctl.reconstructors import ReconstructorContext, make_reconstructor
 from benchctl.turbulence import TurbulenceSequence, TurbulenceSpec
 from calib.calibration_file import CalibrationError, check_compatible, check_registration, load_calibration
 from calib.procedure import bench_geometry, current_registration, preprocessor_for
@@ -32,7 +32,8 @@ class LoopRequest:
 
     r0_550_m: float
     config: str | Path | None = None
-    reconstructor: str = "linear"
+    reconstructor: str | None = None  # None: the config's loop.reconstructor.name
+    checkpoint: Path | None = None
     gain: float | None = None
     leak: float | None = None
     frames: int | None = None
@@ -110,6 +111,11 @@ def run_session(request: LoopRequest, log=print, progress: bool = False, on_fram
     if (request.snr is not None or request.magnitude is not None) and not simulated:
         raise ValueError("--snr and --mag set the simulated source; on a real bench the source is what it is")
     lc = cfg.loop
+    rec_name = request.reconstructor or lc.reconstructor.name
+    checkpoint = request.checkpoint if request.checkpoint is not None else (
+        Path(lc.reconstructor.checkpoint) if lc.reconstructor.checkpoint else None)
+    if checkpoint is not None and not checkpoint.is_file():
+        raise FileNotFoundError(f"{checkpoint}: no such checkpoint file; give --checkpoint an existing model file")
     frames = request.frames or lc.frames
     close_at = lc.close_at_frame if request.close_at is None else request.close_at
     wind = request.wind_m_s if request.wind_m_s is not None else lc.wind_speeds_m_s
@@ -159,15 +165,18 @@ def run_session(request: LoopRequest, log=print, progress: bool = False, on_fram
         rows, _ = bench.slm.pupil_slices
         modes = SLMModes(rows.stop - rows.start, cal.metadata["n_modes"], cal.metadata["mode_grid_px"])
         psf_reference = _psf_reference(bench)
-        truth = ModelGridTruth(modes.basis.pupil, plan.preset.subpupil_px, modes) if simulated else None
+        truth = (WavefrontTruth(ModelGridTruth(modes.basis.pupil, plan.preset.subpupil_px, modes),
+                                int(cfg.simulation.get("latency_frames", 0))) if simulated else None)
+        reconstructor = make_reconstructor(rec_name, ReconstructorContext(
+            calibration=cal, checkpoint=checkpoint, preset=plan.preset, simulated=simulated, truth=truth, config=cfg))
         recorder, path = None, None
         if request.record:
             from sessions.writer import SessionWriter
 
             path = request.out or data_dir(loaded) / "recordings" / (
-                f"{datetime.now(timezone.utc):%Y%m%dT%H%M%SZ}-r0-{request.r0_550_m * 100:g}cm-{request.reconstructor}.mcap")
+                f"{datetime.now(timezone.utc):%Y%m%dT%H%M%SZ}-r0-{request.r0_550_m * 100:g}cm-{rec_name}.mcap")
             path.parent.mkdir(parents=True, exist_ok=True)
-            metadata = _metadata(loaded, cal, request, settings, spec, plan)
+            metadata = _metadata(loaded, cal, request, settings, spec, plan, rec_name)
             recorder = SessionWriter(path, metadata, compression=request.compression)
         bar = _progress(frames) if progress else None
 
@@ -179,7 +188,7 @@ def run_session(request: LoopRequest, log=print, progress: bool = False, on_fram
                 if k % 25 == 0:
                     bar.set_postfix(state=telemetry["state"], SR=f"{telemetry['strehl']:.3f}", refresh=False)
 
-        executor = LoopExecutor(bench, preprocessor_for(cal), make_reconstructor(request.reconstructor, cal), modes,
+        executor = LoopExecutor(bench, preprocessor_for(cal), reconstructor, modes,
                                 settings, psf_reference, turbulence=turbulence, truth=truth, recorder=recorder,
                                 wavelength_m=cfg.telescope.wavelength_m, on_frame=each_frame)
         try:
@@ -200,7 +209,7 @@ def run_session(request: LoopRequest, log=print, progress: bool = False, on_fram
             if recorder is not None:
                 recorder.close()
                 _report_drops(recorder.stats, path, log)
-    return SessionOutcome(result, live_summary(result, request, settings, psf_reference), path, Path(cal_path))
+    return SessionOutcome(result, live_summary(result, request, settings, psf_reference, rec_name), path, Path(cal_path))
 
 
 def _report_drops(stats, path: Path, log) -> None:
@@ -234,13 +243,13 @@ def _progress(total: int):
     return tqdm(total=total, desc="close-loop", unit="frame", dynamic_ncols=True, file=sys.stderr, mininterval=0.5)
 
 
-def _metadata(loaded, cal, request, settings, spec, plan) -> dict:
+def _metadata(loaded, cal, request, settings, spec, plan, rec_name) -> dict:
     import mcap
 
     import benchctl
 
     return {"config": loaded.config.model_dump(mode="json"), "config_source": loaded.source,
-            "calibration_id": cal.id, "reconstructor": request.reconstructor, "gain": settings.gain,
+            "calibration_id": cal.id, "reconstructor": rec_name, "gain": settings.gain,
             "leak": settings.leak, "r0_m": request.r0_550_m, "close_frame": settings.close_at_frame,
             "frames": settings.frames, "rate_hz": settings.rate_hz, "wind_speeds_m_s": list(spec.wind_speeds_m_s),
             "wind_directions_deg": list(spec.wind_directions_deg), "seed": spec.seed, "snr": request.snr,
@@ -252,7 +261,8 @@ def _metadata(loaded, cal, request, settings, spec, plan) -> dict:
                          "python": sys.version.split()[0]}}
 
 
-def live_summary(result: LoopResult, request: LoopRequest, settings: LoopSettings, psf_reference: np.ndarray) -> dict:
+def live_summary(result: LoopResult, request: LoopRequest, settings: LoopSettings, psf_reference: np.ndarray,
+                 reconstructor: str) -> dict:
     """The replay summary's fields, from the values the loop computed as it ran."""
     closed = result.closed_at
     strehl = result.strehl[closed:] if closed is not None else []
@@ -260,7 +270,7 @@ def live_summary(result: LoopResult, request: LoopRequest, settings: LoopSetting
     times = result.frame_times_s
     return {
         "frames": result.frames_run, "closed_at": closed, "r0_m": request.r0_550_m,
-        "reconstructor": request.reconstructor, "gain": settings.gain,
+        "reconstructor": reconstructor, "gain": settings.gain,
         "strehl_mean_closed": float(np.mean(strehl)) if strehl else None,
         "residual_rms_nm_mean_closed": float(np.mean(residual)) if residual else None,
         "loop_rate_hz": (len(times) - 1) / (times[-1] - times[0]) if len(times) > 1 and times[-1] > times[0] else None,

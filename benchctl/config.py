@@ -89,7 +89,17 @@ class CalibrationConfig(_Strict):
                                   description="tikhonov: regularisation alpha, relative to s_max (0 < alpha <= 1000)")
 
 
+class ReconstructorConfig(_Strict):
+    name: str = Field("linear", pattern=r"^[A-Za-z0-9][A-Za-z0-9_.\-]*$",
+                      description="installed reconstructor (entry-point group benchctl.reconstructors): linear, "
+                                  "truth (simulation only), or a plugin's name")
+    checkpoint: str | None = Field(None, min_length=1, description="the estimator's model file, relative to the "
+                                                                   "config file's folder; null: its default")
+
+
 class LoopConfig(_Strict):
+    reconstructor: ReconstructorConfig = Field(default_factory=ReconstructorConfig,
+                                               description="the estimator: {name, checkpoint}")
     gain: float = Field(0.5, gt=0, le=1, description="integrator gain (0 < g <= 1)")
     leak: float = Field(0.0, ge=0, lt=1, description="integrator leak per frame (0 <= leak < 1)")
     clip_rad: Phase_rad = Field(10.0, gt=0, le=1e3, description="per-mode command clip, rad rms (0 < clip <= 1000)")
@@ -199,7 +209,12 @@ def load_config(path: str | Path | None = None) -> LoadedConfig:
     if simulation is not None:
         # The twin's optics follow the bench's model geometry unless the section says otherwise.
         simulation = _check_simulation({"preset": config.preset, **simulation}, errors)
-    config = config.model_copy(update={**devices, "simulation": simulation})
+    loop = config.loop
+    checkpoint = loop.reconstructor.checkpoint
+    if checkpoint is not None:
+        resolved = _resolve_paths({"checkpoint_file": checkpoint}, config_dir)["checkpoint_file"]
+        loop = loop.model_copy(update={"reconstructor": loop.reconstructor.model_copy(update={"checkpoint": resolved})})
+    config = config.model_copy(update={**devices, "simulation": simulation, "loop": loop})
     return LoadedConfig(config, source, config_dir, tuple(warnings), missing)
 
 

@@ -1,25 +1,34 @@
-"""``benchctl replay FILE``: the summary of a recorded session, recomputed from its images."""
+"""``benchctl replay FILE``: the summary of a recorded session, recomputed from its images;
+with ``--reconstructor`` its WFS frames are estimated again by that reconstructor."""
 
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("file", type=Path, help="an .mcap session written by 'benchctl close-loop'")
+    parser.add_argument("--reconstructor", metavar="NAME",
+                        help="estimate the recorded WFS frames again with this installed reconstructor")
+    parser.add_argument("--checkpoint", type=Path, metavar="FILE", help="model file of that reconstructor")
     parser.add_argument("--json", action="store_true", help="print the summary as one JSON object")
 
 
 def run(args: argparse.Namespace) -> int:
-    from benchctl.close_loop import format_summary
+    from benchctl.report import format_summary, strict_json
     from sessions.reader import SessionReader
     from sessions.summary import summarize
 
     if not args.file.is_file():
         raise FileNotFoundError(f"{args.file}: no such session file")
+    if args.checkpoint is not None and args.reconstructor is None:
+        raise ValueError("--checkpoint needs --reconstructor NAME (the reconstructor that reads it)")
     with SessionReader(args.file) as reader:
         summary = summarize(reader)
-    print(json.dumps(summary) if args.json else format_summary(summary))
+        if args.reconstructor is not None:
+            from benchctl.reestimation import reestimation_summary
+
+            summary["reestimation"] = reestimation_summary(reader, args.reconstructor, args.checkpoint)
+    print(strict_json(summary) if args.json else format_summary(summary))
     return 0

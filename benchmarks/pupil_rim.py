@@ -62,7 +62,7 @@ def remedy(name: str):
     if name.startswith("remove"):
         v = rim_directions(float(name.split()[-1]))
         keep = np.eye(209) - v @ v.T
-        session.make_reconstructor = lambda kind, cal: LinearReconstructor((keep @ make(kind, cal).matrix).astype(np.float32))
+        session.make_reconstructor = lambda name, ctx: LinearReconstructor((keep @ make(name, ctx).matrix).astype(np.float32))
     elif name.startswith("rim leak"):
         v = rim_directions(0.8)
         rim = (v @ v.T).astype(np.float32)

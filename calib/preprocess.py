@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from benchctl.optics.signals import normalized_frame
+from benchctl.optics.signals import network_frame, normalized_frame
 from calib.registration import CameraToModel
 
 
@@ -25,6 +25,11 @@ class Preprocessor:
     def model_frame(self, camera_frame: np.ndarray) -> np.ndarray:
         """(F, F) float32 model-grid frame."""
         return self.resampler.apply(camera_frame, self.dark)
+
+    def network_input(self, camera_frame: np.ndarray) -> np.ndarray:
+        """(F, F) float32 network input of one camera frame: ``network_frame`` of its model-grid
+        frame against the calibration's reference (the input of a ``model_frame`` reconstructor)."""
+        return network_frame(self.model_frame(camera_frame), self.reference)
 
     def signal(self, camera_frame: np.ndarray) -> np.ndarray:
         """(n_valid,) float32 signal of one camera frame."""

@@ -107,9 +107,8 @@ def test_cli_close_loop_then_replay_json(workdir):
     done = subprocess.run([sys.executable, "-m", "benchctl", "close-loop", "--r0", "10cm", "--frames", "30",
                            "--close-at", "10", "--json"], capture_output=True, text=True, env=env, timeout=300)
     assert done.returncode == 0, done.stderr
-    lines = done.stdout.strip().splitlines()
-    live = json.loads(next(line for line in lines if line.startswith("{")))
-    path = next(line.split(": ", 1)[1] for line in lines if line.startswith("recording: "))
+    live = json.loads(done.stdout)  # with --json stdout is the one summary object
+    path = live["recording"]
     replay = subprocess.run([sys.executable, "-m", "benchctl", "replay", path, "--json"], capture_output=True,
                             text=True, env=env, timeout=120)
     assert replay.returncode == 0, replay.stderr
@@ -193,7 +192,7 @@ def test_an_slm_write_error_ends_the_run_cleanly_with_nothing_lost(workdir):
 def test_divergence_opens_the_loop_and_flattens_the_slm(workdir):
     from _drivers_fixtures import sim_bench
     from benchctl.loop.executor import LoopExecutor, LoopSettings
-    from benchctl.loop.truth import ModelGridTruth
+    from benchctl.loop.truth import ModelGridTruth, WavefrontTruth
     from benchctl.reconstructors import LinearReconstructor
     from benchctl.turbulence import TurbulenceSequence, TurbulenceSpec
     from calib.procedure import CalibrationPlan, calibrate, preprocessor_for
@@ -213,7 +212,7 @@ def test_divergence_opens_the_loop_and_flattens_the_slm(workdir):
         settings = LoopSettings(frames=60, close_at_frame=5, gain=1.9, divergence_command_rad=15.0)
         executor = LoopExecutor(bench, preprocessor_for(cal), LinearReconstructor(cal.reconstructor), modes, settings,
                                 bench.science_camera.psf_reference(), turbulence=turbulence,
-                                truth=ModelGridTruth(modes.basis.pupil, preset.subpupil_px, modes))
+                                truth=WavefrontTruth(ModelGridTruth(modes.basis.pupil, preset.subpupil_px, modes), 1))
         result = executor.run()
         assert result.state == "diverged" and "command norm" in result.reason
         assert result.frames_run < 60

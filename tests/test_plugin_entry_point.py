@@ -4,37 +4,17 @@ without that folder it is gone."""
 
 from __future__ import annotations
 
-import os
-import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
+from _plugin_install import benchctl, pip_install_target
 
 FIXTURE = Path(__file__).resolve().parent / "data" / "thirdparty_driver"
 
 
-def benchctl(args: list[str], cwd: Path, pythonpath: Path | None = None) -> subprocess.CompletedProcess:
-    env = dict(os.environ)
-    if pythonpath is not None:
-        env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(pythonpath), env.get("PYTHONPATH")]))
-    return subprocess.run([sys.executable, "-m", "benchctl", *args], cwd=cwd, env=env,
-                          capture_output=True, text=True, timeout=120)
-
-
 @pytest.fixture(scope="module")
 def plugin_dir(tmp_path_factory) -> Path:
-    """The fixture distribution installed with pip into a target folder (built from a copy,
-    so the build leaves nothing in the source tree)."""
-    root = tmp_path_factory.mktemp("plugin")
-    source = shutil.copytree(FIXTURE, root / "src")
-    target = root / "site"
-    done = subprocess.run([sys.executable, "-m", "pip", "install", "--no-deps", "--no-build-isolation",
-                           "--no-index", "--quiet", "--target", str(target), str(source)],
-                          capture_output=True, text=True, timeout=300)
-    assert done.returncode == 0, done.stderr
-    return target
+    return pip_install_target(FIXTURE, tmp_path_factory.mktemp("plugin"))
 
 
 def test_installed_plugin_is_listed(plugin_dir, tmp_path):

@@ -60,6 +60,9 @@ calibration:
   tikhonov_alpha: 1.0e-2       # tikhonov: regularisation, relative to s_max
 
 loop:
+  reconstructor:
+    name: linear               # the estimator (installed reconstructors: linear, truth, plugins')
+    checkpoint: null           # its model file, relative to this file; null: the estimator's default
   gain: 0.5                    # integrator gain (the paper's simulations)
   leak: 0.01                   # integrator leak per frame: without it the partly seen rim ring of the
                                # pupil drifts without bound (static D/r0 = 15: 46 nm at frame 150,

@@ -21,9 +21,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from benchctl.loop.controller import Integrator
-from benchctl.loop.truth import ModelGridTruth
+from benchctl.loop.truth import WavefrontTruth
 from benchctl.optics.psf import peak_strehl
 from benchctl.optics.pupil import weighted_rms
+from benchctl.reconstructors import EstimateError
 from drivers.protocols import DeviceError, DeviceTimeout
 from sessions.summary import INTEGRATION_FRAMES
 
@@ -69,21 +70,24 @@ class LoopResult:
 class LoopExecutor:
     """Runs one loop on an opened bench.
 
-    ``preprocessor``: calib.preprocess.Preprocessor; ``reconstructor``: has ``estimate``;
+    ``preprocessor``: calib.preprocess.Preprocessor; ``reconstructor``: a
+    benchctl.reconstructors.Reconstructor, fed ``preprocessor.signal`` or
+    ``preprocessor.network_input`` of each WFS frame as its ``input_kind`` says;
     ``slm_modes``: calib.slm_modes.SLMModes; ``turbulence``: ``phase(frame, n_px)`` on the
     command grid or None (static bench aberrations only); ``psf_reference``: the
-    diffraction-limited science image; ``truth``: ModelGridTruth where the bench is simulated;
+    diffraction-limited science image; ``truth``: WavefrontTruth where the bench is simulated;
     ``recorder``: sessions.writer.SessionWriter or None; ``on_frame(k, telemetry)`` for progress.
     """
 
     def __init__(self, bench, preprocessor, reconstructor, slm_modes, settings: LoopSettings, psf_reference: np.ndarray,
-                 turbulence=None, truth: ModelGridTruth | None = None, recorder=None, wavelength_m: float = 550e-9,
+                 turbulence=None, truth: WavefrontTruth | None = None, recorder=None, wavelength_m: float = 550e-9,
                  on_frame=None):
         self.bench, self.pre, self.rec, self.modes, self.s = bench, preprocessor, reconstructor, slm_modes, settings
         self.turbulence, self.truth, self.recorder, self.on_frame = turbulence, truth, recorder, on_frame
         self.psf_reference = psf_reference.astype(np.float64)
         self.nm_per_rad = wavelength_m / (2 * math.pi) * 1e9
         self.controller = Integrator(slm_modes.n_modes, settings.gain, settings.leak, settings.clip_rad)
+        self._input = preprocessor.signal if reconstructor.input_kind == "signal" else preprocessor.network_input
 
     def _turbulence_grid(self, k: int) -> np.ndarray:
         g = self.modes.grid_px
@@ -95,8 +99,10 @@ class LoopExecutor:
         s, bench, result = self.s, self.bench, LoopResult()
         closed, open_loop_rms, consecutive_timeouts = False, [], 0
         turb = self._turbulence_grid(0)
-        applied_grid = np.zeros_like(turb)  # correction phase now on the SLM (command grid)
+        self.rec.warm_up()
         bench.slm.write(self.modes.to_slm(turb))
+        if self.truth is not None:
+            self.truth.slm_written(turb, np.zeros_like(turb))
         wfs_frame = None
         try:
             for k in range(s.frames):
@@ -116,20 +122,20 @@ class LoopExecutor:
                     wfs_frame = None
                 t1 = time.perf_counter()
                 t["grab"] = t1 - t0
+                if self.truth is not None:
+                    self.truth.wfs_grabbed(delivered=wfs_frame is not None)
                 estimate = None
                 if wfs_frame is not None:
-                    signal = self.pre.signal(wfs_frame.data)
+                    x = self._input(wfs_frame.data)
                     t2 = time.perf_counter()
                     t["preprocess"] = t2 - t1
-                    estimate = self.rec.estimate(signal)
+                    estimate = self._checked(self.rec.estimate(x))
                     t3 = time.perf_counter()
                     t["estimate"] = t3 - t2
                     if closed:
                         self.controller.update(estimate)
                     t["control"] = time.perf_counter() - t3
                 command = self.controller.command
-                # What the cameras see now: turbulence k + correction written last frame.
-                seen_grid = turb + applied_grid
                 t4 = time.perf_counter()
                 science = bench.science_camera.grab(s.camera_timeout_s)
                 t5 = time.perf_counter()
@@ -142,12 +148,14 @@ class LoopExecutor:
 
                 residual_nm = turbulence_nm = turb_model = residual_model = weight = None
                 if self.truth is not None:
-                    turb_model, turb_weight = self.truth.to_model(turb)
+                    # What the cameras saw: the SLM state this frame's WFS exposure showed.
+                    turb_model, turb_weight = self.truth.model.to_model(self.truth.turbulence)
                     turbulence_nm = weighted_rms(turb_model, turb_weight) * self.nm_per_rad
-                    residual_model, weight = self.truth.to_model(seen_grid)
+                    residual_model, weight = self.truth.residual_model()
                     residual_nm = weighted_rms(residual_model, weight) * self.nm_per_rad
                     if k == 0:
-                        result.fitting_residual_nm = self.truth.fitting_residual_rad(turb) * self.nm_per_rad
+                        result.fitting_residual_nm = (self.truth.model.fitting_residual_rad(self.truth.turbulence)
+                                                      * self.nm_per_rad)
                     if not closed:
                         open_loop_rms.append(residual_nm)
                 command_norm = float(np.linalg.norm(command))
@@ -157,6 +165,8 @@ class LoopExecutor:
                 applied_grid = self.modes.grid_phase(command)
                 turb = self._turbulence_grid(k + 1)
                 bench.slm.write(self.modes.to_slm(turb + applied_grid))
+                if self.truth is not None:
+                    self.truth.slm_written(turb, applied_grid)
                 t7 = time.perf_counter()
                 t["slm_write"] = t7 - t6
                 latency_ms = (t7 - t0) * 1e3
@@ -189,6 +199,8 @@ class LoopExecutor:
             result.state, result.reason = "interrupted", f"interrupted by the user at frame {result.frames_run}"
         except DeviceError as exc:
             result.state, result.reason = "fault", f"device fault at frame {result.frames_run}: {exc}"
+        except EstimateError as exc:
+            result.state, result.reason = "fault", f"estimator fault at frame {result.frames_run}: {exc}"
         finally:
             try:
                 bench.slm.safe_state()
@@ -198,6 +210,14 @@ class LoopExecutor:
         if open_loop_rms:
             result.open_loop_residual_nm = float(np.mean(open_loop_rms))
         return result
+
+    def _checked(self, estimate) -> np.ndarray:
+        estimate = np.asarray(estimate)
+        if estimate.shape != (self.modes.n_modes,) or not np.all(np.isfinite(estimate)):
+            what = f"shape {estimate.shape}" if estimate.shape != (self.modes.n_modes,) else "non-finite values"
+            raise EstimateError(f"reconstructor {self.rec.name!r} returned {what}; expected "
+                                     f"({self.modes.n_modes},) finite modes in rad rms")
+        return estimate.astype(np.float32, copy=False)
 
     def _diverged(self, k, closed, residual_nm, turbulence_nm, command_norm, result) -> str:
         # The residual is compared with this frame's turbulence, not with the open-loop mean:

@@ -3,7 +3,10 @@ because it wrote it (turbulence plus correction), and the best any 209-mode corr
 
 from __future__ import annotations
 
+from collections import deque
+
 import numpy as np
+from scipy.linalg import cho_factor, cho_solve
 
 from benchctl.optics.pupil import circular_pupil, weighted_rms
 from benchctl.optics.resample import resize
@@ -53,14 +56,74 @@ class ModelGridTruth:
     def fit_residual(self, phase: np.ndarray, weight: np.ndarray) -> np.ndarray:
         """(n, n) model-grid ``phase`` minus its ``weight``-ed least-squares fit by the SLM
         modes (and piston) as the model grid sees them; NaN outside the model pupil."""
-        if self._fit_matrix is None:
-            eye = np.eye(self._slm_modes.n_modes, dtype=np.float32)
-            self._fit_matrix = np.stack([self.to_model(self._slm_modes.grid_phase(row))[0][self._ok] for row in eye],
-                                        axis=1).astype(np.float64)
-        values = phase[self._ok].astype(np.float64)
-        sw = np.sqrt(weight[self._ok].astype(np.float64))
-        design = np.column_stack([self._fit_matrix, np.ones_like(values)])
-        coef, *_ = np.linalg.lstsq(design * sw[:, None], values * sw, rcond=None)
+        values, coef, design = self._fit(phase, weight)
         residual = np.full(phase.shape, np.nan)
         residual[self._ok] = values - design @ coef
         return residual
+
+    def modes(self, phase: np.ndarray, weight: np.ndarray) -> np.ndarray:
+        """(n_modes,) float32 rad rms: the SLM-mode coefficients of the ``weight``-ed
+        least-squares fit of the model-grid ``phase`` (piston fitted and left out). A command
+        of minus these removes the fit: the projection a perfect estimator would return."""
+        return self._fit(phase, weight)[1][:-1].astype(np.float32)
+
+    def prepare(self) -> None:
+        """Build the fit's design matrix now (209 model-grid views of the SLM modes)."""
+        if self._fit_matrix is None:
+            eye = np.eye(self._slm_modes.n_modes, dtype=np.float32)
+            modes = np.stack([self.to_model(self._slm_modes.grid_phase(row))[0][self._ok] for row in eye], axis=1)
+            self._fit_matrix = np.column_stack([modes.astype(np.float64), np.ones(int(self._ok.sum()))])
+
+    def _fit(self, phase, weight):
+        self.prepare()
+        design = self._fit_matrix
+        values = phase[self._ok].astype(np.float64)
+        weighted = design * weight[self._ok].astype(np.float64)[:, None]
+        # Normal equations: 4x faster than lstsq's SVD (the truth reconstructor solves one per
+        # frame), and well conditioned, the model-grid modes being nearly orthonormal.
+        coef = cho_solve(cho_factor(weighted.T @ design), weighted.T @ values)
+        return values, coef, design
+
+
+class WavefrontTruth:
+    """The simulated bench's ground truth, frame by frame: what the WFS frame saw.
+
+    The loop reports every SLM write (``slm_written``: the turbulence and the correction on
+    the command grid) and every WFS grab (``wfs_grabbed``); as the twin's light path does, a
+    grab sees the newest write at least ``latency_frames`` grabs old. ``turbulence`` and
+    ``residual`` (command grid, rad) are that state; ``residual_model()`` its model-grid
+    (phase, weight) and ``residual_modes()`` its modal projection (the truth reconstructor),
+    each computed once per grab.
+    """
+
+    def __init__(self, model: ModelGridTruth, latency_frames: int = 0):
+        self.model, self.latency_frames = model, latency_frames
+        self._writes: deque[tuple[np.ndarray, np.ndarray, int]] = deque(maxlen=latency_frames + 2)
+        self._grabs = 0
+        self.turbulence = self.residual = None
+        self._model = self._modes = None
+
+    def slm_written(self, turbulence: np.ndarray, correction: np.ndarray) -> None:
+        self._writes.append((turbulence, correction, self._grabs))
+
+    def wfs_grabbed(self, delivered: bool = True) -> None:
+        """A WFS exposure happened (``delivered``: a frame came back; a timeout advances nothing)."""
+        turbulence, correction, _ = next(
+            (w for w in reversed(self._writes) if self._grabs - w[2] >= self.latency_frames), self._writes[0])
+        self.turbulence, self.residual = turbulence, turbulence + correction
+        self._model = self._modes = None
+        if delivered:
+            self._grabs += 1
+
+    def residual_model(self) -> tuple[np.ndarray, np.ndarray]:
+        if self._model is None:
+            self._model = self.model.to_model(self.residual)
+        return self._model
+
+    def residual_modes(self) -> np.ndarray:
+        if self._modes is None:
+            self._modes = self.model.modes(*self.residual_model())
+        return self._modes
+
+    def prepare(self) -> None:
+        self.model.prepare()

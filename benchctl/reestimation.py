@@ -1,0 +1,84 @@
+"""Re-estimation of a recorded session: its WFS frames through another (or the same) reconstructor.
+
+The recording carries what re-estimation needs: the calibration as an attachment (the
+preprocessing and the linear matrix), the bench config in its metadata, every ``/wfs/image``
+and the estimate the loop computed from it (``/loop/estimate``). Each frame is preprocessed
+exactly as the loop did (``Preprocessor.signal`` or ``Preprocessor.network_input``) and fed to
+the reconstructor; the loop did not see these estimates, so this is open-loop estimation on
+the closed loop's frames.
+"""
+
+from __future__ import annotations
+
+import math
+import tempfile
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+
+from benchctl.config import BenchConfig
+from benchctl.optics.presets import get_preset
+from benchctl.reconstructors import Reconstructor, ReconstructorContext, make_reconstructor
+from calib.calibration_file import Calibration, load_calibration
+from calib.procedure import preprocessor_for
+from sessions import schemas
+from sessions.reader import ImageMessage, SessionReader, SessionReadError
+
+CALIBRATION_ATTACHMENT = "calibration.npz"
+
+
+def recorded_calibration(reader: SessionReader) -> Calibration:
+    data = reader.attachments.get(CALIBRATION_ATTACHMENT)
+    if data is None:
+        raise SessionReadError(f"{reader.path}: no {CALIBRATION_ATTACHMENT} attachment; the frames cannot be "
+                               "preprocessed as the loop did")
+    with tempfile.TemporaryDirectory() as folder:
+        path = Path(folder) / CALIBRATION_ATTACHMENT
+        path.write_bytes(data)
+        return load_calibration(path)
+
+
+def recorded_reconstructor(reader: SessionReader, name: str, checkpoint: Path | None = None,
+                           calibration: Calibration | None = None) -> Reconstructor:
+    """Reconstructor ``name`` built for the recorded bench (no ground truth: a replay has none)."""
+    cal = calibration if calibration is not None else recorded_calibration(reader)
+    config = BenchConfig.model_validate(reader.metadata["config"])
+    context = ReconstructorContext(calibration=cal, checkpoint=checkpoint, preset=get_preset(config.preset),
+                                   simulated=bool(reader.metadata.get("simulated")), truth=None, config=config)
+    return make_reconstructor(name, context)
+
+
+def reestimates(reader: SessionReader, reconstructor: Reconstructor,
+                calibration: Calibration) -> Iterator[tuple[int, np.ndarray, np.ndarray | None]]:
+    """(frame, new estimate (n_modes,), the loop's recorded estimate or None) per recorded WFS frame."""
+    pre = preprocessor_for(calibration)
+    to_input = pre.signal if reconstructor.input_kind == "signal" else pre.network_input
+    reconstructor.warm_up()
+    pending: dict[int, np.ndarray] = {}
+    for message in reader.messages([schemas.WFS_IMAGE, schemas.LOOP_ESTIMATE]):
+        if isinstance(message, ImageMessage):
+            pending[int(message.frame_id)] = np.asarray(reconstructor.estimate(to_input(message.array)), np.float32)
+            continue
+        frame = int(message.data["frame"])
+        new = pending.pop(frame, None)
+        if new is not None:
+            yield frame, new, np.asarray(message.data["modes_rad"], np.float32)
+    for frame, new in sorted(pending.items()):
+        yield frame, new, None
+
+
+def reestimation_summary(reader: SessionReader, name: str, checkpoint: Path | None = None) -> dict:
+    """``reconstructor``, ``frames`` re-estimated, and ``difference_nm_mean``: the mean over
+    frames of the wavefront rms (nm; the modes are orthonormal, so the norm of the modal
+    difference) between the new estimate and the one the loop recorded."""
+    cal = recorded_calibration(reader)
+    rec = recorded_reconstructor(reader, name, checkpoint, cal)
+    nm_per_rad = float(reader.metadata["wavelength_m"]) / (2 * math.pi) * 1e9
+    frames, differences = 0, []
+    for _, new, recorded in reestimates(reader, rec, cal):
+        frames += 1
+        if recorded is not None:
+            differences.append(float(np.linalg.norm(new - recorded)) * nm_per_rad)
+    return {"reconstructor": name, "frames": frames,
+            "difference_nm_mean": float(np.mean(differences)) if differences else None}

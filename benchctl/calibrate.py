@@ -12,11 +12,19 @@ from benchctl.optics.units import argparse_type, parse_phase_rad, whole_number
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", metavar="FILE", help="bench config (default: the packaged sim.yaml)")
-    parser.add_argument("--modes", type=whole_number(1), help="Noll modes j = 2 .. modes+1 (default: the config's, 209)")
-    parser.add_argument("--amplitude", type=argparse_type(parse_phase_rad, positive=True), metavar="PHASE",
-                        help="push-pull amplitude per mode: 0.1rad, 0.1 (default: the config's)")
+    parser.add_argument(
+        "--modes", type=whole_number(1), help="Noll modes j = 2 .. modes+1 (default: the config's, 209)"
+    )
+    parser.add_argument(
+        "--amplitude",
+        type=argparse_type(parse_phase_rad, positive=True),
+        metavar="PHASE",
+        help="push-pull amplitude per mode: 0.1rad, 0.1 (default: the config's)",
+    )
     parser.add_argument("--averages", type=whole_number(1), help="frames averaged per push and per pull")
-    parser.add_argument("--out", type=Path, metavar="FILE", help="calibration file (default: <data_dir>/calibrations/<id>.npz)")
+    parser.add_argument(
+        "--out", type=Path, metavar="FILE", help="calibration file (default: <data_dir>/calibrations/<id>.npz)"
+    )
     parser.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
 
 
@@ -42,8 +50,10 @@ def calibrate_bench(loaded, out: Path | None = None, plots: bool = True, log=pri
     cal.save(path)
     m = cal.metadata
     log(f"calibration written to {path}")
-    log(f"  valid pixels {m['n_valid']}, modes {m['n_modes']} ({m['modes_kept']} kept, {m['method']}), "
-        f"condition number {m['condition_number']:.1f}, {time.perf_counter() - started:.1f} s")
+    log(
+        f"  valid pixels {m['n_valid']}, modes {m['n_modes']} ({m['modes_kept']} kept, {m['method']}), "
+        f"condition number {m['condition_number']:.1f}, {time.perf_counter() - started:.1f} s"
+    )
     if plots:
         from benchctl.calibration_plots import write_calibration_plots
 
@@ -58,6 +68,12 @@ def run(args: argparse.Namespace) -> int:
     loaded = load_config(args.config)
     for warning in loaded.warnings:
         print(f"benchctl: warning: {warning}")
-    calibrate_bench(loaded, args.out, plots=not args.no_plots, n_modes=args.modes, amplitude_rad=args.amplitude,
-                    averages=args.averages)
+    calibrate_bench(
+        loaded,
+        args.out,
+        plots=not args.no_plots,
+        n_modes=args.modes,
+        amplitude_rad=args.amplitude,
+        averages=args.averages,
+    )
     return 0

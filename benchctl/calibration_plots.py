@@ -26,8 +26,10 @@ def write_calibration_plots(cal, folder: Path) -> list[Path]:
     half = reg.scale * reg.frame_px / 2
     ax.set_xlim(cx - 1.2 * half, cx + 1.2 * half)
     ax.set_ylim(cy + 1.2 * half, cy - 1.2 * half)
-    ax.set_title(f"registration: centre ({cx:.2f}, {cy:.2f}) px, r = {reg.radius_px:.2f} px, "
-                 f"rot {reg.rotation_deg:+.3f}°", fontsize=9)
+    ax.set_title(
+        f"registration: centre ({cx:.2f}, {cy:.2f}) px, r = {reg.radius_px:.2f} px, rot {reg.rotation_deg:+.3f}°",
+        fontsize=9,
+    )
     paths.append(folder / "registration.png")
     fig.savefig(paths[-1])
 

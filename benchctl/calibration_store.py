@@ -23,14 +23,26 @@ def plan_from_config(loaded, **overrides) -> CalibrationPlan:
     """The calibration plan of a loaded bench config; ``overrides`` (not None) replace config values."""
     cfg = loaded.config
     c = cfg.calibration
-    values = dict(n_modes=c.modes, amplitude_rad=c.amplitude_rad, averages=c.averages, settle_frames=c.settle_frames,
-                  method=c.method, rcond=c.rcond, tikhonov_alpha=c.tikhonov_alpha)
+    values = dict(
+        n_modes=c.modes,
+        amplitude_rad=c.amplitude_rad,
+        averages=c.averages,
+        settle_frames=c.settle_frames,
+        method=c.method,
+        rcond=c.rcond,
+        tikhonov_alpha=c.tikhonov_alpha,
+    )
     values.update({k: v for k, v in overrides.items() if v is not None})
     # The registration template needs the sensor's modulation: the twin's is in its
     # simulation section; the real PULPOS pyramid is not modulated.
     modulation = float((cfg.simulation or {}).get("modulation_lambda_over_d", 0.0))
-    return CalibrationPlan(preset=get_preset(cfg.preset), wavelength_m=cfg.telescope.wavelength_m,
-                           template_modulation_lambda_over_d=modulation, config_hash=loaded.hash, **values)
+    return CalibrationPlan(
+        preset=get_preset(cfg.preset),
+        wavelength_m=cfg.telescope.wavelength_m,
+        template_modulation_lambda_over_d=modulation,
+        config_hash=loaded.hash,
+        **values,
+    )
 
 
 def _same_plan(recorded: dict, plan: CalibrationPlan | None) -> bool:
@@ -38,7 +50,16 @@ def _same_plan(recorded: dict, plan: CalibrationPlan | None) -> bool:
     inversion) is not the one the config asks for, even on the same bench."""
     if plan is None:
         return True
-    keys = ("n_modes", "amplitude_rad", "averages", "settle_frames", "method", "rcond", "tikhonov_alpha", "mode_grid_px")
+    keys = (
+        "n_modes",
+        "amplitude_rad",
+        "averages",
+        "settle_frames",
+        "method",
+        "rcond",
+        "tikhonov_alpha",
+        "mode_grid_px",
+    )
     return all(recorded.get(k) == getattr(plan, k) for k in keys)
 
 
@@ -54,7 +75,10 @@ def find_calibration(loaded, geometry: dict, plan: CalibrationPlan | None = None
             cal = load_calibration(path)
         except CalibrationError:
             continue
-        if (cal.metadata.get("config_hash") == loaded.hash and not check_compatible(cal, geometry)
-                and _same_plan(cal.metadata.get("plan", {}), plan)):
+        if (
+            cal.metadata.get("config_hash") == loaded.hash
+            and not check_compatible(cal, geometry)
+            and _same_plan(cal.metadata.get("plan", {}), plan)
+        ):
             return path
     return None

@@ -66,8 +66,11 @@ class DriversCommand:
     @staticmethod
     def add_arguments(parser: argparse.ArgumentParser) -> None:
         actions = parser.add_subparsers(dest="action", metavar="ACTION", required=True)
-        actions.add_parser("list", help="list installed drivers (imports each, opens none)",
-                           description="List the drivers installed in entry-point group benchctl.drivers.")
+        actions.add_parser(
+            "list",
+            help="list installed drivers (imports each, opens none)",
+            description="List the drivers installed in entry-point group benchctl.drivers.",
+        )
 
     @staticmethod
     def run(args: argparse.Namespace) -> int:
@@ -82,12 +85,14 @@ class DriversCommand:
                 broken += 1
                 rows.append((name, "?", info.distribution, f"BROKEN: {exc}"))
         if len(rows) == 1:
-            print("benchctl: error: no drivers installed; install benchctl (pip install -e .) for the simulated "
-                  "ones", file=sys.stderr)
+            print(
+                "benchctl: error: no drivers installed; install benchctl (pip install -e .) for the simulated ones",
+                file=sys.stderr,
+            )
             return 1
         widths = [max(len(row[i]) for row in rows) for i in range(3)]
         for row in rows:
-            print("  ".join(cell.ljust(width) for cell, width in zip(row, widths)) + "  " + row[3])
+            print("  ".join(cell.ljust(width) for cell, width in zip(row[:3], widths, strict=True)) + "  " + row[3])
         return 1 if broken else 0
 
 
@@ -97,13 +102,17 @@ class ConfigCommand:
     @staticmethod
     def add_arguments(parser: argparse.ArgumentParser) -> None:
         actions = parser.add_subparsers(dest="action", metavar="ACTION", required=True)
-        validate = actions.add_parser("validate", help="check a bench config without opening any device",
-                                      description="Check a bench config, its drivers' settings and its simulation "
-                                                  "section; no device is opened.")
+        validate = actions.add_parser(
+            "validate",
+            help="check a bench config without opening any device",
+            description="Check a bench config, its drivers' settings and its simulation section; no device is opened.",
+        )
         validate.add_argument("file", metavar="FILE", help="bench config (.yaml)")
-        show = actions.add_parser("show", help="print a bench config as YAML with every default filled in",
-                                  description="Print the validated config as YAML, defaults filled in and "
-                                              "paths resolved.")
+        show = actions.add_parser(
+            "show",
+            help="print a bench config as YAML with every default filled in",
+            description="Print the validated config as YAML, defaults filled in and paths resolved.",
+        )
         show.add_argument("file", metavar="FILE", nargs="?", help="bench config (default: the packaged sim.yaml)")
 
     @staticmethod
@@ -121,8 +130,7 @@ class ConfigCommand:
         else:
             config = loaded.config
             note = f", {len(loaded.warnings)} warning(s)" if loaded.warnings else ""
-            print(f"{loaded.source}: ok: bench {config.name!r}, preset {config.preset}, "
-                  f"hash {loaded.hash[:12]}{note}")
+            print(f"{loaded.source}: ok: bench {config.name!r}, preset {config.preset}, hash {loaded.hash[:12]}{note}")
         return 0
 
 

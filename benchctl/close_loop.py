@@ -13,8 +13,15 @@ import argparse
 import json
 from pathlib import Path
 
-from benchctl.optics.units import (argparse_type, number_in, parse_frequency_hz, parse_length_m, parse_list,
-                                   parse_speed_m_s, whole_number)
+from benchctl.optics.units import (
+    argparse_type,
+    number_in,
+    parse_frequency_hz,
+    parse_length_m,
+    parse_list,
+    parse_speed_m_s,
+    whole_number,
+)
 
 EXIT = {"completed": 0, "diverged": 3, "interrupted": 130, "fault": 1}
 
@@ -30,8 +37,13 @@ def _wind(text: str) -> list[float]:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--r0", type=argparse_type(parse_length_m, positive=True), required=True, metavar="LENGTH",
-                        help="Fried parameter at 550 nm: 6cm, 0.06, 60mm")
+    parser.add_argument(
+        "--r0",
+        type=argparse_type(parse_length_m, positive=True),
+        required=True,
+        metavar="LENGTH",
+        help="Fried parameter at 550 nm: 6cm, 0.06, 60mm",
+    )
     parser.add_argument("--config", metavar="FILE", help="bench config (default: the packaged sim.yaml)")
     parser.add_argument("--reconstructor", default="linear", help="estimator: linear (default)")
     parser.add_argument("--gain", type=number_in(1e-6, 1.0), help="integrator gain (default: the config's)")
@@ -39,14 +51,28 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--frames", type=whole_number(1), help="frames to run")
     parser.add_argument("--close-at", type=whole_number(0), help="frame at which the loop closes")
     noise = parser.add_mutually_exclusive_group()
-    noise.add_argument("--snr", type=number_in(1e-3, 1e6), help="WFS signal-to-noise ratio (paper's definition; simulated bench)")
+    noise.add_argument(
+        "--snr", type=number_in(1e-3, 1e6), help="WFS signal-to-noise ratio (paper's definition; simulated bench)"
+    )
     noise.add_argument("--mag", type=number_in(-30, 40), help="source magnitude (simulated bench)")
-    parser.add_argument("--wind", type=_wind, metavar="SPEEDS", help="layer speeds, e.g. 5,10m/s; 0 = frozen turbulence")
-    parser.add_argument("--rate", type=argparse_type(parse_frequency_hz, positive=True), metavar="FREQ",
-                        help="loop rate of the turbulence sequence, e.g. 250Hz")
-    parser.add_argument("--calibration", type=Path, metavar="FILE", help="calibration file (default: newest matching one)")
-    parser.add_argument("--out", type=Path, metavar="FILE", help="recording (default: <data_dir>/recordings/<stamp>.mcap)")
-    parser.add_argument("--seed", type=whole_number(0), help="turbulence seed (default: the config's simulation seed or 0)")
+    parser.add_argument(
+        "--wind", type=_wind, metavar="SPEEDS", help="layer speeds, e.g. 5,10m/s; 0 = frozen turbulence"
+    )
+    parser.add_argument(
+        "--rate",
+        type=argparse_type(parse_frequency_hz, positive=True),
+        metavar="FREQ",
+        help="loop rate of the turbulence sequence, e.g. 250Hz",
+    )
+    parser.add_argument(
+        "--calibration", type=Path, metavar="FILE", help="calibration file (default: newest matching one)"
+    )
+    parser.add_argument(
+        "--out", type=Path, metavar="FILE", help="recording (default: <data_dir>/recordings/<stamp>.mcap)"
+    )
+    parser.add_argument(
+        "--seed", type=whole_number(0), help="turbulence seed (default: the config's simulation seed or 0)"
+    )
     parser.add_argument("--no-record", action="store_true", help="run without recording")
     parser.add_argument("--json", action="store_true", help="print the summary as one JSON object")
 
@@ -54,10 +80,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from benchctl.closed_loop_session import LoopRequest, run_session
 
-    request = LoopRequest(r0_550_m=args.r0, config=args.config, reconstructor=args.reconstructor, gain=args.gain,
-                          leak=args.leak, frames=args.frames, close_at=args.close_at, snr=args.snr, magnitude=args.mag,
-                          wind_m_s=args.wind, rate_hz=args.rate, calibration=args.calibration, out=args.out,
-                          seed=args.seed, record=not args.no_record)
+    request = LoopRequest(
+        r0_550_m=args.r0,
+        config=args.config,
+        reconstructor=args.reconstructor,
+        gain=args.gain,
+        leak=args.leak,
+        frames=args.frames,
+        close_at=args.close_at,
+        snr=args.snr,
+        magnitude=args.mag,
+        wind_m_s=args.wind,
+        rate_hz=args.rate,
+        calibration=args.calibration,
+        out=args.out,
+        seed=args.seed,
+        record=not args.no_record,
+    )
     outcome = run_session(request, log=print, progress=True)
     summary = outcome.summary
     if args.json:
@@ -67,8 +106,10 @@ def run(args: argparse.Namespace) -> int:
     if outcome.path is not None:
         print(f"recording: {outcome.path}")
     if outcome.result.state != "completed":
-        print(f"benchctl: error: loop {outcome.result.state}: {outcome.result.reason}; the SLM was left flat"
-              + (f" and the recording {outcome.path} is complete up to that frame" if outcome.path else ""))
+        print(
+            f"benchctl: error: loop {outcome.result.state}: {outcome.result.reason}; the SLM was left flat"
+            + (f" and the recording {outcome.path} is complete up to that frame" if outcome.path else "")
+        )
     return EXIT[outcome.result.state]
 
 

@@ -94,8 +94,10 @@ def _resolve_calibration(loaded, request, bench, plan, log) -> Path | None:
     if found is not None:
         return found
     if loaded.config.simulation is None:
-        raise CalibrationError("no calibration for this bench under "
-                               f"{data_dir(loaded) / 'calibrations'}; run 'benchctl calibrate --config ...' first")
+        raise CalibrationError(
+            "no calibration for this bench under "
+            f"{data_dir(loaded) / 'calibrations'}; run 'benchctl calibrate --config ...' first"
+        )
     return None
 
 
@@ -116,9 +118,17 @@ def run_session(request: LoopRequest, log=print, progress: bool = False, on_fram
     directions = lc.wind_directions_deg if len(lc.wind_directions_deg) == len(wind) else [0.0] * len(wind)
     rate = request.rate_hz or lc.rate_hz
     seed = request.seed if request.seed is not None else int((cfg.simulation or {}).get("seed", 0))
-    spec = TurbulenceSpec(r0_550_m=request.r0_550_m, wavelength_m=cfg.telescope.wavelength_m,
-                          diameter_m=cfg.telescope.diameter_m, wind_speeds_m_s=tuple(wind),
-                          wind_directions_deg=tuple(directions), L0_m=lc.L0_m, rate_hz=rate, frames=frames, seed=seed)
+    spec = TurbulenceSpec(
+        r0_550_m=request.r0_550_m,
+        wavelength_m=cfg.telescope.wavelength_m,
+        diameter_m=cfg.telescope.diameter_m,
+        wind_speeds_m_s=tuple(wind),
+        wind_directions_deg=tuple(directions),
+        L0_m=lc.L0_m,
+        rate_hz=rate,
+        frames=frames,
+        seed=seed,
+    )
     plan = plan_from_config(loaded)
     turbulence = TurbulenceSequence(spec)
 
@@ -140,20 +150,29 @@ def run_session(request: LoopRequest, log=print, progress: bool = False, on_fram
     elif request.snr is not None:
         rows, _ = open_bench(loaded).slm.pupil_slices
         modes_probe = SLMModes(rows.stop - rows.start, cal.metadata["n_modes"], cal.metadata["mode_grid_px"])
-        magnitude = magnitude_for_snr(loaded, cal, modes_probe.to_slm(turbulence.phase(0, modes_probe.grid_px)), request.snr)
+        magnitude = magnitude_for_snr(
+            loaded, cal, modes_probe.to_slm(turbulence.phase(0, modes_probe.grid_px)), request.snr
+        )
         log(f"source magnitude {magnitude:.2f} gives WFS SNR {request.snr:g}")
         loaded = with_simulation(loaded, magnitude=magnitude)
 
-    settings = LoopSettings(frames=frames, rate_hz=rate, close_at_frame=close_at,
-                            gain=request.gain if request.gain is not None else lc.gain,
-                            leak=request.leak if request.leak is not None else lc.leak,
-                            clip_rad=lc.clip_rad, divergence_residual_ratio=lc.divergence_residual_ratio,
-                            divergence_command_rad=lc.divergence_command_rad)
+    settings = LoopSettings(
+        frames=frames,
+        rate_hz=rate,
+        close_at_frame=close_at,
+        gain=request.gain if request.gain is not None else lc.gain,
+        leak=request.leak if request.leak is not None else lc.leak,
+        clip_rad=lc.clip_rad,
+        divergence_residual_ratio=lc.divergence_residual_ratio,
+        divergence_command_rad=lc.divergence_command_rad,
+    )
     with open_bench(loaded) as bench:
         problems = check_compatible(cal, bench_geometry(bench, plan))
         if problems:
-            raise CalibrationError(f"{cal_path}: calibration does not match this bench: {'; '.join(problems)}; "
-                                   "recalibrate with 'benchctl calibrate'")
+            raise CalibrationError(
+                f"{cal_path}: calibration does not match this bench: {'; '.join(problems)}; "
+                "recalibrate with 'benchctl calibrate'"
+            )
         if request.magnitude is None and request.snr is None:
             _check_registration(bench, cal, cal_path, plan, log)
         rows, _ = bench.slm.pupil_slices
@@ -164,8 +183,9 @@ def run_session(request: LoopRequest, log=print, progress: bool = False, on_fram
         if request.record:
             from sessions.writer import SessionWriter
 
-            path = request.out or data_dir(loaded) / "recordings" / (
-                f"{datetime.now(timezone.utc):%Y%m%dT%H%M%SZ}-r0-{request.r0_550_m * 100:g}cm-{request.reconstructor}.mcap")
+            stamp = f"{datetime.now(timezone.utc):%Y%m%dT%H%M%SZ}"
+            name = f"{stamp}-r0-{request.r0_550_m * 100:g}cm-{request.reconstructor}.mcap"
+            path = request.out or data_dir(loaded) / "recordings" / name
             path.parent.mkdir(parents=True, exist_ok=True)
             metadata = _metadata(loaded, cal, request, settings, spec, plan)
             recorder = SessionWriter(path, metadata, compression=request.compression)
@@ -179,9 +199,19 @@ def run_session(request: LoopRequest, log=print, progress: bool = False, on_fram
                 if k % 25 == 0:
                     bar.set_postfix(state=telemetry["state"], SR=f"{telemetry['strehl']:.3f}", refresh=False)
 
-        executor = LoopExecutor(bench, preprocessor_for(cal), make_reconstructor(request.reconstructor, cal), modes,
-                                settings, psf_reference, turbulence=turbulence, truth=truth, recorder=recorder,
-                                wavelength_m=cfg.telescope.wavelength_m, on_frame=each_frame)
+        executor = LoopExecutor(
+            bench,
+            preprocessor_for(cal),
+            make_reconstructor(request.reconstructor, cal),
+            modes,
+            settings,
+            psf_reference,
+            turbulence=turbulence,
+            truth=truth,
+            recorder=recorder,
+            wavelength_m=cfg.telescope.wavelength_m,
+            on_frame=each_frame,
+        )
         try:
             if recorder is not None:
                 recorder.open()
@@ -206,16 +236,20 @@ def run_session(request: LoopRequest, log=print, progress: bool = False, on_fram
 def _report_drops(stats, path: Path, log) -> None:
     """Say what the recording lost to back-pressure (the writer process fell behind the loop)."""
     if stats.dropped_essential or stats.dropped_droppable:
-        log(f"benchctl: warning: {path}: the recording dropped {stats.dropped_essential + stats.dropped_droppable} "
+        log(
+            f"benchctl: warning: {path}: the recording dropped {stats.dropped_essential + stats.dropped_droppable} "
             f"messages ({stats.dropped_droppable} of them the decimated /slm/phase): the writer fell behind the loop "
-            "or a message did not fit its buffer; record at a lower frame rate or to a faster disk")
+            "or a message did not fit its buffer; record at a lower frame rate or to a faster disk"
+        )
 
 
 def _check_registration(bench, cal, cal_path, plan, log) -> None:
     drift, problems = check_registration(cal, current_registration(bench, plan, cal.dark))
     if problems:
-        raise CalibrationError(f"{cal_path}: the pupils moved since calibration: {'; '.join(problems)}; "
-                               "recalibrate with 'benchctl calibrate'")
+        raise CalibrationError(
+            f"{cal_path}: the pupils moved since calibration: {'; '.join(problems)}; "
+            "recalibrate with 'benchctl calibrate'"
+        )
     log(f"calibration {cal.id}: registration drift {drift['shift_px']:.3f} px, {drift['rotation_deg']:+.3f} deg")
 
 
@@ -223,8 +257,10 @@ def _psf_reference(bench) -> np.ndarray:
     from drivers.protocols import PSFReference
 
     if not isinstance(bench.science_camera, PSFReference):
-        raise ValueError(f"science camera {bench.science_camera.serial} gives no diffraction-limited reference PSF; "
-                         "a real science camera needs one measured or modelled on its pixel grid")
+        raise ValueError(
+            f"science camera {bench.science_camera.serial} gives no diffraction-limited reference PSF; "
+            "a real science camera needs one measured or modelled on its pixel grid"
+        )
     return np.asarray(bench.science_camera.psf_reference(), np.float64)
 
 
@@ -239,17 +275,32 @@ def _metadata(loaded, cal, request, settings, spec, plan) -> dict:
 
     import benchctl
 
-    return {"config": loaded.config.model_dump(mode="json"), "config_source": loaded.source,
-            "calibration_id": cal.id, "reconstructor": request.reconstructor, "gain": settings.gain,
-            "leak": settings.leak, "r0_m": request.r0_550_m, "close_frame": settings.close_at_frame,
-            "frames": settings.frames, "rate_hz": settings.rate_hz, "wind_speeds_m_s": list(spec.wind_speeds_m_s),
-            "wind_directions_deg": list(spec.wind_directions_deg), "seed": spec.seed, "snr": request.snr,
-            "magnitude": (loaded.config.simulation or {}).get("source", {}).get("magnitude"),
-            "wavelength_m": loaded.config.telescope.wavelength_m,
-            "pupil_pixel_scale_m": loaded.config.telescope.diameter_m / plan.preset.subpupil_px,
-            "simulated": loaded.config.simulation is not None,
-            "versions": {"benchctl": benchctl.__version__, "numpy": np.__version__, "mcap": getattr(mcap, "__version__", "?"),
-                         "python": sys.version.split()[0]}}
+    return {
+        "config": loaded.config.model_dump(mode="json"),
+        "config_source": loaded.source,
+        "calibration_id": cal.id,
+        "reconstructor": request.reconstructor,
+        "gain": settings.gain,
+        "leak": settings.leak,
+        "r0_m": request.r0_550_m,
+        "close_frame": settings.close_at_frame,
+        "frames": settings.frames,
+        "rate_hz": settings.rate_hz,
+        "wind_speeds_m_s": list(spec.wind_speeds_m_s),
+        "wind_directions_deg": list(spec.wind_directions_deg),
+        "seed": spec.seed,
+        "snr": request.snr,
+        "magnitude": (loaded.config.simulation or {}).get("source", {}).get("magnitude"),
+        "wavelength_m": loaded.config.telescope.wavelength_m,
+        "pupil_pixel_scale_m": loaded.config.telescope.diameter_m / plan.preset.subpupil_px,
+        "simulated": loaded.config.simulation is not None,
+        "versions": {
+            "benchctl": benchctl.__version__,
+            "numpy": np.__version__,
+            "mcap": getattr(mcap, "__version__", "?"),
+            "python": sys.version.split()[0],
+        },
+    }
 
 
 def live_summary(result: LoopResult, request: LoopRequest, settings: LoopSettings, psf_reference: np.ndarray) -> dict:
@@ -259,16 +310,24 @@ def live_summary(result: LoopResult, request: LoopRequest, settings: LoopSetting
     residual = [r for r in (result.residual_nm[closed:] if closed is not None else []) if r is not None]
     times = result.frame_times_s
     return {
-        "frames": result.frames_run, "closed_at": closed, "r0_m": request.r0_550_m,
-        "reconstructor": request.reconstructor, "gain": settings.gain,
+        "frames": result.frames_run,
+        "closed_at": closed,
+        "r0_m": request.r0_550_m,
+        "reconstructor": request.reconstructor,
+        "gain": settings.gain,
         "strehl_mean_closed": float(np.mean(strehl)) if strehl else None,
         "residual_rms_nm_mean_closed": float(np.mean(residual)) if residual else None,
         "loop_rate_hz": (len(times) - 1) / (times[-1] - times[0]) if len(times) > 1 and times[-1] > times[0] else None,
         "latency_ms_p50": float(np.percentile(result.latency_ms, 50)) if result.latency_ms else None,
         "latency_ms_p99": float(np.percentile(result.latency_ms, 99)) if result.latency_ms else None,
         "dropped_frames": result.dropped_frames,
-        "strehl_integrated": (peak_strehl(result.integrated_science, psf_reference, frames=result.integrated_frames)
-                              if result.integrated_science is not None else None),
-        "fitting_residual_nm": result.fitting_residual_nm, "open_loop_residual_nm": result.open_loop_residual_nm,
-        "state": result.state, "reason": result.reason,
+        "strehl_integrated": (
+            peak_strehl(result.integrated_science, psf_reference, frames=result.integrated_frames)
+            if result.integrated_science is not None
+            else None
+        ),
+        "fitting_residual_nm": result.fitting_residual_nm,
+        "open_loop_residual_nm": result.open_loop_residual_nm,
+        "state": result.state,
+        "reason": result.reason,
     }

@@ -46,10 +46,12 @@ class ConfigError(ValueError):
     """A config that cannot be used; the message is one line naming the file, the key and the fix."""
 
 
-Speeds_m_s = Annotated[list[Annotated[float, Field(ge=0, le=100)]],
-                       BeforeValidator(lambda v: parse_list(v, parse_speed_m_s))]
-Angles_deg = Annotated[list[Annotated[float, Field(ge=-360, le=360)]],
-                       BeforeValidator(lambda v: parse_list(v, parse_angle_deg))]
+Speeds_m_s = Annotated[
+    list[Annotated[float, Field(ge=0, le=100)]], BeforeValidator(lambda v: parse_list(v, parse_speed_m_s))
+]
+Angles_deg = Annotated[
+    list[Annotated[float, Field(ge=-360, le=360)]], BeforeValidator(lambda v: parse_list(v, parse_angle_deg))
+]
 
 
 class _Strict(BaseModel):
@@ -58,17 +60,25 @@ class _Strict(BaseModel):
 
 class TelescopeConfig(_Strict):
     diameter_m: Length_m = Field(1.5, gt=0, le=50, description="telescope pupil diameter, m (0 < D <= 50 m)")
-    wavelength_m: Length_m = Field(550e-9, ge=300e-9, le=3e-6, description="WFS wavelength, m (300 nm to 3 um); "
-                                                                           "model phases are rad at this wavelength")
-    central_obstruction: float = Field(0.0, ge=0, lt=1,
-                                       description="central obstruction, fraction of the diameter (0 <= x < 1)")
+    wavelength_m: Length_m = Field(
+        550e-9,
+        ge=300e-9,
+        le=3e-6,
+        description="WFS wavelength, m (300 nm to 3 um); model phases are rad at this wavelength",
+    )
+    central_obstruction: float = Field(
+        0.0, ge=0, lt=1, description="central obstruction, fraction of the diameter (0 <= x < 1)"
+    )
 
 
 class DeviceConfig(_Strict):
-    driver: str = Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.\-]*$",
-                        description="installed driver name, as `benchctl drivers list` shows it")
-    settings: dict[str, Any] = Field(default_factory=dict,
-                                     description="the driver's own settings, checked by the driver")
+    driver: str = Field(
+        pattern=r"^[A-Za-z0-9][A-Za-z0-9_.\-]*$",
+        description="installed driver name, as `benchctl drivers list` shows it",
+    )
+    settings: dict[str, Any] = Field(
+        default_factory=dict, description="the driver's own settings, checked by the driver"
+    )
 
     @field_validator("settings", mode="before")
     @classmethod
@@ -78,15 +88,18 @@ class DeviceConfig(_Strict):
 
 class CalibrationConfig(_Strict):
     modes: int = Field(209, ge=1, le=860, description="Noll modes j = 2 .. modes+1 to calibrate (1 to 860)")
-    amplitude_rad: Phase_rad = Field(0.1, gt=0, le=math.pi,
-                                     description="push-pull amplitude, rad rms per mode (0 < a <= pi)")
+    amplitude_rad: Phase_rad = Field(
+        0.1, gt=0, le=math.pi, description="push-pull amplitude, rad rms per mode (0 < a <= pi)"
+    )
     averages: int = Field(1, ge=1, le=1000, description="frames averaged per push and per pull (1 to 1000)")
     settle_frames: int = Field(1, ge=0, le=1000, description="frames discarded after each SLM write (0 to 1000)")
     method: Literal["tsvd", "tikhonov"] = Field("tsvd", description="reconstructor inversion: 'tsvd' or 'tikhonov'")
-    rcond: float = Field(1e-3, gt=0, lt=1,
-                         description="tsvd: singular values below rcond * s_max are dropped (0 < rcond < 1)")
-    tikhonov_alpha: float = Field(1e-2, gt=0, le=1e3,
-                                  description="tikhonov: regularisation alpha, relative to s_max (0 < alpha <= 1000)")
+    rcond: float = Field(
+        1e-3, gt=0, lt=1, description="tsvd: singular values below rcond * s_max are dropped (0 < rcond < 1)"
+    )
+    tikhonov_alpha: float = Field(
+        1e-2, gt=0, le=1e3, description="tikhonov: regularisation alpha, relative to s_max (0 < alpha <= 1000)"
+    )
 
 
 class LoopConfig(_Strict):
@@ -96,39 +109,56 @@ class LoopConfig(_Strict):
     close_at_frame: int = Field(100, ge=0, le=10**7, description="frame at which the loop closes")
     frames: int = Field(1000, ge=1, le=10**7, description="frames per loop run (1 to 1e7)")
     rate_hz: Frequency_hz = Field(250.0, gt=0, le=1e4, description="loop rate, Hz (0 < f <= 10 kHz)")
-    wind_speeds_m_s: Speeds_m_s = Field([5.0, 10.0], min_length=1, max_length=10,
-                                        description="frozen-flow layer speeds, m/s (one per layer, 0 to 100 m/s)")
-    wind_directions_deg: Angles_deg = Field([0.0, 90.0], min_length=1, max_length=10,
-                                            description="frozen-flow layer directions, deg (one per layer)")
+    wind_speeds_m_s: Speeds_m_s = Field(
+        [5.0, 10.0],
+        min_length=1,
+        max_length=10,
+        description="frozen-flow layer speeds, m/s (one per layer, 0 to 100 m/s)",
+    )
+    wind_directions_deg: Angles_deg = Field(
+        [0.0, 90.0], min_length=1, max_length=10, description="frozen-flow layer directions, deg (one per layer)"
+    )
     L0_m: Length_m = Field(25.0, gt=0, le=1e4, description="turbulence outer scale, m (0 < L0 <= 10 km)")
     divergence_residual_ratio: float = Field(
-        1.5, gt=1, le=100, description="simulated bench: open the loop when the residual rms passes this multiple "
-                                       "of the uncorrected turbulence rms of the same frame (the truth is known only in simulation)")
-    divergence_command_rad: Phase_rad = Field(50.0, gt=0, le=1e4,
-                                              description="open the loop when the command norm passes this, rad")
+        1.5,
+        gt=1,
+        le=100,
+        description="simulated bench: open the loop when the residual rms passes this multiple "
+        "of the uncorrected turbulence rms of the same frame (the truth is known only in simulation)",
+    )
+    divergence_command_rad: Phase_rad = Field(
+        50.0, gt=0, le=1e4, description="open the loop when the command norm passes this, rad"
+    )
 
     @model_validator(mode="after")
-    def _one_direction_per_layer(self) -> "LoopConfig":
+    def _one_direction_per_layer(self) -> LoopConfig:
         if len(self.wind_speeds_m_s) != len(self.wind_directions_deg):
-            raise ValueError(f"wind_speeds_m_s has {len(self.wind_speeds_m_s)} layers but wind_directions_deg has "
-                             f"{len(self.wind_directions_deg)}; give one direction per speed")
+            raise ValueError(
+                f"wind_speeds_m_s has {len(self.wind_speeds_m_s)} layers but wind_directions_deg has "
+                f"{len(self.wind_directions_deg)}; give one direction per speed"
+            )
         return self
 
 
 class BenchConfig(_Strict):
     name: str = Field(min_length=1, max_length=100, description="bench name, written into calibrations and recordings")
     preset: Literal["compact", "paper"] = Field(
-        "compact", description="model geometry: 'compact' (40 px sub-pupils) or 'paper' (68 px)")
+        "compact", description="model geometry: 'compact' (40 px sub-pupils) or 'paper' (68 px)"
+    )
     telescope: TelescopeConfig = Field(default_factory=TelescopeConfig)
     slm: DeviceConfig
     wfs_camera: DeviceConfig
     science_camera: DeviceConfig
     simulation: dict[str, Any] | None = Field(
-        None, description="the simulated twin's settings (drivers.sim.light_path); absent for a real bench")
+        None, description="the simulated twin's settings (drivers.sim.light_path); absent for a real bench"
+    )
     calibration: CalibrationConfig = Field(default_factory=CalibrationConfig)
     loop: LoopConfig = Field(default_factory=LoopConfig)
-    data_dir: str = Field("benchctl-data", min_length=1, description="folder for calibrations, recordings and "
-                                                                     "plots, relative to the working directory")
+    data_dir: str = Field(
+        "benchctl-data",
+        min_length=1,
+        description="folder for calibrations, recordings and plots, relative to the working directory",
+    )
 
     def devices(self) -> dict[str, DeviceConfig]:
         """The three devices by role ('slm', 'wfs_camera', 'science_camera')."""
@@ -174,8 +204,9 @@ def load_config(path: str | Path | None = None) -> LoadedConfig:
     if data is None:
         raise ConfigError(f"{source}: the file is empty; start from `benchctl config show > {source}`")
     if not isinstance(data, dict):
-        raise ConfigError(f"{source}:1: the top level must be a mapping of keys (name:, slm:, ...), "
-                          f"not a {type(data).__name__}")
+        raise ConfigError(
+            f"{source}:1: the top level must be a mapping of keys (name:, slm:, ...), not a {type(data).__name__}"
+        )
     errors = _Errors(source, nodes, data)
     try:
         config = BenchConfig.model_validate(data)
@@ -188,8 +219,10 @@ def load_config(path: str | Path | None = None) -> LoadedConfig:
         checked = _check_device(role, device.driver, settings, errors)
         if checked is None:
             missing[role] = errors.where((role, "driver"))
-            warnings.append(f"{missing[role]}: {role}.driver: driver {device.driver!r} is not installed; "
-                            "its settings are not checked")
+            warnings.append(
+                f"{missing[role]}: {role}.driver: driver {device.driver!r} is not installed; "
+                "its settings are not checked"
+            )
         devices[role] = device.model_copy(update={"settings": checked if checked is not None else settings})
 
     for role, device in devices.items():
@@ -206,8 +239,9 @@ def load_config(path: str | Path | None = None) -> LoadedConfig:
 def _packaged_names() -> list[str]:
     from importlib.resources import files
 
-    return sorted(p.name.removesuffix(".yaml") for p in (files("benchctl") / "configs").iterdir()
-                  if p.name.endswith(".yaml"))
+    return sorted(
+        p.name.removesuffix(".yaml") for p in (files("benchctl") / "configs").iterdir() if p.name.endswith(".yaml")
+    )
 
 
 def _read(path: str | Path | None) -> tuple[str, Path, str]:
@@ -217,8 +251,12 @@ def _read(path: str | Path | None) -> tuple[str, Path, str]:
     packaged_name = DEFAULT_CONFIG if path is None else f"{Path(path).stem}.yaml"
     packaged = files("benchctl") / "configs" / packaged_name
     # A bare name ("sim-modulated") that is not a file here means the packaged config.
-    if path is None or (not Path(path).exists() and Path(path).parent == Path(".")
-                        and Path(path).name in (packaged_name, Path(path).stem) and packaged.is_file()):
+    if path is None or (
+        not Path(path).exists()
+        and Path(path).parent == Path(".")
+        and Path(path).name in (packaged_name, Path(path).stem)
+        and packaged.is_file()
+    ):
         with as_file(packaged) as file:
             return f"{packaged_name} (packaged)", file.parent, file.read_text(encoding="utf-8")
     path = Path(path)
@@ -227,12 +265,15 @@ def _read(path: str | Path | None) -> tuple[str, Path, str]:
     try:
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
-        raise ConfigError(f"{path}: config file not found; check the path, name a packaged config "
-                          f"({', '.join(_packaged_names())}), or leave the option out for the default "
-                          f"{DEFAULT_CONFIG}") from None
+        raise ConfigError(
+            f"{path}: config file not found; check the path, name a packaged config "
+            f"({', '.join(_packaged_names())}), or leave the option out for the default "
+            f"{DEFAULT_CONFIG}"
+        ) from None
     except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"{path}: cannot read the config file ({exc}); "
-                          "check it is a readable UTF-8 YAML file") from None
+        raise ConfigError(
+            f"{path}: cannot read the config file ({exc}); check it is a readable UTF-8 YAML file"
+        ) from None
     return str(path), path.resolve().parent, text
 
 
@@ -255,13 +296,13 @@ def _reject_duplicate_keys(node: yaml.Node | None, source: str, loc: tuple) -> N
         seen = set()
         for key, value in node.value:
             if key.value in seen:
-                dotted = ".".join(map(str, loc + (key.value,)))
+                dotted = ".".join(map(str, (*loc, key.value)))
                 raise ConfigError(f"{source}:{key.start_mark.line + 1}: {dotted}: duplicate key; keep one of them")
             seen.add(key.value)
-            _reject_duplicate_keys(value, source, loc + (key.value,))
+            _reject_duplicate_keys(value, source, (*loc, key.value))
     elif isinstance(node, yaml.SequenceNode):
         for i, item in enumerate(node.value):
-            _reject_duplicate_keys(item, source, loc + (i,))
+            _reject_duplicate_keys(item, source, (*loc, i))
 
 
 def _is_path_key(key: str) -> bool:
@@ -284,20 +325,24 @@ def _resolve_paths(settings: dict, config_dir: Path) -> dict:
     return resolved
 
 
-def _check_device(role: str, driver: str, settings: dict, errors: "_Errors") -> dict | None:
+def _check_device(role: str, driver: str, settings: dict, errors: _Errors) -> dict | None:
     """The driver's validated settings as plain data, or None when the driver is not installed."""
     try:
         cls = registry.load(driver)
     except registry.UnknownDriverError:
         return None
     except registry.DriverLoadError as exc:
-        raise ConfigError(f"{errors.where((role, 'driver'))}: {role}.driver: {exc}; reinstall the package that "
-                          "provides it or pick another driver") from None
+        raise ConfigError(
+            f"{errors.where((role, 'driver'))}: {role}.driver: {exc}; reinstall the package that "
+            "provides it or pick another driver"
+        ) from None
     if cls.kind != DEVICE_ROLES[role]:
         fitting = [name for name in registry.available() if _kind_of(name) == DEVICE_ROLES[role]]
-        raise ConfigError(f"{errors.where((role, 'driver'))}: {role}.driver: {driver!r} is a driver of kind "
-                          f"{cls.kind!r} but {role} needs kind {DEVICE_ROLES[role]!r}; "
-                          f"use one of: {', '.join(fitting) or 'none installed'}")
+        raise ConfigError(
+            f"{errors.where((role, 'driver'))}: {role}.driver: {driver!r} is a driver of kind "
+            f"{cls.kind!r} but {role} needs kind {DEVICE_ROLES[role]!r}; "
+            f"use one of: {', '.join(fitting) or 'none installed'}"
+        )
     try:
         validated = registry.validate_settings(driver, settings)
     except ValidationError as exc:
@@ -305,14 +350,16 @@ def _check_device(role: str, driver: str, settings: dict, errors: "_Errors") -> 
     return validated.model_dump(mode="json")
 
 
-def _check_wavelength(role: str, settings: dict, wavelength_m: float, errors: "_Errors") -> None:
+def _check_wavelength(role: str, settings: dict, wavelength_m: float, errors: _Errors) -> None:
     """A device calibrated for a wavelength (an SLM's LUT) must be at the WFS wavelength: model
     phases are rad at ``telescope.wavelength_m`` and the SLM turns rad into levels at its own."""
     device_m = settings.get("wavelength_m")
     if isinstance(device_m, (int, float)) and not math.isclose(device_m, wavelength_m, rel_tol=1e-6):
         loc = (role, "settings", "wavelength_m")
-        raise ConfigError(f"{errors.where(loc)}: {'.'.join(loc)}: {device_m * 1e9:g} nm differs from "
-                          f"telescope.wavelength_m {wavelength_m * 1e9:g} nm; set both to the wavelength of the light")
+        raise ConfigError(
+            f"{errors.where(loc)}: {'.'.join(loc)}: {device_m * 1e9:g} nm differs from "
+            f"telescope.wavelength_m {wavelength_m * 1e9:g} nm; set both to the wavelength of the light"
+        )
 
 
 def _kind_of(name: str) -> str | None:
@@ -322,7 +369,7 @@ def _kind_of(name: str) -> str | None:
         return None
 
 
-def _check_simulation(simulation: dict, errors: "_Errors") -> dict:
+def _check_simulation(simulation: dict, errors: _Errors) -> dict:
     from drivers.sim.light_path import SimulationSettings
 
     try:
@@ -446,8 +493,10 @@ def config_hash(config: BenchConfig) -> str:
     geometry = {
         "preset": config.preset,
         "telescope": config.telescope.model_dump(mode="json"),
-        "devices": {role: {"driver": device.driver, "settings": _without_paths(device.settings)}
-                    for role, device in config.devices().items()},
+        "devices": {
+            role: {"driver": device.driver, "settings": _without_paths(device.settings)}
+            for role, device in config.devices().items()
+        },
         "simulation": config.simulation,
     }
     canonical = json.dumps(geometry, sort_keys=True, separators=(",", ":"), allow_nan=False)
@@ -463,8 +512,10 @@ def open_bench(loaded: LoadedConfig):
     for role, where in loaded.missing_drivers.items():
         driver = getattr(config, role).driver
         installed = ", ".join(registry.available()) or "none"
-        raise ConfigError(f"{where}: {role}.driver: driver {driver!r} is not installed (installed: {installed}); "
-                          "install the package that provides it, or use a config with simulated devices (sim.yaml)")
+        raise ConfigError(
+            f"{where}: {role}.driver: driver {driver!r} is not installed (installed: {installed}); "
+            "install the package that provides it, or use a config with simulated devices (sim.yaml)"
+        )
     devices = {role: (device.driver, device.settings) for role, device in config.devices().items()}
     context = DriverContext(config_dir=str(loaded.config_dir), simulation=dict(config.simulation or {}), shared={})
     return build_bench(devices, context)

@@ -12,9 +12,18 @@ from pathlib import Path
 import numpy as np
 
 
-def save_image(path: Path, image: np.ndarray, title: str, colorbar_label: str, *, cmap: str = "viridis",
-               log_floor: float | None = None, extent: tuple[float, float, float, float] | None = None,
-               axis_label: str | None = None, symmetric: bool = False) -> Path:
+def save_image(
+    path: Path,
+    image: np.ndarray,
+    title: str,
+    colorbar_label: str,
+    *,
+    cmap: str = "viridis",
+    log_floor: float | None = None,
+    extent: tuple[float, float, float, float] | None = None,
+    axis_label: str | None = None,
+    symmetric: bool = False,
+) -> Path:
     """Write ``image`` (H, W) as a PNG at ``path`` and return ``path``.
 
     NaN pixels (outside a pupil) are drawn white. ``log_floor``: show log10 of the image,
@@ -35,8 +44,14 @@ def save_image(path: Path, image: np.ndarray, title: str, colorbar_label: str, *
         kwargs.update(vmin=-limit, vmax=limit)
     fig = Figure(figsize=(5.2, 4.4), dpi=100, layout="constrained")
     ax = fig.add_subplot()
-    colours = ax.imshow(np.ma.masked_invalid(data), cmap=colormaps[cmap].with_extremes(bad="white"),
-                        origin="lower", extent=extent, interpolation="nearest", **kwargs)
+    colours = ax.imshow(
+        np.ma.masked_invalid(data),
+        cmap=colormaps[cmap].with_extremes(bad="white"),
+        origin="lower",
+        extent=extent,
+        interpolation="nearest",
+        **kwargs,
+    )
     fig.colorbar(colours, ax=ax, label=colorbar_label)
     ax.set_title(title, fontsize=10)
     ax.set_xlabel(axis_label or "px")

@@ -6,9 +6,12 @@ table when its training lands; asking for it before then is a clear error, not a
 
 from __future__ import annotations
 
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from calib.calibration_file import Calibration
 
 
 class Reconstructor(Protocol):
@@ -29,8 +32,10 @@ class LinearReconstructor:
         return self.matrix @ signal
 
 
-def make_reconstructor(name: str, calibration) -> Reconstructor:
+def make_reconstructor(name: str, calibration: Calibration) -> Reconstructor:
     if name == "linear":
         return LinearReconstructor(calibration.reconstructor)
-    raise ValueError(f"unknown reconstructor {name!r}; available: linear (the GCViT estimator needs a trained "
-                     "model, which 'benchctl train' will provide)")
+    raise ValueError(
+        f"unknown reconstructor {name!r}; available: linear (the GCViT estimator needs a trained "
+        "model, which 'benchctl train' will provide)"
+    )

@@ -29,12 +29,23 @@ SCREEN_OVERSIZE = 4  # screen side / pupil side: keeps the FFT screen's periodic
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", metavar="FILE", help="bench config (default: the packaged sim.yaml)")
-    parser.add_argument("--r0", type=argparse_type(parse_length_m, positive=True), default=DEFAULT_R0_M,
-                        metavar="LENGTH", help="Fried parameter at 550 nm: 6cm, 0.06, 60mm (default 6cm)")
-    parser.add_argument("--modulation", type=argparse_type(parse_lambda_over_d, positive=True), metavar="RADIUS",
-                        help="radius of the modulated image: 3lambda/D or 3 (default: the config's modulation, "
-                             f"or {DEFAULT_MODULATION_LAMBDA_OVER_D:g} lambda/D when the bench is not modulated)")
-    parser.add_argument("--seed", type=whole_number(0), help="seed of the phase screen (default: the config's simulation seed)")
+    parser.add_argument(
+        "--r0",
+        type=argparse_type(parse_length_m, positive=True),
+        default=DEFAULT_R0_M,
+        metavar="LENGTH",
+        help="Fried parameter at 550 nm: 6cm, 0.06, 60mm (default 6cm)",
+    )
+    parser.add_argument(
+        "--modulation",
+        type=argparse_type(parse_lambda_over_d, positive=True),
+        metavar="RADIUS",
+        help="radius of the modulated image: 3lambda/D or 3 (default: the config's modulation, "
+        f"or {DEFAULT_MODULATION_LAMBDA_OVER_D:g} lambda/D when the bench is not modulated)",
+    )
+    parser.add_argument(
+        "--seed", type=whole_number(0), help="seed of the phase screen (default: the config's simulation seed)"
+    )
     parser.add_argument("--out", metavar="DIR", type=Path, help="output folder (default: <data_dir>/simulate)")
 
 
@@ -64,12 +75,12 @@ class Snapshot:
     @property
     def marechal(self) -> float:
         """exp(−σ²) of the piston-removed phase: the on-axis intensity it predicts."""
-        return math.exp(-self.rms_rad**2)
+        return math.exp(-(self.rms_rad**2))
 
     @property
     def marechal_tt_removed(self) -> float:
         """exp(−σ²) without tip/tilt: the peak wherever the image has moved to."""
-        return math.exp(-self.rms_tt_removed_rad**2)
+        return math.exp(-(self.rms_tt_removed_rad**2))
 
     def nm(self, rad: float) -> float:
         """Wavefront nm of a phase in rad at the WFS wavelength."""
@@ -92,27 +103,41 @@ def snapshot(config, simulation: dict, r0_550_m: float, modulation_lambda_over_d
     n = preset.subpupil_px
     pupil = circular_pupil(n, telescope.central_obstruction)
     r0_m = r0_at_wavelength(r0_550_m, telescope.wavelength_m)
-    screen = phase_screen((SCREEN_OVERSIZE * n,) * 2, telescope.diameter_m / n, r0_m, config.loop.L0_m,
-                          np.random.default_rng(seed))[:n, :n]
+    screen = phase_screen(
+        (SCREEN_OVERSIZE * n,) * 2, telescope.diameter_m / n, r0_m, config.loop.L0_m, np.random.default_rng(seed)
+    )[:n, :n]
     phase = np.where(pupil, screen - screen[pupil].mean(), 0.0)
     tip_tilt = zernike_basis(n, j_max=3, obstruction=telescope.central_obstruction)
     without_tt = phase - tip_tilt.reconstruct(tip_tilt.project(phase))
 
     frames = {}
     for radius in (0.0, modulation_lambda_over_d):
-        sensor = PyramidWFS(n, preset.fft_px, preset.separation_px, modulation_lambda_over_d=radius,
-                            obstruction=telescope.central_obstruction)
+        sensor = PyramidWFS(
+            n,
+            preset.fft_px,
+            preset.separation_px,
+            modulation_lambda_over_d=radius,
+            obstruction=telescope.central_obstruction,
+        )
         frames[radius] = sensor.forward(phase)
     # The whole focal plane, not the camera's crop: the seeing halo fits, and the Strehl is
     # then at equal total flux exactly.
     pad = int(simulation["science"]["pad_factor"])
     imaging = ImagingModel(pupil, pad_factor=pad)
     psf = imaging.psf(phase)
-    return Snapshot(pupil=pupil, phase_rad=np.where(pupil, phase, np.nan), frames=frames, psf=psf,
-                    psf_reference=imaging.reference, pad=pad, rms_rad=float(phase[pupil].std()),
-                    rms_tt_removed_rad=float(without_tt[pupil].std()), strehl=strehl_ratio(psf, imaging.reference),
-                    d_over_r0=telescope.diameter_m / r0_550_m,
-                    wavelength_m=telescope.wavelength_m)
+    return Snapshot(
+        pupil=pupil,
+        phase_rad=np.where(pupil, phase, np.nan),
+        frames=frames,
+        psf=psf,
+        psf_reference=imaging.reference,
+        pad=pad,
+        rms_rad=float(phase[pupil].std()),
+        rms_tt_removed_rad=float(without_tt[pupil].std()),
+        strehl=strehl_ratio(psf, imaging.reference),
+        d_over_r0=telescope.diameter_m / r0_550_m,
+        wavelength_m=telescope.wavelength_m,
+    )
 
 
 def write_figures(shot: Snapshot, out_dir: Path) -> list[Path]:
@@ -120,21 +145,43 @@ def write_figures(shot: Snapshot, out_dir: Path) -> list[Path]:
     from benchctl.plots import save_image
 
     d_over_r0 = f"D/r0 = {shot.d_over_r0:.1f} at 550 nm"
-    paths = [save_image(out_dir / "phase.png", shot.phase_rad, f"Turbulent phase, {d_over_r0}\n"
-                        f"rms {shot.rms_rad:.3g} rad = {shot.nm(shot.rms_rad):.0f} nm", "phase (rad)",
-                        cmap="RdBu_r", symmetric=True)]
+    paths = [
+        save_image(
+            out_dir / "phase.png",
+            shot.phase_rad,
+            f"Turbulent phase, {d_over_r0}\nrms {shot.rms_rad:.3g} rad = {shot.nm(shot.rms_rad):.0f} nm",
+            "phase (rad)",
+            cmap="RdBu_r",
+            symmetric=True,
+        )
+    ]
     for radius, frame in shot.frames.items():
         name = "pywfs-unmodulated.png" if radius == 0 else "pywfs-modulated.png"
         label = "non-modulated" if radius == 0 else f"modulated {radius:g} λ/D"
-        paths.append(save_image(out_dir / name, frame, f"PyWFS frame, {label}, {d_over_r0}",
-                                "fraction of pupil flux per px", cmap="gray"))
+        paths.append(
+            save_image(
+                out_dir / name,
+                frame,
+                f"PyWFS frame, {label}, {d_over_r0}",
+                "fraction of pupil flux per px",
+                cmap="gray",
+            )
+        )
     m = shot.psf.shape[0]
     half = m / 2 / shot.pad
-    paths.append(save_image(out_dir / "psf.png", shot.psf / shot.psf_reference.max(),
-                            f"PSF, {d_over_r0}, SR {shot.strehl:.3f}\nMaréchal exp(−σ²) {shot.marechal:.3f}, "
-                            f"tip/tilt removed {shot.marechal_tt_removed:.3f}",
-                            "intensity / diffraction-limited peak", cmap="inferno", log_floor=1e-5,
-                            extent=(-half, half, -half, half), axis_label="λ/D"))
+    paths.append(
+        save_image(
+            out_dir / "psf.png",
+            shot.psf / shot.psf_reference.max(),
+            f"PSF, {d_over_r0}, SR {shot.strehl:.3f}\nMaréchal exp(−σ²) {shot.marechal:.3f}, "
+            f"tip/tilt removed {shot.marechal_tt_removed:.3f}",
+            "intensity / diffraction-limited peak",
+            cmap="inferno",
+            log_floor=1e-5,
+            extent=(-half, half, -half, half),
+            axis_label="λ/D",
+        )
+    )
     return paths
 
 
@@ -154,8 +201,10 @@ def run(args: argparse.Namespace) -> int:
     out_dir = args.out if args.out is not None else Path(config.data_dir) / "simulate"
     for path in write_figures(shot, out_dir):
         print(path)
-    print(f"D/r0 {shot.d_over_r0:.2f} at 550 nm (r0 {args.r0 * 100:g} cm, D {config.telescope.diameter_m:g} m); "
-          f"phase rms {shot.rms_rad:.4f} rad = {shot.nm(shot.rms_rad):.1f} nm at {shot.wavelength_m * 1e9:.0f} nm "
-          f"(tip/tilt removed {shot.rms_tt_removed_rad:.4f} rad = {shot.nm(shot.rms_tt_removed_rad):.1f} nm); "
-          f"SR {shot.strehl:.4f}, Maréchal exp(-σ²) {shot.marechal:.4f}")
+    print(
+        f"D/r0 {shot.d_over_r0:.2f} at 550 nm (r0 {args.r0 * 100:g} cm, D {config.telescope.diameter_m:g} m); "
+        f"phase rms {shot.rms_rad:.4f} rad = {shot.nm(shot.rms_rad):.1f} nm at {shot.wavelength_m * 1e9:.0f} nm "
+        f"(tip/tilt removed {shot.rms_tt_removed_rad:.4f} rad = {shot.nm(shot.rms_tt_removed_rad):.1f} nm); "
+        f"SR {shot.strehl:.4f}, Maréchal exp(-σ²) {shot.marechal:.4f}"
+    )
     return 0

@@ -44,12 +44,18 @@ class TurbulenceSequence:
             raise ValueError(f"{len(spec.wind_speeds_m_s)} wind speeds but {len(spec.wind_directions_deg)} directions")
         dirs = spec.wind_directions_deg * (len(spec.wind_speeds_m_s) if len(spec.wind_directions_deg) == 1 else 1)
         weight = 1.0 / len(spec.wind_speeds_m_s)
-        layers = [Layer(weight, v, d) for v, d in zip(spec.wind_speeds_m_s, dirs)]
+        layers = [Layer(weight, v, d) for v, d in zip(spec.wind_speeds_m_s, dirs, strict=True)]
         self.spec = spec
         self.duration_s = (spec.frames - 1) / spec.rate_hz
-        self._flow = FrozenFlow(r0_at_wavelength(spec.r0_550_m, spec.wavelength_m), layers, spec.diameter_m,
-                                max(self.duration_s, 1e-9), np.random.default_rng(spec.seed), spec.L0_m,
-                                spec.screen_px_across)
+        self._flow = FrozenFlow(
+            r0_at_wavelength(spec.r0_550_m, spec.wavelength_m),
+            layers,
+            spec.diameter_m,
+            max(self.duration_s, 1e-9),
+            np.random.default_rng(spec.seed),
+            spec.L0_m,
+            spec.screen_px_across,
+        )
 
     def phase(self, frame: int, n_px: int) -> np.ndarray:
         return self._flow.phase(min(frame, self.spec.frames - 1) / self.spec.rate_hz, n_px)

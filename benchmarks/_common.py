@@ -15,12 +15,19 @@ import platform
 import statistics
 import sys
 import time
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any
 
 RESULTS_DIR = Path(__file__).resolve().parent / "results"
-THREAD_VARIABLES = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "NUMEXPR_NUM_THREADS",
-                    "NUMBA_NUM_THREADS", "VECLIB_MAXIMUM_THREADS")
+THREAD_VARIABLES = (
+    "OMP_NUM_THREADS",
+    "MKL_NUM_THREADS",
+    "OPENBLAS_NUM_THREADS",
+    "NUMEXPR_NUM_THREADS",
+    "NUMBA_NUM_THREADS",
+    "VECLIB_MAXIMUM_THREADS",
+)
 
 
 def _cpu_model() -> str:
@@ -53,7 +60,7 @@ def _version(module: str) -> str | None:
     try:
         with contextlib.redirect_stdout(io.StringIO()):  # some packages print a banner on import
             mod = __import__(module)
-    except Exception:  # noqa: BLE001 - an optional package may fail in any way on import
+    except Exception:
         return None
     return getattr(mod, "__version__", "unknown")
 
@@ -65,7 +72,7 @@ def _numpy_blas() -> str | None:
         config = np.show_config(mode="dicts")
         blas = config.get("Build Dependencies", {}).get("blas", {})
         return f"{blas.get('name', '?')} {blas.get('version', '')}".strip()
-    except Exception:  # noqa: BLE001 - older numpy has no mode="dicts"
+    except Exception:
         return None
 
 
@@ -102,8 +109,9 @@ def machine_description(extra_packages: Sequence[str] = ()) -> dict[str, Any]:
     }
 
 
-def time_call(fn: Callable[[], Any], repeats: int = 7, warmup: int = 1, min_time_s: float = 0.2,
-              max_time_s: float = 10.0) -> dict[str, float]:
+def time_call(
+    fn: Callable[[], Any], repeats: int = 7, warmup: int = 1, min_time_s: float = 0.2, max_time_s: float = 10.0
+) -> dict[str, float]:
     """Median wall time of ``fn()`` over at least ``repeats`` calls after ``warmup`` calls.
 
     More repeats are taken while the total stays under ``min_time_s`` (short calls are noisy);
@@ -127,8 +135,11 @@ def time_call(fn: Callable[[], Any], repeats: int = 7, warmup: int = 1, min_time
     return {"median_s": statistics.median(samples), "min_s": min(samples), "n_repeats": len(samples)}
 
 
-def format_table(rows: Sequence[dict[str, Any]], columns: Sequence[tuple[str, str]], float_format: str = "{:.3g}") -> str:
+def format_table(
+    rows: Sequence[dict[str, Any]], columns: Sequence[tuple[str, str]], float_format: str = "{:.3g}"
+) -> str:
     """Aligned plain-text table. ``columns``: (key in each row, header); None → '—'."""
+
     def cell(value: Any) -> str:
         if value is None:
             return "—"
@@ -139,13 +150,19 @@ def format_table(rows: Sequence[dict[str, Any]], columns: Sequence[tuple[str, st
     body = [[cell(row.get(key)) for key, _ in columns] for row in rows]
     headers = [header for _, header in columns]
     widths = [max(len(h), *(len(r[i]) for r in body)) if body else len(h) for i, h in enumerate(headers)]
-    line = "  ".join(h.ljust(w) for h, w in zip(headers, widths))
+    line = "  ".join(h.ljust(w) for h, w in zip(headers, widths, strict=True))
     rule = "  ".join("-" * w for w in widths)
-    return "\n".join([line, rule] + ["  ".join(c.rjust(w) for c, w in zip(r, widths)) for r in body])
+    return "\n".join([line, rule] + ["  ".join(c.rjust(w) for c, w in zip(r, widths, strict=True)) for r in body])
 
 
-def write_json(path: str | Path, name: str, results: Any, settings: dict[str, Any] | None = None,
-               extra_packages: Sequence[str] = (), machine: dict[str, Any] | None = None) -> Path:
+def write_json(
+    path: str | Path,
+    name: str,
+    results: Any,
+    settings: dict[str, Any] | None = None,
+    extra_packages: Sequence[str] = (),
+    machine: dict[str, Any] | None = None,
+) -> Path:
     """Write ``{"benchmark", "date", "command", "machine", "settings", "results"}`` to ``path``;
     ``machine`` is the description taken when the run started (default: taken now)."""
     path = Path(path)

@@ -23,7 +23,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from _common import RESULTS_DIR, format_table, machine_description, write_json  # noqa: E402
+from _common import RESULTS_DIR, format_table, machine_description, write_json
 
 
 def _loaded(preset: str):
@@ -64,10 +64,17 @@ def run_one(preset: str, averages: int) -> dict:
         wall = time.perf_counter() - start
         frames = bench.wfs_camera.stats.frames - grabbed_before
         fps = driver_fps(bench)
-    return {"preset": preset, "averages": averages, "modes": plan.n_modes,
-            "push_pull_frames": plan.n_modes * 2 * (plan.settle_frames + averages),
-            "wfs_frames": frames, "wall_s": wall, "fps": frames / wall, "driver_fps": fps,
-            "condition_number": cal.metadata["condition_number"]}
+    return {
+        "preset": preset,
+        "averages": averages,
+        "modes": plan.n_modes,
+        "push_pull_frames": plan.n_modes * 2 * (plan.settle_frames + averages),
+        "wfs_frames": frames,
+        "wall_s": wall,
+        "fps": frames / wall,
+        "driver_fps": fps,
+        "condition_number": cal.metadata["condition_number"],
+    }
 
 
 def main() -> None:
@@ -83,9 +90,19 @@ def main() -> None:
     for preset, averages in cases:
         rows.append(run_one(preset, averages))
         print(f"  {preset} averages {averages}: {rows[-1]['wall_s']:.1f} s", flush=True)
-    table = format_table(rows, [("preset", "preset"), ("averages", "averages"), ("push_pull_frames", "push-pull frames"),
-                                ("wfs_frames", "WFS frames"), ("wall_s", "wall s"), ("fps", "fps"),
-                                ("driver_fps", "driver fps"), ("condition_number", "cond")])
+    table = format_table(
+        rows,
+        [
+            ("preset", "preset"),
+            ("averages", "averages"),
+            ("push_pull_frames", "push-pull frames"),
+            ("wfs_frames", "WFS frames"),
+            ("wall_s", "wall s"),
+            ("fps", "fps"),
+            ("driver_fps", "driver fps"),
+            ("condition_number", "cond"),
+        ],
+    )
     print(f"\nCalibration on the simulated bench ({machine['cpu_model']}, {machine['usable_cores']} cores)\n")
     print(table)
     path = write_json(RESULTS_DIR / "calibration.json", "calibration", rows, {"cases": cases}, machine=machine)

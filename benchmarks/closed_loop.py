@@ -36,7 +36,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from _common import RESULTS_DIR, format_table, machine_description, write_json  # noqa: E402
+from _common import RESULTS_DIR, format_table, machine_description, write_json
 
 D_M = 1.5
 D_OVER_R0 = (15, 150)
@@ -46,8 +46,9 @@ STAGES = ("grab", "preprocess", "estimate", "control", "slm_write", "science", "
 
 
 def _config(folder: Path, preset: str = "compact", modulation: float = 0.0) -> Path:
-    import yaml
     from importlib.resources import files
+
+    import yaml
 
     config = yaml.safe_load((files("benchctl") / "configs" / "sim.yaml").read_text())
     config["preset"] = preset
@@ -62,16 +63,30 @@ def paper_case(folder: Path, d_over_r0: float, modulation: float, snr: float, fr
 
     from benchctl.closed_loop_session import LoopRequest, run_session
 
-    request = LoopRequest(r0_550_m=D_M / d_over_r0, config=_config(folder, modulation=modulation), frames=frames,
-                          close_at=100, gain=0.5, snr=snr, record=False)
+    request = LoopRequest(
+        r0_550_m=D_M / d_over_r0,
+        config=_config(folder, modulation=modulation),
+        frames=frames,
+        close_at=100,
+        gain=0.5,
+        snr=snr,
+        record=False,
+    )
     outcome = run_session(request, log=lambda *a: None)
     r = outcome.result
     closed = slice(100, r.frames_run)
-    return {"d_over_r0": d_over_r0, "modulation": modulation, "snr": snr, "frames_run": r.frames_run,
-            "state": r.state, "strehl_mean": float(np.mean(r.strehl[closed])) if r.frames_run > 100 else None,
-            "residual_nm_mean": float(np.mean(r.residual_nm[closed])) if r.frames_run > 100 else None,
-            "open_loop_nm": r.open_loop_residual_nm, "fitting_nm": r.fitting_residual_nm,
-            "strehl": [float(x) for x in r.strehl]}
+    return {
+        "d_over_r0": d_over_r0,
+        "modulation": modulation,
+        "snr": snr,
+        "frames_run": r.frames_run,
+        "state": r.state,
+        "strehl_mean": float(np.mean(r.strehl[closed])) if r.frames_run > 100 else None,
+        "residual_nm_mean": float(np.mean(r.residual_nm[closed])) if r.frames_run > 100 else None,
+        "open_loop_nm": r.open_loop_residual_nm,
+        "fitting_nm": r.fitting_residual_nm,
+        "strehl": [float(x) for x in r.strehl],
+    }
 
 
 TIMING_R0_M = 0.5  # D/r0 = 3
@@ -92,8 +107,14 @@ def timing_case(folder: Path, preset: str, record: bool, frames: int) -> dict:
                 stages[name].append(telemetry["timings_ms"].get(name, 0.0))
             stages["latency"].append(telemetry["latency_ms"])
 
-    request = LoopRequest(r0_550_m=TIMING_R0_M, config=_config(folder, preset=preset), frames=frames, close_at=100,
-                          record=record, out=folder / f"{preset}-{time.time_ns()}.mcap" if record else None)
+    request = LoopRequest(
+        r0_550_m=TIMING_R0_M,
+        config=_config(folder, preset=preset),
+        frames=frames,
+        close_at=100,
+        record=record,
+        out=folder / f"{preset}-{time.time_ns()}.mcap" if record else None,
+    )
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     outcome = run_session(request, log=lambda *a: None, on_frame=on_frame)
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
@@ -101,9 +122,14 @@ def timing_case(folder: Path, preset: str, record: bool, frames: int) -> dict:
     frames_run = outcome.result.frames_run
     # The whole writer process, its start-up included, over the frames it recorded.
     writer_s = after.ru_utime + after.ru_stime - before.ru_utime - before.ru_stime
-    row = {"preset": preset, "recording": record, "frames": frames_run, "state": outcome.result.state,
-           "rate_hz": float((len(times) - 51) / (times[-1] - times[50])),
-           "writer_cpu_ms_per_frame": 1e3 * writer_s / frames_run if record else None}
+    row = {
+        "preset": preset,
+        "recording": record,
+        "frames": frames_run,
+        "state": outcome.result.state,
+        "rate_hz": float((len(times) - 51) / (times[-1] - times[50])),
+        "writer_cpu_ms_per_frame": 1e3 * writer_s / frames_run if record else None,
+    }
     for name, values in stages.items():
         row[f"{name}_p50_ms"] = float(np.percentile(values, 50))
         row[f"{name}_p99_ms"] = float(np.percentile(values, 99))
@@ -116,8 +142,9 @@ def plot(rows: list[dict], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(len(D_OVER_R0), len(SNRS), figsize=(4 * len(SNRS), 3.2 * len(D_OVER_R0)),
-                             sharex=True, squeeze=False)
+    fig, axes = plt.subplots(
+        len(D_OVER_R0), len(SNRS), figsize=(4 * len(SNRS), 3.2 * len(D_OVER_R0)), sharex=True, squeeze=False
+    )
     for i, d in enumerate(D_OVER_R0):
         for j, snr in enumerate(SNRS):
             ax = axes[i][j]
@@ -143,8 +170,12 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=1000, help="frames per paper-comparison run (default 1000)")
     parser.add_argument("--timing-frames", type=int, default=800, help="frames per timing run (default 800)")
     parser.add_argument("--timings-only", action="store_true", help="skip the paper comparison")
-    parser.add_argument("--timing-repeats", type=int, default=5,
-                        help="recording off/on pairs per preset; the median run and pair are kept (default 5)")
+    parser.add_argument(
+        "--timing-repeats",
+        type=int,
+        default=5,
+        help="recording off/on pairs per preset; the median run and pair are kept (default 5)",
+    )
     args = parser.parse_args()
     machine = machine_description()
     work = Path(tempfile.mkdtemp(prefix="benchctl-bench-"))
@@ -156,14 +187,29 @@ def main() -> None:
         for n, (d, m, s) in enumerate(cases, 1):
             paper_rows.append(paper_case(work, d, m, s, args.frames))
             row = paper_rows[-1]
-            print(f"  [{n}/{len(cases)}] D/r0 {d} mod {m:g} SNR {s}: SR {row['strehl_mean']}, "
-                  f"{row['state']} ({time.perf_counter() - start:.0f} s)", flush=True)
+            print(
+                f"  [{n}/{len(cases)}] D/r0 {d} mod {m:g} SNR {s}: SR {row['strehl_mean']}, "
+                f"{row['state']} ({time.perf_counter() - start:.0f} s)",
+                flush=True,
+            )
         plot(paper_rows, RESULTS_DIR / "closed_loop_strehl.png")
         print("\nPaper comparison, linear reconstructor (mean over frames 100 … end)\n")
-        print(format_table(paper_rows, [("d_over_r0", "D/r0"), ("modulation", "mod λ/D"), ("snr", "SNR"),
-                                        ("strehl_mean", "SR"), ("residual_nm_mean", "residual nm"),
-                                        ("open_loop_nm", "open nm"), ("fitting_nm", "fit nm"),
-                                        ("state", "state"), ("frames_run", "frames")]))
+        print(
+            format_table(
+                paper_rows,
+                [
+                    ("d_over_r0", "D/r0"),
+                    ("modulation", "mod λ/D"),
+                    ("snr", "SNR"),
+                    ("strehl_mean", "SR"),
+                    ("residual_nm_mean", "residual nm"),
+                    ("open_loop_nm", "open nm"),
+                    ("fitting_nm", "fit nm"),
+                    ("state", "state"),
+                    ("frames_run", "frames"),
+                ],
+            )
+        )
     # Recording off and on as adjacent pairs, the order alternating: on a shared 2-core VM one
     # run can lose a third of its rate to a neighbour (seen here), and a pair's ratio is what
     # the recording costs.
@@ -172,7 +218,7 @@ def main() -> None:
     for repeat in range(args.timing_repeats):
         for preset in ("compact", "paper"):
             pair = {}
-            for record in ((False, True) if repeat % 2 == 0 else (True, False)):
+            for record in (False, True) if repeat % 2 == 0 else (True, False):
                 pair[record] = timing_case(work, preset, record, args.timing_frames)
                 runs.setdefault((preset, record), []).append(pair[record])
             costs.setdefault(preset, []).append(1 - pair[True]["rate_hz"] / pair[False]["rate_hz"])
@@ -185,19 +231,28 @@ def main() -> None:
             row["recording_cost_runs"] = costs[preset]
         timing_rows.append(row)
     print(f"\nLoop rate and latency ({machine['cpu_model']}, {machine['usable_cores']} cores)\n")
-    columns = [("preset", "preset"), ("recording", "rec"), ("rate_hz", "rate Hz"), ("recording_cost", "rec cost"),
-               ("writer_cpu_ms_per_frame", "writer CPU ms")]
+    columns = [
+        ("preset", "preset"),
+        ("recording", "rec"),
+        ("rate_hz", "rate Hz"),
+        ("recording_cost", "rec cost"),
+        ("writer_cpu_ms_per_frame", "writer CPU ms"),
+    ]
     columns += [(f"{name}_{q}_ms", f"{name} {q}") for name in (*STAGES, "latency") for q in ("p50", "p99")]
     print(format_table(timing_rows, columns))
     if args.timings_only and (RESULTS_DIR / "closed_loop.json").exists():  # keep the last paper comparison
         import json
 
         previous = json.loads((RESULTS_DIR / "closed_loop.json").read_text())["results"]
-        paper_rows = [{**r, "strehl": previous["strehl_curves"][f"{r['d_over_r0']}/{r['modulation']:g}/{r['snr']}"]}
-                      for r in previous["paper_comparison"]]
-    results = {"paper_comparison": [{k: v for k, v in r.items() if k != "strehl"} for r in paper_rows],
-               "strehl_curves": {f"{r['d_over_r0']}/{r['modulation']:g}/{r['snr']}": r["strehl"] for r in paper_rows},
-               "timings": timing_rows}
+        paper_rows = [
+            {**r, "strehl": previous["strehl_curves"][f"{r['d_over_r0']}/{r['modulation']:g}/{r['snr']}"]}
+            for r in previous["paper_comparison"]
+        ]
+    results = {
+        "paper_comparison": [{k: v for k, v in r.items() if k != "strehl"} for r in paper_rows],
+        "strehl_curves": {f"{r['d_over_r0']}/{r['modulation']:g}/{r['snr']}": r["strehl"] for r in paper_rows},
+        "timings": timing_rows,
+    }
     path = write_json(RESULTS_DIR / "closed_loop.json", "closed_loop", results, vars(args), machine=machine)
     print(f"wrote {path}")
 

@@ -24,7 +24,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from _common import RESULTS_DIR, format_table, machine_description, write_json  # noqa: E402
+from _common import RESULTS_DIR, format_table, machine_description, write_json
 
 SUBPUPILS_PX = (32, 40, 48, 64)
 D_M, D_OVER_R0 = 1.5, 15
@@ -32,8 +32,9 @@ D_M, D_OVER_R0 = 1.5, 15
 
 def case(folder: Path, subpupil_px: int) -> dict:
     """One size, run as the compact preset (the preset table is replaced for this call only)."""
-    import yaml
     from importlib.resources import files
+
+    import yaml
     from scipy.ndimage import binary_erosion
 
     from benchctl.closed_loop_session import LoopRequest, run_session
@@ -44,8 +45,9 @@ def case(folder: Path, subpupil_px: int) -> dict:
     from sessions.reader import SessionReader
 
     compact = presets.PRESETS["compact"]
-    presets.PRESETS["compact"] = presets.Preset("compact", subpupil_px, 4 * subpupil_px, compact.n_modes,
-                                                compact.network_input_px)
+    presets.PRESETS["compact"] = presets.Preset(
+        "compact", subpupil_px, 4 * subpupil_px, compact.n_modes, compact.network_input_px
+    )
     work = folder / f"{subpupil_px}px"
     work.mkdir()
     os.chdir(work)  # its own calibrations
@@ -54,8 +56,12 @@ def case(folder: Path, subpupil_px: int) -> dict:
         config["simulation"]["modulation_lambda_over_d"] = 3.0
         path = work / "sim.yaml"
         path.write_text(yaml.safe_dump(config))
-        outcome = run_session(LoopRequest(r0_550_m=D_M / D_OVER_R0, config=path, frames=200, close_at=100,
-                                          wind_m_s=[0.0, 0.0], gain=0.5, leak=0.0), log=lambda *a: None)
+        outcome = run_session(
+            LoopRequest(
+                r0_550_m=D_M / D_OVER_R0, config=path, frames=200, close_at=100, wind_m_s=[0.0, 0.0], gain=0.5, leak=0.0
+            ),
+            log=lambda *a: None,
+        )
         maps: dict[str, dict[int, np.ndarray]] = {"turbulence": {}, "residual": {}, "weight": {}}
         with SessionReader(outcome.path) as reader:
             for message in reader.messages(["/sim/truth/turbulence", "/sim/truth/residual", "/sim/truth/weight"]):
@@ -66,12 +72,21 @@ def case(folder: Path, subpupil_px: int) -> dict:
         modes = SLMModes(560, compact.n_modes)
         fit = ModelGridTruth(modes.basis.pupil, subpupil_px, modes).fit_residual(turbulence, weight0)
         fitting = weighted_rms(fit, weight0 * inner) * nm_per_rad
-        residual = {k: weighted_rms(maps["residual"][k], maps["weight"][k] * inner) * nm_per_rad for k in range(150, 200)}
+        residual = {
+            k: weighted_rms(maps["residual"][k], maps["weight"][k] * inner) * nm_per_rad for k in range(150, 200)
+        }
         mean = float(np.mean(list(residual.values())))
         full = weighted_rms(maps["residual"][199], maps["weight"][199]) * nm_per_rad  # rim ring included
-        return {"subpupil_px": subpupil_px, "fitting_nm": fitting, "residual_nm_150_199": mean,
-                "ratio": mean / fitting, "residual_nm_150": residual[150], "residual_nm_199": residual[199], "full_pupil_nm_199": full,
-                "state": outcome.result.state}
+        return {
+            "subpupil_px": subpupil_px,
+            "fitting_nm": fitting,
+            "residual_nm_150_199": mean,
+            "ratio": mean / fitting,
+            "residual_nm_150": residual[150],
+            "residual_nm_199": residual[199],
+            "full_pupil_nm_199": full,
+            "state": outcome.result.state,
+        }
     finally:
         presets.PRESETS["compact"] = compact
         os.chdir(folder)
@@ -86,12 +101,28 @@ def main() -> None:
         rows.append(case(folder, n))
         print(f"  {n} px: {rows[-1]}", flush=True)
     print(f"\nStatic D/r0 = {D_OVER_R0}, 3 λ/D, no leak: inner-pupil residual against the 209-mode fitting residual\n")
-    print(format_table(rows, [("subpupil_px", "sub-pupil px"), ("fitting_nm", "fitting nm"),
-                              ("residual_nm_150_199", "residual nm"), ("ratio", "ratio"),
-                              ("residual_nm_150", "at 150"), ("residual_nm_199", "at 199"),
-                              ("full_pupil_nm_199", "full pupil at 199"), ("state", "state")]))
-    path = write_json(RESULTS_DIR / "preset_sampling.json", "preset_sampling", rows,
-                      {"subpupils_px": SUBPUPILS_PX, "d_over_r0": D_OVER_R0}, machine=machine)
+    print(
+        format_table(
+            rows,
+            [
+                ("subpupil_px", "sub-pupil px"),
+                ("fitting_nm", "fitting nm"),
+                ("residual_nm_150_199", "residual nm"),
+                ("ratio", "ratio"),
+                ("residual_nm_150", "at 150"),
+                ("residual_nm_199", "at 199"),
+                ("full_pupil_nm_199", "full pupil at 199"),
+                ("state", "state"),
+            ],
+        )
+    )
+    path = write_json(
+        RESULTS_DIR / "preset_sampling.json",
+        "preset_sampling",
+        rows,
+        {"subpupils_px": SUBPUPILS_PX, "d_over_r0": D_OVER_R0},
+        machine=machine,
+    )
     print(f"wrote {path}")
 
 

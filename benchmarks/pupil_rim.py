@@ -31,7 +31,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from _common import RESULTS_DIR, format_table, machine_description, write_json  # noqa: E402
+from _common import RESULTS_DIR, format_table, machine_description, write_json
 
 RIM_EDGE = 0.95  # outer 5 % of the pupil radius: the partly lit ring of compact model pixels
 R0_M = 0.1  # D/r0 = 15
@@ -62,7 +62,9 @@ def remedy(name: str):
     if name.startswith("remove"):
         v = rim_directions(float(name.split()[-1]))
         keep = np.eye(209) - v @ v.T
-        session.make_reconstructor = lambda kind, cal: LinearReconstructor((keep @ make(kind, cal).matrix).astype(np.float32))
+        session.make_reconstructor = lambda kind, cal: LinearReconstructor(
+            (keep @ make(kind, cal).matrix).astype(np.float32)
+        )
     elif name.startswith("rim leak"):
         v = rim_directions(0.8)
         rim = (v @ v.T).astype(np.float32)
@@ -71,6 +73,7 @@ def remedy(name: str):
             command = update(self, estimate)
             command -= 0.05 * (rim @ command)
             return command
+
         controller.Integrator.update = leaky
     try:
         yield
@@ -79,8 +82,9 @@ def remedy(name: str):
 
 
 def config(folder: Path, modulation: float) -> Path:
-    import yaml
     from importlib.resources import files
+
+    import yaml
 
     cfg = yaml.safe_load((files("benchctl") / "configs" / "sim.yaml").read_text())
     cfg["simulation"]["modulation_lambda_over_d"] = modulation
@@ -92,8 +96,17 @@ def config(folder: Path, modulation: float) -> Path:
 def run(folder: Path, modulation: float, leak: float, frames: int, wind: bool):
     from benchctl.closed_loop_session import LoopRequest, run_session
 
-    request = LoopRequest(r0_550_m=R0_M, config=config(folder, modulation), frames=frames, close_at=100, gain=0.5,
-                          leak=leak, wind_m_s=None if wind else [0.0, 0.0], snr=9.04 if wind else None, record=False)
+    request = LoopRequest(
+        r0_550_m=R0_M,
+        config=config(folder, modulation),
+        frames=frames,
+        close_at=100,
+        gain=0.5,
+        leak=leak,
+        wind_m_s=None if wind else [0.0, 0.0],
+        snr=9.04 if wind else None,
+        record=False,
+    )
     return run_session(request, log=lambda *a: None).result
 
 
@@ -119,14 +132,24 @@ def diagnose(folder: Path) -> dict:
             return self.rec.estimate(self.pre.signal(self.bench.wfs_camera.grab(1.0).data))
 
         def gain(command, turbulence, delta=0.05):
-            return float(d @ (estimate(command + delta * d, turbulence) - estimate(command - delta * d, turbulence)) / (2 * delta))
+            return float(
+                d
+                @ (estimate(command + delta * d, turbulence) - estimate(command - delta * d, turbulence))
+                / (2 * delta)
+            )
 
         zero, flat = np.zeros_like(c[0]), np.zeros_like(turb)
-        found["gain_along_drift"] = {"open loop": gain(zero, turb), "frame 150": gain(c[50], turb),
-                                     "frame 399": gain(c[-1], turb), "no turbulence, flat": gain(zero, flat),
-                                     "no turbulence, frame 399": gain(c[-1], flat)}
-        found["estimate_along_drift_rad"] = {"frame 150": float(d @ estimate(c[50], turb)),
-                                             "frame 399": float(d @ estimate(c[-1], turb))}
+        found["gain_along_drift"] = {
+            "open loop": gain(zero, turb),
+            "frame 150": gain(c[50], turb),
+            "frame 399": gain(c[-1], turb),
+            "no turbulence, flat": gain(zero, flat),
+            "no turbulence, frame 399": gain(c[-1], flat),
+        }
+        found["estimate_along_drift_rad"] = {
+            "frame 150": float(d @ estimate(c[50], turb)),
+            "frame 399": float(d @ estimate(c[-1], turb)),
+        }
         grid = self.modes.grid_phase(d)
         g = grid.shape[0]
         yy, xx = np.mgrid[:g, :g]
@@ -151,37 +174,68 @@ def main() -> None:
     os.chdir(work)  # calibrations under this run's own benchctl-data/
     diagnosis = diagnose(work)
     print("Drift direction (static D/r0 = 15, 3 λ/D, no leak)")
-    print(f"  rim energy fraction {diagnosis['drift_rim_energy_fraction']:.3f}; directions of the space by rim "
-          f"energy fraction: {diagnosis['directions_by_rim_fraction']}")
+    print(
+        f"  rim energy fraction {diagnosis['drift_rim_energy_fraction']:.3f}; directions of the space by rim "
+        f"energy fraction: {diagnosis['directions_by_rim_fraction']}"
+    )
     for state, value in diagnosis["gain_along_drift"].items():
         print(f"  sensor gain along it, {state}: {value:.3f}")
     for state, value in diagnosis["estimate_along_drift_rad"].items():
         print(f"  estimate along it, {state}: {value:+.3f} rad")
 
-    cases = [("no leak", 0.0), ("leak 0.01", 0.01), ("remove 0.95", 0.0), ("remove 0.95", 0.01),
-             ("remove 0.8", 0.0), ("rim leak 0.05", 0.0)]
+    cases = [
+        ("no leak", 0.0),
+        ("leak 0.01", 0.01),
+        ("remove 0.95", 0.0),
+        ("remove 0.95", 0.01),
+        ("remove 0.8", 0.0),
+        ("rim leak 0.05", 0.0),
+    ]
     rows = []
     for name, leak in cases:
         row = {"remedy": name, "leak": leak}
         with remedy(name):
             static = run(work, 3.0, leak, 400, wind=False)
-            row.update(static_sr_last50=float(np.mean(static.strehl[-50:])), static_residual_nm_end=static.residual_nm[-1])
+            row.update(
+                static_sr_last50=float(np.mean(static.strehl[-50:])), static_residual_nm_end=static.residual_nm[-1]
+            )
             if name in ("no leak", "leak 0.01", "remove 0.95"):
                 windy = run(work, 5.0, leak, 1000, wind=True)
-                row.update(wind_sr_mean=float(np.mean(windy.strehl[100:])), wind_state=windy.state,
-                           wind_frames=windy.frames_run)
+                row.update(
+                    wind_sr_mean=float(np.mean(windy.strehl[100:])),
+                    wind_state=windy.state,
+                    wind_frames=windy.frames_run,
+                )
         rows.append(row)
         print(f"  {name}, leak {leak}: {row}", flush=True)
     long = run(work, 3.0, 0.01, 1000, wind=False)
-    print("\nRemedies (static: 400 frames, SR of the last 50, residual at the end; wind: 5 λ/D, SNR 9.04, "
-          "mean SR of frames 100 … end)\n")
-    print(format_table(rows, [("remedy", "remedy"), ("leak", "leak"), ("static_sr_last50", "static SR"),
-                              ("static_residual_nm_end", "residual nm"), ("wind_sr_mean", "wind SR"),
-                              ("wind_state", "wind state"), ("wind_frames", "frames")]))
+    print(
+        "\nRemedies (static: 400 frames, SR of the last 50, residual at the end; wind: 5 λ/D, SNR 9.04, "
+        "mean SR of frames 100 … end)\n"
+    )
+    print(
+        format_table(
+            rows,
+            [
+                ("remedy", "remedy"),
+                ("leak", "leak"),
+                ("static_sr_last50", "static SR"),
+                ("static_residual_nm_end", "residual nm"),
+                ("wind_sr_mean", "wind SR"),
+                ("wind_state", "wind state"),
+                ("wind_frames", "frames"),
+            ],
+        )
+    )
     print(f"\nleak 0.01, static, frame 1000: residual {long.residual_nm[-1]:.1f} nm")
-    results = {"diagnosis": diagnosis, "remedies": rows, "leak_0.01_static_residual_nm_frame_1000": long.residual_nm[-1]}
-    path = write_json(RESULTS_DIR / "pupil_rim.json", "pupil_rim", results, {"r0_m": R0_M, "rim_edge": RIM_EDGE},
-                      machine=machine)
+    results = {
+        "diagnosis": diagnosis,
+        "remedies": rows,
+        "leak_0.01_static_residual_nm_frame_1000": long.residual_nm[-1],
+    }
+    path = write_json(
+        RESULTS_DIR / "pupil_rim.json", "pupil_rim", results, {"r0_m": R0_M, "rim_edge": RIM_EDGE}, machine=machine
+    )
     print(f"wrote {path}")
 
 

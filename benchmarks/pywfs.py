@@ -42,7 +42,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from _common import RESULTS_DIR, format_table, machine_description, time_call, write_json  # noqa: E402
+from _common import RESULTS_DIR, format_table, machine_description, time_call, write_json
 
 np = None  # numpy, imported in main() after --threads has set the thread variables
 
@@ -50,26 +50,28 @@ MODULATIONS = (0.0, 3.0, 5.0, 12.0)
 BATCHES = (1, 64)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _ours(preset, modulation: float):
     from benchctl.optics.pywfs import PyramidWFS
 
-    return PyramidWFS(preset.subpupil_px, preset.fft_px, separation_px=preset.separation_px,
-                      modulation_lambda_over_d=modulation)
+    return PyramidWFS(
+        preset.subpupil_px, preset.fft_px, separation_px=preset.separation_px, modulation_lambda_over_d=modulation
+    )
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _hcipy_forward(preset, modulation: float, n_points: int):
     """A callable phase (N, N) → frame, or None with the reason if HCIPy is not available."""
     try:
         import hcipy
-    except Exception as exc:  # noqa: BLE001
+    except Exception as exc:
         return None, f"hcipy not importable: {exc}"
     n, m = preset.subpupil_px, preset.fft_px
     pupil_grid = hcipy.make_pupil_grid(n, 1.0)
     output_grid = hcipy.make_pupil_grid(preset.frame_px, preset.frame_px / n)
-    optics = hcipy.PyramidWavefrontSensorOptics(pupil_grid, output_grid, separation=preset.separation_px / n,
-                                                pupil_diameter=1.0, wavelength_0=1.0, q=m / n)
+    optics = hcipy.PyramidWavefrontSensorOptics(
+        pupil_grid, output_grid, separation=preset.separation_px / n, pupil_diameter=1.0, wavelength_0=1.0, q=m / n
+    )
     if modulation:
         optics = hcipy.ModulatedPyramidWavefrontSensorOptics(optics, modulation, num_steps=n_points)
     from benchctl.optics.pupil import circular_pupil
@@ -86,7 +88,7 @@ def _hcipy_forward(preset, modulation: float, n_points: int):
     return forward, None
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _oopao_sensor(preset, modulation: float, n_points: int):
     """OOPAO Pyramid on the same geometry (pupils touching, M px FFT, 4-pixel-centred mask)."""
     try:
@@ -100,11 +102,18 @@ def _oopao_sensor(preset, modulation: float, n_points: int):
             tel = Telescope(resolution=n, diameter=1.5, samplingTime=1 / 250, centralObstruction=0)
             ngs = Source(optBand="V", magnitude=0)
             ngs * tel
-            wfs = Pyramid(nSubap=n, telescope=tel, modulation=modulation, lightRatio=0.1,
-                          n_pix_separation=preset.separation_px - n, n_pix_edge=(m - 2 * n) // 2,
-                          psfCentering=True, postProcessing="fullFrame",
-                          nTheta_user_defined=n_points if modulation else None)
-    except Exception as exc:  # noqa: BLE001 - any failure of an optional comparison is reported
+            wfs = Pyramid(
+                nSubap=n,
+                telescope=tel,
+                modulation=modulation,
+                lightRatio=0.1,
+                n_pix_separation=preset.separation_px - n,
+                n_pix_edge=(m - 2 * n) // 2,
+                psfCentering=True,
+                postProcessing="fullFrame",
+                nTheta_user_defined=n_points if modulation else None,
+            )
+    except Exception as exc:
         return None, f"oopao not usable: {type(exc).__name__}: {exc}"
     if wfs.resolution != preset.fft_px:
         return None, f"oopao geometry mismatch: FFT {wfs.resolution} px"
@@ -141,8 +150,12 @@ def _time_hcipy(preset, modulation, batch, args):
         return None, {"note": why}
     frames = _phases(preset, min(batch, 2 if args.quick else 8)).astype(np.float64)  # loop, per frame
     settings = _settings(args)
-    t = time_call(lambda: [forward(p) for p in frames], repeats=max(1, settings["repeats"] - 2),
-                  min_time_s=settings["min_time_s"], max_time_s=5.0 if args.quick else 15.0)
+    t = time_call(
+        lambda: [forward(p) for p in frames],
+        repeats=max(1, settings["repeats"] - 2),
+        min_time_s=settings["min_time_s"],
+        max_time_s=5.0 if args.quick else 15.0,
+    )
     return 1e3 * t["median_s"] / len(frames), {**t, "frames_timed": len(frames)}
 
 
@@ -158,8 +171,12 @@ def _time_oopao(preset, modulation, batch, args):
         call = lambda: wfs.wfs_measure(phase_in=cube, integrate=False)  # noqa: E731
     settings = _settings(args)
     with contextlib.redirect_stdout(io.StringIO()):
-        t = time_call(call, repeats=max(1, settings["repeats"] - 2), min_time_s=settings["min_time_s"],
-                      max_time_s=5.0 if args.quick else 15.0)
+        t = time_call(
+            call,
+            repeats=max(1, settings["repeats"] - 2),
+            min_time_s=settings["min_time_s"],
+            max_time_s=5.0 if args.quick else 15.0,
+        )
     return 1e3 * t["median_s"] / len(frames), {**t, "frames_timed": len(frames), "modulation_points": wfs.nTheta}
 
 
@@ -172,8 +189,12 @@ def main(argv=None) -> int:
     parser.add_argument("--presets", nargs="+", default=["compact", "paper"])
     parser.add_argument("--no-hcipy", action="store_true")
     parser.add_argument("--no-oopao", action="store_true")
-    parser.add_argument("--threads", type=int, default=None,
-                        help="threads for BLAS/OpenMP/torch (default: the libraries' own, all cores)")
+    parser.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        help="threads for BLAS/OpenMP/torch (default: the libraries' own, all cores)",
+    )
     parser.add_argument("--output", default=str(RESULTS_DIR / "pywfs.json"))
     args = parser.parse_args(argv)
     if args.threads:
@@ -181,6 +202,7 @@ def main(argv=None) -> int:
             os.environ[name] = str(args.threads)
     global np
     import numpy as np
+
     if args.threads:
         import torch
 
@@ -189,17 +211,33 @@ def main(argv=None) -> int:
     from benchctl.optics.presets import get_preset
 
     machine = machine_description(("hcipy", "OOPAO"))
-    print(f"# {machine['cpu_model']}, {machine['usable_cores']} cores usable, {machine['memory_gib']} GiB; "
-          f"python {machine['python']}, numpy {machine['packages']['numpy']}, torch {machine['packages']['torch']} "
-          f"({machine['threads'].get('torch_num_threads')} threads); load {machine['load_average_1_5_15_min']}")
-    cases = [(get_preset(name), modulation, batch) for name in args.presets for modulation in MODULATIONS for batch in BATCHES]
-    rows = [{"preset": p.name, "N": p.subpupil_px, "M": p.fft_px, "modulation_lambda_over_d": mod,
-             "modulation_points": _ours(p, mod).modulation_points, "batch": batch} for p, mod, batch in cases]
+    print(
+        f"# {machine['cpu_model']}, {machine['usable_cores']} cores usable, {machine['memory_gib']} GiB; "
+        f"python {machine['python']}, numpy {machine['packages']['numpy']}, torch {machine['packages']['torch']} "
+        f"({machine['threads'].get('torch_num_threads')} threads); load {machine['load_average_1_5_15_min']}"
+    )
+    cases = [
+        (get_preset(name), modulation, batch)
+        for name in args.presets
+        for modulation in MODULATIONS
+        for batch in BATCHES
+    ]
+    rows = [
+        {
+            "preset": p.name,
+            "N": p.subpupil_px,
+            "M": p.fft_px,
+            "modulation_lambda_over_d": mod,
+            "modulation_points": _ours(p, mod).modulation_points,
+            "batch": batch,
+        }
+        for p, mod, batch in cases
+    ]
     skip = {"hcipy": args.no_hcipy, "oopao": args.no_oopao}
     # One code at a time over all cases: switching between OpenBLAS (numpy, HCIPy) and OpenMP
     # (torch) thread pools call by call makes each wait on the other's spinning threads.
     for backend, timer in BACKENDS.items():
-        for (preset, modulation, batch), row in zip(cases, rows):
+        for (preset, modulation, batch), row in zip(cases, rows, strict=True):
             if skip.get(backend):
                 ms, info = None, {"note": f"{backend} skipped (--no-{backend})"}
             else:
@@ -208,8 +246,11 @@ def main(argv=None) -> int:
             row[f"{backend}_timing"] = info
             if info.get("note"):
                 row[f"{backend}_note"] = info["note"]
-            print(f"  {backend:6s} {preset.name:8s} mod {modulation:4.0f} batch {batch:3d}: "
-                  f"{'—' if ms is None else f'{ms:.3f} ms'}", flush=True)
+            print(
+                f"  {backend:6s} {preset.name:8s} mod {modulation:4.0f} batch {batch:3d}: "
+                f"{'—' if ms is None else f'{ms:.3f} ms'}",
+                flush=True,
+            )
         time.sleep(0.5)
     for row in rows:
         best = min(row["numpy_ms"], row["torch_ms"])
@@ -217,18 +258,34 @@ def main(argv=None) -> int:
         row["oopao_over_ours"] = row["oopao_ms"] / best if row["oopao_ms"] else None
 
     notes = sorted({row[k] for row in rows for k in ("hcipy_note", "oopao_note") if row.get(k)})
-    columns = [("preset", "preset"), ("modulation_lambda_over_d", "mod λ/D"), ("modulation_points", "K"),
-               ("batch", "batch"), ("numpy_ms", "numpy ms"), ("torch_ms", "torch ms"), ("hcipy_ms", "hcipy ms"),
-               ("oopao_ms", "oopao ms"), ("hcipy_over_ours", "hcipy/ours"), ("oopao_over_ours", "oopao/ours")]
+    columns = [
+        ("preset", "preset"),
+        ("modulation_lambda_over_d", "mod λ/D"),
+        ("modulation_points", "K"),
+        ("batch", "batch"),
+        ("numpy_ms", "numpy ms"),
+        ("torch_ms", "torch ms"),
+        ("hcipy_ms", "hcipy ms"),
+        ("oopao_ms", "oopao ms"),
+        ("hcipy_over_ours", "hcipy/ours"),
+        ("oopao_over_ours", "oopao/ours"),
+    ]
     table = format_table(rows, columns)
     print()
     print("PyWFS forward model, milliseconds per frame (median); ratio = other code / faster of numpy, torch")
     print(table)
     for note in notes:
         print(f"note: {note}")
-    settings = {"quick": args.quick, "presets": args.presets, "threads": args.threads, "modulations_lambda_over_d": MODULATIONS,
-                "batches": BATCHES, "load_average_at_end": [round(x, 2) for x in os.getloadavg()], "table": table,
-                "notes": notes}
+    settings = {
+        "quick": args.quick,
+        "presets": args.presets,
+        "threads": args.threads,
+        "modulations_lambda_over_d": MODULATIONS,
+        "batches": BATCHES,
+        "load_average_at_end": [round(x, 2) for x in os.getloadavg()],
+        "table": table,
+        "notes": notes,
+    }
     path = write_json(args.output, "pywfs_forward", rows, settings=settings, machine=machine)
     print(f"wrote {path}")
     return 0

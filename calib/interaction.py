@@ -6,16 +6,34 @@ cancels, which matters for a non-modulated sensor whose linear range is small.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
+from typing import Protocol
 
 import numpy as np
 
 from calib.frames import average_frames
+from calib.slm_modes import SLMModes
+from drivers.protocols import SLM, Camera
 
 
-def push_pull(slm, camera, modes, signal: Callable[[np.ndarray], np.ndarray], amplitude_rad: float,
-              averages: int, settle_frames: int, progress=None) -> np.ndarray:
+class Progress(Protocol):
+    """A tqdm-like progress bar."""
+
+    def update(self, n: int = 1) -> object: ...
+    def close(self) -> None: ...
+
+
+def push_pull(
+    slm: SLM,
+    camera: Camera,
+    modes: SLMModes,
+    signal: Callable[[np.ndarray], np.ndarray],
+    amplitude_rad: float,
+    averages: int,
+    settle_frames: int,
+    progress: Progress | None = None,
+) -> np.ndarray:
     """Interaction matrix (n_signal, n_modes) in signal units per rad rms.
 
     ``modes.phase(coeffs)`` gives the SLM pupil phase of a command vector; ``signal`` turns
@@ -52,8 +70,9 @@ class Reconstructor:
     regularisation: float
 
 
-def reconstructor(interaction: np.ndarray, method: str = "tsvd", rcond: float = 1e-3,
-                  tikhonov_alpha: float = 1e-2) -> Reconstructor:
+def reconstructor(
+    interaction: np.ndarray, method: str = "tsvd", rcond: float = 1e-3, tikhonov_alpha: float = 1e-2
+) -> Reconstructor:
     """Least-squares inverse of the interaction matrix.
 
     ``tsvd``: singular values below ``rcond``·s_max are dropped. ``tikhonov``: filter

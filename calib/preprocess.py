@@ -15,7 +15,9 @@ class Preprocessor:
     ``dark`` (H, W) camera ADU or None; ``reference`` (F, F) model-grid I0; ``valid`` (F, F) bool.
     """
 
-    def __init__(self, resampler: CameraToModel, reference: np.ndarray, valid: np.ndarray, dark: np.ndarray | None = None):
+    def __init__(
+        self, resampler: CameraToModel, reference: np.ndarray, valid: np.ndarray, dark: np.ndarray | None = None
+    ):
         self.resampler, self.reference, self.valid, self.dark = resampler, reference, valid, dark
         # Only valid pixels enter the signal: resample just those rows of the sparse matrix.
         self._valid_rows = resampler.matrix[np.flatnonzero(valid.ravel())]

@@ -5,19 +5,34 @@ from __future__ import annotations
 
 import time
 import uuid
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from datetime import datetime, timezone
+from typing import Protocol
 
 import numpy as np
 
 from benchctl.optics.presets import Preset
 from benchctl.optics.pywfs import PyramidWFS
 from calib.calibration_file import Calibration
-from calib.frames import average_frames, measure_dark, measure_reference
-from calib.interaction import push_pull, reconstructor
+from calib.frames import Switchable, average_frames, measure_dark, measure_reference
+from calib.interaction import Progress, push_pull, reconstructor
 from calib.preprocess import Preprocessor
 from calib.registration import CameraToModel, Registration, register_pupils
 from calib.slm_modes import SLMModes
+from drivers.protocols import SLM, Camera
+
+
+class WFSBench(Protocol):
+    """What calibration needs of a bench (``drivers.bench.Bench`` is one): its SLM and its
+    wavefront-sensor camera, opened, and the science camera whose serial the file records."""
+
+    @property
+    def slm(self) -> SLM: ...
+    @property
+    def wfs_camera(self) -> Camera: ...
+    @property
+    def science_camera(self) -> Camera: ...
 
 
 @dataclass(frozen=True)
@@ -41,32 +56,49 @@ class CalibrationPlan:
 
 
 def model_sensor(plan: CalibrationPlan) -> PyramidWFS:
-    return PyramidWFS(plan.preset.subpupil_px, plan.preset.fft_px, plan.preset.separation_px,
-                      modulation_lambda_over_d=plan.template_modulation_lambda_over_d)
+    return PyramidWFS(
+        plan.preset.subpupil_px,
+        plan.preset.fft_px,
+        plan.preset.separation_px,
+        modulation_lambda_over_d=plan.template_modulation_lambda_over_d,
+    )
 
 
-def bench_geometry(bench, plan: CalibrationPlan) -> dict:
+def bench_geometry(bench: WFSBench, plan: CalibrationPlan) -> dict:
     """The geometry a calibration must match (``calib.calibration_file.GEOMETRY_KEYS``)."""
     rows, _ = bench.slm.pupil_slices
-    return {"preset": plan.preset.name, "frame_px": plan.preset.frame_px, "subpupil_px": plan.preset.subpupil_px,
-            "camera_shape": list(bench.wfs_camera.shape), "slm_shape": list(bench.slm.shape),
-            "slm_pupil_px": rows.stop - rows.start, "wavelength_m": plan.wavelength_m, "n_modes": plan.n_modes}
+    return {
+        "preset": plan.preset.name,
+        "frame_px": plan.preset.frame_px,
+        "subpupil_px": plan.preset.subpupil_px,
+        "camera_shape": list(bench.wfs_camera.shape),
+        "slm_shape": list(bench.slm.shape),
+        "slm_pupil_px": rows.stop - rows.start,
+        "wavelength_m": plan.wavelength_m,
+        "n_modes": plan.n_modes,
+    }
 
 
-def register(bench, plan: CalibrationPlan, reference_camera: np.ndarray) -> Registration:
+def register(bench: WFSBench, plan: CalibrationPlan, reference_camera: np.ndarray) -> Registration:
     """Registration of the sub-pupils on a flat-SLM camera frame."""
     sensor = model_sensor(plan)
     template = sensor.forward(np.zeros((sensor.n_pupil,) * 2))
     return register_pupils(reference_camera, template, sensor.subpupil_centres(), plan.preset.subpupil_px)
 
 
-def current_registration(bench, plan: CalibrationPlan, dark: np.ndarray | None = None) -> Registration:
+def current_registration(bench: WFSBench, plan: CalibrationPlan, dark: np.ndarray | None = None) -> Registration:
     """Register the bench as it is now (flat SLM), e.g. to check a calibration before use."""
     frame = measure_reference(bench.slm, bench.wfs_camera, plan.reference_frames, plan.settle_frames)
     return register(bench, plan, frame if dark is None else frame - dark)
 
 
-def calibrate(bench, plan: CalibrationPlan, source=None, progress=None, log=print) -> Calibration:
+def calibrate(
+    bench: WFSBench,
+    plan: CalibrationPlan,
+    source: Switchable | None = None,
+    progress: Callable[[int], Progress] | None = None,
+    log: Callable[[str], object] = print,
+) -> Calibration:
     """Run the whole calibration on an opened bench; the SLM is left flat.
 
     ``progress(total) -> tqdm-like`` makes the push-pull progress bar; ``log`` gets one line per step.
@@ -78,8 +110,10 @@ def calibrate(bench, plan: CalibrationPlan, source=None, progress=None, log=prin
     if dark is not None:
         ref_cam = ref_cam - dark
     registration = register(bench, plan, ref_cam)
-    log(f"registration: centre ({registration.centre_xy[0]:.2f}, {registration.centre_xy[1]:.2f}) px, "
-        f"sub-pupil radius {registration.radius_px:.2f} px, rotation {registration.rotation_deg:+.3f} deg")
+    log(
+        f"registration: centre ({registration.centre_xy[0]:.2f}, {registration.centre_xy[1]:.2f}) px, "
+        f"sub-pupil radius {registration.radius_px:.2f} px, rotation {registration.rotation_deg:+.3f} deg"
+    )
     resampler = CameraToModel(registration, cam.shape)
     reference_model = resampler.apply(ref_cam)
     valid = model_sensor(plan).subpupil_mask()
@@ -105,15 +139,31 @@ def calibrate(bench, plan: CalibrationPlan, source=None, progress=None, log=prin
         "serials": {"slm": slm.serial, "wfs_camera": cam.serial, "science_camera": bench.science_camera.serial},
         **bench_geometry(bench, plan),
         "registration": registration.to_dict(),
-        "amplitude_rad": plan.amplitude_rad, "averages": plan.averages, "settle_frames": plan.settle_frames,
-        "method": rec.method, "regularisation": rec.regularisation, "modes_kept": rec.modes_kept,
-        "condition_number": rec.condition_number, "n_valid": int(valid.sum()), "signal": "normalized_frame",
-        "mode_grid_px": plan.mode_grid_px, "template_modulation_lambda_over_d": plan.template_modulation_lambda_over_d,
-        "dark": dark is not None, "duration_s": elapsed, "plan": {k: v for k, v in asdict(plan).items() if k != "preset"},
+        "amplitude_rad": plan.amplitude_rad,
+        "averages": plan.averages,
+        "settle_frames": plan.settle_frames,
+        "method": rec.method,
+        "regularisation": rec.regularisation,
+        "modes_kept": rec.modes_kept,
+        "condition_number": rec.condition_number,
+        "n_valid": int(valid.sum()),
+        "signal": "normalized_frame",
+        "mode_grid_px": plan.mode_grid_px,
+        "template_modulation_lambda_over_d": plan.template_modulation_lambda_over_d,
+        "dark": dark is not None,
+        "duration_s": elapsed,
+        "plan": {k: v for k, v in asdict(plan).items() if k != "preset"},
     }
-    return Calibration(metadata=metadata, reference_camera=ref_cam.astype(np.float32), reference_model=reference_model,
-                       valid_mask=valid, interaction_matrix=im, singular_values=rec.singular_values,
-                       reconstructor=rec.matrix, dark=dark)
+    return Calibration(
+        metadata=metadata,
+        reference_camera=ref_cam.astype(np.float32),
+        reference_model=reference_model,
+        valid_mask=valid,
+        interaction_matrix=im,
+        singular_values=rec.singular_values,
+        reconstructor=rec.matrix,
+        dark=dark,
+    )
 
 
 def preprocessor_for(cal: Calibration) -> Preprocessor:
@@ -122,7 +172,7 @@ def preprocessor_for(cal: Calibration) -> Preprocessor:
     return Preprocessor(resampler, cal.reference_model, cal.valid_mask, cal.dark)
 
 
-def measure_modes(bench, cal: Calibration, coeffs: np.ndarray, averages: int = 1) -> np.ndarray:
+def measure_modes(bench: WFSBench, cal: Calibration, coeffs: np.ndarray, averages: int = 1) -> np.ndarray:
     """Write ``coeffs`` (rad rms) on the SLM and return what the reconstructor reads back (rad rms)."""
     rows, _ = bench.slm.pupil_slices
     modes = SLMModes(rows.stop - rows.start, cal.metadata["n_modes"], cal.metadata["mode_grid_px"])

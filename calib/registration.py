@@ -43,25 +43,34 @@ class Registration:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "Registration":
-        return cls(centre_xy=tuple(d["centre_xy"]), scale=float(d["scale"]), rotation_deg=float(d["rotation_deg"]),
-                   subpupil_centres_xy=tuple(tuple(c) for c in d["subpupil_centres_xy"]),
-                   radius_px=float(d["radius_px"]), frame_px=int(d["frame_px"]), residual_rms=float(d["residual_rms"]))
+    def from_dict(cls, d: dict) -> Registration:
+        return cls(
+            centre_xy=tuple(d["centre_xy"]),
+            scale=float(d["scale"]),
+            rotation_deg=float(d["rotation_deg"]),
+            subpupil_centres_xy=tuple(tuple(c) for c in d["subpupil_centres_xy"]),
+            radius_px=float(d["radius_px"]),
+            frame_px=int(d["frame_px"]),
+            residual_rms=float(d["residual_rms"]),
+        )
 
-    def drift_from(self, other: "Registration") -> dict:
+    def drift_from(self, other: Registration) -> dict:
         """Shift (camera px, worst sub-pupil), rotation (deg) and relative scale change vs ``other``."""
         a, b = np.asarray(self.subpupil_centres_xy), np.asarray(other.subpupil_centres_xy)
-        return {"shift_px": float(np.max(np.hypot(*(a - b).T))),
-                "rotation_deg": float(self.rotation_deg - other.rotation_deg),
-                "scale_rel": float(self.scale / other.scale - 1.0)}
+        return {
+            "shift_px": float(np.max(np.hypot(*(a - b).T))),
+            "rotation_deg": float(self.rotation_deg - other.rotation_deg),
+            "scale_rel": float(self.scale / other.scale - 1.0),
+        }
 
 
 class RegistrationError(RuntimeError):
     """The sub-pupils could not be found on the camera image."""
 
 
-def register_pupils(camera_image: np.ndarray, template: np.ndarray, subpupil_centres_yx: np.ndarray,
-                    subpupil_px: int) -> Registration:
+def register_pupils(
+    camera_image: np.ndarray, template: np.ndarray, subpupil_centres_yx: np.ndarray, subpupil_px: int
+) -> Registration:
     """Fit ``template`` (F, F; the model's flat-wavefront frame) to ``camera_image`` (H, W).
 
     ``subpupil_centres_yx`` (4, 2) are the sub-pupil centres on the template (model px),
@@ -91,11 +100,11 @@ def register_pupils(camera_image: np.ndarray, template: np.ndarray, subpupil_cen
     window = img[rows, cols]
     origin = np.array([cols.start, rows.start], float)
 
-    def model(p):
+    def model(p: np.ndarray) -> np.ndarray:
         m = resample.similarity_transform(p[2], p[3], (c_model, c_model), (p[0] - origin[0], p[1] - origin[1]))
         return resample.warp(template, m, window.shape, "linear")
 
-    def residual(p):
+    def residual(p: np.ndarray) -> np.ndarray:
         pred = model(p).ravel()
         design = np.stack([pred, np.ones_like(pred)], axis=1)
         coef, *_ = np.linalg.lstsq(design, window.ravel(), rcond=None)
@@ -104,11 +113,20 @@ def register_pupils(camera_image: np.ndarray, template: np.ndarray, subpupil_cen
     fit = optimize.least_squares(residual, p0, x_scale=[1.0, 1.0, 0.01, 0.1], diff_step=1e-4)
     rms = float(np.sqrt(np.mean(fit.fun**2)) / max(window.std(), 1e-12))
     if not fit.success or rms > 0.5:
-        raise RegistrationError(f"the four sub-pupils could not be fitted (residual {rms:.2f} of the image rms): "
-                                "check that the SLM is flat, the pupils are inside the ROI and not saturated")
+        raise RegistrationError(
+            f"the four sub-pupils could not be fitted (residual {rms:.2f} of the image rms): "
+            "check that the SLM is flat, the pupils are inside the ROI and not saturated"
+        )
     cx, cy, scale, rot = fit.x
-    reg = Registration(centre_xy=(float(cx), float(cy)), scale=float(scale), rotation_deg=float(rot),
-                       subpupil_centres_xy=(), radius_px=float(scale * subpupil_px / 2), frame_px=f, residual_rms=rms)
+    reg = Registration(
+        centre_xy=(float(cx), float(cy)),
+        scale=float(scale),
+        rotation_deg=float(rot),
+        subpupil_centres_xy=(),
+        radius_px=float(scale * subpupil_px / 2),
+        frame_px=f,
+        residual_rms=rms,
+    )
     m = reg.model_to_camera()
     centres = [tuple(float(v) for v in m @ np.array([x, y, 1.0])) for y, x in subpupil_centres_yx]
     return Registration(**{**asdict(reg), "subpupil_centres_xy": tuple(centres)})
@@ -138,11 +156,15 @@ class CameraToModel:
         for dy, dx, wgt in ((0, 0, (1 - fx) * (1 - fy)), (0, 1, fx * (1 - fy)), (1, 0, (1 - fx) * fy), (1, 1, fx * fy)):
             xi, yi = (x0 + dx).ravel(), (y0 + dy).ravel()
             ok = (xi >= 0) & (xi < w) & (yi >= 0) & (yi < h)
-            rows.append(target[ok]); cols.append((yi * w + xi)[ok]); vals.append(wgt.ravel()[ok] / s**2)
+            rows.append(target[ok])
+            cols.append((yi * w + xi)[ok])
+            vals.append(wgt.ravel()[ok] / s**2)
         self.frame_shape = (f, f)
         self.camera_shape = (h, w)
-        self.matrix = sparse.csr_matrix((np.concatenate(vals).astype(np.float32),
-                                         (np.concatenate(rows), np.concatenate(cols))), shape=(f * f, h * w))
+        self.matrix = sparse.csr_matrix(
+            (np.concatenate(vals).astype(np.float32), (np.concatenate(rows), np.concatenate(cols))),
+            shape=(f * f, h * w),
+        )
 
     def apply(self, camera_frame: np.ndarray, dark: np.ndarray | None = None) -> np.ndarray:
         """Model-grid frame (F, F) float32 from a camera frame (H, W) of any dtype, dark subtracted."""

@@ -66,9 +66,13 @@ def _rim_fill_operator(pupil: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.nd
     n_rows, n_cols = pupil.shape
     rows, cols = np.nonzero(binary_dilation(pupil, np.ones((3, 3), bool)) & ~pupil)
     neighbours, counts = [], []
-    for r, c in zip(rows, cols):
-        idx = [(r + dy) * n_cols + (c + dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1)
-               if 0 <= r + dy < n_rows and 0 <= c + dx < n_cols and pupil[r + dy, c + dx]]
+    for r, c in zip(rows, cols, strict=True):
+        idx = [
+            (r + dy) * n_cols + (c + dx)
+            for dy in (-1, 0, 1)
+            for dx in (-1, 0, 1)
+            if 0 <= r + dy < n_rows and 0 <= c + dx < n_cols and pupil[r + dy, c + dx]
+        ]
         counts.append(len(idx))
         neighbours.append(idx + [r * n_cols + c] * (9 - len(idx)))
     return rows * n_cols + cols, np.array(neighbours), np.array(counts, np.float32)

@@ -58,7 +58,7 @@ class Bench:
             detail = "; ".join(f"{what} failed: {exc}" for what, exc in failures)
             raise DeviceError(f"bench close: {detail}; check the devices before the next run") from failures[0][1]
 
-    def __enter__(self) -> "Bench":
+    def __enter__(self) -> Bench:
         self.open()
         return self
 
@@ -77,14 +77,16 @@ def build_bench(devices: dict[str, tuple[str, dict]], context: DriverContext) ->
     raises ValueError for a missing or unknown role or a driver of the wrong kind."""
     missing, unknown = set(ROLES) - set(devices), set(devices) - set(ROLES)
     if missing or unknown:
-        raise ValueError(f"bench devices: missing {sorted(missing)}, unknown {sorted(unknown)}; "
-                         f"give exactly {', '.join(ROLES)}")
+        raise ValueError(
+            f"bench devices: missing {sorted(missing)}, unknown {sorted(unknown)}; give exactly {', '.join(ROLES)}"
+        )
     built = {}
     for role, kind in ROLES.items():
         name, settings = devices[role]
         cls = registry.load(name)
         if cls.kind != kind:
-            raise ValueError(f"bench device {role!r} uses driver {name!r}, which is a {cls.kind!r} driver; "
-                             f"choose a {kind!r} driver")
+            raise ValueError(
+                f"bench device {role!r} uses driver {name!r}, which is a {cls.kind!r} driver; choose a {kind!r} driver"
+            )
         built[role] = registry.build(name, settings, context)
     return Bench(**built)

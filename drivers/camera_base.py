@@ -35,10 +35,12 @@ class CameraSettings(BaseModel):
     pixel_format: PixelFormat = Field("Mono8", description="Mono8 → uint8; Mono12/Mono16 → uint16, LSB-aligned")
 
     @model_validator(mode="after")
-    def _exposure_in_bounds(self) -> "CameraSettings":
+    def _exposure_in_bounds(self) -> CameraSettings:
         if not self.exposure_min_s <= self.exposure_s <= self.exposure_max_s:
-            raise ValueError(f"exposure_s {self.exposure_s} s is outside [exposure_min_s {self.exposure_min_s}, "
-                             f"exposure_max_s {self.exposure_max_s}] s")
+            raise ValueError(
+                f"exposure_s {self.exposure_s} s is outside [exposure_min_s {self.exposure_min_s}, "
+                f"exposure_max_s {self.exposure_max_s}] s"
+            )
         return self
 
 
@@ -148,7 +150,7 @@ class CameraBase(abc.ABC):
         self._is_open = False
         self._close_device()
 
-    def __enter__(self) -> "CameraBase":
+    def __enter__(self) -> CameraBase:
         self.open()
         return self
 
@@ -160,8 +162,10 @@ class CameraBase(abc.ABC):
         lo, hi = self.exposure_range_s
         exposure_s = float(exposure_s)
         if not (math.isfinite(exposure_s) and lo <= exposure_s <= hi):
-            raise ValueError(f"{self._name}: exposure {exposure_s} s is outside [{lo}, {hi}] s; "
-                             f"choose one within (settings exposure_min_s/exposure_max_s)")
+            raise ValueError(
+                f"{self._name}: exposure {exposure_s} s is outside [{lo}, {hi}] s; "
+                f"choose one within (settings exposure_min_s/exposure_max_s)"
+            )
         if self._is_open:
             self._set_device_exposure(exposure_s)
         self._exposure_s = exposure_s
@@ -180,16 +184,24 @@ class CameraBase(abc.ABC):
             self._stats.timeouts += 1
             raise
         if data.shape != self.shape or data.dtype != self.dtype:
-            raise DeviceError(f"{self._name}: device delivered {data.shape} {data.dtype}, expected {self.shape} "
-                              f"{np.dtype(self.dtype)} for {self.pixel_format}; check the driver's ROI/pixel format")
+            raise DeviceError(
+                f"{self._name}: device delivered {data.shape} {data.dtype}, expected {self.shape} "
+                f"{np.dtype(self.dtype)} for {self.pixel_format}; check the driver's ROI/pixel format"
+            )
         if device_id is None:
             device_id = (self._last_frame_id or 0) + 1
         elif self._last_frame_id is not None and device_id > self._last_frame_id + 1:
             self._stats.drops += device_id - self._last_frame_id - 1
         self._last_frame_id = device_id
         self._stats.frames += 1
-        return Frame(data=data, frame_id=device_id, device_timestamp_ns=int(device_ns),
-                     host_timestamp_ns=time.time_ns(), exposure_s=self._exposure_s, pixel_format=self.pixel_format)
+        return Frame(
+            data=data,
+            frame_id=device_id,
+            device_timestamp_ns=int(device_ns),
+            host_timestamp_ns=time.time_ns(),
+            exposure_s=self._exposure_s,
+            pixel_format=self.pixel_format,
+        )
 
     @property
     def _name(self) -> str:

@@ -26,8 +26,10 @@ class UnknownDriverError(KeyError):
         super().__init__(name)
 
     def __str__(self) -> str:
-        return (f"no driver named {self.name!r} is installed (installed: {', '.join(self.known) or 'none'}); "
-                f"install the package that provides it or fix the 'driver:' key")
+        return (
+            f"no driver named {self.name!r} is installed (installed: {', '.join(self.known) or 'none'}); "
+            f"install the package that provides it or fix the 'driver:' key"
+        )
 
 
 class DriverLoadError(ImportError):

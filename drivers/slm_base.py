@@ -36,24 +36,30 @@ class SLMSettings(BaseModel):
     pixel_pitch_m: Length_m = Field(9.2e-6, gt=0, description="pixel pitch, m (accepts '9.2um')")
     bit_depth: int = Field(8, ge=1, le=12, description="bits per pixel of the image sent to the panel")
     pupil_centre_px: tuple[int, int] | None = Field(
-        None, description="(row, col) of the beam's pupil centre, px: the pupil region starts d//2 px "
-                          "above and left of it; default the panel centre")
+        None,
+        description="(row, col) of the beam's pupil centre, px: the pupil region starts d//2 px "
+        "above and left of it; default the panel centre",
+    )
     pupil_diameter_px: int = Field(560, ge=2, description="side d of the square pupil region, px")
     lut_file: Path | None = Field(
-        None, description="text LUT, phase in rad per level: one column (row = level) or two "
-                          "(level, phase); relative to the config file; default linear 2π·level/2^bits")
+        None,
+        description="text LUT, phase in rad per level: one column (row = level) or two "
+        "(level, phase); relative to the config file; default linear 2π·level/2^bits",
+    )
     wavelength_m: Length_m = Field(635e-9, gt=0, description="wavelength the LUT is calibrated for, m")
 
     @model_validator(mode="after")
-    def _pupil_fits(self) -> "SLMSettings":
+    def _pupil_fits(self) -> SLMSettings:
         rows, cols = self.shape_px
         if rows < 1 or cols < 1:
             raise ValueError(f"shape_px must be positive, got {self.shape_px}")
         d = self.pupil_diameter_px
         r, c = self.pupil_centre_px or (rows // 2, cols // 2)
-        if not (0 <= r - d // 2 and r - d // 2 + d <= rows and 0 <= c - d // 2 and c - d // 2 + d <= cols):
-            raise ValueError(f"a {d} px pupil centred at (row {r}, col {c}) does not fit the "
-                             f"{rows} × {cols} panel; move pupil_centre_px or shrink pupil_diameter_px")
+        if not (r - d // 2 >= 0 and r - d // 2 + d <= rows and c - d // 2 >= 0 and c - d // 2 + d <= cols):
+            raise ValueError(
+                f"a {d} px pupil centred at (row {r}, col {c}) does not fit the "
+                f"{rows} × {cols} panel; move pupil_centre_px or shrink pupil_diameter_px"
+            )
         return self
 
 
@@ -176,7 +182,7 @@ class SLMBase(abc.ABC):
             self._is_open = False
             self._close_device()
 
-    def __enter__(self) -> "SLMBase":
+    def __enter__(self) -> SLMBase:
         self.open()
         return self
 
@@ -223,11 +229,14 @@ class SLMBase(abc.ABC):
     def _checked(self, phase_rad) -> np.ndarray:
         phase = np.asarray(phase_rad)
         if phase.dtype.kind not in "fiu":
-            raise ValueError(f"{self._name}: phase must be real numbers in rad, got dtype {phase.dtype}; "
-                             f"pass a float array")
+            raise ValueError(
+                f"{self._name}: phase must be real numbers in rad, got dtype {phase.dtype}; pass a float array"
+            )
         if phase.shape not in (self._pupil_shape, self.shape):
-            raise ValueError(f"{self._name}: phase shape {phase.shape} is neither the pupil {self._pupil_shape} "
-                             f"nor the full frame {self.shape}; pass one of those")
+            raise ValueError(
+                f"{self._name}: phase shape {phase.shape} is neither the pupil {self._pupil_shape} "
+                f"nor the full frame {self.shape}; pass one of those"
+            )
         if not np.isfinite(phase).all():
             raise ValueError(f"{self._name}: phase contains NaN or inf; fix the phase before writing it")
         return phase
@@ -240,14 +249,14 @@ class SLMBase(abc.ABC):
         rows = max(1, _QUANTISE_BLOCK_PX // phase.shape[1])
         wrap = self._level_table.size - 1
         for r in range(0, phase.shape[0], rows):
-            block = phase[r:r + rows]
-            bins_f = self._block_f[:block.size].reshape(block.shape)
-            bins = self._block_i[:block.size].reshape(block.shape)
+            block = phase[r : r + rows]
+            bins_f = self._block_f[: block.size].reshape(block.shape)
+            bins = self._block_i[: block.size].reshape(block.shape)
             np.multiply(block, self._bins_per_rad, out=bins_f, dtype=np.float64)
             bins_f += self._bin_offset  # keeps phases > −2^20·2π rad positive, so truncation is floor
             bins[...] = bins_f
             bins &= wrap
-            np.take(self._level_table, bins, out=out[r:r + rows], mode="clip")
+            np.take(self._level_table, bins, out=out[r : r + rows], mode="clip")
 
     def _load_lut(self) -> None:
         if self._lut is not None:
@@ -277,8 +286,9 @@ class SLMBase(abc.ABC):
         if table.shape[1] not in (1, 2):
             raise ValueError(f"{where} has {table.shape[1]} columns; expected 1 (phase per level) or 2 (level, phase)")
         if table.shape[0] != n:
-            raise ValueError(f"{where} has {table.shape[0]} rows; expected {n}, one per level at bit_depth "
-                             f"{self.bit_depth}")
+            raise ValueError(
+                f"{where} has {table.shape[0]} rows; expected {n}, one per level at bit_depth {self.bit_depth}"
+            )
         if table.shape[1] == 2:
             order = np.argsort(table[:, 0])
             if not np.array_equal(table[order, 0], np.arange(n)):

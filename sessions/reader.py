@@ -17,7 +17,7 @@ from collections import Counter
 from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import IO, Any
+from typing import IO, Any, cast
 
 import numpy as np
 import zstandard
@@ -120,12 +120,14 @@ class SessionReader:
     def topics(self) -> dict[str, tuple[str, int]]:
         """topic -> (schema name, message count)."""
         if self._topics is None:
-            statistics = self._summary.statistics if self._summary is not None else None
-            if statistics is not None:
-                summary = self._summary
+            summary = self._summary
+            statistics = summary.statistics if summary is not None else None
+            if summary is not None and statistics is not None:
                 self._topics = {
-                    channel.topic: (_schema_name(summary.schemas.get(channel.schema_id)),
-                                    statistics.channel_message_counts.get(channel.id, 0))
+                    channel.topic: (
+                        _schema_name(summary.schemas.get(channel.schema_id)),
+                        statistics.channel_message_counts.get(channel.id, 0),
+                    )
                     for channel in summary.channels.values()
                 }
             else:
@@ -186,7 +188,7 @@ class SessionReader:
                 break
             if opcode in (Opcode.METADATA, Opcode.ATTACHMENT):
                 file.seek(offset)
-                records.append(next(StreamReader(file, skip_magic=True).records))
+                records.append(cast("Metadata | Attachment", next(StreamReader(file, skip_magic=True).records)))
             offset = end
             if opcode == Opcode.FOOTER:
                 file.seek(end)
@@ -205,7 +207,10 @@ class SessionReader:
     def _decode(self, schema: Schema | None, channel: Channel, message: Message) -> ImageMessage | JsonMessage:
         if channel.message_encoding == schemas.JSON_MESSAGE_ENCODING:
             return JsonMessage(channel.topic, message.log_time, json.loads(message.data))
-        if channel.message_encoding == schemas.IMAGE_MESSAGE_ENCODING and _schema_name(schema) == schemas.IMAGE_SCHEMA_NAME:
+        if (
+            channel.message_encoding == schemas.IMAGE_MESSAGE_ENCODING
+            and _schema_name(schema) == schemas.IMAGE_SCHEMA_NAME
+        ):
             image = RawImage.FromString(message.data)
             return ImageMessage(channel.topic, message.log_time, image.frame_id, self._pixels(channel.topic, image))
         raise SessionReadError(
@@ -216,13 +221,17 @@ class SessionReader:
     def _pixels(self, topic: str, image: RawImage) -> np.ndarray:
         dtype = schemas.ENCODING_DTYPES.get(image.encoding)
         if dtype is None:
-            raise SessionReadError(f"{self.path}: {topic} image encoding {image.encoding!r} is not one of "
-                                   f"{sorted(schemas.ENCODING_DTYPES)}")
+            raise SessionReadError(
+                f"{self.path}: {topic} image encoding {image.encoding!r} is not one of "
+                f"{sorted(schemas.ENCODING_DTYPES)}"
+            )
         row_bytes = image.width * dtype.itemsize
         step = image.step or row_bytes
         if step < row_bytes or len(image.data) < step * image.height:
-            raise SessionReadError(f"{self.path}: {topic} image of {len(image.data)} bytes does not hold "
-                                   f"{image.height} rows of {image.width} {image.encoding} pixels (step {step})")
+            raise SessionReadError(
+                f"{self.path}: {topic} image of {len(image.data)} bytes does not hold "
+                f"{image.height} rows of {image.width} {image.encoding} pixels (step {step})"
+            )
         rows = np.frombuffer(image.data, np.uint8, count=step * image.height).reshape(image.height, step)
         return rows[:, :row_bytes].view(dtype)  # drops any row padding (step > row bytes)
 
@@ -242,7 +251,7 @@ def _corruption_as_read_error(path: str) -> Iterator[None]:
 class _Prefix(io.RawIOBase):
     """The first ``end`` bytes of ``file``: of a cut-short file, the records it holds whole."""
 
-    def __init__(self, file: IO[bytes], end: int):
+    def __init__(self, file: io.BufferedIOBase, end: int):
         file.seek(0)
         self._file = file
         self._end = end

@@ -37,7 +37,7 @@ def padded(size: int) -> int:
 class _Ring:
     def __init__(self, buffer: memoryview):
         self._counters = buffer[: _COUNTERS * _WORD].cast("Q")
-        self._space = buffer[_COUNTERS * _WORD:]
+        self._space = buffer[_COUNTERS * _WORD :]
         self.capacity = len(self._space) - len(self._space) % _WORD
         self._space = self._space[: self.capacity]
         self._words = self._space.cast("Q")  # record lengths, indexed by byte offset // 8
@@ -77,7 +77,7 @@ class RingWriter(_Ring):
             offset = 0
         self._words[offset // _WORD] = size
         self._reserved_end = self._head + skip + need
-        return self._space[offset + _WORD: offset + _WORD + size]
+        return self._space[offset + _WORD : offset + _WORD + size]
 
     def commit(self) -> None:
         """Publish the reserved record (the caller then announces it to the consumer)."""
@@ -104,7 +104,7 @@ class RingReader(_Ring):
             offset = 0
             size = self._words[0]
         self._record_end = start + _WORD + padded(size)
-        return self._space[offset + _WORD: offset + _WORD + size]
+        return self._space[offset + _WORD : offset + _WORD + size]
 
     def release(self) -> None:
         """Give the record last read back to the producer; do not touch its view after this."""

@@ -37,9 +37,10 @@ def summarize(reader: SessionReader) -> dict[str, Any]:
     frames, first_ns, last_ns = 0, 0, 0
     latencies_ms: list[float] = []
     dropped_frames = None
-    reference = None
+    reference: np.ndarray | None = None
     strehls: list[float] = []
-    integrated, n_integrated = None, 0
+    integrated: np.ndarray | None = None
+    n_integrated = 0
     nm_per_rad = None
     residuals_nm: list[float] = []
 
@@ -83,7 +84,11 @@ def summarize(reader: SessionReader) -> dict[str, Any]:
         "reconstructor": _metadata(reader, "reconstructor"),
         "gain": _metadata(reader, "gain"),
         "strehl_mean_closed": _mean(strehls),
-        "strehl_integrated": peak_strehl(integrated, reference, n_integrated) if integrated is not None else None,
+        "strehl_integrated": (
+            peak_strehl(integrated, reference, n_integrated)
+            if integrated is not None and reference is not None
+            else None
+        ),
         "residual_rms_nm_mean_closed": _mean(residuals_nm),
         "loop_rate_hz": (frames - 1) / ((last_ns - first_ns) * 1e-9) if last_ns > first_ns else None,
         "latency_ms_p50": _float(p50),
@@ -105,8 +110,10 @@ def _psf_reference(reader: SessionReader, shape: tuple[int, ...]) -> np.ndarray:
         raise SessionReadError(f"{reader.path}: no {schemas.PSF_REFERENCE} attachment; Strehl cannot be recomputed")
     reference = np.load(io.BytesIO(data), allow_pickle=False)
     if reference.shape != shape:
-        raise SessionReadError(f"{reader.path}: {schemas.PSF_REFERENCE} is {reference.shape} but "
-                               f"{schemas.SCIENCE_IMAGE} frames are {shape}; they must share one pixel grid")
+        raise SessionReadError(
+            f"{reader.path}: {schemas.PSF_REFERENCE} is {reference.shape} but "
+            f"{schemas.SCIENCE_IMAGE} frames are {shape}; they must share one pixel grid"
+        )
     return reference
 
 

@@ -46,8 +46,7 @@ import numpy as np
 
 from sessions import schemas, writer_process
 from sessions.ring import RingWriter, buffer_bytes, padded
-from sessions.writer_process import (COMPRESSION, FAILED, FINISH, PAYLOAD_BYTES, RECORD, STATS_BYTES, WRITTEN,
-                                     jsonable)
+from sessions.writer_process import COMPRESSION, FAILED, FINISH, PAYLOAD_BYTES, RECORD, STATS_BYTES, WRITTEN, jsonable
 
 _PACKAGE_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # The writer process's whole program: the package root goes first on its path, so it runs
@@ -169,8 +168,12 @@ class SessionWriter:
                 self._queue_session()
                 os.set_blocking(self._wake, False)  # from now on a full pipe drops a message, never waits
                 fds = (shared_fd, wake_read, result_write, file_fd)
-                self._process = subprocess.Popen([sys.executable, "-c", _CHILD, _PACKAGE_ROOT, *map(str, fds)],
-                                                 pass_fds=fds, stdin=subprocess.DEVNULL, start_new_session=True)
+                self._process = subprocess.Popen(
+                    [sys.executable, "-c", _CHILD, _PACKAGE_ROOT, *map(str, fds)],
+                    pass_fds=fds,
+                    stdin=subprocess.DEVNULL,
+                    start_new_session=True,
+                )
             finally:
                 for fd in (shared_fd, wake_read, result_write):
                     if fd >= 0:
@@ -180,8 +183,10 @@ class SessionWriter:
             code = self._shutdown()
             self._process = None  # as if never opened: close() has nothing to do
             if isinstance(exc, EOFError):
-                raise SessionWriteError(f"{self.path}: the session writer process exited (code {code}) before "
-                                        "writing the header; its error is on stderr") from None
+                raise SessionWriteError(
+                    f"{self.path}: the session writer process exited (code {code}) before "
+                    "writing the header; its error is on stderr"
+                ) from None
             if isinstance(exc, OSError):
                 raise SessionWriteError(f"{self.path}: cannot start the session writer process ({exc})") from exc
             raise
@@ -196,8 +201,10 @@ class SessionWriter:
         head = pickle.dumps(self._session, _PICKLE)
         record = self._ring.reserve(writer_process.record_bytes(head, 0))
         if record is None:
-            raise SessionWriteError(f"{self.path}: the session metadata ({len(head)} bytes pickled) does not fit "
-                                    f"buffer_bytes={self._buffer_bytes}")
+            raise SessionWriteError(
+                f"{self.path}: the session metadata ({len(head)} bytes pickled) does not fit "
+                f"buffer_bytes={self._buffer_bytes}"
+            )
         writer_process.pack_head(record, head)
         self._ring.commit()
         os.write(self._wake, RECORD)
@@ -289,8 +296,12 @@ class SessionWriter:
         """
         return self.write_messages(log_time_ns, json_messages=[(topic, data)])
 
-    def write_messages(self, log_time_ns: int, images: Iterable[tuple] = (),
-                       json_messages: Iterable[tuple[str, Mapping[str, Any]]] = ()) -> bool:
+    def write_messages(
+        self,
+        log_time_ns: int,
+        images: Iterable[tuple] = (),
+        json_messages: Iterable[tuple[str, Mapping[str, Any]]] = (),
+    ) -> bool:
         """Queue several messages stamped ``log_time_ns`` as one record of the ring: one loop
         frame's topics for one pickle, one reservation and one wake-up byte. ``images``:
         (topic, array, frame_id[, encoding]) as ``write_image``; ``json_messages``: (topic,
@@ -320,16 +331,19 @@ class SessionWriter:
         than the ring is dropped."""
         return self._put(f"attachment {name}", ("attachment", name, media_type, log_time_ns), bytes(data), False, 1)
 
-    def _put(self, what: str, head: tuple, payload: list[tuple[np.ndarray, np.dtype]] | bytes, droppable: bool,
-             count: int) -> bool:
+    def _put(
+        self, what: str, head: tuple, payload: list[tuple[np.ndarray, np.dtype]] | bytes, droppable: bool, count: int
+    ) -> bool:
         """Copy one record into the ring and announce it; False if it was dropped. ``payload``:
         the images' (array, encoding dtype), each copied 8-aligned after the head, or bytes;
         ``count``: messages it holds."""
         try:
             head_bytes = pickle.dumps(head, _PICKLE)
         except Exception as exc:  # pickle raises TypeError, AttributeError or PicklingError
-            raise ValueError(f"{what}: the message cannot be recorded ({type(exc).__name__}: {exc}); "
-                             "give plain dicts, lists, numbers, strings and arrays") from exc
+            raise ValueError(
+                f"{what}: the message cannot be recorded ({type(exc).__name__}: {exc}); "
+                "give plain dicts, lists, numbers, strings and arrays"
+            ) from exc
         if isinstance(payload, bytes):
             nbytes = len(payload)
         else:
@@ -340,7 +354,9 @@ class SessionWriter:
             pending = ring.pending
             if droppable and (pending >= self._soft_count or ring.used_bytes >= self._soft_bytes):
                 return self._drop(droppable, count)
-            record = ring.reserve(writer_process.record_bytes(head_bytes, nbytes)) if pending < self._queue_size else None
+            record = (
+                ring.reserve(writer_process.record_bytes(head_bytes, nbytes)) if pending < self._queue_size else None
+            )
             if record is None:
                 self._check_running()  # a dead writer process shows as a ring that stays full
                 return self._drop(droppable, count)
@@ -351,7 +367,7 @@ class SessionWriter:
                 offset = 0
                 for array, dtype in payload:  # the copy, cast to the encoding's dtype, straight into the ring
                     size = array.size * dtype.itemsize
-                    np.copyto(np.frombuffer(body[offset:offset + size], dtype).reshape(array.shape), array)
+                    np.copyto(np.frombuffer(body[offset : offset + size], dtype).reshape(array.shape), array)
                     offset += padded(size)
             try:
                 os.write(self._wake, RECORD)
@@ -386,8 +402,10 @@ class SessionWriter:
             self._check_alive()
 
     def _died(self, code: int) -> None:
-        self._error = (f"{self.path}: the session writer process died (exit code {code}); the file may be cut short",
-                       None)
+        self._error = (
+            f"{self.path}: the session writer process died (exit code {code}); the file may be cut short",
+            None,
+        )
 
     def _take_message(self, message: tuple) -> None:
         if message[0] == "error" and self._error is None:
@@ -423,8 +441,9 @@ def _encode_metadata(metadata: Mapping[str, Any]) -> dict[str, str]:
     return encoded
 
 
-def _image_item(topic: str, array: np.ndarray, frame_id: str | int,
-                encoding: str | None = None) -> tuple[tuple, np.ndarray, np.dtype]:
+def _image_item(
+    topic: str, array: np.ndarray, frame_id: str | int, encoding: str | None = None
+) -> tuple[tuple, np.ndarray, np.dtype]:
     """(record item, array, encoding dtype) of one image, checked as ``write_image`` states."""
     if topic not in schemas.IMAGE_TOPICS:
         raise ValueError(f"{topic!r} is not an image topic; image topics: {sorted(schemas.IMAGE_TOPICS)}")

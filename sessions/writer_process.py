@@ -71,15 +71,15 @@ def record_bytes(head: bytes, payload_bytes: int) -> int:
 def pack_head(record: memoryview, head: bytes) -> memoryview:
     """Write the pickled ``head`` into ``record``; returns the view of the payload after it."""
     _HEAD_LENGTH.pack_into(record, 0, len(head))
-    record[_HEAD_LENGTH.size: _HEAD_LENGTH.size + len(head)] = head
-    return record[_payload_offset(len(head)):]
+    record[_HEAD_LENGTH.size : _HEAD_LENGTH.size + len(head)] = head
+    return record[_payload_offset(len(head)) :]
 
 
 def unpack_record(record: memoryview) -> tuple[tuple, memoryview]:
     """(head tuple, payload view) of a record written by ``pack_head``."""
     (length,) = _HEAD_LENGTH.unpack_from(record)
-    head = pickle.loads(record[_HEAD_LENGTH.size: _HEAD_LENGTH.size + length])
-    return head, record[_payload_offset(length):]
+    head = pickle.loads(record[_HEAD_LENGTH.size : _HEAD_LENGTH.size + length])
+    return head, record[_payload_offset(length) :]
 
 
 def _payload_offset(head_length: int) -> int:
@@ -184,10 +184,11 @@ class _Session:
                 if item[0] == "image":
                     _, topic, frame_id, encoding, height, width = item
                     size = height * width * schemas.ENCODING_DTYPES[encoding].itemsize
-                    pixels = payload[offset:offset + size]
+                    pixels = payload[offset : offset + size]
                     offset += padded(size)
-                    self._write_message(topic, log_time_ns,
-                                        _serialise_image(log_time_ns, frame_id, encoding, height, width, pixels))
+                    self._write_message(
+                        topic, log_time_ns, _serialise_image(log_time_ns, frame_id, encoding, height, width, pixels)
+                    )
                 else:
                     _, topic, value = item
                     data = json.dumps(jsonable(value), allow_nan=False, separators=(",", ":")).encode()
@@ -274,8 +275,9 @@ def _pickled(exc: Exception) -> bytes | None:
     return data
 
 
-def _serialise_image(log_time_ns: int, frame_id: str, encoding: str, height: int, width: int,
-                     pixels: memoryview) -> bytes:
+def _serialise_image(
+    log_time_ns: int, frame_id: str, encoding: str, height: int, width: int, pixels: memoryview
+) -> bytes:
     seconds, nanos = divmod(log_time_ns, 1_000_000_000)
     fields = RawImage(
         timestamp=Timestamp(seconds=seconds, nanos=nanos),

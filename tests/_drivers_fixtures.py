@@ -10,11 +10,15 @@ from drivers.bench import Bench, build_bench
 from drivers.protocols import DriverContext
 
 
-def sim_bench(simulation: dict | None = None, slm: dict | None = None, wfs: dict | None = None,
-              science: dict | None = None) -> Bench:
+def sim_bench(
+    simulation: dict | None = None, slm: dict | None = None, wfs: dict | None = None, science: dict | None = None
+) -> Bench:
     """An unopened bench of the three twins on a fresh light path."""
-    devices = {"slm": ("sim-slm", slm or {}), "wfs_camera": ("sim-wfs-camera", wfs or {}),
-               "science_camera": ("sim-science-camera", science or {})}
+    devices = {
+        "slm": ("sim-slm", slm or {}),
+        "wfs_camera": ("sim-wfs-camera", wfs or {}),
+        "science_camera": ("sim-science-camera", science or {}),
+    }
     return build_bench(devices, DriverContext(simulation=simulation or {}))
 
 

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from _drivers_fixtures import sim_bench, zernike_phase
+
 from drivers.bench import Bench, build_bench
 from drivers.protocols import DeviceError, DriverContext
 
@@ -36,11 +36,10 @@ def assert_flat(bench: Bench):
 
 def test_exception_inside_with_leaves_the_slm_flat_and_everything_closed():
     bench = sim_bench()
-    with pytest.raises(ZeroDivisionError):
-        with bench:
-            bench.slm.write(zernike_phase(560, {4: 3.0}))
-            bench.wfs_camera.grab()
-            1 / 0
+    with pytest.raises(ZeroDivisionError), bench:
+        bench.slm.write(zernike_phase(560, {4: 3.0}))
+        bench.wfs_camera.grab()
+        1 / 0  # noqa: B018  (an exception raised inside the with block)
     assert_flat(bench)
     assert not any(device.is_open for device in bench.devices.values())
 
@@ -59,9 +58,8 @@ def test_close_closes_every_device_even_when_one_fails():
 def test_failing_cleanup_after_an_exception_keeps_the_original_exception():
     sim = sim_bench()
     bench = Bench(sim.slm, sim.wfs_camera, FailingCamera("close"))
-    with pytest.warns(RuntimeWarning, match="science_camera.close"), pytest.raises(KeyError):
-        with bench:
-            raise KeyError("the loop's own error")
+    with pytest.warns(RuntimeWarning, match="science_camera.close"), pytest.raises(KeyError), bench:
+        raise KeyError("the loop's own error")
     assert not bench.slm.is_open
 
 
@@ -83,8 +81,7 @@ def test_slm_disconnect_inside_with_still_closes_the_cameras():
 
 def test_build_bench_checks_roles_and_kinds():
     context = DriverContext()
-    good = {"slm": ("sim-slm", {}), "wfs_camera": ("sim-wfs-camera", {}),
-            "science_camera": ("sim-science-camera", {})}
+    good = {"slm": ("sim-slm", {}), "wfs_camera": ("sim-wfs-camera", {}), "science_camera": ("sim-science-camera", {})}
     bench = build_bench(good, context)
     assert bench.slm.kind == "slm" and bench.wfs_camera.kind == bench.science_camera.kind == "camera"
     with pytest.raises(ValueError, match="'slm' uses driver 'sim-wfs-camera'"):
@@ -103,8 +100,14 @@ def test_twins_of_one_bench_share_one_light_path():
 
 def test_a_second_slm_on_one_light_path_is_refused():
     bench = sim_bench()
-    intruder = build_bench({"slm": ("sim-slm", {"serial": "SIM-2"}), "wfs_camera": ("sim-wfs-camera", {}),
-                            "science_camera": ("sim-science-camera", {})}, bench.slm.context).slm
+    intruder = build_bench(
+        {
+            "slm": ("sim-slm", {"serial": "SIM-2"}),
+            "wfs_camera": ("sim-wfs-camera", {}),
+            "science_camera": ("sim-science-camera", {}),
+        },
+        bench.slm.context,
+    ).slm
     with bench:
         with pytest.raises(DeviceError, match="already has an SLM"):
             intruder.open()

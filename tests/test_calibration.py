@@ -8,10 +8,16 @@ import dataclasses
 
 import numpy as np
 import pytest
-
 from _drivers_fixtures import sim_bench
+
 from benchctl.optics.presets import get_preset
-from calib.calibration_file import CalibrationError, DriftTolerance, check_compatible, check_registration, load_calibration
+from calib.calibration_file import (
+    CalibrationError,
+    DriftTolerance,
+    check_compatible,
+    check_registration,
+    load_calibration,
+)
 from calib.frames import average_frames
 from calib.procedure import CalibrationPlan, bench_geometry, calibrate, current_registration, measure_modes, register
 
@@ -59,8 +65,9 @@ def expected_centres(shift_xy, rotation_deg, magnification=1.0):
 
 @pytest.mark.parametrize("shift_xy,rotation_deg,magnification", [((1.5, -1.0), 0.5, 1.0), ((-2.3, 0.7), -0.8, 1.02)])
 def test_registration_recovers_an_injected_misregistration(shift_xy, rotation_deg, magnification):
-    bench = sim_bench({"misregistration": {"shift_px": shift_xy, "rotation_deg": rotation_deg,
-                                           "magnification": magnification}})
+    bench = sim_bench(
+        {"misregistration": {"shift_px": shift_xy, "rotation_deg": rotation_deg, "magnification": magnification}}
+    )
     with bench:
         reference = average_frames(bench.wfs_camera, 1)
         reg = register(bench, plan(), reference)
@@ -130,8 +137,22 @@ def test_calibration_carries_its_geometry_and_round_trips(fine_slm_calibration, 
     loaded = load_calibration(path)
     np.testing.assert_array_equal(loaded.reconstructor, cal.reconstructor)
     meta = loaded.metadata
-    for key in ("preset", "frame_px", "camera_shape", "slm_shape", "wavelength_m", "n_modes", "registration",
-                "serials", "amplitude_rad", "averages", "method", "condition_number", "date", "software_version"):
+    for key in (
+        "preset",
+        "frame_px",
+        "camera_shape",
+        "slm_shape",
+        "wavelength_m",
+        "n_modes",
+        "registration",
+        "serials",
+        "amplitude_rad",
+        "averages",
+        "method",
+        "condition_number",
+        "date",
+        "software_version",
+    ):
         assert key in meta
     assert meta["serials"]["slm"] == bench.slm.serial
     assert loaded.reconstructor.shape == (PRESET.n_modes, int(loaded.valid_mask.sum()))

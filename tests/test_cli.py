@@ -24,8 +24,9 @@ HEAVY = ("torch", "cv2", "matplotlib", "scipy")
 
 
 def benchctl(*args: str, cwd: Path) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "benchctl", *args], cwd=cwd, capture_output=True, text=True,
-                          timeout=300)
+    return subprocess.run(
+        [sys.executable, "-m", "benchctl", *args], cwd=cwd, capture_output=True, text=True, timeout=300
+    )
 
 
 def assert_one_line_error(done: subprocess.CompletedProcess, status: int, *fragments: str) -> None:
@@ -75,18 +76,21 @@ def test_version(tmp_path):
     assert (done.returncode, done.stdout) == (0, f"benchctl {__version__}\n")
 
 
-@pytest.mark.parametrize(("args", "fragment"), [
-    ((), "no command given; choose one of drivers, config, simulate"),
-    (("calbrate",), "invalid choice: 'calbrate'"),
-    (("drivers",), "the following arguments are required: ACTION; see 'benchctl drivers --help'"),
-    (("config", "validate"), "the following arguments are required: FILE"),
-    (("simulate", "--r0", "abc"), "argument --r0: length: cannot read 'abc'"),
-    (("simulate", "--r0", "6 furlongs"), "unknown unit 'furlongs'"),
-    (("simulate", "--r0", "0cm"), "argument --r0: must be positive, got '0cm'"),
-    (("simulate", "--modulation", "3 rad"), "argument --modulation: modulation radius: unknown unit 'rad'"),
-    (("simulate", "--seed", "-1"), "argument --seed: must be at least 0"),
-    (("simulate", "--bogus"), "unrecognized arguments: --bogus"),
-])
+@pytest.mark.parametrize(
+    ("args", "fragment"),
+    [
+        ((), "no command given; choose one of drivers, config, simulate"),
+        (("calbrate",), "invalid choice: 'calbrate'"),
+        (("drivers",), "the following arguments are required: ACTION; see 'benchctl drivers --help'"),
+        (("config", "validate"), "the following arguments are required: FILE"),
+        (("simulate", "--r0", "abc"), "argument --r0: length: cannot read 'abc'"),
+        (("simulate", "--r0", "6 furlongs"), "unknown unit 'furlongs'"),
+        (("simulate", "--r0", "0cm"), "argument --r0: must be positive, got '0cm'"),
+        (("simulate", "--modulation", "3 rad"), "argument --modulation: modulation radius: unknown unit 'rad'"),
+        (("simulate", "--seed", "-1"), "argument --seed: must be at least 0"),
+        (("simulate", "--bogus"), "unrecognized arguments: --bogus"),
+    ],
+)
 def test_usage_errors_are_one_line_with_status_2(tmp_path, args, fragment):
     assert_one_line_error(benchctl(*args, cwd=tmp_path), 2, fragment)
 
@@ -128,14 +132,20 @@ def test_config_validate_warns_about_drivers_not_installed(tmp_path):
 
 
 def test_config_validate_errors(tmp_path):
-    assert_one_line_error(benchctl("config", "validate", "nope.yaml", cwd=tmp_path), 2,
-                          "nope.yaml: config file not found")
+    assert_one_line_error(
+        benchctl("config", "validate", "nope.yaml", cwd=tmp_path), 2, "nope.yaml: config file not found"
+    )
     (tmp_path / "bad.yaml").write_text(load_text("sim.yaml").replace("  gain: 0.5 ", "  gain: 2   "))
-    assert_one_line_error(benchctl("config", "validate", "bad.yaml", cwd=tmp_path), 2,
-                          "bad.yaml:", ": loop.gain: input should be less than or equal to 1 (got 2)")
+    assert_one_line_error(
+        benchctl("config", "validate", "bad.yaml", cwd=tmp_path),
+        2,
+        "bad.yaml:",
+        ": loop.gain: input should be less than or equal to 1 (got 2)",
+    )
     (tmp_path / "broken.yaml").write_text("name: [x\n")
-    assert_one_line_error(benchctl("config", "validate", "broken.yaml", cwd=tmp_path), 2,
-                          "broken.yaml:2: YAML syntax error")
+    assert_one_line_error(
+        benchctl("config", "validate", "broken.yaml", cwd=tmp_path), 2, "broken.yaml:2: YAML syntax error"
+    )
 
 
 def test_config_show_prints_the_full_config_and_round_trips(tmp_path):
@@ -155,9 +165,11 @@ def load_text(name: str) -> str:
 
 # -- simulate ----------------------------------------------------------------------------------
 
-SUMMARY = re.compile(r"^D/r0 (?P<d_r0>[\d.]+) at 550 nm .*; phase rms (?P<rms>[\d.]+) rad = (?P<nm>[\d.]+) nm "
-                     r"at (?P<wl>\d+) nm \(tip/tilt removed (?P<rms_tt>[\d.]+) rad = [\d.]+ nm\); "
-                     r"SR (?P<sr>[\d.]+), Maréchal exp\(-σ²\) (?P<marechal>[\d.]+)$")
+SUMMARY = re.compile(
+    r"^D/r0 (?P<d_r0>[\d.]+) at 550 nm .*; phase rms (?P<rms>[\d.]+) rad = (?P<nm>[\d.]+) nm "
+    r"at (?P<wl>\d+) nm \(tip/tilt removed (?P<rms_tt>[\d.]+) rad = [\d.]+ nm\); "
+    r"SR (?P<sr>[\d.]+), Maréchal exp\(-σ²\) (?P<marechal>[\d.]+)$"
+)
 
 
 def summary_of(done: subprocess.CompletedProcess) -> dict[str, float]:
@@ -191,7 +203,7 @@ def test_simulate_strehl_follows_marechal_for_small_phase(tmp_path):
     # what exp(−σ²) estimates. (At r0 = 1.5 m tilt already moves the peak off axis, where the
     # peak Strehl lies between exp(−σ²) and the tip/tilt-removed exp(−σ_TT²).)
     numbers = summary_of(benchctl("simulate", "--r0", "10m", "--out", "small", cwd=tmp_path))
-    expected = math.exp(-numbers["rms"] ** 2)
+    expected = math.exp(-(numbers["rms"] ** 2))
     assert 0.05 < numbers["rms"] < 0.3
     assert numbers["sr"] == pytest.approx(expected, rel=0.02)  # the brief's 2 %
     assert abs(numbers["sr"] - expected) < 0.1 * (1 - expected)  # and the Strehl loss itself to 10 %
@@ -199,21 +211,52 @@ def test_simulate_strehl_follows_marechal_for_small_phase(tmp_path):
 
 
 def test_simulate_options(tmp_path):
-    done = benchctl("simulate", "--config", str(CONFIGS / "pulpos.yaml"), "--r0", "0.2", "--modulation",
-                    "5 lambda/D", "--seed", "4", "--out", "run", cwd=tmp_path)
+    done = benchctl(
+        "simulate",
+        "--config",
+        str(CONFIGS / "pulpos.yaml"),
+        "--r0",
+        "0.2",
+        "--modulation",
+        "5 lambda/D",
+        "--seed",
+        "4",
+        "--out",
+        "run",
+        cwd=tmp_path,
+    )
     numbers = summary_of(done)
     assert done.stderr == ""  # simulate uses no driver, so pulpos's missing drivers are not its concern
     assert numbers["d_r0"] == pytest.approx(7.5) and numbers["wl"] == 635
     assert sorted(p.name for p in (tmp_path / "run").iterdir()) == [
-        "phase.png", "psf.png", "pywfs-modulated.png", "pywfs-unmodulated.png"]
-    again = summary_of(benchctl("simulate", "--config", str(CONFIGS / "pulpos.yaml"), "--r0", "20cm",
-                                "--modulation", "5", "--seed", "4", "--out", "run2", cwd=tmp_path))
+        "phase.png",
+        "psf.png",
+        "pywfs-modulated.png",
+        "pywfs-unmodulated.png",
+    ]
+    again = summary_of(
+        benchctl(
+            "simulate",
+            "--config",
+            str(CONFIGS / "pulpos.yaml"),
+            "--r0",
+            "20cm",
+            "--modulation",
+            "5",
+            "--seed",
+            "4",
+            "--out",
+            "run2",
+            cwd=tmp_path,
+        )
+    )
     assert again == numbers  # seeded: the same numbers for the same inputs
 
 
 def test_simulate_config_error_is_one_line(tmp_path):
-    assert_one_line_error(benchctl("simulate", "--config", "missing.yaml", cwd=tmp_path), 2,
-                          "missing.yaml: config file not found")
+    assert_one_line_error(
+        benchctl("simulate", "--config", "missing.yaml", cwd=tmp_path), 2, "missing.yaml: config file not found"
+    )
 
 
 def test_snapshot_images_look_like_a_pyramid_sensor():
@@ -282,8 +325,9 @@ def test_a_command_module_plugs_in_with_one_table_line(tmp_path, monkeypatch, ca
 
     assert cli.main(["fake"]) == 0 and capsys.readouterr().out == "fake ran\n"
     assert cli.main(["fake", "--fail", "device"]) == 1
-    assert capsys.readouterr().err == ("benchctl: error: sim-wfs-camera SIM-WFS: no frame within 1 s; "
-                                       "check the camera is acquiring\n")
+    assert capsys.readouterr().err == (
+        "benchctl: error: sim-wfs-camera SIM-WFS: no frame within 1 s; check the camera is acquiring\n"
+    )
     assert cli.main(["fake", "--fail", "value"]) == 2
     assert capsys.readouterr().err == "benchctl: error: --thing must be positive\n"
     with pytest.raises(ZeroDivisionError):  # a bug keeps its traceback
@@ -295,7 +339,7 @@ def test_a_command_module_plugs_in_with_one_table_line(tmp_path, monkeypatch, ca
 def test_commands_are_imported_only_when_chosen(monkeypatch):
     ghost = cli.Command("ghost", "no_such_module_anywhere", "never imported")
     monkeypatch.setattr(cli, "COMMANDS", [*cli.COMMANDS, ghost])
-    parser, command = cli.build_parser(["config", "show"])
+    _parser, command = cli.build_parser(["config", "show"])
     assert command.name == "config"  # building the table did not import the ghost's module
 
 
@@ -314,6 +358,9 @@ def test_drivers_list_marks_a_broken_plugin_and_fails(monkeypatch, capsys):
     monkeypatch.setattr(registry, "load", load)
     assert cli.main(["drivers", "list"]) == 1
     rows = {line.split()[0]: line.split(None, 3) for line in capsys.readouterr().out.splitlines()[1:]}
-    assert rows["acme-broken"][1:] == ["?", "acme", "BROKEN: driver 'acme-broken' (acme:Gone) failed to import: "
-                                                   "No module named 'acme'"]
+    assert rows["acme-broken"][1:] == [
+        "?",
+        "acme",
+        "BROKEN: driver 'acme-broken' (acme:Gone) failed to import: No module named 'acme'",
+    ]
     assert rows["sim-slm"][1] == "slm"

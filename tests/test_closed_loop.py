@@ -64,18 +64,36 @@ def test_recording_has_every_topic_with_its_schema_and_count(workdir):
         summary = reader.get_summary()
         channels = {c.topic: c for c in summary.channels.values()}
         schemas = {c.topic: summary.schemas[c.schema_id] for c in channels.values()}
-        counts = {channels_by_id.topic: n for channels_by_id, n in
-                  ((summary.channels[cid], n) for cid, n in summary.statistics.channel_message_counts.items())}
+        counts = {
+            channels_by_id.topic: n
+            for channels_by_id, n in (
+                (summary.channels[cid], n) for cid, n in summary.statistics.channel_message_counts.items()
+            )
+        }
         metadata = {m.name: m.metadata for m in reader.iter_metadata()}
         attachments = {a.name: a.data for a in reader.iter_attachments()}
-    images = ["/wfs/image", "/science/image", "/slm/phase", "/sim/truth/turbulence", "/sim/truth/residual",
-              "/sim/truth/weight"]
+    images = [
+        "/wfs/image",
+        "/science/image",
+        "/slm/phase",
+        "/sim/truth/turbulence",
+        "/sim/truth/residual",
+        "/sim/truth/weight",
+    ]
     for topic in images:
         assert schemas[topic].name == "foxglove.RawImage" and channels[topic].message_encoding == "protobuf"
     for topic in ("/loop/estimate", "/loop/command", "/loop/telemetry"):
         assert channels[topic].message_encoding == "json" and schemas[topic].encoding == "jsonschema"
-    for topic in ("/wfs/image", "/science/image", "/loop/estimate", "/loop/command", "/loop/telemetry",
-                  "/sim/truth/turbulence", "/sim/truth/residual", "/sim/truth/weight"):
+    for topic in (
+        "/wfs/image",
+        "/science/image",
+        "/loop/estimate",
+        "/loop/command",
+        "/loop/telemetry",
+        "/sim/truth/turbulence",
+        "/sim/truth/residual",
+        "/sim/truth/weight",
+    ):
         assert counts[topic] == FRAMES, topic
     assert counts["/slm/phase"] == len(range(0, FRAMES, 10))  # decimated by 10
     session = {k: json.loads(v) for k, v in metadata["benchctl.session"].items()}
@@ -95,8 +113,13 @@ def test_replay_recomputes_the_summary_the_loop_printed(workdir):
     live = outcome.summary
     for key in ("frames", "closed_at", "r0_m", "reconstructor", "gain", "dropped_frames"):
         assert replayed[key] == live[key], key
-    for key in ("strehl_mean_closed", "strehl_integrated", "residual_rms_nm_mean_closed", "latency_ms_p50",
-                "latency_ms_p99"):
+    for key in (
+        "strehl_mean_closed",
+        "strehl_integrated",
+        "residual_rms_nm_mean_closed",
+        "latency_ms_p50",
+        "latency_ms_p99",
+    ):
         assert replayed[key] == pytest.approx(live[key], rel=1e-4), key
     # Host-clock rate of the recorded telemetry vs the loop's own clock: same run, same frames.
     assert replayed["loop_rate_hz"] == pytest.approx(live["loop_rate_hz"], rel=0.2)
@@ -104,26 +127,61 @@ def test_replay_recomputes_the_summary_the_loop_printed(workdir):
 
 def test_cli_close_loop_then_replay_json(workdir):
     env = {**os.environ, "PYTHONWARNINGS": "ignore"}
-    done = subprocess.run([sys.executable, "-m", "benchctl", "close-loop", "--r0", "10cm", "--frames", "30",
-                           "--close-at", "10", "--json"], capture_output=True, text=True, env=env, timeout=300)
+    done = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "benchctl",
+            "close-loop",
+            "--r0",
+            "10cm",
+            "--frames",
+            "30",
+            "--close-at",
+            "10",
+            "--json",
+        ],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=300,
+    )
     assert done.returncode == 0, done.stderr
     lines = done.stdout.strip().splitlines()
     live = json.loads(next(line for line in lines if line.startswith("{")))
     path = next(line.split(": ", 1)[1] for line in lines if line.startswith("recording: "))
-    replay = subprocess.run([sys.executable, "-m", "benchctl", "replay", path, "--json"], capture_output=True,
-                            text=True, env=env, timeout=120)
+    replay = subprocess.run(
+        [sys.executable, "-m", "benchctl", "replay", path, "--json"],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=120,
+    )
     assert replay.returncode == 0, replay.stderr
     replayed = json.loads(replay.stdout)
-    for key in ("frames", "closed_at", "r0_m", "reconstructor", "gain", "strehl_mean_closed",
-                "residual_rms_nm_mean_closed", "loop_rate_hz", "latency_ms_p50", "latency_ms_p99",
-                "dropped_frames", "strehl_integrated"):
+    for key in (
+        "frames",
+        "closed_at",
+        "r0_m",
+        "reconstructor",
+        "gain",
+        "strehl_mean_closed",
+        "residual_rms_nm_mean_closed",
+        "loop_rate_hz",
+        "latency_ms_p50",
+        "latency_ms_p99",
+        "dropped_frames",
+        "strehl_integrated",
+    ):
         assert key in replayed
     assert replayed["strehl_integrated"] == pytest.approx(live["strehl_integrated"], rel=1e-4)
 
 
 def test_a_run_killed_mid_recording_replays_its_complete_chunks(workdir):
-    script = ("from benchctl.closed_loop_session import LoopRequest, run_session\n"
-              "run_session(LoopRequest(r0_550_m=0.1, frames=5000, close_at=10), log=lambda *a: None)\n")
+    script = (
+        "from benchctl.closed_loop_session import LoopRequest, run_session\n"
+        "run_session(LoopRequest(r0_550_m=0.1, frames=5000, close_at=10), log=lambda *a: None)\n"
+    )
     child = subprocess.Popen([sys.executable, "-c", script], cwd=workdir)
     recordings = workdir / "benchctl-data" / "recordings"
     deadline = time.monotonic() + 240
@@ -192,28 +250,37 @@ def test_an_slm_write_error_ends_the_run_cleanly_with_nothing_lost(workdir):
 
 def test_divergence_opens_the_loop_and_flattens_the_slm(workdir):
     from _drivers_fixtures import sim_bench
+
     from benchctl.loop.executor import LoopExecutor, LoopSettings
     from benchctl.loop.truth import ModelGridTruth
+    from benchctl.optics.presets import get_preset
     from benchctl.reconstructors import LinearReconstructor
     from benchctl.turbulence import TurbulenceSequence, TurbulenceSpec
     from calib.procedure import CalibrationPlan, calibrate, preprocessor_for
     from calib.slm_modes import SLMModes
-    from benchctl.optics.presets import get_preset
 
     preset = get_preset("compact")
     bench = sim_bench({"latency_frames": 1})
     with bench:
-        cal = calibrate(bench, CalibrationPlan(preset=preset, wavelength_m=550e-9, reference_frames=2),
-                        log=lambda *a: None)
+        cal = calibrate(
+            bench, CalibrationPlan(preset=preset, wavelength_m=550e-9, reference_frames=2), log=lambda *a: None
+        )
         modes = SLMModes(560, preset.n_modes)
         turbulence = TurbulenceSequence(TurbulenceSpec(0.1, 550e-9, 1.5, (0.0,), (0.0,), frames=60))
         # With two frames of delay (the SLM settles for one frame, the loop adds one) an
         # integrator is stable only below gain 1: at 1.9 the commands grow until the
         # saturating non-modulated sensor bounds them near 25 rad; the bound is set below.
         settings = LoopSettings(frames=60, close_at_frame=5, gain=1.9, divergence_command_rad=15.0)
-        executor = LoopExecutor(bench, preprocessor_for(cal), LinearReconstructor(cal.reconstructor), modes, settings,
-                                bench.science_camera.psf_reference(), turbulence=turbulence,
-                                truth=ModelGridTruth(modes.basis.pupil, preset.subpupil_px, modes))
+        executor = LoopExecutor(
+            bench,
+            preprocessor_for(cal),
+            LinearReconstructor(cal.reconstructor),
+            modes,
+            settings,
+            bench.science_camera.psf_reference(),
+            turbulence=turbulence,
+            truth=ModelGridTruth(modes.basis.pupil, preset.subpupil_px, modes),
+        )
         result = executor.run()
         assert result.state == "diverged" and "command norm" in result.reason
         assert result.frames_run < 60

@@ -67,10 +67,23 @@ def test_every_field_has_a_default_but_the_bench_itself():
     assert config.telescope.central_obstruction == 0.0
     c = config.calibration
     assert (c.modes, c.amplitude_rad, c.averages, c.settle_frames, c.method, c.rcond, c.tikhonov_alpha) == (
-        209, 0.1, 1, 1, "tsvd", 1e-3, 1e-2)
+        209,
+        0.1,
+        1,
+        1,
+        "tsvd",
+        1e-3,
+        1e-2,
+    )
     lp = config.loop
     assert (lp.gain, lp.leak, lp.clip_rad, lp.close_at_frame, lp.frames, lp.rate_hz) == (
-        0.5, 0.0, 10.0, 100, 1000, 250.0)
+        0.5,
+        0.0,
+        10.0,
+        100,
+        1000,
+        250.0,
+    )
     assert (lp.wind_speeds_m_s, lp.wind_directions_deg, lp.L0_m) == ([5.0, 10.0], [0.0, 90.0], 25.0)
     assert (lp.divergence_residual_ratio, lp.divergence_command_rad) == (1.5, 50.0)
     assert config.data_dir == "benchctl-data" and config.preset == "compact"
@@ -96,8 +109,10 @@ def test_pulpos_validates_with_a_warning_per_missing_driver():
     assert config.simulation is None
     assert set(loaded.missing_drivers) == {"slm", "wfs_camera", "science_camera"}
     assert len(loaded.warnings) == 3
-    assert loaded.warnings[0] == (f"{CONFIGS / 'pulpos.yaml'}:17: slm.driver: driver 'meadowlark-slm' is not "
-                                  "installed; its settings are not checked")
+    assert loaded.warnings[0] == (
+        f"{CONFIGS / 'pulpos.yaml'}:17: slm.driver: driver 'meadowlark-slm' is not "
+        "installed; its settings are not checked"
+    )
     assert "wfs_camera.driver: driver 'genicam-camera' is not installed" in loaded.warnings[1]
     # Settings of an unchecked driver still get their paths resolved against the config's folder.
     assert config.slm.settings["lut_file"] == str(CONFIGS / "luts" / "slm_at635.lut")
@@ -108,7 +123,8 @@ def test_unknown_driver_is_a_warning_to_validate_and_an_error_to_build(tmp_path)
     path = write(tmp_path, MINIMAL.replace("driver: sim-slm", "driver: meadowlark-slm"))
     loaded = load_config(path)
     assert loaded.warnings == (
-        f"{path}:3: slm.driver: driver 'meadowlark-slm' is not installed; its settings are not checked",)
+        f"{path}:3: slm.driver: driver 'meadowlark-slm' is not installed; its settings are not checked",
+    )
     with pytest.raises(ConfigError) as caught:
         open_bench(loaded)
     message = str(caught.value)
@@ -157,13 +173,16 @@ def test_wrong_dimension(tmp_path):
     assert ":11: loop.rate_hz: frequency: unknown unit 's'" in message
 
 
-@pytest.mark.parametrize(("section", "value", "problem"), [
-    ("loop:\n  gain: 1.5", "1.5", "input should be less than or equal to 1"),
-    ("telescope:\n  diameter_m: -1.5m", "'-1.5m'", "input should be greater than 0"),
-    ("calibration:\n  modes: 861", "861", "input should be less than or equal to 860"),
-    ("loop:\n  gain: .nan", "nan", "input should be less than or equal to 1"),
-    ("telescope:\n  wavelength_m: 10um", "'10um'", "input should be less than or equal to 0.000003"),
-])
+@pytest.mark.parametrize(
+    ("section", "value", "problem"),
+    [
+        ("loop:\n  gain: 1.5", "1.5", "input should be less than or equal to 1"),
+        ("telescope:\n  diameter_m: -1.5m", "'-1.5m'", "input should be greater than 0"),
+        ("calibration:\n  modes: 861", "861", "input should be less than or equal to 860"),
+        ("loop:\n  gain: .nan", "nan", "input should be less than or equal to 1"),
+        ("telescope:\n  wavelength_m: 10um", "'10um'", "input should be less than or equal to 0.000003"),
+    ],
+)
 def test_out_of_bounds(tmp_path, section, value, problem):
     message = error_of(tmp_path, MINIMAL + section + "\n")
     key = section.replace(":\n  ", ".").split(":")[0]
@@ -187,8 +206,9 @@ def test_device_not_a_mapping(tmp_path):
 
 def test_driver_of_the_wrong_kind(tmp_path):
     message = error_of(tmp_path, MINIMAL.replace("driver: sim-slm", "driver: sim-wfs-camera"))
-    assert (":3: slm.driver: 'sim-wfs-camera' is a driver of kind 'camera' but slm needs kind 'slm'; "
-            "use one of: sim-slm") in message
+    assert (
+        ":3: slm.driver: 'sim-wfs-camera' is a driver of kind 'camera' but slm needs kind 'slm'; use one of: sim-slm"
+    ) in message
 
 
 def test_slm_wavelength_must_be_the_wfs_wavelength(tmp_path):
@@ -226,9 +246,11 @@ def test_duplicate_key(tmp_path):
 def test_missing_file(tmp_path):
     with pytest.raises(ConfigError) as caught:
         load_config(tmp_path / "nope.yaml")
-    assert str(caught.value) == (f"{tmp_path / 'nope.yaml'}: config file not found; check the path, name a "
-                                 "packaged config (pulpos, sim, sim-modulated), or leave the option out for the "
-                                 "default sim.yaml")
+    assert str(caught.value) == (
+        f"{tmp_path / 'nope.yaml'}: config file not found; check the path, name a "
+        "packaged config (pulpos, sim, sim-modulated), or leave the option out for the "
+        "default sim.yaml"
+    )
 
 
 def test_a_bare_name_is_a_packaged_config_and_a_local_file_wins(tmp_path, monkeypatch):
@@ -285,9 +307,12 @@ def test_hash_is_stable_and_tracks_geometry(tmp_path):
     # Writing a default out, or changing the loop, changes nothing a calibration depends on.
     same = MINIMAL + "preset: compact\nloop:\n  gain: 0.3\ncalibration:\n  averages: 5\n"
     assert load_config(write(tmp_path, same, "same.yaml")).hash == base.hash
-    for changed in (MINIMAL + "preset: paper\n", MINIMAL + "  modulation_lambda_over_d: 3\n",
-                    MINIMAL + "telescope:\n  diameter_m: 8m\n",
-                    with_settings("sim-wfs-camera", "subpupil_diameter_px: 100")):
+    for changed in (
+        MINIMAL + "preset: paper\n",
+        MINIMAL + "  modulation_lambda_over_d: 3\n",
+        MINIMAL + "telescope:\n  diameter_m: 8m\n",
+        with_settings("sim-wfs-camera", "subpupil_diameter_px: 100"),
+    ):
         assert load_config(write(tmp_path, changed, "changed.yaml")).hash != base.hash
 
 

@@ -10,12 +10,11 @@ from __future__ import annotations
 import numpy as np
 import pydantic
 import pytest
-
 from _drivers_fixtures import circular_distance
+
 from drivers import registry
-from drivers.camera_base import BITS, CameraBase
+from drivers.camera_base import BITS
 from drivers.protocols import SLM, Camera, DeviceError, DriverContext
-from drivers.slm_base import SLMBase
 
 DRIVERS = sorted(registry.available())
 CAMERAS = [name for name in DRIVERS if registry.load(name).kind == "camera"]
@@ -46,15 +45,19 @@ def flat_level(lut: np.ndarray) -> int:
 def test_declares_the_driver_contract(name):
     cls = registry.load(name)
     assert isinstance(cls.summary, str) and cls.summary
-    assert issubclass(cls, {"camera": CameraBase, "slm": SLMBase}[cls.kind])  # shares its kind's base
+    assert cls.kind in ("camera", "slm")
     with pytest.raises(pydantic.ValidationError, match="no_such_key"):
         cls.Settings.model_validate({"no_such_key": 1})
 
 
 @pytest.mark.parametrize("name", DRIVERS)
 def test_implements_its_protocol(name):
+    # The contract is the Protocol, not a base class: a driver may share drivers.camera_base
+    # or drivers.slm_base, or implement the protocol on its own.
     device = make(name)
-    assert isinstance(device, {"camera": Camera, "slm": SLM}[device.kind])
+    protocol, other = (Camera, SLM) if device.kind == "camera" else (SLM, Camera)
+    assert isinstance(device, protocol)
+    assert not isinstance(device, other)
     assert isinstance(device.serial, str) and device.serial
 
 
@@ -204,9 +207,15 @@ def test_bad_phase_raises_value_error_and_changes_nothing(name, bad):
     slm = make(name)
     rows, cols = slm.pupil_slices
     d = (rows.stop - rows.start, cols.stop - cols.start)
-    phase = {"wrong_shape": np.zeros((d[0] + 1, d[1])), "1d": np.zeros(d[0]), "3d": np.zeros((2,) + d),
-             "complex": np.zeros(d, complex), "nan": np.full(d, np.nan), "inf": np.full(d, np.inf),
-             "text": np.full(d, "x")}[bad]
+    phase = {
+        "wrong_shape": np.zeros((d[0] + 1, d[1])),
+        "1d": np.zeros(d[0]),
+        "3d": np.zeros((2, *d)),
+        "complex": np.zeros(d, complex),
+        "nan": np.full(d, np.nan),
+        "inf": np.full(d, np.inf),
+        "text": np.full(d, "x"),
+    }[bad]
     with slm:
         slm.write(np.full(d, 1.0))
         before = slm.levels.copy()
@@ -228,3 +237,42 @@ def test_safe_state_and_exit_leave_the_slm_flat(name):
         assert circular_distance(slm.phase_written(), 0.0).max() <= max_half_gap_rad(slm.lut)
         slm.write(random)
     assert (slm.levels == flat).all()
+
+
+# -- the protocol is what is checked --------------------------------------------------------
+class _ProtocolOnlyCamera:
+    """A camera that shares no base class with the registered ones: every member of the
+    Camera protocol and nothing else."""
+
+    kind = "camera"
+    shape = (4, 4)
+    pixel_format = "Mono8"
+    exposure_s = 1e-3
+    serial = "protocol-only"
+    is_open = False
+
+    def open(self) -> None: ...
+    def close(self) -> None: ...
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None: ...
+    def grab(self, timeout_s=1.0): ...
+    def set_exposure(self, exposure_s) -> None: ...
+
+    @property
+    def stats(self):
+        return None
+
+
+def test_the_protocol_not_a_base_class_decides():
+    assert isinstance(_ProtocolOnlyCamera(), Camera)
+
+    class NoGrab(_ProtocolOnlyCamera):
+        grab = None  # a member set to None is absent to runtime_checkable protocols
+
+    class NoContext(_ProtocolOnlyCamera):
+        __exit__ = None
+
+    assert not isinstance(NoGrab(), Camera)
+    assert not isinstance(NoContext(), Camera)

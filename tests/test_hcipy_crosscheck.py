@@ -19,13 +19,16 @@ established below rather than assumed:
 
 from __future__ import annotations
 
-from functools import lru_cache
+from functools import cache
 
 import numpy as np
 import pytest
 from scipy.special import gammaln
 
-hcipy = pytest.importorskip("hcipy", reason="HCIPy is not installed: the cross-check against an independent PyWFS model is skipped (pip install hcipy)")
+hcipy = pytest.importorskip(
+    "hcipy",
+    reason="HCIPy is not installed: the cross-check against an independent PyWFS model is skipped (pip install hcipy)",
+)
 
 from benchctl.optics.pupil import circular_pupil, pixel_coordinates  # noqa: E402
 from benchctl.optics.pywfs import PyramidWFS  # noqa: E402
@@ -36,12 +39,13 @@ N, M = 32, 128
 Q = M // N
 
 
-@lru_cache(maxsize=None)
+@cache
 def _hcipy_optics(modulation: float = 0.0, n_points: int = 1):
     pupil_grid = hcipy.make_pupil_grid(N, 1.0)
     output_grid = hcipy.make_pupil_grid(2 * N, 2.0)
-    optics = hcipy.PyramidWavefrontSensorOptics(pupil_grid, output_grid, separation=1.0, pupil_diameter=1.0,
-                                                wavelength_0=1.0, q=Q)
+    optics = hcipy.PyramidWavefrontSensorOptics(
+        pupil_grid, output_grid, separation=1.0, pupil_diameter=1.0, wavelength_0=1.0, q=Q
+    )
     if modulation:
         # HCIPy's modulation is in radians of tilt = λ/D here (λ = D = 1); same K points,
         # starting at angle 0 as ours.
@@ -62,10 +66,10 @@ def hcipy_frames(phases: np.ndarray, modulation: float = 0.0, n_points: int = 1)
         result = optics.forward(wf)
         power = sum(w.power for w in result) / len(result) if isinstance(result, list) else result.power
         out.append(np.asarray(power.shaped)[::-1, ::-1])
-    return np.array(out).reshape(phases.shape[:-2] + (2 * N, 2 * N))
+    return np.array(out).reshape((*phases.shape[:-2], 2 * N, 2 * N))
 
 
-@lru_cache(maxsize=None)
+@cache
 def ours(modulation: float = 0.0) -> PyramidWFS:
     return PyramidWFS(N, M, modulation_lambda_over_d=modulation)
 
@@ -76,7 +80,7 @@ def _circular_stop_fft(phase: np.ndarray) -> np.ndarray:
     lo = M // 2 - N // 2
     idx = np.arange(M)
     field = np.zeros((M, M), complex)
-    field[lo:lo + N, lo:lo + N] = circular_pupil(N) / np.sqrt(circular_pupil(N).sum()) * np.exp(1j * phase)
+    field[lo : lo + N, lo : lo + N] = circular_pupil(N) / np.sqrt(circular_pupil(N).sum()) * np.exp(1j * phase)
     field *= np.exp(1j * np.pi * (idx[:, None] + idx[None, :]) / M)  # half-pixel phasor
     u = idx - 0.5
     u = np.where(u >= M / 2, u - M, u)
@@ -84,10 +88,11 @@ def _circular_stop_fft(phase: np.ndarray) -> np.ndarray:
     mask *= np.hypot(u[:, None], u[None, :]) <= M / 2
     det = np.fft.ifft2(mask * np.fft.fft2(field))
     c = M // 2 - N
-    return np.abs(det[c:c + 2 * N, c:c + 2 * N]) ** 2
+    return np.abs(det[c : c + 2 * N, c : c + 2 * N]) ** 2
 
 
 # -- geometry and conventions --------------------------------------------------------------------
+
 
 def test_hcipy_aperture_is_our_pupil():
     pupil_grid, _ = _hcipy_optics()
@@ -108,6 +113,7 @@ def test_same_circular_stop_gives_the_same_frames():
 
 
 # -- flat wavefront ---------------------------------------------------------------------------------
+
 
 def test_flat_wavefront_subpupil_fluxes_agree():
     wfs = ours()
@@ -131,10 +137,13 @@ def test_flat_wavefront_subpupil_fluxes_agree():
 
 # -- interaction matrix ---------------------------------------------------------------------------
 
+
 def _push_pull(forward, modes: np.ndarray, valid: np.ndarray, amplitude: float = 0.01) -> np.ndarray:
     i0 = forward(np.zeros((1, N, N)))[0]
-    return (normalized_frame(forward(amplitude * modes), i0, valid)
-            - normalized_frame(forward(-amplitude * modes), i0, valid)).T / (2 * amplitude)
+    return (
+        normalized_frame(forward(amplitude * modes), i0, valid)
+        - normalized_frame(forward(-amplitude * modes), i0, valid)
+    ).T / (2 * amplitude)
 
 
 def test_interaction_matrix_columns_agree_for_the_first_20_modes():
@@ -157,6 +166,7 @@ def test_interaction_matrix_columns_agree_for_the_first_20_modes():
 
 
 # -- tip response and optical gain -------------------------------------------------------------------
+
 
 def _tip_sensitivity(forward) -> float:
     _, x = pixel_coordinates(N)

@@ -17,4 +17,3 @@ def test_import_contracts_are_kept():
     done = subprocess.run(["lint-imports"], cwd=ROOT, capture_output=True, text=True)
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
     assert "0 broken" in done.stdout
-

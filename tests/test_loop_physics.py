@@ -26,8 +26,8 @@ from scipy.ndimage import binary_erosion
 
 from benchctl.closed_loop_session import LoopRequest, run_session
 from benchctl.loop.truth import ModelGridTruth
-from benchctl.optics.pupil import weighted_rms
 from benchctl.optics.presets import get_preset
+from benchctl.optics.pupil import weighted_rms
 from calib.slm_modes import SLMModes
 from sessions.reader import SessionReader
 
@@ -48,14 +48,22 @@ def frozen_loop(tmp_path, monkeypatch, d_over_r0: float, modulation: float, fram
     """Run a frozen-turbulence loop closed at frame 100; return per-frame truth maps."""
     tmp_path.mkdir(parents=True, exist_ok=True)
     monkeypatch.chdir(tmp_path)
-    request = LoopRequest(r0_550_m=D_M / d_over_r0, config=config_with_modulation(tmp_path, modulation),
-                          frames=frames, close_at=100, wind_m_s=[0.0, 0.0], gain=0.5, leak=0.0)
+    request = LoopRequest(
+        r0_550_m=D_M / d_over_r0,
+        config=config_with_modulation(tmp_path, modulation),
+        frames=frames,
+        close_at=100,
+        wind_m_s=[0.0, 0.0],
+        gain=0.5,
+        leak=0.0,
+    )
     outcome = run_session(request, log=lambda *a: None)
     maps: dict[str, dict[int, np.ndarray]] = {"turbulence": {}, "residual": {}, "weight": {}}
     strehl = {}
     with SessionReader(outcome.path) as reader:
-        for message in reader.messages(["/sim/truth/turbulence", "/sim/truth/residual", "/sim/truth/weight",
-                                        "/loop/telemetry"]):
+        for message in reader.messages(
+            ["/sim/truth/turbulence", "/sim/truth/residual", "/sim/truth/weight", "/loop/telemetry"]
+        ):
             if message.topic == "/loop/telemetry":
                 strehl[message.data["frame"]] = message.data["strehl"]
             else:
@@ -77,8 +85,10 @@ def test_frozen_d_r0_15_modulated_loop_converges_to_the_fitting_residual(tmp_pat
     converged = [weighted_rms(maps["residual"][k], maps["weight"][k] * inner) * NM_PER_RAD for k in range(150, 200)]
     open_loop = weighted_rms(turbulence, weight0 * inner) * NM_PER_RAD
     full = [weighted_rms(maps["residual"][k], maps["weight"][k]) * NM_PER_RAD for k in (150, 199)]
-    print(f"open {open_loop:.1f} nm, fitting {fitting_nm:.1f} nm, converged {np.mean(converged):.1f} nm "
-          f"(max {max(converged):.1f}); full pupil at 150, 199: {full[0]:.1f}, {full[1]:.1f} nm")
+    print(
+        f"open {open_loop:.1f} nm, fitting {fitting_nm:.1f} nm, converged {np.mean(converged):.1f} nm "
+        f"(max {max(converged):.1f}); full pupil at 150, 199: {full[0]:.1f}, {full[1]:.1f} nm"
+    )
     # Issue 4: within 15 % of the fitting residual. A few % below it is possible (measured
     # 0.97x): the fit is a least-squares over the whole pupil, the loop's correction fits what
     # the sensor sees, and the rms is taken on the inner pixels only; far below would be a bug.
@@ -88,7 +98,7 @@ def test_frozen_d_r0_15_modulated_loop_converges_to_the_fitting_residual(tmp_pat
     # the fitting residual, which nothing beats, and within 20 % of it: the drifting rim ring
     # scatters its light out of the core (measured 0.86x of Maréchal over frames 150-200).
     sr = np.mean([strehl[k] for k in range(150, 200)])
-    marechal = np.exp(-(fitting_nm / NM_PER_RAD) ** 2)
+    marechal = np.exp(-((fitting_nm / NM_PER_RAD) ** 2))
     print(f"SR {sr:.3f}, Maréchal of the fitting residual {marechal:.3f}")
     assert 0.8 * marechal < sr < marechal
 

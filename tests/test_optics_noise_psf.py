@@ -95,6 +95,7 @@ def test_flux_scale_of_a_uniform_image_is_refused():
 
 # -- PSF and Strehl ------------------------------------------------------------------------------
 
+
 @pytest.fixture(scope="module")
 def imaging():
     basis = zernike_basis(64, 15)
@@ -112,7 +113,7 @@ def test_diffraction_limited_psf_is_centred_and_normalised(imaging):
 
 
 def test_flat_piston_and_sampled_tilt_have_strehl_one(imaging):
-    basis, model = imaging
+    _basis, model = imaging
     assert strehl_ratio(model.psf(np.zeros((64, 64))), model.reference) == pytest.approx(1.0, abs=1e-6)
     assert strehl_ratio(model.psf(np.full((64, 64), 1.3)), model.reference) == pytest.approx(1.0, abs=1e-5)
     # A tilt of 1/4 λ/D moves the PSF by exactly one focal pixel (4 px per λ/D): same peak.
@@ -139,7 +140,7 @@ def test_small_aberrations_follow_marechal(imaging, sigma):
         assert sr == pytest.approx(marechal_strehl(sigma), rel=0.02)
         on_axis = np.abs(np.exp(1j * phase[basis.pupil]).mean()) ** 2
         assert sr == pytest.approx(on_axis, rel=1e-3)
-    assert marechal_strehl(sigma) == pytest.approx(np.exp(-sigma**2))
+    assert marechal_strehl(sigma) == pytest.approx(np.exp(-(sigma**2)))
 
 
 def test_strehl_is_at_equal_flux(imaging):
@@ -166,8 +167,10 @@ def test_peak_strehl_stays_right_when_the_psf_spills_out_of_the_crop():
     cropped = ImagingModel(circular_pupil(n), pad_factor=4, crop_px=32)  # ±4 λ/D
     rng = np.random.default_rng(3)
     y, x = np.mgrid[:n, :n] / n
-    phase = sum(rng.normal(0, 2.0 / (k + 1)) * np.cos(2 * np.pi * (k * x + (k % 5) * y) + rng.uniform(0, 6.3))
-                for k in range(1, 15))
+    phase = sum(
+        rng.normal(0, 2.0 / (k + 1)) * np.cos(2 * np.pi * (k * x + (k % 5) * y) + rng.uniform(0, 6.3))
+        for k in range(1, 15)
+    )
     truth = strehl_ratio(full.psf(phase), full.reference)  # full plane: flux normalisation is exact
     assert peak_strehl(cropped.psf(phase), cropped.reference) == pytest.approx(truth, rel=1e-4)
     assert strehl_ratio(cropped.psf(phase), cropped.reference) > 1.3 * truth

@@ -14,6 +14,8 @@ Every random draw is seeded.
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 from scipy import integrate, special
@@ -37,8 +39,18 @@ L0_KOLMOGOROV_M = 1e9
 SUBHARMONICS_KOLMOGOROV = 15
 
 # Noll (1976), Table IV: residual variance after removing modes 1..J, in (D/r0)^(5/3) rad².
-NOLL_DELTA = {1: 1.0299, 2: 0.582, 3: 0.134, 4: 0.111, 5: 0.0880, 6: 0.0648, 10: 0.0401,
-              11: 0.0377, 20: 0.0220, 21: 0.0208}
+NOLL_DELTA = {
+    1: 1.0299,
+    2: 0.582,
+    3: 0.134,
+    4: 0.111,
+    5: 0.0880,
+    6: 0.0648,
+    10: 0.0401,
+    11: 0.0377,
+    20: 0.0220,
+    21: 0.0208,
+}
 
 
 def noll_asymptotic(j: int) -> float:
@@ -48,9 +60,10 @@ def noll_asymptotic(j: int) -> float:
 
 # -- theory ---------------------------------------------------------------------------------
 
+
 def test_r0_scales_as_wavelength_to_the_six_fifths():
     assert r0_at_wavelength(0.06, 550e-9) == pytest.approx(0.06)
-    assert r0_at_wavelength(0.06, 1100e-9) == pytest.approx(0.06 * 2 ** 1.2)
+    assert r0_at_wavelength(0.06, 1100e-9) == pytest.approx(0.06 * 2**1.2)
     assert r0_at_wavelength(0.06, 635e-9) == pytest.approx(0.06 * (635 / 550) ** 1.2)
 
 
@@ -63,11 +76,12 @@ def test_psd_is_kolmogorov_inside_the_outer_scale_and_flat_beyond():
 
 def _structure_function_from_psd(r_m: float, r0_m: float, L0_m: float) -> float:
     """D(r) = 2 ∫ Φ(f) [1 − J0(2π f r)] 2π f df, by quadrature over log-spaced intervals."""
+
     def integrand(f):
         return 2 * von_karman_psd(f, r0_m, L0_m) * (1 - special.j0(2 * np.pi * f * r_m)) * 2 * np.pi * f
 
     edges = np.concatenate([[0.0], np.logspace(-4, 3, 71) / r_m])
-    return sum(integrate.quad(integrand, a, b, limit=200)[0] for a, b in zip(edges[:-1], edges[1:]))
+    return sum(integrate.quad(integrand, a, b, limit=200)[0] for a, b in itertools.pairwise(edges))
 
 
 @pytest.mark.parametrize("r_m", [0.01, 0.1, 1.0, 10.0])
@@ -104,7 +118,7 @@ def _noll_theory(j_max: int, L0_over_D: float) -> np.ndarray:
     x_min, x_max = 1e-8, 400.0
     x = np.concatenate([np.logspace(np.log10(x_min), 0, 4000, endpoint=False), np.arange(1.0, x_max, 0.005)])
     f = x / np.pi  # D = 1, r0 = 1
-    psd = 0.023 * (f**2 + L0_over_D ** -2.0) ** (-11 / 6)
+    psd = 0.023 * (f**2 + L0_over_D**-2.0) ** (-11 / 6)
     jacobian = 2 * f  # d²f = 2π f df with df = dx/π
     airy = 2 * special.j1(x) / x
     piston_removed = np.where(x < 1e-2, x**2 / 4 - 5 * x**4 / 192, 1 - airy**2)
@@ -114,7 +128,9 @@ def _noll_theory(j_max: int, L0_over_D: float) -> np.ndarray:
     deltas = [integrate.trapezoid(psd * piston_removed * jacobian, x) + below + above]
     for j in range(2, j_max + 1):
         n = noll_to_nm(j)[0]
-        deltas.append(deltas[-1] - integrate.trapezoid(psd * (n + 1) * (2 * special.jv(n + 1, x) / x) ** 2 * jacobian, x))
+        deltas.append(
+            deltas[-1] - integrate.trapezoid(psd * (n + 1) * (2 * special.jv(n + 1, x) / x) ** 2 * jacobian, x)
+        )
     return np.array(deltas)
 
 
@@ -141,6 +157,7 @@ def test_finite_outer_scale_lowers_mostly_the_low_orders():
 
 
 # -- screens: basic properties ---------------------------------------------------------------
+
 
 def test_screen_shape_mean_and_seeding():
     a = phase_screen((48, 160), 0.02, 0.1, 25.0, np.random.default_rng(3))
@@ -249,6 +266,7 @@ def test_structure_function_many_screens():
 
 # -- screens: Noll residual variances --------------------------------------------------------
 
+
 def _noll_residuals(n_screens: int, pupil_px: int, tiles: int, j_max: int, seed: int):
     """Δ_J (J = 1 … j_max) in (D/r0)^(5/3) rad² from Kolmogorov screens: each screen spans
     ``tiles`` × ``tiles`` pupils of D = 1.5 m = r0 (so the unit is rad²); each pupil's phase
@@ -280,7 +298,9 @@ HIGH_ORDER_BIAS = {20: 0.03, 50: 0.03}
 def _check_noll(mean, err, references, biases):
     for j, bias in biases.items():
         ref = references(j)
-        assert abs(mean[j - 1] / ref - 1) < bias + 3 * err[j - 1] / ref, f"Δ_{j} = {mean[j - 1]:.4f} ± {err[j - 1]:.4f}, Noll {ref:.4f}"
+        assert abs(mean[j - 1] / ref - 1) < bias + 3 * err[j - 1] / ref, (
+            f"Δ_{j} = {mean[j - 1]:.4f} ± {err[j - 1]:.4f}, Noll {ref:.4f}"
+        )
 
 
 def test_noll_residual_variances_low_orders():
@@ -315,8 +335,15 @@ FLOW_PIXEL_M = DIAMETER_M / FLOW_PX
 
 def _flow(direction_deg: float = 0.0, seed: int = 0, duration_s: float = 0.5) -> FrozenFlow:
     # One output pixel = one screen pixel, so the shifts below are in screen pixels too.
-    return FrozenFlow(0.1, [Layer(1.0, SPEED_M_S, direction_deg)], DIAMETER_M, duration_s,
-                      np.random.default_rng(seed), L0_m=25.0, screen_px_across=FLOW_PX)
+    return FrozenFlow(
+        0.1,
+        [Layer(1.0, SPEED_M_S, direction_deg)],
+        DIAMETER_M,
+        duration_s,
+        np.random.default_rng(seed),
+        L0_m=25.0,
+        screen_px_across=FLOW_PX,
+    )
 
 
 def _dt(shift_px: float) -> float:
@@ -404,8 +431,15 @@ def test_frozen_flow_layers_add_up_to_r0():
     # output is a bicubic resampling (window across 64 px): tolerance 12 %.
     d = []
     for seed in range(30):
-        flow = FrozenFlow(0.1, [Layer(0.5, 5.0, 0.0), Layer(0.5, 10.0, 30.0)], DIAMETER_M, 0.01,
-                          np.random.default_rng(200 + seed), L0_m=25.0, screen_px_across=FLOW_PX)
+        flow = FrozenFlow(
+            0.1,
+            [Layer(0.5, 5.0, 0.0), Layer(0.5, 10.0, 30.0)],
+            DIAMETER_M,
+            0.01,
+            np.random.default_rng(200 + seed),
+            L0_m=25.0,
+            screen_px_across=FLOW_PX,
+        )
         p = flow.phase(0.005, FLOW_PX).astype(np.float64)
         d.append(0.5 * (((p[:, 4:] - p[:, :-4]) ** 2).mean() + ((p[4:] - p[:-4]) ** 2).mean()))
     theory = von_karman_structure_function(4 * FLOW_PIXEL_M, 0.1, 25.0)

@@ -16,16 +16,32 @@ from benchctl.optics.zernike import ZernikeBasis, noll_to_nm, zernike_analytic, 
 # sin(m θ) (written here as m < 0), for m != 0; within an order, |m| increases with j.
 NOLL_TABLE = {
     1: (0, 0),
-    2: (1, 1), 3: (1, -1),
-    4: (2, 0), 5: (2, -2), 6: (2, 2),
-    7: (3, -1), 8: (3, 1), 9: (3, -3), 10: (3, 3),
-    11: (4, 0), 12: (4, 2), 13: (4, -2), 14: (4, 4), 15: (4, -4),
-    16: (5, 1), 17: (5, -1), 18: (5, 3), 19: (5, -3), 20: (5, 5), 21: (5, -5),
+    2: (1, 1),
+    3: (1, -1),
+    4: (2, 0),
+    5: (2, -2),
+    6: (2, 2),
+    7: (3, -1),
+    8: (3, 1),
+    9: (3, -3),
+    10: (3, 3),
+    11: (4, 0),
+    12: (4, 2),
+    13: (4, -2),
+    14: (4, 4),
+    15: (4, -4),
+    16: (5, 1),
+    17: (5, -1),
+    18: (5, 3),
+    19: (5, -3),
+    20: (5, 5),
+    21: (5, -5),
     22: (6, 0),
 }
 
 
 # -- pupil ---------------------------------------------------------------------------------
+
 
 def test_pixel_coordinates_are_centred_between_pixels():
     y, x = pixel_coordinates(8)
@@ -58,6 +74,7 @@ def test_central_obstruction_and_bad_arguments():
 
 # -- Noll indexing -------------------------------------------------------------------------
 
+
 def test_noll_index_table_matches_noll_1976():
     for j, nm in NOLL_TABLE.items():
         assert noll_to_nm(j) == nm, f"j = {j}"
@@ -67,7 +84,7 @@ def test_noll_index_table_matches_noll_1976():
 
 def test_noll_index_covers_each_order_once():
     # Order n holds n + 1 modes, j from n(n+1)/2 + 1 to (n+1)(n+2)/2, each (n, m) exactly once.
-    for n in range(0, 20):
+    for n in range(20):
         js = range(n * (n + 1) // 2 + 1, (n + 1) * (n + 2) // 2 + 1)
         nms = [noll_to_nm(j) for j in js]
         assert all(k == n for k, _ in nms)
@@ -75,6 +92,7 @@ def test_noll_index_covers_each_order_once():
 
 
 # -- analytic polynomials ------------------------------------------------------------------
+
 
 def test_analytic_zernikes_have_the_textbook_form():
     r = np.linspace(0, 1, 7)[:, None]
@@ -103,6 +121,7 @@ def test_analytic_zernikes_are_orthonormal_on_the_continuous_disk():
 
 
 # -- discrete basis ------------------------------------------------------------------------
+
 
 @pytest.mark.parametrize("n", [32, 64])
 def test_discrete_basis_is_orthonormal_and_piston_free(n):
@@ -144,8 +163,9 @@ def test_project_and_reconstruct_are_inverse_and_unit_rms():
     assert np.allclose((modes[:, b.pupil] ** 2).mean(axis=1), 1.0)
 
 
-@pytest.mark.parametrize("n_px, j_max, obstruction", [(128, 210, 0.0), (64, 210, 0.0), (20, 210, 0.0),
-                                                       (48, 51, 0.0), (64, 120, 0.3)])
+@pytest.mark.parametrize(
+    "n_px, j_max, obstruction", [(128, 210, 0.0), (64, 210, 0.0), (20, 210, 0.0), (48, 51, 0.0), (64, 120, 0.3)]
+)
 def test_phase_map_is_the_matrix_reconstruction(n_px, j_max, obstruction):
     # The product-of-Legendre form must give what the QR basis matrix gives (exact linear
     # algebra: each orthonormalised mode is a polynomial of degree <= its radial order),

@@ -9,7 +9,7 @@ the comparison with an independent code (HCIPy) is in test_hcipy_crosscheck.py.
 
 from __future__ import annotations
 
-from functools import lru_cache
+from functools import cache
 
 import numpy as np
 import pytest
@@ -25,13 +25,22 @@ COMPACT = PRESETS["compact"]  # N = 40, M = 160: 4 px per λ/D, field ±20 λ/D
 N, M = COMPACT.subpupil_px, COMPACT.fft_px
 
 
-@lru_cache(maxsize=None)
+@cache
 def sensor(modulation: float = 0.0, n: int = N, m: int = M, centring: bool = True) -> PyramidWFS:
     return PyramidWFS(n, m, modulation_lambda_over_d=modulation, half_pixel_centring=centring)
 
 
-def _reference_forward(phase: np.ndarray, n: int, m: int, separation: int, modulation: float = 0.0,
-                       k: int = 1, binning: int = 1, obstruction: float = 0.0, centring: bool = True) -> np.ndarray:
+def _reference_forward(
+    phase: np.ndarray,
+    n: int,
+    m: int,
+    separation: int,
+    modulation: float = 0.0,
+    k: int = 1,
+    binning: int = 1,
+    obstruction: float = 0.0,
+    centring: bool = True,
+) -> np.ndarray:
     """DESIGN.md's PyWFS written out directly: E = A·exp(iφ) zero-padded to M (centred),
     half-pixel phasor, K modulation tilts, mask exp(i 2π s (|u|+|v|)/M) with u counted from
     the apex on the M samples symmetric about it, |IFFT2(mask·FFT2(E))|², crop, bin."""
@@ -41,7 +50,7 @@ def _reference_forward(phase: np.ndarray, n: int, m: int, separation: int, modul
     idx = np.arange(mb)
     shift = 0.5 if centring else 0.0
     field = np.zeros((mb, mb), complex)
-    field[lo:lo + nb, lo:lo + nb] = amplitude * np.exp(1j * phase)
+    field[lo : lo + nb, lo : lo + nb] = amplitude * np.exp(1j * phase)
     field *= np.exp(2j * np.pi * shift * (idx[:, None] + idx[None, :]) / mb)
     u = idx - shift
     u = np.where(u >= mb / 2, u - mb, u)  # samples ordered from the apex: symmetric set
@@ -53,25 +62,35 @@ def _reference_forward(phase: np.ndarray, n: int, m: int, separation: int, modul
     for a in 2 * np.pi * np.arange(k) / k:
         tilt = np.exp(2j * np.pi * radius * (np.cos(a) * idx[None, :] + np.sin(a) * idx[:, None]) / mb)
         det = np.fft.ifft2(mask * np.fft.fft2(field * (tilt if modulation else 1.0)))
-        out += np.abs(det[c0:c0 + frame, c0:c0 + frame]) ** 2 / k
+        out += np.abs(det[c0 : c0 + frame, c0 : c0 + frame]) ** 2 / k
     return out.reshape(frame // binning, binning, frame // binning, binning).sum(axis=(1, 3))
 
 
 # -- forward model vs the direct FFT computation ------------------------------------------------
 
-@pytest.mark.parametrize("kwargs", [
-    dict(n=32, m=128, separation=32),
-    dict(n=32, m=128, separation=32, modulation=3.0),
-    dict(n=32, m=96, separation=40, obstruction=0.2),
-    dict(n=16, m=64, separation=16, binning=2),
-    dict(n=32, m=128, separation=32, centring=False),
-])
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        dict(n=32, m=128, separation=32),
+        dict(n=32, m=128, separation=32, modulation=3.0),
+        dict(n=32, m=96, separation=40, obstruction=0.2),
+        dict(n=16, m=64, separation=16, binning=2),
+        dict(n=32, m=128, separation=32, centring=False),
+    ],
+)
 def test_forward_matches_the_direct_fft_model(kwargs):
     kw = dict(kwargs)
     n, m, sep = kw.pop("n"), kw.pop("m"), kw.pop("separation")
-    wfs = PyramidWFS(n, m, separation_px=sep, modulation_lambda_over_d=kw.get("modulation", 0.0),
-                     binning=kw.get("binning", 1), obstruction=kw.get("obstruction", 0.0),
-                     half_pixel_centring=kw.get("centring", True))
+    wfs = PyramidWFS(
+        n,
+        m,
+        separation_px=sep,
+        modulation_lambda_over_d=kw.get("modulation", 0.0),
+        binning=kw.get("binning", 1),
+        obstruction=kw.get("obstruction", 0.0),
+        half_pixel_centring=kw.get("centring", True),
+    )
     phase = np.random.default_rng(5).standard_normal(wfs.pupil.shape) * 0.7
     reference = _reference_forward(phase, n, m, sep, k=wfs.modulation_points, **kw)
     frame = wfs.forward(phase.astype(np.float32))
@@ -86,7 +105,7 @@ def test_torch_matches_numpy_and_batches_match_loops():
     wfs = sensor(3.0)
     phase = (np.random.default_rng(6).standard_normal((2, 3, N, N)) * 0.5).astype(np.float32)
     frames = wfs.forward(phase)
-    assert frames.shape == (2, 3) + wfs.frame_shape
+    assert frames.shape == (2, 3, *wfs.frame_shape)
     looped = np.stack([[wfs.forward(p) for p in row] for row in phase])
     # Same arithmetic, other BLAS blocking: float32 rounding, measured < 3e-7 of the peak.
     assert np.abs(frames - looped).max() < 1e-6 * frames.max()
@@ -108,12 +127,13 @@ def test_chunked_batches_match_single_frames():
 
 # -- geometry ---------------------------------------------------------------------------------
 
+
 def test_geometry_and_argument_checks():
     wfs = sensor()
     assert wfs.frame_shape == (2 * N, 2 * N) and COMPACT.frame_px == 2 * N
     mask = wfs.subpupil_mask()
     assert mask.sum() == 4 * circular_pupil(N).sum()
-    for (rows, cols), centre in zip(wfs.subpupil_slices(), wfs.subpupil_centres()):
+    for (rows, cols), centre in zip(wfs.subpupil_slices(), wfs.subpupil_centres(), strict=True):
         assert np.allclose([(rows.start + rows.stop - 1) / 2, (cols.start + cols.stop - 1) / 2], centre)
     with pytest.raises(ValueError):
         PyramidWFS(32, 127)
@@ -154,6 +174,7 @@ def test_binning_sums_the_fine_model_and_approximates_the_coarse_one():
 
 # -- flat wavefront --------------------------------------------------------------------------
 
+
 def _fluxes(frame: np.ndarray, wfs: PyramidWFS):
     disc = circular_pupil(wfs.n_pupil)
     quadrant = np.array([frame[r, c].sum() for r, c in wfs.subpupil_slices()], np.float64)
@@ -191,7 +212,7 @@ def test_what_half_pixel_centring_changes():
     centred, on_pixel = sensor(0.0), sensor(0.0, centring=False)
     a = centred.forward(np.zeros((N, N), np.float32))
     b = on_pixel.forward(np.zeros((N, N), np.float32))
-    qa, da = _fluxes(a, centred)
+    _qa, da = _fluxes(a, centred)
     qb, db = _fluxes(b, on_pixel)
     assert np.ptp(qb) / qb.mean() < 1e-4
     assert 1 - a.sum() == pytest.approx(0.063, abs=0.004)
@@ -204,10 +225,13 @@ def test_what_half_pixel_centring_changes():
 
 # -- tip response ------------------------------------------------------------------------------
 
+
 def _tip_sensitivity(wfs: PyramidWFS, tilt_lambda_over_d: float) -> float:
     """d⟨Sx⟩/d(tilt) by a ± difference; tilt in λ/D is a phase π·a·x (x in pupil radii)."""
     _, x = pixel_coordinates(wfs.pupil.shape[0])
-    frames = wfs.forward(np.stack([np.pi * a * x for a in (tilt_lambda_over_d, -tilt_lambda_over_d)]).astype(np.float32))
+    frames = wfs.forward(
+        np.stack([np.pi * a * x for a in (tilt_lambda_over_d, -tilt_lambda_over_d)]).astype(np.float32)
+    )
     sx = slopes(frames, wfs.subpupil_slices(), circular_pupil(wfs.n_pupil))[:, 0].mean(axis=-1)
     return float((sx[0] - sx[1]) / (2 * tilt_lambda_over_d))
 
@@ -242,6 +266,7 @@ def test_non_modulated_tip_is_ten_times_more_sensitive_and_soon_nonlinear():
 
 # -- push-pull calibration in the linear regime -----------------------------------------------
 
+
 def _noll_spectrum(basis) -> np.ndarray:
     """Kolmogorov variance per Noll mode (Noll 1976): ∝ (n+1) Γ(n − 5/6) / Γ(n + 23/6),
     normalised to sum 1 (diagonal only, tip/tilt dominate)."""
@@ -250,7 +275,7 @@ def _noll_spectrum(basis) -> np.ndarray:
     return v / v.sum()
 
 
-@lru_cache(maxsize=None)
+@cache
 def _calibration(modulation: float, amplitude_rad: float = 0.01):
     """Push-pull interaction matrix of modes j = 2…210 on the normalised-frame signal and
     its pseudo-inverse; returns (sensor, basis, I0, valid, reconstructor)."""
@@ -259,7 +284,9 @@ def _calibration(modulation: float, amplitude_rad: float = 0.01):
     valid = wfs.subpupil_mask()
     i0 = wfs.forward(np.zeros((N, N), np.float32))
     modes = basis.modes.astype(np.float32) * amplitude_rad
-    im = (normalized_frame(wfs.forward(modes), i0, valid) - normalized_frame(wfs.forward(-modes), i0, valid)).T / (2 * amplitude_rad)
+    im = (normalized_frame(wfs.forward(modes), i0, valid) - normalized_frame(wfs.forward(-modes), i0, valid)).T / (
+        2 * amplitude_rad
+    )
     return wfs, basis, i0, valid, np.linalg.pinv(im)
 
 
@@ -307,7 +334,7 @@ def _mixtures(rms_rad: float, seed: int) -> np.ndarray:
     return c * rms_rad / np.linalg.norm(c, axis=1, keepdims=True)
 
 
-@lru_cache(maxsize=None)
+@cache
 def optical_gains(modulation: float) -> tuple[np.ndarray, np.ndarray]:
     """Optical gain per input rms: the least-squares gain g = ⟨ĉ·c⟩ / ⟨c·c⟩ of the small-
     signal reconstruction ĉ (push-pull at 0.01 rad, pseudo-inverse) over N_DRAWS mixtures,
@@ -344,10 +371,14 @@ def test_optical_gain_falls_without_modulation_and_holds_with_it():
     assert g0[-1] < 0.4 and g3[-1] > 0.9
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "checks.md's non-modulated optical gains at 1 and 1.5 rad rms (0.41, 0.20) are not reproduced "
-    "by this procedure (small-signal push-pull IM, pseudo-inverse, Kolmogorov-like mixtures): ours "
-    "0.53 and 0.34, and HCIPy's independent model gives the same; reported to the lead, not tuned"))
+@pytest.mark.xfail(
+    strict=True,
+    reason=(
+        "checks.md's non-modulated optical gains at 1 and 1.5 rad rms (0.41, 0.20) are not reproduced "
+        "by this procedure (small-signal push-pull IM, pseudo-inverse, Kolmogorov-like mixtures): ours "
+        "0.53 and 0.34, and HCIPy's independent model gives the same; reported to the lead, not tuned"
+    ),
+)
 def test_non_modulated_optical_gain_at_large_rms_matches_checks_md():
     g0, _ = optical_gains(0.0)
     assert np.allclose(g0[2:], CHECKS_GAIN[0.0][2:], atol=0.05)

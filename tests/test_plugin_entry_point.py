@@ -19,8 +19,9 @@ def benchctl(args: list[str], cwd: Path, pythonpath: Path | None = None) -> subp
     env = dict(os.environ)
     if pythonpath is not None:
         env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(pythonpath), env.get("PYTHONPATH")]))
-    return subprocess.run([sys.executable, "-m", "benchctl", *args], cwd=cwd, env=env,
-                          capture_output=True, text=True, timeout=120)
+    return subprocess.run(
+        [sys.executable, "-m", "benchctl", *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=120
+    )
 
 
 @pytest.fixture(scope="module")
@@ -30,9 +31,24 @@ def plugin_dir(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("plugin")
     source = shutil.copytree(FIXTURE, root / "src")
     target = root / "site"
-    done = subprocess.run([sys.executable, "-m", "pip", "install", "--no-deps", "--no-build-isolation",
-                           "--no-index", "--quiet", "--target", str(target), str(source)],
-                          capture_output=True, text=True, timeout=300)
+    done = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "install",
+            "--no-deps",
+            "--no-build-isolation",
+            "--no-index",
+            "--quiet",
+            "--target",
+            str(target),
+            str(source),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert done.returncode == 0, done.stderr
     return target
 
@@ -66,8 +82,10 @@ def test_plugin_settings_are_checked_by_config_validate(plugin_dir, tmp_path):
     (tmp_path / "bad.yaml").write_text(ACME_BENCH.format(exposure=5))
     done = benchctl(["config", "validate", "bad.yaml"], tmp_path, plugin_dir)
     assert done.returncode == 2
-    assert done.stderr == ("benchctl: error: bad.yaml:9: science_camera.settings.exposure_s: input should be less "
-                           "than or equal to 1 (got 5); expected exposure, s (0 < t <= 1 s)\n")
+    assert done.stderr == (
+        "benchctl: error: bad.yaml:9: science_camera.settings.exposure_s: input should be less "
+        "than or equal to 1 (got 5); expected exposure, s (0 < t <= 1 s)\n"
+    )
 
 
 def test_plugin_is_gone_without_its_folder(tmp_path):

@@ -45,8 +45,9 @@ os.kill(os.getpid(), signal.SIGKILL)
 def test_session_of_a_process_killed_mid_run_reads_up_to_its_last_complete_chunk(tmp_path):
     path = tmp_path / "killed.mcap"
     env = {**os.environ, "PYTHONPATH": str(REPO)}
-    child = subprocess.run([sys.executable, "-c", CHILD_KILLED_MID_RUN, str(path)], env=env,
-                           capture_output=True, text=True, timeout=60)
+    child = subprocess.run(
+        [sys.executable, "-c", CHILD_KILLED_MID_RUN, str(path)], env=env, capture_output=True, text=True, timeout=60
+    )
     assert child.returncode == -signal.SIGKILL, child.stderr
     with SessionReader(path) as reader:
         assert reader.truncated is True
@@ -61,8 +62,10 @@ def test_session_of_a_process_killed_mid_run_reads_up_to_its_last_complete_chunk
     assert frames == list(range(len(frames)))  # strictly increasing from 0, nothing skipped
     assert all(np.all(array == frame) for frame, array in images)
     assert telemetry == list(range(len(telemetry))) and abs(len(telemetry) - len(frames)) <= 1
-    assert counts == {schemas.WFS_IMAGE: (schemas.IMAGE_SCHEMA_NAME, len(frames)),
-                      schemas.LOOP_TELEMETRY: ("benchctl.loop.Telemetry", len(telemetry))}
+    assert counts == {
+        schemas.WFS_IMAGE: (schemas.IMAGE_SCHEMA_NAME, len(frames)),
+        schemas.LOOP_TELEMETRY: ("benchctl.loop.Telemetry", len(telemetry)),
+    }
 
 
 def _write_images(path: Path, n_frames: int, compression: str = "zstd") -> None:
@@ -82,11 +85,13 @@ def test_file_cut_at_any_point_yields_exactly_the_messages_of_its_complete_chunk
     chunks = sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)
     assert len(chunks) >= 4
     data_end = chunks[-1].chunk_start_offset + chunks[-1].chunk_length
-    cuts = [chunks[0].chunk_start_offset + 100,  # inside the first chunk
-            chunks[1].chunk_start_offset + chunks[1].chunk_length,  # just after a chunk
-            chunks[2].chunk_start_offset + chunks[2].chunk_length // 2,  # half a chunk
-            data_end + 20,  # inside the summary section
-            len(data) - 1]  # the last byte of the magic missing
+    cuts = [
+        chunks[0].chunk_start_offset + 100,  # inside the first chunk
+        chunks[1].chunk_start_offset + chunks[1].chunk_length,  # just after a chunk
+        chunks[2].chunk_start_offset + chunks[2].chunk_length // 2,  # half a chunk
+        data_end + 20,  # inside the summary section
+        len(data) - 1,
+    ]  # the last byte of the magic missing
     for cut in cuts:
         path = tmp_path / f"cut_{cut}.mcap"
         path.write_bytes(data[:cut])
@@ -103,9 +108,8 @@ def test_file_cut_at_any_point_yields_exactly_the_messages_of_its_complete_chunk
 
 
 def _assert_one_line_error(path: Path, match: str) -> None:
-    with pytest.raises(SessionReadError) as caught:
-        with SessionReader(path) as reader:
-            list(reader.messages())
+    with pytest.raises(SessionReadError) as caught, SessionReader(path) as reader:
+        list(reader.messages())
     message = str(caught.value)
     assert str(path) in message and match in message and "\n" not in message, message
 
@@ -145,7 +149,7 @@ def test_damaged_chunk_is_reported_as_a_read_error(tmp_path, compression):
         chunk = make_reader(file).get_summary().chunk_indexes[0]
     data = bytearray(path.read_bytes())
     middle = chunk.chunk_start_offset + chunk.chunk_length // 2
-    data[middle:middle + 64] = bytes(64)  # the chunk CRC (or the decompressor) catches it
+    data[middle : middle + 64] = bytes(64)  # the chunk CRC (or the decompressor) catches it
     path.write_bytes(bytes(data))
     _assert_one_line_error(path, "corrupt MCAP data")
 

@@ -32,9 +32,15 @@ PEAK_COUNTS = 60000.0  # mono16 scale of the diffraction-limited peak
 FRAME_NS = 4_000_000  # 250 Hz
 T0_NS = 1_700_000_000_000_000_000
 METADATA = {
-    "config": {"preset": "compact"}, "calibration_id": "cal-7", "reconstructor": "linear", "gain": 0.35,
-    "r0_m": 0.08, "close_frame": CLOSE_FRAME, "wavelength_m": WAVELENGTH_M,
-    "pupil_pixel_scale_m": 1.5 / N_PUPIL, "versions": {"benchctl": "0.1.0"},
+    "config": {"preset": "compact"},
+    "calibration_id": "cal-7",
+    "reconstructor": "linear",
+    "gain": 0.35,
+    "r0_m": 0.08,
+    "close_frame": CLOSE_FRAME,
+    "wavelength_m": WAVELENGTH_M,
+    "pupil_pixel_scale_m": 1.5 / N_PUPIL,
+    "versions": {"benchctl": "0.1.0"},
 }
 
 PUPIL = circular_pupil(N_PUPIL)
@@ -63,7 +69,7 @@ def residual_frame(rms_rad: float) -> np.ndarray:
     values = np.full(PUPIL.shape, np.nan, np.float32)
     inside = np.flatnonzero(PUPIL)[DARK_PIXELS:]  # an even count: half +a, half -a, mean 0, rms a
     values.flat[inside[: inside.size // 2]] = rms_rad
-    values.flat[inside[inside.size // 2:]] = -rms_rad
+    values.flat[inside[inside.size // 2 :]] = -rms_rad
     values.flat[np.flatnonzero(PUPIL)[:DARK_PIXELS]] = 100.0
     return values
 
@@ -94,18 +100,34 @@ def write_session(path, truth: bool = True, metadata: dict = METADATA) -> dict[f
     with SessionWriter(path, metadata, queue_size=4 * N_FRAMES, chunk_size_bytes=256 * 1024) as writer:
         writer.attach(schemas.PSF_REFERENCE, npy(counts(MODEL.reference)), "application/x-npy", T0_NS)
         for frame in range(N_FRAMES):
-            sigma = SIGMA_OPEN if frame < CLOSE_FRAME else SIGMA_WINDOW if frame < CLOSE_FRAME + INTEGRATION_FRAMES else SIGMA_LATE
+            sigma = (
+                SIGMA_OPEN
+                if frame < CLOSE_FRAME
+                else SIGMA_WINDOW
+                if frame < CLOSE_FRAME + INTEGRATION_FRAMES
+                else SIGMA_LATE
+            )
             t_ns = T0_NS + frame * FRAME_NS
             assert writer.write_image(schemas.SCIENCE_IMAGE, images[sigma], t_ns, frame)
             if truth:
                 assert writer.write_image(schemas.TRUTH_RESIDUAL, residual_frame(residual_rms_rad(frame)), t_ns, frame)
                 assert writer.write_image(schemas.TRUTH_WEIGHT, weight_frame(), t_ns, frame)
-            assert writer.write_json(schemas.LOOP_TELEMETRY, {
-                "frame": frame, "t_s": 123.0,  # a loop clock that must not be used for the rate
-                "loop_closed": frame >= CLOSE_FRAME, "state": "closed", "strehl": 0.0,
-                "residual_rms_nm": 0.0, "timings_ms": {}, "latency_ms": float(latency[frame]),
-                "dropped_frames": frame // 100, "command_norm_rad": 0.0,
-            }, t_ns)
+            assert writer.write_json(
+                schemas.LOOP_TELEMETRY,
+                {
+                    "frame": frame,
+                    "t_s": 123.0,  # a loop clock that must not be used for the rate
+                    "loop_closed": frame >= CLOSE_FRAME,
+                    "state": "closed",
+                    "strehl": 0.0,
+                    "residual_rms_nm": 0.0,
+                    "timings_ms": {},
+                    "latency_ms": float(latency[frame]),
+                    "dropped_frames": frame // 100,
+                    "command_norm_rad": 0.0,
+                },
+                t_ns,
+            )
     return images
 
 
@@ -118,8 +140,9 @@ def test_summary_of_a_synthetic_session_matches_independent_values(tmp_path):
     window, late = exact_strehl(defocus(SIGMA_WINDOW)), exact_strehl(defocus(SIGMA_LATE))
     n_closed = N_FRAMES - CLOSE_FRAME
     expected_mean = (INTEGRATION_FRAMES * window + (n_closed - INTEGRATION_FRAMES) * late) / n_closed
-    marechal_mean = (INTEGRATION_FRAMES * math.exp(-SIGMA_WINDOW**2)
-                     + (n_closed - INTEGRATION_FRAMES) * math.exp(-SIGMA_LATE**2)) / n_closed
+    marechal_mean = (
+        INTEGRATION_FRAMES * math.exp(-(SIGMA_WINDOW**2)) + (n_closed - INTEGRATION_FRAMES) * math.exp(-(SIGMA_LATE**2))
+    ) / n_closed
     # 16-bit rounding of the images moves SR by well under 0.2 %.
     assert summary["strehl_mean_closed"] == pytest.approx(expected_mean, rel=2e-3)
     assert summary["strehl_mean_closed"] == pytest.approx(marechal_mean, rel=1e-2)
@@ -127,17 +150,26 @@ def test_summary_of_a_synthetic_session_matches_independent_values(tmp_path):
     single = images[SIGMA_WINDOW].max() / counts(MODEL.reference).max()  # max PSF / max reference, same flux
     assert summary["strehl_integrated"] == pytest.approx(single, rel=1e-12)
     assert summary["strehl_integrated"] == pytest.approx(window, rel=2e-3)
-    assert summary["strehl_integrated"] == pytest.approx(math.exp(-SIGMA_WINDOW**2), rel=1e-2)
+    assert summary["strehl_integrated"] == pytest.approx(math.exp(-(SIGMA_WINDOW**2)), rel=1e-2)
 
     rms_rad = np.mean([residual_rms_rad(f) for f in range(CLOSE_FRAME, N_FRAMES)])
-    assert summary["residual_rms_nm_mean_closed"] == pytest.approx(rms_rad * WAVELENGTH_M / (2 * math.pi) * 1e9, rel=1e-5)
+    assert summary["residual_rms_nm_mean_closed"] == pytest.approx(
+        rms_rad * WAVELENGTH_M / (2 * math.pi) * 1e9, rel=1e-5
+    )
 
     assert summary["loop_rate_hz"] == pytest.approx(250.0, rel=1e-12)
     assert summary["latency_ms_p50"] == pytest.approx((N_FRAMES - 1) * 0.50 * 0.01, rel=1e-12)
     assert summary["latency_ms_p99"] == pytest.approx((N_FRAMES - 1) * 0.99 * 0.01, rel=1e-12)
-    assert {k: summary[k] for k in ("frames", "closed_at", "r0_m", "reconstructor", "gain", "dropped_frames", "truncated")} == {
-        "frames": N_FRAMES, "closed_at": CLOSE_FRAME, "r0_m": 0.08, "reconstructor": "linear", "gain": 0.35,
-        "dropped_frames": (N_FRAMES - 1) // 100, "truncated": False,
+    assert {
+        k: summary[k] for k in ("frames", "closed_at", "r0_m", "reconstructor", "gain", "dropped_frames", "truncated")
+    } == {
+        "frames": N_FRAMES,
+        "closed_at": CLOSE_FRAME,
+        "r0_m": 0.08,
+        "reconstructor": "linear",
+        "gain": 0.35,
+        "dropped_frames": (N_FRAMES - 1) // 100,
+        "truncated": False,
     }
 
 
@@ -160,7 +192,9 @@ def test_open_loop_run_has_no_closed_loop_values(tmp_path):
     with SessionReader(path) as reader:
         summary = summarize(reader)
     assert summary["closed_at"] is None and summary["frames"] == N_FRAMES
-    assert summary["strehl_mean_closed"] is summary["strehl_integrated"] is summary["residual_rms_nm_mean_closed"] is None
+    assert (
+        summary["strehl_mean_closed"] is summary["strehl_integrated"] is summary["residual_rms_nm_mean_closed"] is None
+    )
 
 
 def test_summary_of_a_cut_short_session_is_flagged(tmp_path):

@@ -60,17 +60,26 @@ def _frames(rng: np.random.Generator) -> list[dict]:
     for frame in range(N_FRAMES):
         truth = rng.normal(0.0, 0.5, (16, 16)).astype(np.float32)
         truth[outside] = np.nan
-        frames.append({
-            schemas.WFS_IMAGE: rng.integers(0, 65536, (24, 20), dtype=np.uint16),
-            schemas.SCIENCE_IMAGE: rng.integers(0, 256, (12, 10), dtype=np.uint8),
-            schemas.TRUTH_RESIDUAL: truth,
-            schemas.LOOP_ESTIMATE: {"frame": frame, "modes_rad": rng.normal(0, 0.1, 9).tolist()},
-            schemas.LOOP_TELEMETRY: {
-                "frame": frame, "t_s": frame / 250, "loop_closed": frame >= 2, "state": "closed",
-                "strehl": None, "residual_rms_nm": 40.5 + frame, "timings_ms": {"grab": 0.5, "estimate": 1.25},
-                "latency_ms": 2.0 + frame, "dropped_frames": 0, "command_norm_rad": 0.1,
-            },
-        })
+        frames.append(
+            {
+                schemas.WFS_IMAGE: rng.integers(0, 65536, (24, 20), dtype=np.uint16),
+                schemas.SCIENCE_IMAGE: rng.integers(0, 256, (12, 10), dtype=np.uint8),
+                schemas.TRUTH_RESIDUAL: truth,
+                schemas.LOOP_ESTIMATE: {"frame": frame, "modes_rad": rng.normal(0, 0.1, 9).tolist()},
+                schemas.LOOP_TELEMETRY: {
+                    "frame": frame,
+                    "t_s": frame / 250,
+                    "loop_closed": frame >= 2,
+                    "state": "closed",
+                    "strehl": None,
+                    "residual_rms_nm": 40.5 + frame,
+                    "timings_ms": {"grab": 0.5, "estimate": 1.25},
+                    "latency_ms": 2.0 + frame,
+                    "dropped_frames": 0,
+                    "command_norm_rad": 0.1,
+                },
+            }
+        )
     return frames
 
 
@@ -78,8 +87,9 @@ def _log_time(frame: int) -> int:
     return 1_700_000_000_000_000_000 + frame * 4_000_000
 
 
-def _write_session(path: Path, frames: list[dict], attachments: dict[str, bytes], bundled: bool = False,
-                   **options) -> SessionWriter:
+def _write_session(
+    path: Path, frames: list[dict], attachments: dict[str, bytes], bundled: bool = False, **options
+) -> SessionWriter:
     """Each frame's messages one call each, or (``bundled``) in one ``write_messages`` call."""
     writer = SessionWriter(path, METADATA, **options)
     with writer:
@@ -114,7 +124,8 @@ def test_round_trip_through_raw_mcap_and_session_reader(tmp_path, bundled):
         raw = make_reader(file, decoder_factories=[ProtobufDecoderFactory(), JsonDecoderFactory()])
         summary = raw.get_summary()
         assert sorted(s.name for s in summary.schemas.values()) == sorted(
-            [schemas.IMAGE_SCHEMA_NAME, "benchctl.loop.Modes", "benchctl.loop.Telemetry"])
+            [schemas.IMAGE_SCHEMA_NAME, "benchctl.loop.Modes", "benchctl.loop.Telemetry"]
+        )
         assert sorted(c.topic for c in summary.channels.values()) == sorted(topics)  # one channel per topic
         counts = summary.statistics.channel_message_counts
         assert {c.topic: counts[c.id] for c in summary.channels.values()} == dict.fromkeys(topics, N_FRAMES)
@@ -122,19 +133,26 @@ def test_round_trip_through_raw_mcap_and_session_reader(tmp_path, bundled):
         for channel in summary.channels.values():
             schema = summary.schemas[channel.schema_id]
             if channel.topic in schemas.IMAGE_TOPICS:
-                assert (schema.name, schema.encoding, channel.message_encoding) == ("foxglove.RawImage", "protobuf", "protobuf")
+                assert (schema.name, schema.encoding, channel.message_encoding) == (
+                    "foxglove.RawImage",
+                    "protobuf",
+                    "protobuf",
+                )
             else:
                 assert (schema.encoding, channel.message_encoding) == ("jsonschema", "json")
                 assert json.loads(schema.data)["title"] == schema.name
-        seen = {topic: 0 for topic in topics}
-        for schema, channel, message, decoded in raw.iter_decoded_messages(log_time_order=False):
+        seen = dict.fromkeys(topics, 0)
+        for _schema, channel, message, decoded in raw.iter_decoded_messages(log_time_order=False):
             frame = seen[channel.topic]
             seen[channel.topic] += 1
             expected = frames[frame][channel.topic]
             assert message.log_time == _log_time(frame)
             if channel.topic in schemas.IMAGE_TOPICS:
                 dtype = {"mono8": "<u1", "mono16": "<u2", "32FC1": "<f4"}[decoded.encoding]
-                assert decoded.encoding == {np.uint8: "mono8", np.uint16: "mono16", np.float32: "32FC1"}[expected.dtype.type]
+                assert (
+                    decoded.encoding
+                    == {np.uint8: "mono8", np.uint16: "mono16", np.float32: "32FC1"}[expected.dtype.type]
+                )
                 assert (decoded.height, decoded.width) == expected.shape
                 assert decoded.step == expected.shape[1] * expected.itemsize
                 assert decoded.frame_id == str(frame)
@@ -193,8 +211,14 @@ def test_chunks_are_zstd_at_the_writer_level(tmp_path):
     from sessions.writer_process import ZSTD_LEVEL
 
     rng = np.random.default_rng(3)
-    frames = [{schemas.WFS_IMAGE: (rng.poisson(40.0, (200, 200)) * np.hypot(*np.mgrid[-1:1:200j, -1:1:200j]) ** 2)
-               .astype(np.uint16)} for _ in range(6)]
+    frames = [
+        {
+            schemas.WFS_IMAGE: (rng.poisson(40.0, (200, 200)) * np.hypot(*np.mgrid[-1:1:200j, -1:1:200j]) ** 2).astype(
+                np.uint16
+            )
+        }
+        for _ in range(6)
+    ]
     path = tmp_path / "level.mcap"
     _write_session(path, frames, {}, chunk_size_bytes=200_000)
     with open(path, "rb") as file:
@@ -241,10 +265,16 @@ def test_full_queue_drops_droppable_topics_first_and_never_blocks_the_producer(t
         def produce():  # the writer process is stopped, so nothing leaves the ring meanwhile
             frame = iter(range(1, 100))
             results["slm_below_soft"] = [writer.write_image(schemas.SLM_PHASE, slm, 0, 0) for _ in range(2)]
-            results["essential_1"] = [writer.write_json(schemas.LOOP_TELEMETRY, _telemetry(next(frame)), 0) for _ in range(3)]
+            results["essential_1"] = [
+                writer.write_json(schemas.LOOP_TELEMETRY, _telemetry(next(frame)), 0) for _ in range(3)
+            ]
             results["slm_above_soft"] = [writer.write_image(schemas.SLM_PHASE, slm, 0, 0) for _ in range(4)]
-            results["essential_2"] = [writer.write_json(schemas.LOOP_TELEMETRY, _telemetry(next(frame)), 0) for _ in range(5)]
-            results["essential_full"] = [writer.write_json(schemas.LOOP_TELEMETRY, _telemetry(next(frame)), 0) for _ in range(3)]
+            results["essential_2"] = [
+                writer.write_json(schemas.LOOP_TELEMETRY, _telemetry(next(frame)), 0) for _ in range(5)
+            ]
+            results["essential_full"] = [
+                writer.write_json(schemas.LOOP_TELEMETRY, _telemetry(next(frame)), 0) for _ in range(3)
+            ]
             results["slm_full"] = [writer.write_image(schemas.SLM_PHASE, slm, 0, 0)]
 
         with _stopped(writer):
@@ -254,14 +284,20 @@ def test_full_queue_drops_droppable_topics_first_and_never_blocks_the_producer(t
             assert not producer.is_alive(), "a producer call blocked on the full queue"
             assert writer.stats.written == 1  # all of it while the writer process was stopped
             assert results == {
-                "slm_below_soft": [True, True], "essential_1": [True] * 3, "slm_above_soft": [False] * 4,
-                "essential_2": [True] * 5, "essential_full": [False] * 3, "slm_full": [False],
+                "slm_below_soft": [True, True],
+                "essential_1": [True] * 3,
+                "slm_above_soft": [False] * 4,
+                "essential_2": [True] * 5,
+                "essential_full": [False] * 3,
+                "slm_full": [False],
             }
             assert (writer.stats.dropped_droppable, writer.stats.dropped_essential) == (5, 3)
     assert writer.stats.written == 1 + 2 + 3 + 5
     with SessionReader(path) as reader:
-        assert reader.topics() == {schemas.LOOP_TELEMETRY: ("benchctl.loop.Telemetry", 9),
-                                   schemas.SLM_PHASE: (schemas.IMAGE_SCHEMA_NAME, 2)}
+        assert reader.topics() == {
+            schemas.LOOP_TELEMETRY: ("benchctl.loop.Telemetry", 9),
+            schemas.SLM_PHASE: (schemas.IMAGE_SCHEMA_NAME, 2),
+        }
         frames = [m.data["frame"] for m in reader.messages([schemas.LOOP_TELEMETRY])]
     assert frames == list(range(9))  # the 9 accepted, in order; frames 9-11 were dropped
 
@@ -292,14 +328,28 @@ def test_inputs_are_copied_on_enqueue(tmp_path):
 def test_numpy_values_and_non_finite_floats_become_plain_json(tmp_path):
     path = tmp_path / "json.mcap"
     with SessionWriter(path, METADATA) as writer:
-        writer.write_json(schemas.LOOP_TELEMETRY, {
-            "frame": np.int64(3), "strehl": float("nan"), "command_norm_rad": np.float32(0.5),
-            "latency_ms": np.inf, "dropped_frames": 0, "loop_closed": np.bool_(True),
-        }, 0)
+        writer.write_json(
+            schemas.LOOP_TELEMETRY,
+            {
+                "frame": np.int64(3),
+                "strehl": float("nan"),
+                "command_norm_rad": np.float32(0.5),
+                "latency_ms": np.inf,
+                "dropped_frames": 0,
+                "loop_closed": np.bool_(True),
+            },
+            0,
+        )
     with SessionReader(path) as reader:
         (message,) = reader.messages()
-    assert message.data == {"frame": 3, "strehl": None, "command_norm_rad": 0.5, "latency_ms": None,
-                            "dropped_frames": 0, "loop_closed": True}
+    assert message.data == {
+        "frame": 3,
+        "strehl": None,
+        "command_norm_rad": 0.5,
+        "latency_ms": None,
+        "dropped_frames": 0,
+        "loop_closed": True,
+    }
 
 
 def test_writer_process_failure_is_raised_from_the_next_producer_call(tmp_path):
@@ -357,8 +407,9 @@ def test_disk_error_in_the_writer_process_is_raised_to_the_producer(tmp_path):
     # limit cannot touch pytest's own files.
     path = tmp_path / "full.mcap"
     env = {**os.environ, "PYTHONPATH": str(REPO)}
-    child = subprocess.run([sys.executable, "-c", CHILD_DISK_FULL, str(path)], env=env,
-                           capture_output=True, text=True, timeout=60)
+    child = subprocess.run(
+        [sys.executable, "-c", CHILD_DISK_FULL, str(path)], env=env, capture_output=True, text=True, timeout=60
+    )
     assert child.returncode == 0, child.stderr
 
 
@@ -383,11 +434,10 @@ def test_constructor_does_no_io_and_starts_nothing(tmp_path):
 
 def test_with_block_finishes_the_file_when_the_loop_raises(tmp_path):
     path = tmp_path / "crash.mcap"
-    with pytest.raises(KeyboardInterrupt):
-        with SessionWriter(path, METADATA) as writer:
-            for frame in range(3):
-                writer.write_json(schemas.LOOP_TELEMETRY, _telemetry(frame), frame)
-            raise KeyboardInterrupt
+    with pytest.raises(KeyboardInterrupt), SessionWriter(path, METADATA) as writer:
+        for frame in range(3):
+            writer.write_json(schemas.LOOP_TELEMETRY, _telemetry(frame), frame)
+        raise KeyboardInterrupt
     writer.close()  # idempotent
     with SessionReader(path) as reader:
         assert reader.truncated is False
@@ -422,7 +472,7 @@ def test_foxglove_raw_image_class_parses_what_the_writer_stores(tmp_path):
     with SessionWriter(path, METADATA) as writer:
         writer.write_image(schemas.WFS_IMAGE, np.array([[1, 2], [3, 258]], np.uint16), 5, "7")
     with open(path, "rb") as file:
-        (_, _, message), = make_reader(file).iter_messages()
+        ((_, _, message),) = make_reader(file).iter_messages()
     image = RawImage.FromString(message.data)
     assert (image.width, image.height, image.encoding, image.step, image.frame_id) == (2, 2, "mono16", 4, "7")
     assert image.data == bytes([1, 0, 2, 0, 3, 0, 2, 1])  # little-endian uint16
@@ -461,8 +511,12 @@ def test_a_frame_of_messages_is_queued_or_dropped_whole_and_droppable_only_if_al
             assert writer.write_messages(1, [(schemas.SLM_PHASE, slm, 1)], [(schemas.LOOP_TELEMETRY, _telemetry(1))])
             assert not writer.write_messages(2, [(schemas.SLM_PHASE, slm, 2), (schemas.SLM_PHASE, slm, 3)])
             assert writer.stats.dropped_droppable == 2
-            kept = [writer.write_messages(3 + k, [(schemas.WFS_IMAGE, image, 3 + k)],
-                                          [(schemas.LOOP_TELEMETRY, _telemetry(3 + k))]) for k in range(8)]
+            kept = [
+                writer.write_messages(
+                    3 + k, [(schemas.WFS_IMAGE, image, 3 + k)], [(schemas.LOOP_TELEMETRY, _telemetry(3 + k))]
+                )
+                for k in range(8)
+            ]
             accepted = kept.index(False)
             assert 1 <= accepted < 6 and not any(kept[accepted:])
             assert writer.stats.dropped_essential == 2 * (8 - accepted)
@@ -479,9 +533,13 @@ def test_a_bad_message_in_a_frame_queues_none_of_it(tmp_path):
         with pytest.raises(ValueError, match="no images and no JSON"):
             writer.write_messages(0)
         with pytest.raises(ValueError, match="not a JSON topic"):
-            writer.write_messages(0, [(schemas.SCIENCE_IMAGE, np.zeros((2, 2), np.uint16), 0)], [(schemas.WFS_IMAGE, {})])
+            writer.write_messages(
+                0, [(schemas.SCIENCE_IMAGE, np.zeros((2, 2), np.uint16), 0)], [(schemas.WFS_IMAGE, {})]
+            )
         with pytest.raises(ValueError, match="2-D"):
-            writer.write_messages(0, [(schemas.SCIENCE_IMAGE, np.zeros(4, np.uint16), 0)], [(schemas.LOOP_TELEMETRY, {})])
+            writer.write_messages(
+                0, [(schemas.SCIENCE_IMAGE, np.zeros(4, np.uint16), 0)], [(schemas.LOOP_TELEMETRY, {})]
+            )
         with pytest.raises(ValueError, match="cannot be recorded"):
             writer.write_messages(0, json_messages=[(schemas.LOOP_TELEMETRY, {"f": lambda: 0})])
         assert writer.stats.dropped_essential == 0
@@ -533,8 +591,14 @@ assert writer.stats.written == 40, writer.stats
 def test_ctrl_c_to_the_process_group_leaves_the_recording_to_the_loop(tmp_path):
     path = tmp_path / "ctrl_c.mcap"
     env = {**os.environ, "PYTHONPATH": str(REPO)}
-    child = subprocess.run([sys.executable, "-c", CHILD_CTRL_C, str(path)], env=env, capture_output=True, text=True,
-                           timeout=60, start_new_session=True)  # its own process group, so pytest gets no SIGINT
+    child = subprocess.run(
+        [sys.executable, "-c", CHILD_CTRL_C, str(path)],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=60,
+        start_new_session=True,
+    )  # its own process group, so pytest gets no SIGINT
     assert child.returncode == 0, child.stderr
     with SessionReader(path) as reader:
         assert reader.truncated is False
@@ -559,8 +623,13 @@ def test_the_loop_process_killed_loses_nothing_it_handed_over(tmp_path):
     path = tmp_path / "killed.mcap"
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     # run() returns once the writer process, which shares the script's stdout and stderr, has exited.
-    child = subprocess.run([sys.executable, "-c", CHILD_KILLED_WITH_AN_OPEN_CHUNK, str(path)], env=env,
-                           capture_output=True, text=True, timeout=60)
+    child = subprocess.run(
+        [sys.executable, "-c", CHILD_KILLED_WITH_AN_OPEN_CHUNK, str(path)],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert child.returncode == -signal.SIGKILL, child.stderr
     with SessionReader(path) as reader:
         assert reader.truncated is True  # no summary: the file says the session was cut short

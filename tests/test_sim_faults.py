@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pydantic
 import pytest
-
 from _drivers_fixtures import sim_bench, zernike_phase
+
 from drivers.protocols import DeviceDisconnected, DeviceError, DeviceTimeout
 from drivers.sim.faults import CameraFaults, SLMFaults
 
@@ -29,8 +29,13 @@ def test_timeouts_fire_at_their_grabs_and_are_counted():
     with bench:
         outcomes = grab_outcomes(bench.wfs_camera, 5)
         stats = bench.wfs_camera.stats
-    assert [o if isinstance(o, type) else "frame" for o in outcomes] == \
-        ["frame", DeviceTimeout, "frame", DeviceTimeout, "frame"]
+    assert [o if isinstance(o, type) else "frame" for o in outcomes] == [
+        "frame",
+        DeviceTimeout,
+        "frame",
+        DeviceTimeout,
+        "frame",
+    ]
     assert [o.frame_id for o in outcomes if not isinstance(o, type)] == [1, 2, 3]  # a timeout uses no id
     assert (stats.frames, stats.timeouts, stats.drops) == (3, 2, 0)
 
@@ -63,8 +68,12 @@ def test_camera_disconnect_lasts_until_reopened():
     camera = bench.wfs_camera
     with bench:
         outcomes = grab_outcomes(camera, 4)
-        assert [o if isinstance(o, type) else "frame" for o in outcomes] == \
-            ["frame", "frame", DeviceDisconnected, DeviceDisconnected]
+        assert [o if isinstance(o, type) else "frame" for o in outcomes] == [
+            "frame",
+            "frame",
+            DeviceDisconnected,
+            DeviceDisconnected,
+        ]
         camera.close()
         camera.open()
         assert camera.grab().frame_id == 1 and camera.stats.frames == 1
@@ -101,13 +110,16 @@ def test_slm_disconnect_lasts_until_reopened_and_close_still_releases_it():
     slm.close()
 
 
-@pytest.mark.parametrize("model, settings, key", [
-    (CameraFaults, {"stuck_at_frames": [1]}, "stuck_at_frames"),
-    (CameraFaults, {"drop_every": 1}, "drop_every"),
-    (CameraFaults, {"timeout_at_frames": [0]}, "timeout_at_frames"),
-    (CameraFaults, {"timeout_at": [2]}, "timeout_at"),
-    (SLMFaults, {"disconnect_at_write": 0}, "disconnect_at_write"),
-])
+@pytest.mark.parametrize(
+    "model, settings, key",
+    [
+        (CameraFaults, {"stuck_at_frames": [1]}, "stuck_at_frames"),
+        (CameraFaults, {"drop_every": 1}, "drop_every"),
+        (CameraFaults, {"timeout_at_frames": [0]}, "timeout_at_frames"),
+        (CameraFaults, {"timeout_at": [2]}, "timeout_at"),
+        (SLMFaults, {"disconnect_at_write": 0}, "disconnect_at_write"),
+    ],
+)
 def test_fault_settings_are_checked(model, settings, key):
     with pytest.raises(pydantic.ValidationError, match=key):
         model.model_validate(settings)

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pydantic
 import pytest
-
 from _drivers_fixtures import sim_bench, zernike_phase
+
 from benchctl.optics.noise import photons
 from benchctl.optics.presets import get_preset
 from benchctl.optics.psf import marechal_strehl, strehl_ratio
@@ -34,10 +34,17 @@ def quadrant_moments(image, x, y, membership):
 @pytest.mark.parametrize("preset_name", ["compact", "paper"])
 def test_flat_slm_gives_four_equal_subpupils_where_the_geometry_puts_them(preset_name):
     shift_px, rotation_deg, magnification = (3.3, -2.7), 1.5, 1.02
-    bench = sim_bench({"preset": preset_name,
-                       "misregistration": {"shift_px": list(shift_px), "rotation_deg": rotation_deg,
-                                           "magnification": magnification}},
-                      wfs={"pixel_format": "Mono12", "gain_adu_per_e": 1.0})
+    bench = sim_bench(
+        {
+            "preset": preset_name,
+            "misregistration": {
+                "shift_px": list(shift_px),
+                "rotation_deg": rotation_deg,
+                "magnification": magnification,
+            },
+        },
+        wfs={"pixel_format": "Mono12", "gain_adu_per_e": 1.0},
+    )
     with bench:
         image = bench.wfs_camera.grab().data.astype(np.float64)
     assert image.max() < 4095  # unsaturated, so centroids are unbiased
@@ -51,7 +58,8 @@ def test_flat_slm_gives_four_equal_subpupils_where_the_geometry_puts_them(preset
     yy, xx = np.mgrid[0:f, 0:f].astype(float)
     c_model = (f - 1) / 2
     model_flux, model_centroids = quadrant_moments(
-        model, xx, yy, lambda sx, sy: (np.sign(xx - c_model) == sx) & (np.sign(yy - c_model) == sy))
+        model, xx, yy, lambda sx, sy: (np.sign(xx - c_model) == sx) & (np.sign(yy - c_model) == sy)
+    )
     np.testing.assert_allclose(model_flux / model_flux.sum(), 0.25, atol=1e-6)
 
     t = np.deg2rad(rotation_deg)
@@ -133,9 +141,10 @@ def test_bad_lut_file_is_refused_at_open_naming_the_key(tmp_path):
 
 def test_photon_noise_is_poisson_times_gain():
     gain, offset, magnitude, exposure_s = 2.0, 100.0, 2.5, 1e-3
-    bench = sim_bench({"source": {"magnitude": magnitude}, "seed": 3},
-                      wfs={"pixel_format": "Mono12", "gain_adu_per_e": gain, "offset_adu": offset,
-                           "roi_shape_px": [240, 240]})
+    bench = sim_bench(
+        {"source": {"magnitude": magnitude}, "seed": 3},
+        wfs={"pixel_format": "Mono12", "gain_adu_per_e": gain, "offset_adu": offset, "roi_shape_px": [240, 240]},
+    )
     with bench:
         frames = np.stack([bench.wfs_camera.grab().data for _ in range(200)]).astype(np.float64)
     mean, var = frames.mean(axis=0), frames.var(axis=0, ddof=1)
@@ -160,7 +169,7 @@ def test_bright_source_saturates_at_the_pixel_format(pixel_format, dtype, full_s
     assert image.dtype == dtype
     assert image.max() == full_scale
     # Pupil interiors are far above full well: clipped at full scale, never wrapped to small values.
-    centre = image[310 - 55 - 20: 310 - 55 + 20, 310 - 55 - 20: 310 - 55 + 20]
+    centre = image[310 - 55 - 20 : 310 - 55 + 20, 310 - 55 - 20 : 310 - 55 + 20]
     assert (centre == full_scale).all()
 
 
@@ -226,8 +235,9 @@ def test_noise_is_seeded():
 
 
 def test_simulation_settings_parse_units_and_reject_unknown_keys():
-    settings = SimulationSettings.model_validate({"modulation_lambda_over_d": "3 lambda/D",
-                                                  "misregistration": {"rotation_deg": "0.01rad"}})
+    settings = SimulationSettings.model_validate(
+        {"modulation_lambda_over_d": "3 lambda/D", "misregistration": {"rotation_deg": "0.01rad"}}
+    )
     assert settings.modulation_lambda_over_d == 3.0
     assert settings.misregistration.rotation_deg == pytest.approx(np.rad2deg(0.01))
     with pytest.raises(pydantic.ValidationError, match="shfit_px"):

@@ -76,9 +76,20 @@ class LoopExecutor:
     ``recorder``: sessions.writer.SessionWriter or None; ``on_frame(k, telemetry)`` for progress.
     """
 
-    def __init__(self, bench, preprocessor, reconstructor, slm_modes, settings: LoopSettings, psf_reference: np.ndarray,
-                 turbulence=None, truth: ModelGridTruth | None = None, recorder=None, wavelength_m: float = 550e-9,
-                 on_frame=None):
+    def __init__(
+        self,
+        bench,
+        preprocessor,
+        reconstructor,
+        slm_modes,
+        settings: LoopSettings,
+        psf_reference: np.ndarray,
+        turbulence=None,
+        truth: ModelGridTruth | None = None,
+        recorder=None,
+        wavelength_m: float = 550e-9,
+        on_frame=None,
+    ):
         self.bench, self.pre, self.rec, self.modes, self.s = bench, preprocessor, reconstructor, slm_modes, settings
         self.turbulence, self.truth, self.recorder, self.on_frame = turbulence, truth, recorder, on_frame
         self.psf_reference = psf_reference.astype(np.float64)
@@ -137,7 +148,9 @@ class LoopExecutor:
                 strehl = peak_strehl(science.data, self.psf_reference)
                 if closed and k - result.closed_at < INTEGRATION_FRAMES:
                     data = science.data.astype(np.float64)
-                    result.integrated_science = data if result.integrated_science is None else result.integrated_science + data
+                    result.integrated_science = (
+                        data if result.integrated_science is None else result.integrated_science + data
+                    )
                     result.integrated_frames += 1
 
                 residual_nm = turbulence_nm = turb_model = residual_model = weight = None
@@ -161,13 +174,22 @@ class LoopExecutor:
                 t["slm_write"] = t7 - t6
                 latency_ms = (t7 - t0) * 1e3
 
-                telemetry = {"frame": k, "t_s": k / s.rate_hz, "loop_closed": closed, "state": "closed" if closed else "open",
-                             "strehl": strehl, "residual_rms_nm": residual_nm,
-                             "timings_ms": {}, "latency_ms": latency_ms,
-                             "dropped_frames": result.dropped_frames + bench.wfs_camera.stats.drops,
-                             "command_norm_rad": command_norm}
+                telemetry = {
+                    "frame": k,
+                    "t_s": k / s.rate_hz,
+                    "loop_closed": closed,
+                    "state": "closed" if closed else "open",
+                    "strehl": strehl,
+                    "residual_rms_nm": residual_nm,
+                    "timings_ms": {},
+                    "latency_ms": latency_ms,
+                    "dropped_frames": result.dropped_frames + bench.wfs_camera.stats.drops,
+                    "command_norm_rad": command_norm,
+                }
                 if self.recorder is not None:
-                    self._record(k, wfs_frame, science, estimate, command, turb_model, residual_model, weight, telemetry, t)
+                    self._record(
+                        k, wfs_frame, science, estimate, command, turb_model, residual_model, weight, telemetry, t
+                    )
                 t["record"] = time.perf_counter() - t7
                 telemetry["timings_ms"] = {name: v * 1e3 for name, v in t.items()}
 
@@ -212,8 +234,10 @@ class LoopExecutor:
         if residual_nm is not None and turbulence_nm:
             bound = s.divergence_residual_ratio * turbulence_nm
             if residual_nm > bound:
-                return (f"residual {residual_nm:.0f} nm exceeds {s.divergence_residual_ratio}x the uncorrected "
-                        f"turbulence ({turbulence_nm:.0f} nm) at frame {k}")
+                return (
+                    f"residual {residual_nm:.0f} nm exceeds {s.divergence_residual_ratio}x the uncorrected "
+                    f"turbulence ({turbulence_nm:.0f} nm) at frame {k}"
+                )
         return ""
 
     def _record(self, k, wfs_frame, science, estimate, command, turb_model, residual_model, weight, telemetry, t):
@@ -224,10 +248,15 @@ class LoopExecutor:
         if wfs_frame is not None:
             images.insert(0, ("/wfs/image", wfs_frame.data, frame_id))
         if turb_model is not None:
-            images += [("/sim/truth/turbulence", turb_model, frame_id), ("/sim/truth/residual", residual_model, frame_id),
-                       ("/sim/truth/weight", weight, frame_id)]
-        messages = [("/loop/command", {"frame": k, "modes_rad": command}),
-                    ("/loop/telemetry", {**telemetry, "timings_ms": {name: v * 1e3 for name, v in t.items()}})]
+            images += [
+                ("/sim/truth/turbulence", turb_model, frame_id),
+                ("/sim/truth/residual", residual_model, frame_id),
+                ("/sim/truth/weight", weight, frame_id),
+            ]
+        messages = [
+            ("/loop/command", {"frame": k, "modes_rad": command}),
+            ("/loop/telemetry", {**telemetry, "timings_ms": {name: v * 1e3 for name, v in t.items()}}),
+        ]
         if estimate is not None:
             messages.insert(0, ("/loop/estimate", {"frame": k, "modes_rad": estimate}))
         rec.write_messages(now, images, messages)

@@ -55,8 +55,9 @@ class ModelGridTruth:
         modes (and piston) as the model grid sees them; NaN outside the model pupil."""
         if self._fit_matrix is None:
             eye = np.eye(self._slm_modes.n_modes, dtype=np.float32)
-            self._fit_matrix = np.stack([self.to_model(self._slm_modes.grid_phase(row))[0][self._ok] for row in eye],
-                                        axis=1).astype(np.float64)
+            self._fit_matrix = np.stack(
+                [self.to_model(self._slm_modes.grid_phase(row))[0][self._ok] for row in eye], axis=1
+            ).astype(np.float64)
         values = phase[self._ok].astype(np.float64)
         sw = np.sqrt(weight[self._ok].astype(np.float64))
         design = np.column_stack([self._fit_matrix, np.ones_like(values)])

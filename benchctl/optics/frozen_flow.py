@@ -31,8 +31,16 @@ class FrozenFlow:
     and resampled to the requested output grid by ``phase(t_s, n_px)``.
     """
 
-    def __init__(self, r0_m: float, layers: list[Layer], diameter_m: float, duration_s: float,
-                 rng: np.random.Generator, L0_m: float = 25.0, screen_px_across: int = 128):
+    def __init__(
+        self,
+        r0_m: float,
+        layers: list[Layer],
+        diameter_m: float,
+        duration_s: float,
+        rng: np.random.Generator,
+        L0_m: float = 25.0,
+        screen_px_across: int = 128,
+    ):
         if not layers:
             raise ValueError("frozen flow needs at least one layer")
         total = sum(layer.weight for layer in layers)
@@ -59,7 +67,7 @@ class FrozenFlow:
             raise ValueError(f"t = {t_s} s is outside the generated sequence [0, {self.duration_s}] s")
         out = np.zeros((n_px, n_px), np.float32)
         scale = (self.diameter_m / n_px) / self.screen_pixel_m  # strip px per output px
-        for layer, strip in zip(self.layers, self._strips):
+        for layer, strip in zip(self.layers, self._strips, strict=True):
             theta = np.deg2rad(layer.direction_deg)
             c, s = np.cos(theta), np.sin(theta)
             h = strip.shape[0]
@@ -70,6 +78,7 @@ class FrozenFlow:
             centre_out = np.array([(n_px - 1) / 2, (n_px - 1) / 2])
             offset = np.array([start, h / 2 - 0.5]) - a @ centre_out
             matrix = np.hstack([a, offset[:, None]]).astype(np.float64)
-            out += cv2.warpAffine(strip, matrix, (n_px, n_px), flags=cv2.INTER_CUBIC | cv2.WARP_INVERSE_MAP,
-                                  borderMode=cv2.BORDER_REFLECT)
+            out += cv2.warpAffine(
+                strip, matrix, (n_px, n_px), flags=cv2.INTER_CUBIC | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REFLECT
+            )
         return out

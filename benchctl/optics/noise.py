@@ -14,7 +14,9 @@ def photons(intensity: np.ndarray, magnitude: float, exposure_s: float, zero_poi
     return np.asarray(intensity, np.float64) * zero_point_photons_per_s * 10 ** (-0.4 * magnitude) * exposure_s
 
 
-def add_noise(expected: np.ndarray, rng: np.random.Generator, read_noise_e: float = 0.0, dark_e: float = 0.0) -> np.ndarray:
+def add_noise(
+    expected: np.ndarray, rng: np.random.Generator, read_noise_e: float = 0.0, dark_e: float = 0.0
+) -> np.ndarray:
     """One noisy exposure (electrons, float32): Poisson(expected + dark) − dark + N(0, read_noise)."""
     lam = np.asarray(expected, np.float64) + dark_e
     # Poisson(0) is 0 and numpy draws nothing for it, so drawing the other pixels only gives the

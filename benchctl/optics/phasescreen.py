@@ -26,7 +26,9 @@ def von_karman_structure_function(r_m: np.ndarray, r0_m: float, L0_m: float) -> 
     """D(r) = 0.17253 (L0/r0)^(5/3) [1 − 2^(1/6)/Γ(5/6) x^(5/6) K_{5/6}(x)], x = 2πr/L0 (rad²)."""
     x = 2 * np.pi * np.asarray(r_m, float) / L0_m
     with np.errstate(invalid="ignore"):
-        bessel_term = np.where(x > 0, 2 ** (1 / 6) / gamma(5 / 6) * x ** (5 / 6) * kv(5 / 6, np.maximum(x, 1e-300)), 1.0)
+        bessel_term = np.where(
+            x > 0, 2 ** (1 / 6) / gamma(5 / 6) * x ** (5 / 6) * kv(5 / 6, np.maximum(x, 1e-300)), 1.0
+        )
     return 0.17253 * (L0_m / r0_m) ** (5 / 3) * (1.0 - bessel_term)
 
 
@@ -35,8 +37,9 @@ def kolmogorov_structure_function(r_m: np.ndarray, r0_m: float) -> np.ndarray:
     return 6.88 * (np.asarray(r_m, float) / r0_m) ** (5 / 3)
 
 
-def phase_screen(shape: tuple[int, int], pixel_m: float, r0_m: float, L0_m: float,
-                 rng: np.random.Generator, subharmonics: int = 3) -> np.ndarray:
+def phase_screen(
+    shape: tuple[int, int], pixel_m: float, r0_m: float, L0_m: float, rng: np.random.Generator, subharmonics: int = 3
+) -> np.ndarray:
     """One von Kármán screen (ny, nx) in rad, float64, zero mean.
 
     FFT screen on the (ny, nx) grid plus ``subharmonics`` levels of 3×3 sub-harmonic
@@ -63,7 +66,9 @@ def phase_screen(shape: tuple[int, int], pixel_m: float, r0_m: float, L0_m: floa
                     if a == 0 and b == 0:
                         continue
                     f = np.hypot(a * sx, b * sy)
-                    c = (rng.standard_normal() + 1j * rng.standard_normal()) * np.sqrt(von_karman_psd(f, r0_m, L0_m) * sx * sy)
+                    c = (rng.standard_normal() + 1j * rng.standard_normal()) * np.sqrt(
+                        von_karman_psd(f, r0_m, L0_m) * sx * sy
+                    )
                     low += (c * np.exp(2j * np.pi * (a * sx * x + b * sy * y))).real
         screen += low
     return screen - screen.mean()

@@ -17,7 +17,7 @@ class ImagingModel:
     def __init__(self, pupil: np.ndarray, pad_factor: int = 4, crop_px: int | None = None):
         self.pupil = pupil.astype(bool)
         self.n = pupil.shape[0]
-        self.m = int(round(pad_factor * self.n))
+        self.m = round(pad_factor * self.n)
         self.crop_px = min(crop_px or self.m, self.m)
         self._amplitude = self.pupil.astype(np.float32) / np.sqrt(self.pupil.sum())
         # A crop much smaller than the M grid is computed as a matrix DFT: the rows of the
@@ -40,7 +40,7 @@ class ImagingModel:
         else:
             from scipy import fft
 
-            padded = np.zeros(field.shape[:-2] + (self.m, self.m), np.complex64)
+            padded = np.zeros((*field.shape[:-2], self.m, self.m), np.complex64)
             padded[..., : self.n, : self.n] = field
             # Phasor-free centring: the padded pupil in the corner and an fftshift put the
             # zero frequency at pixel M/2 exactly, as the matrix DFT does.
@@ -78,4 +78,4 @@ def peak_strehl(image: np.ndarray, reference: np.ndarray, frames: int = 1, backg
 
 def marechal_strehl(rms_rad: float) -> float:
     """Extended Maréchal approximation exp(-sigma^2), sigma in rad rms."""
-    return float(np.exp(-rms_rad**2))
+    return float(np.exp(-(rms_rad**2)))

@@ -48,10 +48,18 @@ class PyramidWFS:
     (..., F, F) float32 of the same library, F = (separation + N).
     """
 
-    def __init__(self, n_pupil: int, fft_px: int | None = None, separation_px: int | None = None,
-                 modulation_lambda_over_d: float = 0.0, n_modulation_points: int | None = None,
-                 binning: int = 1, obstruction: float = 0.0, half_pixel_centring: bool = True,
-                 chunk_elements: int = 2**20):
+    def __init__(
+        self,
+        n_pupil: int,
+        fft_px: int | None = None,
+        separation_px: int | None = None,
+        modulation_lambda_over_d: float = 0.0,
+        n_modulation_points: int | None = None,
+        binning: int = 1,
+        obstruction: float = 0.0,
+        half_pixel_centring: bool = True,
+        chunk_elements: int = 2**20,
+    ):
         self.n_pupil = n_pupil
         self.binning = binning
         n = n_pupil * binning
@@ -78,7 +86,9 @@ class PyramidWFS:
         yy, xx = np.meshgrid(idx[lo : lo + n], idx[lo : lo + n], indexing="ij")
         radius_px = self.modulation_lambda_over_d * m / n  # focal px
         angles = 2 * np.pi * np.arange(k) / k
-        tilts = np.exp(2j * np.pi * radius_px * (np.cos(angles)[:, None, None] * xx + np.sin(angles)[:, None, None] * yy) / m)
+        tilts = np.exp(
+            2j * np.pi * radius_px * (np.cos(angles)[:, None, None] * xx + np.sin(angles)[:, None, None] * yy) / m
+        )
         self._pupil_field = (amplitude * half * (tilts if k > 1 else 1.0)).astype(np.complex64).reshape(k, n, n)
 
         # Focal coordinate of each FFT sample measured from the apex (where the phasor put the
@@ -143,7 +153,7 @@ class PyramidWFS:
         if b == 1:
             return frames
         f = self.frame_px
-        return xp_sum(frames.reshape(frames.shape[:-2] + (f, b, f, b)))
+        return xp_sum(frames.reshape((*frames.shape[:-2], f, b, f, b)))
 
     def _chunk_size(self) -> int:
         """Frames per chunk: the largest intermediate (K·F·F complex per frame) stays near
@@ -153,7 +163,7 @@ class PyramidWFS:
 
     def _forward_numpy(self, field: np.ndarray) -> np.ndarray:
         batch_shape = field.shape[:-2]
-        flat = field.reshape((-1,) + field.shape[-2:])
+        flat = field.reshape((-1, *field.shape[-2:]))
         k, n = self.modulation_points, self._n
         t = self._propagator[np.complex64]  # numpy path: complex64 throughout (see forward)
         f = t.shape[0]
@@ -181,8 +191,10 @@ class PyramidWFS:
             double = dtype == torch.float64
             cdtype = torch.complex128 if double else torch.complex64
             t = self._propagator[np.complex128 if double else np.complex64]
-            self._torch_cache[key] = (torch.as_tensor(self._pupil_field, device=device).to(cdtype),
-                                      torch.as_tensor(t, device=device).to(cdtype))
+            self._torch_cache[key] = (
+                torch.as_tensor(self._pupil_field, device=device).to(cdtype),
+                torch.as_tensor(t, device=device).to(cdtype),
+            )
         return self._torch_cache[key]
 
     def _forward_torch(self, field):
@@ -191,7 +203,7 @@ class PyramidWFS:
         real_dtype = torch.float64 if field.dtype == torch.complex128 else torch.float32
         field0, t = self._torch_constants(field.device, real_dtype)
         batch_shape = field.shape[:-2]
-        flat = field.reshape((-1,) + tuple(field.shape[-2:]))
+        flat = field.reshape((-1, *tuple(field.shape[-2:])))
         k, n, f = self.modulation_points, self._n, t.shape[0]
         step = self._chunk_size()
         frames = []

@@ -27,22 +27,35 @@ def invert(matrix: np.ndarray) -> np.ndarray:
     return np.hstack([ai, (-ai @ b)[:, None]])
 
 
-def warp(image: np.ndarray, src_to_dst: np.ndarray, out_shape: tuple[int, int],
-         interpolation: str = "linear", border_value: float = 0.0) -> np.ndarray:
+def warp(
+    image: np.ndarray,
+    src_to_dst: np.ndarray,
+    out_shape: tuple[int, int],
+    interpolation: str = "linear",
+    border_value: float = 0.0,
+) -> np.ndarray:
     """Resample ``image`` (h, w) onto a (H, W) = ``out_shape`` grid through ``src_to_dst``; float32."""
     import cv2
 
-    return cv2.warpAffine(np.ascontiguousarray(image, np.float32), np.asarray(src_to_dst, np.float64),
-                          (out_shape[1], out_shape[0]), flags=_INTERPOLATION[interpolation],
-                          borderMode=cv2.BORDER_CONSTANT, borderValue=float(border_value))
+    return cv2.warpAffine(
+        np.ascontiguousarray(image, np.float32),
+        np.asarray(src_to_dst, np.float64),
+        (out_shape[1], out_shape[0]),
+        flags=_INTERPOLATION[interpolation],
+        borderMode=cv2.BORDER_CONSTANT,
+        borderValue=float(border_value),
+    )
 
 
 def resize(image: np.ndarray, out_shape: tuple[int, int], interpolation: str = "area") -> np.ndarray:
     """Resize (h, w) → (H, W) spanning the same extent; ``area`` averages when shrinking; float32."""
     import cv2
 
-    return cv2.resize(np.ascontiguousarray(image, np.float32), (out_shape[1], out_shape[0]),
-                      interpolation=_INTERPOLATION[interpolation])
+    return cv2.resize(
+        np.ascontiguousarray(image, np.float32),
+        (out_shape[1], out_shape[0]),
+        interpolation=_INTERPOLATION[interpolation],
+    )
 
 
 def resize_field(field: np.ndarray, out_shape: tuple[int, int]) -> np.ndarray:
@@ -51,6 +64,6 @@ def resize_field(field: np.ndarray, out_shape: tuple[int, int]) -> np.ndarray:
     import cv2
 
     # A complex64 array is an (h, w, 2) float32 image to cv2: one pass for both parts.
-    pairs = np.ascontiguousarray(field, np.complex64).view(np.float32).reshape(field.shape + (2,))
+    pairs = np.ascontiguousarray(field, np.complex64).view(np.float32).reshape((*field.shape, 2))
     out = cv2.resize(pairs, (out_shape[1], out_shape[0]), interpolation=_INTERPOLATION["area"])
     return np.ascontiguousarray(out).view(np.complex64).reshape(out_shape)

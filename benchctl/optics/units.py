@@ -20,11 +20,29 @@ _NUMBER = r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?"
 _QUANTITY = re.compile(rf"^\s*({_NUMBER})\s*([^\d\s].*?)?\s*$")
 
 # Both micro signs: U+00B5 (keyboards) and U+03BC (Greek mu, what NFKC and macOS produce).
-_LENGTH = {"m": 1.0, "cm": 1e-2, "mm": 1e-3, "um": 1e-6, "µm": 1e-6, "μm": 1e-6, "micron": 1e-6,
-           "microns": 1e-6, "nm": 1e-9, "km": 1e3}
+_LENGTH = {
+    "m": 1.0,
+    "cm": 1e-2,
+    "mm": 1e-3,
+    "um": 1e-6,
+    "µm": 1e-6,
+    "μm": 1e-6,
+    "micron": 1e-6,
+    "microns": 1e-6,
+    "nm": 1e-9,
+    "km": 1e3,
+}
 _TIME = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "µs": 1e-6, "μs": 1e-6, "ns": 1e-9, "min": 60.0}
 _FREQUENCY = {"Hz": 1.0, "kHz": 1e3, "MHz": 1e6}
-_ANGLE_DEG = {"deg": 1.0, "°": 1.0, "degree": 1.0, "degrees": 1.0, "rad": 180.0 / math.pi, "arcmin": 1 / 60, "arcsec": 1 / 3600}
+_ANGLE_DEG = {
+    "deg": 1.0,
+    "°": 1.0,
+    "degree": 1.0,
+    "degrees": 1.0,
+    "rad": 180.0 / math.pi,
+    "arcmin": 1 / 60,
+    "arcsec": 1 / 3600,
+}
 _PHASE_RAD = {"rad": 1.0, "mrad": 1e-3, "wave": 2 * math.pi, "waves": 2 * math.pi, "deg": math.pi / 180}
 _SPEED = {"m/s": 1.0, "km/h": 1 / 3.6, "cm/s": 1e-2}
 _LAMBDA_OVER_D = {"lambda/D": 1.0, "λ/D": 1.0, "l/D": 1.0}

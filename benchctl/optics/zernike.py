@@ -68,7 +68,7 @@ class ZernikeBasis:
         q, rr = np.linalg.qr(raw)
         q *= np.sign(np.diag(rr))  # keep each mode's sign as in the analytic polynomial
         self.n_valid = int(self.pupil.sum())
-        self.matrix = (q[:, len(js) - len(self.j):] * np.sqrt(self.n_valid)).astype(np.float64)
+        self.matrix = (q[:, len(js) - len(self.j) :] * np.sqrt(self.n_valid)).astype(np.float64)
         self._pinv = self.matrix.T / self.n_valid
 
     @property

@@ -31,8 +31,13 @@ class _SimCamera(CameraBase):
     def __init__(self, settings: _SimCameraSettings, context: DriverContext):
         super().__init__(settings, context)
         self.light_path = LightPath.shared(context)
-        self.detector = Detector(settings, self._source(), self.max_adu, self.dtype,
-                                 np.random.default_rng([self.light_path.settings.seed, self._rng_stream]))
+        self.detector = Detector(
+            settings,
+            self._source(),
+            self.max_adu,
+            self.dtype,
+            np.random.default_rng([self.light_path.settings.seed, self._rng_stream]),
+        )
         self._faults = CameraFaultInjector(settings.faults, f"{type(self).__name__} {settings.serial}")
         self._previous: np.ndarray | None = None
 
@@ -79,11 +84,12 @@ class SimWFSCameraSettings(_SimCameraSettings):
     gain_adu_per_e: float = Field(2.0, gt=0, description="conversion gain, ADU per electron")
 
     @model_validator(mode="after")
-    def _roi_fits(self) -> "SimWFSCameraSettings":
+    def _roi_fits(self) -> SimWFSCameraSettings:
         (h, w), (sh, sw) = self.roi_shape_px, self.sensor_shape_px
         if not (0 < h <= sh and 0 < w <= sw):
-            raise ValueError(f"roi_shape_px {self.roi_shape_px} must be positive and fit sensor_shape_px "
-                             f"{self.sensor_shape_px}")
+            raise ValueError(
+                f"roi_shape_px {self.roi_shape_px} must be positive and fit sensor_shape_px {self.sensor_shape_px}"
+            )
         return self
 
 

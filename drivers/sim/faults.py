@@ -25,14 +25,18 @@ class CameraFaults(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     timeout_at_frames: list[PositiveInt] = Field(
-        default_factory=list, description="grabs that raise DeviceTimeout (counted in stats.timeouts)")
+        default_factory=list, description="grabs that raise DeviceTimeout (counted in stats.timeouts)"
+    )
     drop_every: int | None = Field(
-        None, ge=2, description="the device skips every n-th frame id (stats.drops counts each)")
+        None, ge=2, description="the device skips every n-th frame id (stats.drops counts each)"
+    )
     stuck_at_frames: list[Annotated[int, Field(ge=2)]] = Field(
-        default_factory=list, description="grabs (≥ 2: grab 1 has nothing to repeat) that return the "
-                                          "previous frame's data with a new id")
+        default_factory=list,
+        description="grabs (≥ 2: grab 1 has nothing to repeat) that return the previous frame's data with a new id",
+    )
     disconnect_at_frame: PositiveInt | None = Field(
-        None, description="from this grab on, DeviceDisconnected until re-opened")
+        None, description="from this grab on, DeviceDisconnected until re-opened"
+    )
 
 
 class SLMFaults(BaseModel):
@@ -41,9 +45,11 @@ class SLMFaults(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     write_error_at_writes: list[PositiveInt] = Field(
-        default_factory=list, description="writes that raise DeviceError (the panel keeps its previous frame)")
+        default_factory=list, description="writes that raise DeviceError (the panel keeps its previous frame)"
+    )
     disconnect_at_write: PositiveInt | None = Field(
-        None, description="from this write on, DeviceDisconnected until re-opened")
+        None, description="from this write on, DeviceDisconnected until re-opened"
+    )
 
 
 class CameraFaultInjector:
@@ -64,11 +70,14 @@ class CameraFaultInjector:
         n, f = self._grabs, self.faults
         if self._disconnected or (f.disconnect_at_frame is not None and n >= f.disconnect_at_frame):
             self._disconnected = True
-            raise DeviceDisconnected(f"{self.device}: disconnected (simulated fault at grab "
-                                     f"{f.disconnect_at_frame}); close() and open() it again")
+            raise DeviceDisconnected(
+                f"{self.device}: disconnected (simulated fault at grab "
+                f"{f.disconnect_at_frame}); close() and open() it again"
+            )
         if n in f.timeout_at_frames:
-            raise DeviceTimeout(f"{self.device}: no frame within the timeout (simulated fault at grab {n}); "
-                                f"retry the grab")
+            raise DeviceTimeout(
+                f"{self.device}: no frame within the timeout (simulated fault at grab {n}); retry the grab"
+            )
         return n in f.stuck_at_frames
 
     def next_frame_id(self) -> int:
@@ -96,8 +105,11 @@ class SLMFaultInjector:
         n, f = self._writes, self.faults
         if self._disconnected or (f.disconnect_at_write is not None and n >= f.disconnect_at_write):
             self._disconnected = True
-            raise DeviceDisconnected(f"{self.device}: disconnected (simulated fault at write "
-                                     f"{f.disconnect_at_write}); close() and open() it again")
+            raise DeviceDisconnected(
+                f"{self.device}: disconnected (simulated fault at write "
+                f"{f.disconnect_at_write}); close() and open() it again"
+            )
         if n in f.write_error_at_writes:
-            raise DeviceError(f"{self.device}: write {n} failed (simulated fault); the panel keeps its "
-                              f"previous frame, write again")
+            raise DeviceError(
+                f"{self.device}: write {n} failed (simulated fault); the panel keeps its previous frame, write again"
+            )

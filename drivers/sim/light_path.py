@@ -52,8 +52,11 @@ class Misregistration(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     shift_px: tuple[float, float] = Field((0.0, 0.0), description="(dx, dy) shift on the WFS camera, px")
-    rotation_deg: Angle_deg = Field(0.0, description="rotation about the ROI centre, deg: x' = x cosθ − y sinθ, "
-                                                     "y' = x sinθ + y cosθ in camera px (x right, y down)")
+    rotation_deg: Angle_deg = Field(
+        0.0,
+        description="rotation about the ROI centre, deg: x' = x cosθ − y sinθ, "
+        "y' = x sinθ + y cosθ in camera px (x right, y down)",
+    )
     magnification: float = Field(1.0, gt=0, description="scale error of the pupil images, 1 = nominal")
 
 
@@ -73,9 +76,12 @@ class ScienceOptics(BaseModel):
 
     pad_factor: int = Field(4, ge=2, le=16, description="science px per λ/D")
     crop_px: int = Field(128, ge=8, description="side of the science image, px (at most pad_factor·N)")
-    photon_noise: bool = Field(False, description="false: the science image is the noiseless PSF whatever the source "
-                                                  "magnitude (the paper's SNR is the WFS's; its Strehl is of the PSF); "
-                                                  "true: the science camera sees the source's photon noise too")
+    photon_noise: bool = Field(
+        False,
+        description="false: the science image is the noiseless PSF whatever the source "
+        "magnitude (the paper's SNR is the WFS's; its Strehl is of the PSF); "
+        "true: the science camera sees the source's photon noise too",
+    )
 
 
 class SimulationSettings(BaseModel):
@@ -85,12 +91,17 @@ class SimulationSettings(BaseModel):
 
     preset: Literal["compact", "paper"] = Field("compact", description="model geometry (benchctl.optics.presets)")
     seed: int = Field(0, ge=0, description="seed of every random draw of the simulated bench")
-    modulation_lambda_over_d: LambdaOverD = Field(0.0, ge=0, description="PyWFS modulation radius, λ/D "
-                                                                          "(accepts '3 lambda/D')")
+    modulation_lambda_over_d: LambdaOverD = Field(
+        0.0, ge=0, description="PyWFS modulation radius, λ/D (accepts '3 lambda/D')"
+    )
     misregistration: Misregistration = Field(default_factory=Misregistration)
     source: Source = Field(default_factory=Source)
-    latency_frames: int = Field(0, ge=0, le=100, description="WFS frames after an SLM write that still show the "
-                                                             "previous state (liquid-crystal settling)")
+    latency_frames: int = Field(
+        0,
+        ge=0,
+        le=100,
+        description="WFS frames after an SLM write that still show the previous state (liquid-crystal settling)",
+    )
     science: ScienceOptics = Field(default_factory=ScienceOptics)
 
 
@@ -141,7 +152,7 @@ class _Snapshot:
     """One SLM frame as the light path holds it (pupil levels; None = never written, flat),
     with what the cameras derived from it, computed once."""
 
-    __slots__ = ("levels", "field", "wfs_frame", "psf")
+    __slots__ = ("field", "levels", "psf", "wfs_frame")
 
     def __init__(self, levels: np.ndarray | None):
         self.levels = levels
@@ -166,12 +177,13 @@ class LightPath:
         # (snapshot, WFS frames taken before it was written); the newest one at least
         # ``latency_frames`` WFS frames old is what the cameras see.
         self._wfs_frames = 0
-        self._history: deque[tuple[_Snapshot, int]] = deque([(_Snapshot(None), -10**9)],
-                                                            maxlen=settings.latency_frames + 2)
+        self._history: deque[tuple[_Snapshot, int]] = deque(
+            [(_Snapshot(None), -(10**9))], maxlen=settings.latency_frames + 2
+        )
         self._science_camera = None
 
     @classmethod
-    def shared(cls, context: DriverContext) -> "LightPath":
+    def shared(cls, context: DriverContext) -> LightPath:
         """The light path of the bench ``context`` belongs to, created on first use from
         ``context.simulation`` (raises pydantic.ValidationError naming a bad key)."""
         if SHARED_KEY not in context.shared:
@@ -182,8 +194,10 @@ class LightPath:
     def attach_slm(self, slm) -> None:
         """The SLM twin whose writes the cameras see (one per bench)."""
         if self._slm is not None and self._slm is not slm:
-            raise DeviceError(f"{type(slm).__name__} {slm.serial}: this simulated bench already has an SLM "
-                              f"({self._slm.serial}); give each bench its own DriverContext")
+            raise DeviceError(
+                f"{type(slm).__name__} {slm.serial}: this simulated bench already has an SLM "
+                f"({self._slm.serial}); give each bench its own DriverContext"
+            )
         self._slm = slm
         self._lut_field = np.exp(1j * slm.lut).astype(np.complex64)
         self._pupil_slices = rows, cols = slm.pupil_slices
@@ -206,7 +220,7 @@ class LightPath:
 
     def expose(self, exposure_s: float) -> int:
         """Advance the simulated clock by one exposure; the device timestamp (ns) at its end."""
-        self.clock_ns += int(round(exposure_s * 1e9))
+        self.clock_ns += round(exposure_s * 1e9)
         return self.clock_ns
 
     # -- optics on the model grid ---------------------------------------------------------
@@ -229,7 +243,7 @@ class LightPath:
         # 8-bit levels: cv2.LUT reads them straight into float32 real and imaginary planes,
         # where np.take widens the indices to int64 and gathers complex pairs: 0.45 against
         # 0.9 ms a frame for the 560 px pupil (measured in the loop).
-        for plane, table in zip(self._slm_planes, self._lut_parts):
+        for plane, table in zip(self._slm_planes, self._lut_parts, strict=True):
             cv2.LUT(levels, table, dst=plane)
             plane *= self._aperture
         field = np.empty((n, n), np.complex64)
@@ -276,11 +290,16 @@ class LightPath:
         f = self.preset.frame_px
         h, w = roi_shape_px
         scale = subpupil_diameter_px / self.preset.subpupil_px * m.magnification
-        return similarity_transform(scale, m.rotation_deg, ((f - 1) / 2, (f - 1) / 2),
-                                    ((w - 1) / 2 + m.shift_px[0], (h - 1) / 2 + m.shift_px[1]))
+        return similarity_transform(
+            scale,
+            m.rotation_deg,
+            ((f - 1) / 2, (f - 1) / 2),
+            ((w - 1) / 2 + m.shift_px[0], (h - 1) / 2 + m.shift_px[1]),
+        )
 
-    def wfs_image(self, transform: np.ndarray, roi_shape_px: tuple[int, int], detector: Detector,
-                  exposure_s: float) -> np.ndarray:
+    def wfs_image(
+        self, transform: np.ndarray, roi_shape_px: tuple[int, int], detector: Detector, exposure_s: float
+    ) -> np.ndarray:
         """WFS camera image (ROI shape, device dtype) of the current SLM state."""
         # Photons per camera pixel: the model frame's, shared over the (scale²) pixels it covers.
         area_px = abs(np.linalg.det(transform[:, :2]))
@@ -291,8 +310,9 @@ class LightPath:
 
     def science_image(self, detector: Detector, exposure_s: float) -> np.ndarray:
         """Science camera image (``science_shape``, device dtype) of the current SLM state."""
-        return detector.read_out(self.science_psf() * np.float32(detector.photons_per_unit_flux(exposure_s)),
-                                 exposure_s)
+        return detector.read_out(
+            self.science_psf() * np.float32(detector.photons_per_unit_flux(exposure_s)), exposure_s
+        )
 
     def psf_reference(self) -> np.ndarray:
         """Diffraction-limited PSF as the attached science camera records it, noiseless and

@@ -220,8 +220,9 @@ def run_session(request: LoopRequest, log=print, progress: bool = False, on_fram
                 np.save(buffer, psf_reference)
                 recorder.attach("psf_reference.npy", buffer.getvalue(), "application/x-npy", 0)
             # One BLAS thread for the loop: its matrices are small, and on a 2-core machine an
-            # idle OpenBLAS worker spins on the core the recording process needs (measured:
-            # recording cost 35 % with the default threads, 8 % with one).
+            # idle OpenBLAS worker spins on the core the recording process needs, which multiplies
+            # the recording cost several times (``recording_cost`` in benchmarks/results/closed_loop.json
+            # is measured with one).
             with threadpool_limits(limits=1, user_api="blas"):
                 result = executor.run()
         finally:

@@ -1,5 +1,5 @@
-"""How many model pixels per sub-pupil a 209-mode linear loop needs (README, "Where the code
-departs from DESIGN.md": why the compact preset has 40 px sub-pupils, not 32).
+"""How many model pixels per sub-pupil a 209-mode linear loop needs (README, "Design
+choices": why the compact preset has 40 px sub-pupils, not 32).
 
     python benchmarks/preset_sampling.py
 

@@ -245,7 +245,7 @@ class SLMBase(abc.ABC):
         """Write into ``out`` the level of the nearest LUT phase to each pixel. The bin index
         modulo the power-of-two table size is the wrap to [0, 2π). Rows go in blocks of
         ``_QUANTISE_BLOCK_PX`` through two preallocated buffers, which stay in the core's L2
-        cache between the passes (0.9 → 0.6 ms for a 560 px pupil)."""
+        cache between the passes (a third faster for a 560 px pupil than whole-array passes)."""
         rows = max(1, _QUANTISE_BLOCK_PX // phase.shape[1])
         wrap = self._level_table.size - 1
         for r in range(0, phase.shape[0], rows):

@@ -1,4 +1,4 @@
-"""Replay summary of a session, recomputed from what was recorded (DESIGN.md "MCAP sessions").
+"""Replay summary of a session, recomputed from what was recorded (docs/recording-format.md).
 
 Strehl ratios are recomputed from ``/science/image`` against the ``psf_reference.npy``
 attachment, residuals from ``/sim/truth/residual``; telemetry supplies only what has no raw

@@ -3,12 +3,12 @@ writer process serialises, compresses and writes it.
 
 The producer calls (``write_image``, ``write_json``, ``write_messages``, ``attach``) copy
 their input into a shared-memory ring (``sessions.ring``) as one record and announce it with
-one byte on a pipe: a memcpy, a small pickle and a write(2), 20-40 us a record in the closed
-loop besides the copy; ``write_messages`` makes one record of a whole loop frame (0.25 ms a
-frame of the compact sim bench, most of it the 0.77 MB WFS image). Protobuf/JSON
-serialisation, chunk compression (zstd level 1) and file I/O (~2 ms of CPU a frame of the
-simulated bench) run in the writer process (``sessions.writer_process``), outside the loop's
-GIL, which gives each record's space back once it has taken it. When the ring is past its
+one byte on a pipe: a memcpy, a small pickle and a write(2); ``write_messages`` makes one
+record of a whole loop frame, most of its cost the copy of the WFS image (the loop's
+``record`` stage: ``record_p50_ms`` in benchmarks/results/closed_loop.json, ``timings``).
+Protobuf/JSON serialisation, chunk compression (zstd level 1) and file I/O
+(``writer_cpu_ms_per_frame`` there) run in the writer process (``sessions.writer_process``),
+outside the loop's GIL, which gives each record's space back once it has taken it. When the ring is past its
 soft limit (in records or bytes), records of droppable topics only are dropped; a record that
 does not fit is dropped; the messages of both are counted in ``stats``. The writer process
 still needs CPU time: on a 2-core machine whose loop keeps both cores busy, recording slows
@@ -23,8 +23,8 @@ chunk stays readable. Power loss can still lose what the OS had not yet written 
 ``open()`` starts the writer process by fork+exec of this Python (never a bare fork, unsafe
 in a process with torch/OpenMP threads) in its own session, so a Ctrl-C at the terminal does
 not reach it (and it ignores SIGINT): the loop decides when the session ends. ``open()``
-returns once that process has written the file header, 0.1-0.2 s after it was started (a fresh
-interpreter importing numpy, mcap and protobuf). POSIX only.
+returns once that process has written the file header (a fresh interpreter importing numpy,
+mcap and protobuf: a fraction of a second). POSIX only.
 """
 
 from __future__ import annotations
@@ -307,8 +307,8 @@ class SessionWriter:
         (topic, array, frame_id[, encoding]) as ``write_image``; ``json_messages``: (topic,
         data) as ``write_json``. All are queued or none; they count as droppable only if every
         topic is. Each call into this writer runs on a cache the loop's own arrays have just
-        evicted, ~20-40 us in the closed loop however small the message, so the per-message
-        calls of one frame cost several times one batch (measured).
+        evicted, so it costs about the same however small the message, and the per-message
+        calls of one frame cost several times one batch.
         """
         items: list[tuple] = []
         arrays: list[tuple[np.ndarray, np.dtype]] = []

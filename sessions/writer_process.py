@@ -47,9 +47,9 @@ from sessions.ring import RingReader, padded
 
 COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
 # zstd level of the chunks. mcap's Writer calls ``zstandard.compress`` (level 3) and takes no
-# level; level 1 compresses a recorded closed-loop chunk (WFS and science images) twice as
-# fast, 1.0 against 0.5 GB/s, for a ratio of 10.8 against 11.1: 0.6 ms less CPU a compact
-# sim-bench frame in this process (1.7 -> 1.1 ms, profiled over 800 frames).
+# level; level 1 compresses a recorded closed-loop chunk (WFS and science images) about twice
+# as fast for a ratio a few per cent lower, which takes about a third off this process's CPU
+# per frame (``writer_cpu_ms_per_frame`` in benchmarks/results/closed_loop.json, ``timings``).
 ZSTD_LEVEL = 1
 RECORD, FINISH = b"\0", b"\1"
 BATCH_S = 0.005  # pause between batches of records (see _batches)
@@ -252,7 +252,7 @@ def _batches(wake_fd: int):
     the next gather. While the loop is recording, this process is then not blocked on the
     pipe, and the loop's writes to it wake nobody: a write that wakes its reader has the
     scheduler run the reader on the writer's core at once, which in the closed loop on 2
-    cores made the producer calls ~6 times slower (2.3 instead of 0.4 ms a frame).
+    cores made the producer calls several times slower.
     """
     while True:
         wakes = os.read(wake_fd, 65536)  # b"" once the loop process closed its end or died

@@ -6,14 +6,14 @@ modulated holds).
 
 The residual of a converged loop is taken on the pupil minus its outermost ring of model
 pixels. That ring is lit only in part by the SLM's 560 px aperture (2-3 % of the light) and the
-linear loop lets its phase drift there by tens of radians over hundreds of frames (measured
-at D/r0 = 15, no leak: full-pupil residual 46 nm at frame 150, 84 nm at 199, 222 nm at 400,
-while the inner pupil stays at the fitting residual). The drift runs along combinations of the
-209 modes whose phase lies in the outer 5 % of the radius (98 % of its energy there): the
-sensor sees them around a flat wavefront (gain 0.96) but hardly in closed loop (0.2 with the
-turbulence on, 0 once the rim phase has grown), while the uncorrected turbulence keeps a
-constant estimate along them, which the integrator integrates (README, "Pupil rim"). The
-sim configs' leak of 0.01 bounds it (~94 nm). The full-pupil figures are printed for the record.
+linear loop lets its phase drift there over hundreds of frames, while the inner pupil stays at
+the fitting residual. The drift runs along combinations of the 209 modes whose phase lies in
+the outer rim of the pupil: the sensor sees them around a flat wavefront but hardly in closed
+loop, while the uncorrected turbulence keeps a constant estimate along them, which the
+integrator integrates; the sim configs' leak of 0.01 bounds it. The figures are measured by
+benchmarks/pupil_rim.py (benchmarks/results/pupil_rim.json: diagnosis, remedies) and
+benchmarks/preset_sampling.py (preset_sampling.json: full_pupil_nm_199), tabulated in the
+README's "Pupil rim"; the full-pupil figures are printed here for the record.
 """
 
 from __future__ import annotations

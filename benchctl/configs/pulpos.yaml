@@ -28,7 +28,7 @@ slm:
 wfs_camera:
   driver: genicam-camera       # GenICam/GenTL through Harvesters
   settings:
-    # Emergent publishes no GenTL producer (reference/hardware.md, sec. 3): point this at the
+    # Emergent publishes no GenTL producer of its own: point this at the
     # producer installed on the bench computer, or switch to an Emergent eSDK driver.
     cti_file: /opt/EVT/eSDK/lib/EmergentGenTL.cti
     serial: SERIAL-OF-WFS-CAMERA   # replace with the camera's DeviceSerialNumber

@@ -27,8 +27,8 @@ simulation:                    # the twin's physics; only simulated devices read
   modulation_lambda_over_d: 3 lambda/D  # circular modulation radius of the PyWFS
   latency_frames: 0            # WFS frames after an SLM write that still show the old state: 0 is
                                # the paper's one-frame loop delay (and its bench at 10 Hz, where the
-                               # SLM settles within a frame); 1 doubles the delay (SR 0.23 -> 0.11 at
-                               # D/r0 = 15, 5 lambda/D, 5 and 10 m/s; measured)
+                               # SLM settles within a frame); 1 doubles the delay, which costs about
+                               # half the Strehl with the paper's wind
 
 loop:
   leak: 0.01                   # integrator leak per frame (see sim.yaml: holds the pupil rim)

@@ -43,8 +43,8 @@ simulation:                    # the twin's physics; only simulated devices read
     zero_point_photons_per_s: 1.0e10  # photons/s of a magnitude-0 source on each camera
   latency_frames: 0            # WFS frames after an SLM write that still show the old state: 0 is
                                # the paper's one-frame loop delay (and its bench at 10 Hz, where the
-                               # SLM settles within a frame); 1 doubles the delay (SR 0.23 -> 0.11 at
-                               # D/r0 = 15, 5 lambda/D, 5 and 10 m/s; measured)
+                               # SLM settles within a frame); 1 doubles the delay, which costs about
+                               # half the Strehl with the paper's wind
   science:
     pad_factor: 4              # science camera px per lambda/D
     crop_px: 128               # side of the science image, px (at most pad_factor x sub-pupil px)
@@ -62,11 +62,10 @@ calibration:
 loop:
   gain: 0.5                    # integrator gain (the paper's simulations)
   leak: 0.01                   # integrator leak per frame: without it the partly seen rim ring of the
-                               # pupil drifts without bound (static D/r0 = 15: 46 nm at frame 150,
-                               # 222 nm at 400); with 0.01 it levels off near 94 nm. Why: mode
-                               # combinations living in the outer 5 % of the radius, which the
+                               # pupil drifts without bound; with 0.01 it levels off. Why: mode
+                               # combinations living in the outer rim of the pupil, which the
                                # sensor sees around a flat wavefront but hardly in closed loop
-                               # (README, "Pupil rim")
+                               # (README, "Pupil rim"; benchmarks/results/pupil_rim.json, remedies)
   clip_rad: 10                 # per-mode command clip, rad rms
   close_at_frame: 100          # open-loop frames before the loop closes
   frames: 1000                 # frames per run

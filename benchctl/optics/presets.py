@@ -1,6 +1,6 @@
 """Optics presets: the numbers that differ between the paper's geometry and the CPU-sized one.
 
-Both presets share every line of code; only these numbers differ (DESIGN.md "Presets").
+Both presets share every line of code; only these numbers differ (README, "Design choices").
 """
 
 from __future__ import annotations

@@ -241,8 +241,8 @@ class LightPath:
             self._slm_field *= self._aperture
             return resize_field(self._slm_field, (n, n))
         # 8-bit levels: cv2.LUT reads them straight into float32 real and imaginary planes,
-        # where np.take widens the indices to int64 and gathers complex pairs: 0.45 against
-        # 0.9 ms a frame for the 560 px pupil (measured in the loop).
+        # where np.take widens the indices to int64 and gathers complex pairs: half the time a
+        # frame for the 560 px pupil.
         for plane, table in zip(self._slm_planes, self._lut_parts, strict=True):
             cv2.LUT(levels, table, dst=plane)
             plane *= self._aperture

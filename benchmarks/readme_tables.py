@@ -1,0 +1,327 @@
+"""The README's measured figures, generated from ``benchmarks/results/*.json``.
+
+Every block of README.md between ``<!-- table:NAME -->`` and ``<!-- /table -->`` is the
+output of the function registered here as NAME, given the results files. After a benchmark
+run::
+
+    python benchmarks/readme_tables.py            # rewrite the README's blocks
+    python benchmarks/readme_tables.py --check    # exit 1 with a diff where they differ
+
+``tests/test_readme_tables.py`` runs the check, so the README cannot drift from the JSON.
+
+To add a figure: have the benchmark write its JSON with ``_common.write_json``; add a function
+``@table("NAME") def NAME(results: Results) -> str`` that returns the block's Markdown from
+``results["<json stem>"]``; put the two marker lines where the block goes in the README; run
+this script. Prose elsewhere (and code comments) cites the JSON file and key rather than
+copying a number.
+"""
+
+from __future__ import annotations
+
+import argparse
+import difflib
+import json
+import re
+import statistics
+import sys
+from collections.abc import Callable, Iterable, Mapping
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS_DIR = ROOT / "benchmarks" / "results"
+README = ROOT / "README.md"
+
+Results = Mapping[str, dict[str, Any]]
+"""JSON stem (``closed_loop`` for ``closed_loop.json``) -> the file's parsed content."""
+
+TABLES: dict[str, Callable[[Results], str]] = {}
+_OPEN = re.compile(r"(?P<indent>[ \t]*)<!-- table:(?P<name>[\w-]+) -->[ \t]*")
+_CLOSE = re.compile(r"[ \t]*<!-- /table -->[ \t]*")
+
+
+class TableError(ValueError):
+    """The README's markers or a results file do not fit the registered tables."""
+
+
+def table(name: str) -> Callable[[Callable[[Results], str]], Callable[[Results], str]]:
+    """Register a block generator under ``name`` (the README's ``<!-- table:name -->``)."""
+
+    def register(fn: Callable[[Results], str]) -> Callable[[Results], str]:
+        if name in TABLES:
+            raise TableError(f"table {name!r} is registered twice")
+        TABLES[name] = fn
+        return fn
+
+    return register
+
+
+# -- formatting -------------------------------------------------------------------------------
+def sig(x: float, digits: int = 3) -> str:
+    """``x`` to ``digits`` significant figures, without an exponent for everyday sizes."""
+    if x == 0:
+        return "0"
+    if abs(x) < 1e-3 or abs(x) >= 1e5:
+        return f"{x:.{digits - 1}e}"
+    text = f"{x:.{digits}g}"
+    if "e" in text:  # 1.23e+03 style for values >= 10**digits
+        text = f"{x:.0f}"
+    return text
+
+
+def fixed(x: float, decimals: int) -> str:
+    return f"{x:.{decimals}f}"
+
+
+def percent(fraction: float, decimals: int = 1) -> str:
+    return f"{100 * fraction:.{decimals}f} %"
+
+
+def strehl(x: float) -> str:
+    """Strehl ratios to 3 decimals; ones below 0.01 (no correction) to 2 significant figures."""
+    return f"{x:.3f}" if x >= 0.01 else sig(x, 2)
+
+
+def lam(modulation: float) -> str:
+    return "0 (non-modulated)" if modulation == 0 else f"{modulation:g} λ/D"
+
+
+def markdown_table(headers: Iterable[str], rows: Iterable[Iterable[str]]) -> str:
+    headers = list(headers)
+    lines = ["| " + " | ".join(headers) + " |", "|" + "---|" * len(headers)]
+    lines += ["| " + " | ".join(row) + " |" for row in rows]
+    return "\n".join(lines)
+
+
+def source(results: Results, *stems: str) -> str:
+    """The line under a block naming where its figures come from."""
+    parts = [f"`benchmarks/results/{s}.json` (`{results[s]['command']}`, {results[s]['date'][:10]})" for s in stems]
+    return "Source: " + "; ".join(parts) + "."
+
+
+# -- the tables ---------------------------------------------------------------------------------
+@table("pywfs")
+def pywfs(results: Results) -> str:
+    rows = []
+    for r in results["pywfs"]["results"]:
+        ours = min(r["numpy_ms"], r["torch_ms"])
+        rows.append(
+            [
+                r["preset"],
+                f"{r['modulation_lambda_over_d']:g}",
+                str(r["modulation_points"]),
+                str(r["batch"]),
+                sig(r["numpy_ms"]),
+                sig(r["torch_ms"]),
+                sig(r["hcipy_ms"]),
+                f"{r['hcipy_ms'] / ours:.0f}×",
+            ]
+        )
+    headers = ["preset", "mod. λ/D", "points", "batch", "numpy ms", "torch ms", "HCIPy ms", "HCIPy / ours"]
+    threads = results["pywfs"]["settings"]["threads"]
+    note = f"ms per frame, {threads} thread per library; ours is the faster of numpy and torch."
+    return markdown_table(headers, rows) + "\n\n" + note + " " + source(results, "pywfs")
+
+
+@table("calibration")
+def calibration(results: Results) -> str:
+    rows = [
+        [
+            r["preset"],
+            str(r["averages"]),
+            str(r["modes"]),
+            str(r["wfs_frames"]),
+            fixed(r["wall_s"], 1),
+            f"{r['fps']:.0f}",
+            f"{r['driver_fps']:.0f}",
+            fixed(r["condition_number"], 1),
+        ]
+        for r in results["calibration"]["results"]
+    ]
+    headers = ["preset", "averages", "modes", "WFS frames", "wall s", "frames/s", "driver frames/s", "condition no."]
+    return markdown_table(headers, rows) + "\n\n" + source(results, "calibration")
+
+
+@table("closed_loop")
+def closed_loop(results: Results) -> str:
+    runs = results["closed_loop"]["results"]["paper_comparison"]
+    snrs = sorted({r["snr"] for r in runs}, reverse=True)
+    cases = sorted({(r["d_over_r0"], r["modulation"]) for r in runs})
+    cell = {(r["d_over_r0"], r["modulation"], r["snr"]): r for r in runs}
+
+    def text(r: dict[str, Any]) -> str:
+        sr = strehl(r["strehl_mean"])
+        return f"diverges at frame {r['frames_run']} ({sr})" if r["state"] == "diverged" else sr
+
+    rows = [[str(d), lam(m)] + [text(cell[d, m, s]) for s in snrs] for d, m in cases]
+    headers = ["D/r0", "modulation"] + [f"SR at SNR {s:g}" for s in snrs]
+    return markdown_table(headers, rows) + "\n\n" + source(results, "closed_loop")
+
+
+@table("loop_rate")
+def loop_rate(results: Results) -> str:
+    rows = []
+    for r in results["closed_loop"]["results"]["timings"]:
+        runs = r["rate_hz_runs"]
+        cost = r.get("recording_cost_runs")
+        rows.append(
+            [
+                r["preset"],
+                "on" if r["recording"] else "off",
+                f"{statistics.median(runs):.0f}",
+                f"{min(runs):.0f}–{max(runs):.0f}",
+                f"{percent(statistics.median(cost))} ({percent(min(cost))}–{percent(max(cost))})" if cost else "",
+                fixed(r["record_p50_ms"], 2),
+                fixed(r["writer_cpu_ms_per_frame"], 1) if r["writer_cpu_ms_per_frame"] is not None else "",
+                f"{r['latency_p50_ms']:.2f} / {r['latency_p99_ms']:.2f}",
+            ]
+        )
+    headers = [
+        "preset",
+        "recording",
+        "frames/s (median)",
+        "frames/s (runs)",
+        "recording cost: median pair (pairs)",
+        "record stage p50 ms",
+        "writer CPU ms/frame",
+        "latency p50 / p99 ms",
+    ]
+    pairs = results["closed_loop"]["settings"]["timing_repeats"]
+    note = f"{pairs} adjacent off/on pairs per preset, order alternating."
+    return markdown_table(headers, rows) + "\n\n" + note + " " + source(results, "closed_loop")
+
+
+@table("preset_sampling")
+def preset_sampling(results: Results) -> str:
+    rows = [
+        [
+            str(r["subpupil_px"]),
+            fixed(r["fitting_nm"], 1),
+            fixed(r["residual_nm_150_199"], 1),
+            f"{r['ratio']:.2f}×",
+            f"{r['full_pupil_nm_199']:.0f}",
+        ]
+        for r in results["preset_sampling"]["results"]
+    ]
+    headers = [
+        "sub-pupil px",
+        "209-mode fitting nm",
+        "inner-pupil residual nm, frames 150–199",
+        "residual / fitting",
+        "full-pupil residual nm, frame 199",
+    ]
+    return markdown_table(headers, rows) + "\n\n" + source(results, "preset_sampling")
+
+
+@table("pupil_rim_diagnosis")
+def pupil_rim_diagnosis(results: Results) -> str:
+    d = results["pupil_rim"]["results"]["diagnosis"]
+    gains = d["gain_along_drift"]
+    rows = [[where, fixed(g, 2)] for where, g in gains.items()]
+    counts = ", ".join(f"{n} with {k}" for k, n in d["directions_by_rim_fraction"].items())
+    estimate = ", ".join(f"{fixed(v, 3)} rad at {k}" for k, v in d["estimate_along_drift_rad"].items())
+    return (
+        f"The drift direction has {percent(d['drift_rim_energy_fraction'], 0)} of its energy in the outer rim; "
+        f"directions of the 209-mode space by rim energy fraction: {counts}. "
+        f"The estimate along it per frame: {estimate}.\n\n"
+        + markdown_table(["sensor gain along the drift direction", "of the calibration"], rows)
+        + "\n\n"
+        + source(results, "pupil_rim")
+    )
+
+
+@table("pupil_rim_remedies")
+def pupil_rim_remedies(results: Results) -> str:
+    r = results["pupil_rim"]["results"]
+    rows = []
+    for remedy in r["remedies"]:
+        wind = ""
+        if "wind_sr_mean" in remedy:
+            wind = strehl(remedy["wind_sr_mean"])
+            if remedy["wind_state"] != "completed":
+                wind += f" ({remedy['wind_state']} at frame {remedy['wind_frames']})"
+        rows.append(
+            [
+                remedy["remedy"],
+                f"{remedy['leak']:g}",
+                fixed(remedy["static_sr_last50"], 2),
+                f"{remedy['static_residual_nm_end']:.0f}",
+                wind,
+            ]
+        )
+    headers = ["remedy", "leak", "static SR, last 50", "static full-pupil nm, frame 399", "wind: mean SR"]
+    leak_1000 = r["leak_0.01_static_residual_nm_frame_1000"]
+    return (
+        markdown_table(headers, rows)
+        + f"\n\nWith the 0.01 leak the static full-pupil residual is {leak_1000:.0f} nm at frame 1000. "
+        + source(results, "pupil_rim")
+    )
+
+
+# -- the README ---------------------------------------------------------------------------------
+def load_results(directory: Path = RESULTS_DIR) -> dict[str, dict[str, Any]]:
+    return {path.stem: json.loads(path.read_text()) for path in sorted(directory.glob("*.json"))}
+
+
+def _generate(name: str, results: Results, indent: str) -> list[str]:
+    if name not in TABLES:
+        raise TableError(f"no table {name!r} in benchmarks/readme_tables.py (have {', '.join(TABLES)})")
+    try:
+        body = TABLES[name](results).strip("\n")
+    except KeyError as exc:
+        raise TableError(f"table {name!r}: {exc} missing from benchmarks/results") from exc
+    return [f"{indent}{line}".rstrip() + "\n" for line in body.split("\n")]
+
+
+def render(readme: str, results: Results) -> str:
+    """``readme`` with every marked block regenerated. A marker is a line of its own (indented
+    inside a list item, the block is indented alike); raises TableError on an unknown name,
+    an unclosed or unopened block, or a results file a table needs but does not find."""
+    out: list[str] = []
+    open_at: int | None = None
+    for number, line in enumerate(readme.splitlines(keepends=True), 1):
+        opening, closing = _OPEN.fullmatch(line.rstrip("\n")), _CLOSE.fullmatch(line.rstrip("\n"))
+        if open_at is None:
+            if closing:
+                raise TableError(f"README line {number}: '<!-- /table -->' without an opening marker")
+            out.append(line)
+            if opening:
+                open_at = number
+                out += _generate(opening["name"], results, opening["indent"])
+        elif opening:
+            raise TableError(f"README line {number}: a table opens inside the one opened at line {open_at}")
+        elif closing:
+            out.append(line)
+            open_at = None
+    if open_at is not None:
+        raise TableError(f"README line {open_at}: the table opened here is never closed ('<!-- /table -->')")
+    return "".join(out)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--check", action="store_true", help="exit 1 with a diff if the README is not up to date")
+    parser.add_argument("--readme", type=Path, default=README)
+    parser.add_argument("--results", type=Path, default=RESULTS_DIR, help="directory of the benchmarks' JSON")
+    args = parser.parse_args(argv)
+    current = args.readme.read_text()
+    try:
+        wanted = render(current, load_results(args.results))
+    except TableError as exc:
+        print(f"readme_tables: error: {exc}", file=sys.stderr)
+        return 2
+    if wanted == current:
+        print(f"{args.readme}: tables up to date")
+        return 0
+    if args.check:
+        diff = difflib.unified_diff(current.splitlines(True), wanted.splitlines(True), "README.md", "generated")
+        sys.stdout.writelines(diff)
+        print(f"{args.readme}: tables differ from benchmarks/results; run python benchmarks/readme_tables.py")
+        return 1
+    args.readme.write_text(wanted)
+    print(f"{args.readme}: tables regenerated")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -84,7 +84,7 @@ class EstimateError(RuntimeError):
 
 
 def _entry_points() -> dict[str, Any]:
-    found = {}
+    found: dict[str, Any] = {}
     for ep in entry_points(group=ENTRY_POINT_GROUP):
         found.setdefault(ep.name, ep)
     return found
@@ -99,9 +99,11 @@ def make_reconstructor(name: str, context: ReconstructorContext) -> Reconstructo
     """The reconstructor registered as ``name``, built for ``context`` and checked against the seam."""
     eps = _entry_points()
     if name not in eps:
-        raise ReconstructorError(f"no reconstructor named {name!r} is installed (available: "
-                                 f"{', '.join(sorted(eps)) or 'none'}); choose one of them with --reconstructor "
-                                 "or loop.reconstructor.name, or install the package that provides it")
+        raise ReconstructorError(
+            f"no reconstructor named {name!r} is installed (available: "
+            f"{', '.join(sorted(eps)) or 'none'}); choose one of them with --reconstructor "
+            "or loop.reconstructor.name, or install the package that provides it"
+        )
     try:
         factory = eps[name].load()
     except Exception as exc:  # an import failure in a plugin is the plugin's: say so
@@ -110,15 +112,20 @@ def make_reconstructor(name: str, context: ReconstructorContext) -> Reconstructo
     target = eps[name].value
     if not isinstance(rec, Reconstructor):
         missing = [a for a in ("name", "input_kind", "n_modes", "estimate", "warm_up") if not hasattr(rec, a)]
-        raise ReconstructorError(f"reconstructor {name!r} ({target}) built a {type(rec).__name__} without "
-                                 f"{', '.join(missing)}; it is not a benchctl reconstructor")
+        raise ReconstructorError(
+            f"reconstructor {name!r} ({target}) built a {type(rec).__name__} without "
+            f"{', '.join(missing)}; it is not a benchctl reconstructor"
+        )
     if rec.input_kind not in INPUT_KINDS:
-        raise ReconstructorError(f"reconstructor {name!r} ({target}) reads {rec.input_kind!r}; "
-                                 f"expected one of {', '.join(INPUT_KINDS)}")
+        raise ReconstructorError(
+            f"reconstructor {name!r} ({target}) reads {rec.input_kind!r}; expected one of {', '.join(INPUT_KINDS)}"
+        )
     if rec.n_modes != context.n_modes:
-        raise ReconstructorError(f"reconstructor {name!r} estimates {rec.n_modes} modes but the calibration "
-                                 f"commands {context.n_modes}; use a checkpoint trained for {context.n_modes} modes "
-                                 "or calibrate with --modes to match")
+        raise ReconstructorError(
+            f"reconstructor {name!r} estimates {rec.n_modes} modes but the calibration "
+            f"commands {context.n_modes}; use a checkpoint trained for {context.n_modes} modes "
+            "or calibrate with --modes to match"
+        )
     return rec
 
 
@@ -144,8 +151,10 @@ class LinearReconstructor:
 
 def linear(context: ReconstructorContext) -> LinearReconstructor:
     if context.checkpoint is not None:
-        raise ReconstructorError(f"the linear reconstructor takes no checkpoint (got {context.checkpoint}): its "
-                                 "matrix is the calibration's; leave --checkpoint out")
+        raise ReconstructorError(
+            f"the linear reconstructor takes no checkpoint (got {context.checkpoint}): its "
+            "matrix is the calibration's; leave --checkpoint out"
+        )
     return LinearReconstructor(context.calibration.reconstructor)
 
 
@@ -157,7 +166,7 @@ class TruthReconstructor:
     name = "truth"
     input_kind = "signal"
 
-    def __init__(self, truth, n_modes: int):
+    def __init__(self, truth: Any, n_modes: int):
         self.truth, self.n_modes = truth, n_modes
 
     def estimate(self, x: np.ndarray) -> np.ndarray:
@@ -169,9 +178,12 @@ class TruthReconstructor:
 
 def truth(context: ReconstructorContext) -> TruthReconstructor:
     if not context.simulated or context.truth is None:
-        raise ReconstructorError("the truth reconstructor reads the simulated bench's ground truth, which a real "
-                                 "bench (or a replay) does not have; use --reconstructor linear or a trained network")
+        raise ReconstructorError(
+            "the truth reconstructor reads the simulated bench's ground truth, which a real "
+            "bench (or a replay) does not have; use --reconstructor linear or a trained network"
+        )
     if context.checkpoint is not None:
-        raise ReconstructorError(f"the truth reconstructor takes no checkpoint (got {context.checkpoint}); "
-                                 "leave --checkpoint out")
+        raise ReconstructorError(
+            f"the truth reconstructor takes no checkpoint (got {context.checkpoint}); leave --checkpoint out"
+        )
     return TruthReconstructor(context.truth, context.n_modes)

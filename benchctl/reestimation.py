@@ -31,26 +31,35 @@ CALIBRATION_ATTACHMENT = "calibration.npz"
 def recorded_calibration(reader: SessionReader) -> Calibration:
     data = reader.attachments.get(CALIBRATION_ATTACHMENT)
     if data is None:
-        raise SessionReadError(f"{reader.path}: no {CALIBRATION_ATTACHMENT} attachment; the frames cannot be "
-                               "preprocessed as the loop did")
+        raise SessionReadError(
+            f"{reader.path}: no {CALIBRATION_ATTACHMENT} attachment; the frames cannot be preprocessed as the loop did"
+        )
     with tempfile.TemporaryDirectory() as folder:
         path = Path(folder) / CALIBRATION_ATTACHMENT
         path.write_bytes(data)
         return load_calibration(path)
 
 
-def recorded_reconstructor(reader: SessionReader, name: str, checkpoint: Path | None = None,
-                           calibration: Calibration | None = None) -> Reconstructor:
+def recorded_reconstructor(
+    reader: SessionReader, name: str, checkpoint: Path | None = None, calibration: Calibration | None = None
+) -> Reconstructor:
     """Reconstructor ``name`` built for the recorded bench (no ground truth: a replay has none)."""
     cal = calibration if calibration is not None else recorded_calibration(reader)
     config = BenchConfig.model_validate(reader.metadata["config"])
-    context = ReconstructorContext(calibration=cal, checkpoint=checkpoint, preset=get_preset(config.preset),
-                                   simulated=bool(reader.metadata.get("simulated")), truth=None, config=config)
+    context = ReconstructorContext(
+        calibration=cal,
+        checkpoint=checkpoint,
+        preset=get_preset(config.preset),
+        simulated=bool(reader.metadata.get("simulated")),
+        truth=None,
+        config=config,
+    )
     return make_reconstructor(name, context)
 
 
-def reestimates(reader: SessionReader, reconstructor: Reconstructor,
-                calibration: Calibration) -> Iterator[tuple[int, np.ndarray, np.ndarray | None]]:
+def reestimates(
+    reader: SessionReader, reconstructor: Reconstructor, calibration: Calibration
+) -> Iterator[tuple[int, np.ndarray, np.ndarray | None]]:
     """(frame, new estimate (n_modes,), the loop's recorded estimate or None) per recorded WFS frame."""
     pre = preprocessor_for(calibration)
     to_input = pre.signal if reconstructor.input_kind == "signal" else pre.network_input
@@ -80,5 +89,8 @@ def reestimation_summary(reader: SessionReader, name: str, checkpoint: Path | No
         frames += 1
         if recorded is not None:
             differences.append(float(np.linalg.norm(new - recorded)) * nm_per_rad)
-    return {"reconstructor": name, "frames": frames,
-            "difference_nm_mean": float(np.mean(differences)) if differences else None}
+    return {
+        "reconstructor": name,
+        "frames": frames,
+        "difference_nm_mean": float(np.mean(differences)) if differences else None,
+    }

@@ -9,8 +9,11 @@ from pathlib import Path
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("file", type=Path, help="an .mcap session written by 'benchctl close-loop'")
-    parser.add_argument("--reconstructor", metavar="NAME",
-                        help="estimate the recorded WFS frames again with this installed reconstructor")
+    parser.add_argument(
+        "--reconstructor",
+        metavar="NAME",
+        help="estimate the recorded WFS frames again with this installed reconstructor",
+    )
     parser.add_argument("--checkpoint", type=Path, metavar="FILE", help="model file of that reconstructor")
     parser.add_argument("--json", action="store_true", help="print the summary as one JSON object")
 

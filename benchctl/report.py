@@ -26,6 +26,7 @@ def _finite(value: Any) -> Any:
 
 def format_summary(summary: dict, indent: str = "") -> str:
     """``key  value`` lines, keys aligned; a nested dict is indented under its key."""
+
     def fmt(v):
         if v is None:
             return "n/a"

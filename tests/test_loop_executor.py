@@ -129,10 +129,17 @@ def run(reconstructor, frames=8, close_at=3, gain=0.5, timeouts=(), recorder=Non
     slm = FakeSLM(fail_at_write)
     bench = SimpleNamespace(slm=slm, wfs_camera=FakeWFS(slm, timeouts), science_camera=FakeScience())
     pre = FakePre()
-    loop_settings = LoopSettings(frames=frames, close_at_frame=close_at, gain=gain, leak=0.0,
-                                 divergence_min_closed_frames=settings.pop("min_closed", 10), **settings)
-    executor = LoopExecutor(bench, pre, reconstructor, FakeModes(), loop_settings, np.ones((4, 4)),
-                            turbulence=Ramp(), recorder=recorder)
+    loop_settings = LoopSettings(
+        frames=frames,
+        close_at_frame=close_at,
+        gain=gain,
+        leak=0.0,
+        divergence_min_closed_frames=settings.pop("min_closed", 10),
+        **settings,
+    )
+    executor = LoopExecutor(
+        bench, pre, reconstructor, FakeModes(), loop_settings, np.ones((4, 4)), turbulence=Ramp(), recorder=recorder
+    )
     return executor.run(), slm, pre
 
 
@@ -174,13 +181,12 @@ def test_warm_up_comes_once_before_the_first_estimate_and_the_input_kind_picks_t
 
 def test_a_wrong_sign_estimator_trips_the_command_safety_and_flattens_the_slm():
     rec = EchoReconstructor(sign=-1.0)  # positive feedback: the command grows as 1.5^k
-    result, slm, _ = run(rec, frames=200, close_at=2, gain=0.5, min_closed=0, divergence_command_rad=1e3,
-                         clip_rad=1e4)
+    result, slm, _ = run(rec, frames=200, close_at=2, gain=0.5, min_closed=0, divergence_command_rad=1e3, clip_rad=1e4)
     assert result.state == "diverged" and "command norm" in result.reason
     # |c_k| grows by 1.5 per closed frame from ~|phase| ~ 25: past 1000 within a dozen frames.
     assert result.frames_run < 20
     kinds = [kind for kind, _ in slm.calls]
-    assert kinds[-2:] == ["safe_state", "safe_state"] and "write" not in kinds[kinds.index("safe_state"):]
+    assert kinds[-2:] == ["safe_state", "safe_state"] and "write" not in kinds[kinds.index("safe_state") :]
 
 
 def test_a_wfs_timeout_holds_the_command_and_too_many_end_the_run():
@@ -204,7 +210,7 @@ def test_a_wfs_timeout_holds_the_command_and_too_many_end_the_run():
 
 def test_every_frame_is_recorded_once_and_the_slm_phase_decimated():
     recorder = FakeRecorder()
-    result, _, _ = run(EchoReconstructor(), frames=25, close_at=5, recorder=recorder)
+    run(EchoReconstructor(), frames=25, close_at=5, recorder=recorder)
     assert len(recorder.frames) == 25
     assert recorder.slm_images == ["0", "10", "20"]
     for k, (images, messages) in enumerate(recorder.frames):
@@ -212,8 +218,15 @@ def test_every_frame_is_recorded_once_and_the_slm_phase_decimated():
         topics = dict(messages)
         assert list(topics) == ["/loop/estimate", "/loop/command", "/loop/telemetry"]
         assert topics["/loop/telemetry"]["frame"] == k and topics["/loop/telemetry"]["loop_closed"] == (k >= 5)
-        assert set(topics["/loop/telemetry"]["timings_ms"]) == {"grab", "preprocess", "estimate", "control",
-                                                                 "slm_write", "science", "record"}
+        assert set(topics["/loop/telemetry"]["timings_ms"]) == {
+            "grab",
+            "preprocess",
+            "estimate",
+            "control",
+            "slm_write",
+            "science",
+            "record",
+        }
 
 
 def test_an_estimate_of_the_wrong_shape_is_a_fault_with_the_slm_flat():

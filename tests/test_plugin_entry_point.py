@@ -46,8 +46,10 @@ def test_plugin_settings_are_checked_by_config_validate(plugin_dir, tmp_path):
     (tmp_path / "bad.yaml").write_text(ACME_BENCH.format(exposure=5))
     done = benchctl(["config", "validate", "bad.yaml"], tmp_path, plugin_dir)
     assert done.returncode == 2
-    assert done.stderr == ("benchctl: error: bad.yaml:9: science_camera.settings.exposure_s: input should be less "
-                           "than or equal to 1 (got 5); expected exposure, s (0 < t <= 1 s)\n")
+    assert done.stderr == (
+        "benchctl: error: bad.yaml:9: science_camera.settings.exposure_s: input should be less "
+        "than or equal to 1 (got 5); expected exposure, s (0 < t <= 1 s)\n"
+    )
 
 
 def test_plugin_is_gone_without_its_folder(tmp_path):

@@ -31,15 +31,17 @@ def calibrated(tmp_path_factory) -> Path:
     from benchctl.config import load_config
 
     folder = tmp_path_factory.mktemp("bench")
-    calibrate_bench(load_config(None), out=folder / "benchctl-data" / "calibrations" / "sim.npz", plots=False,
-                    log=lambda *a: None)
+    calibrate_bench(
+        load_config(None), out=folder / "benchctl-data" / "calibrations" / "sim.npz", plots=False, log=lambda *a: None
+    )
     return folder
 
 
 def fake_context(n_modes=3, simulated=True, truth=None, checkpoint=None):
     calibration = SimpleNamespace(metadata={"n_modes": n_modes}, reconstructor=np.eye(n_modes, 5, dtype=np.float32))
-    return ReconstructorContext(calibration=calibration, checkpoint=checkpoint, preset=None, simulated=simulated,
-                                truth=truth, config=None)
+    return ReconstructorContext(
+        calibration=calibration, checkpoint=checkpoint, preset=None, simulated=simulated, truth=truth, config=None
+    )
 
 
 def test_the_built_in_reconstructors_are_entry_points():
@@ -51,8 +53,11 @@ def test_the_built_in_reconstructors_are_entry_points():
 
 
 def test_an_unknown_name_lists_what_is_installed():
-    with pytest.raises(ReconstructorError, match=r"no reconstructor named 'gcvit-typo' is installed "
-                                                 r"\(available: .*linear, truth\)"):
+    with pytest.raises(
+        ReconstructorError,
+        match=r"no reconstructor named 'gcvit-typo' is installed "
+        r"\(available: .*linear, truth\)",
+    ):
         make_reconstructor("gcvit-typo", fake_context())
 
 
@@ -65,8 +70,27 @@ def test_truth_is_refused_without_a_simulated_ground_truth():
 
 def test_a_third_party_reconstructor_closes_the_loop_and_replays(plugin_dir, calibrated):
     out = calibrated / "acme.mcap"
-    done = benchctl(["close-loop", "--r0", "50cm", "--wind", "0", "--frames", "60", "--close-at", "10",
-                     "--reconstructor", "acme-frame", "--out", str(out), "--json"], calibrated, plugin_dir, timeout=300)
+    done = benchctl(
+        [
+            "close-loop",
+            "--r0",
+            "50cm",
+            "--wind",
+            "0",
+            "--frames",
+            "60",
+            "--close-at",
+            "10",
+            "--reconstructor",
+            "acme-frame",
+            "--out",
+            str(out),
+            "--json",
+        ],
+        calibrated,
+        plugin_dir,
+        timeout=300,
+    )
     assert done.returncode == 0, done.stderr
     live = json.loads(done.stdout)  # stdout is the one JSON object; the rest went to stderr
     assert live["reconstructor"] == "acme-frame" and live["state"] == "completed"

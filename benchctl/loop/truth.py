@@ -6,7 +6,7 @@ from __future__ import annotations
 from collections import deque
 
 import numpy as np
-from scipy.linalg import cho_factor, cho_solve
+from scipy.linalg import LinAlgError, cho_factor, cho_solve
 
 from benchctl.optics.pupil import circular_pupil, weighted_rms
 from benchctl.optics.resample import resize
@@ -81,7 +81,11 @@ class ModelGridTruth:
         weighted = design * weight[self._ok].astype(np.float64)[:, None]
         # Normal equations: 4x faster than lstsq's SVD (the truth reconstructor solves one per
         # frame), and well conditioned, the model-grid modes being nearly orthonormal.
-        coef = cho_solve(cho_factor(weighted.T @ design), weighted.T @ values)
+        try:
+            coef = cho_solve(cho_factor(weighted.T @ design), weighted.T @ values)
+        except LinAlgError:  # strong turbulence darkens pixels (coherence loss) until the normal matrix is singular
+            sw = np.sqrt(weight[self._ok].astype(np.float64))
+            coef = np.linalg.lstsq(design * sw[:, None], values * sw, rcond=None)[0]
         return values, coef, design
 
 
@@ -109,7 +113,8 @@ class WavefrontTruth:
     def wfs_grabbed(self, delivered: bool = True) -> None:
         """A WFS exposure happened (``delivered``: a frame came back; a timeout advances nothing)."""
         turbulence, correction, _ = next(
-            (w for w in reversed(self._writes) if self._grabs - w[2] >= self.latency_frames), self._writes[0])
+            (w for w in reversed(self._writes) if self._grabs - w[2] >= self.latency_frames), self._writes[0]
+        )
         self.turbulence, self.residual = turbulence, turbulence + correction
         self._model = self._modes = None
         if delivered:

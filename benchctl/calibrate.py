@@ -4,9 +4,9 @@ on the bench of a config (the simulated twin by default), written as one calibra
 from __future__ import annotations
 
 import argparse
-import time
 from pathlib import Path
 
+from benchctl.calibration_store import calibrate_bench
 from benchctl.optics.units import argparse_type, parse_phase_rad, whole_number
 
 
@@ -26,40 +26,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--out", type=Path, metavar="FILE", help="calibration file (default: <data_dir>/calibrations/<id>.npz)"
     )
     parser.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
-
-
-def progress_bar(total: int, desc: str):
-    from tqdm import tqdm
-
-    return tqdm(total=total, desc=desc, unit="mode", dynamic_ncols=True, leave=True)
-
-
-def calibrate_bench(loaded, out: Path | None = None, plots: bool = True, log=print, **overrides) -> Path:
-    """Calibrate the bench of ``loaded`` and save the file; returns its path."""
-    from benchctl.calibration_store import calibrations_dir, plan_from_config
-    from benchctl.config import open_bench
-    from calib.procedure import calibrate
-
-    plan = plan_from_config(loaded, **overrides)
-    if plan.n_modes > plan.preset.n_modes * 4:
-        raise ValueError(f"--modes {plan.n_modes} is more than the {plan.preset.name} preset's pupil can carry")
-    started = time.perf_counter()
-    with open_bench(loaded) as bench:
-        cal = calibrate(bench, plan, progress=lambda n: progress_bar(n, "push-pull"), log=log)
-    path = out or calibrations_dir(loaded) / f"{cal.id}.npz"
-    cal.save(path)
-    m = cal.metadata
-    log(f"calibration written to {path}")
-    log(
-        f"  valid pixels {m['n_valid']}, modes {m['n_modes']} ({m['modes_kept']} kept, {m['method']}), "
-        f"condition number {m['condition_number']:.1f}, {time.perf_counter() - started:.1f} s"
-    )
-    if plots:
-        from benchctl.calibration_plots import write_calibration_plots
-
-        for p in write_calibration_plots(cal, path.parent / f"{path.stem}-plots"):
-            log(f"  plot {p}")
-    return path
 
 
 def run(args: argparse.Namespace) -> int:

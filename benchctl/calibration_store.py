@@ -1,8 +1,9 @@
 """Where calibrations live (``<data_dir>/calibrations/``), how the right one is found for a
-bench, and the plan a bench config implies."""
+bench, the plan a bench config implies, and making a new one."""
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 from benchctl.optics.presets import get_preset
@@ -35,7 +36,7 @@ def plan_from_config(loaded, **overrides) -> CalibrationPlan:
     values.update({k: v for k, v in overrides.items() if v is not None})
     # The registration template needs the sensor's modulation: the twin's is in its
     # simulation section; the real PULPOS pyramid is not modulated.
-    modulation = float((cfg.simulation or {}).get("modulation_lambda_over_d", 0.0))
+    modulation = loaded.simulation.modulation_lambda_over_d if loaded.simulation is not None else 0.0
     return CalibrationPlan(
         preset=get_preset(cfg.preset),
         wavelength_m=cfg.telescope.wavelength_m,
@@ -82,3 +83,42 @@ def find_calibration(loaded, geometry: dict, plan: CalibrationPlan | None = None
         ):
             return path
     return None
+
+
+def _progress_bar(total: int, desc: str):
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, unit="mode", dynamic_ncols=True, leave=True)
+
+
+def calibrate_bench(loaded, out: Path | None = None, plots: bool = True, log=print, bench=None, **overrides) -> Path:
+    """Calibrate the bench of ``loaded`` (``bench``: that bench already opened; else it is
+    opened here) and save the file under the data folder (or ``out``); returns its path.
+    ``overrides`` (not None) replace the config's calibration settings."""
+    from calib.procedure import calibrate
+
+    plan = plan_from_config(loaded, **overrides)
+    if plan.n_modes > plan.preset.n_modes * 4:
+        raise ValueError(f"--modes {plan.n_modes} is more than the {plan.preset.name} preset's pupil can carry")
+    started = time.perf_counter()
+    if bench is None:
+        from benchctl.config import open_bench
+
+        with open_bench(loaded) as opened:
+            cal = calibrate(opened, plan, progress=lambda n: _progress_bar(n, "push-pull"), log=log)
+    else:
+        cal = calibrate(bench, plan, progress=lambda n: _progress_bar(n, "push-pull"), log=log)
+    path = out or calibrations_dir(loaded) / f"{cal.id}.npz"
+    cal.save(path)
+    m = cal.metadata
+    log(f"calibration written to {path}")
+    log(
+        f"  valid pixels {m['n_valid']}, modes {m['n_modes']} ({m['modes_kept']} kept, {m['method']}), "
+        f"condition number {m['condition_number']:.1f}, {time.perf_counter() - started:.1f} s"
+    )
+    if plots:
+        from benchctl.calibration_plots import write_calibration_plots
+
+        for p in write_calibration_plots(cal, path.parent / f"{path.stem}-plots"):
+            log(f"  plot {p}")
+    return path

@@ -3,32 +3,34 @@
 from __future__ import annotations
 
 import io
-import math
 import sys
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
 
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from benchctl.calibration_store import data_dir, find_calibration, plan_from_config
-from benchctl.config import LoadedConfig, load_config, open_bench
-from benchctl.loop.executor import LoopExecutor, LoopResult, LoopSettings
+from benchctl.calibration_store import calibrate_bench, data_dir, find_calibration, plan_from_config
+from benchctl.config import load_config, open_bench
+from benchctl.loop.executor import LoopExecutor, LoopResult
+from benchctl.loop.settings import LoopSettings
 from benchctl.loop.truth import ModelGridTruth, WavefrontTruth
-from benchctl.optics.noise import flux_scale_for_snr
 from benchctl.optics.psf import peak_strehl
 from benchctl.reconstructors import ReconstructorContext, make_reconstructor
 from benchctl.turbulence import TurbulenceSequence, TurbulenceSpec
 from calib.calibration_file import CalibrationError, check_compatible, check_registration, load_calibration
+from calib.frames import average_frames
 from calib.procedure import bench_geometry, current_registration, preprocessor_for
-from calib.registration import CameraToModel
 from calib.slm_modes import SLMModes
+from calib.snr import magnitude_for_snr
+from drivers.protocols import SimulatedSource
 
 
 @dataclass(frozen=True)
 class LoopRequest:
-    """What the user asked for; None means "the config's value"."""
+    """What the user asked for: the turbulence, the bench, where to record, and overrides of
+    the config's loop settings (None: the config's value), applied by ``settings``."""
 
     r0_550_m: float
     config: str | Path | None = None
@@ -48,6 +50,29 @@ class LoopRequest:
     record: bool = True
     compression: str = "zstd"
 
+    def settings(self, loop: LoopSettings) -> LoopSettings:
+        """``loop`` (the config's) with this request's overrides: one validated copy."""
+        directions = None
+        if self.wind_m_s is not None and len(self.wind_m_s) != len(loop.wind_directions_deg):
+            directions = [0.0] * len(self.wind_m_s)  # another number of layers: each along x
+        reconstructor = None
+        if self.reconstructor is not None or self.checkpoint is not None:
+            name = self.reconstructor or loop.reconstructor.name
+            # The config's checkpoint belongs to the config's reconstructor.
+            kept = loop.reconstructor.checkpoint if name == loop.reconstructor.name else None
+            checkpoint = str(self.checkpoint) if self.checkpoint is not None else kept
+            reconstructor = {"name": name, "checkpoint": checkpoint}
+        return loop.with_overrides(
+            reconstructor=reconstructor,
+            gain=self.gain,
+            leak=self.leak,
+            frames=self.frames,
+            close_at_frame=self.close_at,
+            wind_speeds_m_s=self.wind_m_s,
+            wind_directions_deg=directions,
+            rate_hz=self.rate_hz,
+        )
+
 
 @dataclass
 class SessionOutcome:
@@ -55,36 +80,6 @@ class SessionOutcome:
     summary: dict
     path: Path | None
     calibration_path: Path
-
-
-def with_simulation(loaded: LoadedConfig, **source) -> LoadedConfig:
-    """A copy of ``loaded`` whose simulated source has ``source`` fields replaced."""
-    sim = dict(loaded.config.simulation or {})
-    sim["source"] = {**sim.get("source", {}), **source}
-    return replace(loaded, config=loaded.config.model_copy(update={"simulation": sim}))
-
-
-def magnitude_for_snr(loaded: LoadedConfig, cal, first_phase_slm: np.ndarray, snr: float) -> float:
-    """Source magnitude at which the WFS image of ``first_phase_slm`` has the paper's SNR =
-    σ(I)/σ(I − I_noisy), I being the detector image at the model's resolution (the paper's
-    268 px frame; here the frame the reconstructor sees). The camera's noiseless magnitude-0
-    image is resampled onto that frame by the calibration's registration, and each model pixel
-    collects the photons (and read noise) of the camera pixels it covers: measured on the
-    camera's own pixels, the same magnitude reads (110 / 40) ≈ 2.8x lower at compact."""
-    noiseless = with_simulation(loaded, magnitude=None)
-    cam_settings = noiseless.config.wfs_camera.settings
-    with open_bench(noiseless) as bench:
-        bench.slm.write(first_phase_slm)
-        adu = bench.wfs_camera.grab().data.astype(np.float64)
-    gain = float(cam_settings.get("gain_adu_per_e", 1.0))
-    electrons = (adu - float(cam_settings.get("offset_adu", 0.0))) / gain
-    registration = cal.registration
-    camera_px_per_model_px = (2 * registration.radius_px / cal.metadata["subpupil_px"]) ** 2
-    resampler = CameraToModel(registration, electrons.shape)
-    model_electrons = resampler.apply(electrons).astype(np.float64) * camera_px_per_model_px
-    read_noise_e = float(cam_settings.get("read_noise_e", 0.0)) * math.sqrt(camera_px_per_model_px)
-    scale = flux_scale_for_snr(model_electrons, snr, read_noise_e)
-    return float(-2.5 * math.log10(scale))
 
 
 def _resolve_calibration(loaded, request, bench, plan, log) -> Path | None:
@@ -112,87 +107,63 @@ def run_session(request: LoopRequest, log=print, progress: bool = False, on_fram
     simulated = cfg.simulation is not None
     if (request.snr is not None or request.magnitude is not None) and not simulated:
         raise ValueError("--snr and --mag set the simulated source; on a real bench the source is what it is")
-    lc = cfg.loop
-    rec_name = request.reconstructor or lc.reconstructor.name
-    checkpoint = (
-        request.checkpoint
-        if request.checkpoint is not None
-        else (Path(lc.reconstructor.checkpoint) if lc.reconstructor.checkpoint else None)
-    )
+    settings = request.settings(cfg.loop)
+    rec_name = settings.reconstructor.name
+    checkpoint = Path(settings.reconstructor.checkpoint) if settings.reconstructor.checkpoint else None
     if checkpoint is not None and not checkpoint.is_file():
         raise FileNotFoundError(f"{checkpoint}: no such checkpoint file; give --checkpoint an existing model file")
-    frames = request.frames or lc.frames
-    close_at = lc.close_at_frame if request.close_at is None else request.close_at
-    wind = request.wind_m_s if request.wind_m_s is not None else lc.wind_speeds_m_s
-    directions = lc.wind_directions_deg if len(lc.wind_directions_deg) == len(wind) else [0.0] * len(wind)
-    rate = request.rate_hz or lc.rate_hz
-    seed = request.seed if request.seed is not None else int((cfg.simulation or {}).get("seed", 0))
+    sim = loaded.simulation
+    seed = request.seed if request.seed is not None else (sim.seed if sim is not None else 0)
     spec = TurbulenceSpec(
         r0_550_m=request.r0_550_m,
         wavelength_m=cfg.telescope.wavelength_m,
         diameter_m=cfg.telescope.diameter_m,
-        wind_speeds_m_s=tuple(wind),
-        wind_directions_deg=tuple(directions),
-        L0_m=lc.L0_m,
-        rate_hz=rate,
-        frames=frames,
+        wind_speeds_m_s=tuple(settings.wind_speeds_m_s),
+        wind_directions_deg=tuple(settings.wind_directions_deg),
+        L0_m=settings.L0_m,
+        rate_hz=settings.rate_hz,
+        frames=settings.frames,
         seed=seed,
     )
     plan = plan_from_config(loaded)
     turbulence = TurbulenceSequence(spec)
 
-    cal_path = _resolve_calibration(loaded, request, open_bench(loaded), plan, log)  # geometry only: not opened
-    if cal_path is None:
-        from benchctl.calibrate import calibrate_bench
-
-        log("no calibration of this bench yet: calibrating the simulated bench first")
-        cal_path = calibrate_bench(loaded, log=log)
-    cal = load_calibration(cal_path)
-
-    if request.magnitude is not None or request.snr is not None:
-        # A lab checks the pupils with the source as calibrated (bright): at SNR < 1 the
-        # registration cannot be fitted on the dimmed source's frames.
-        with open_bench(loaded) as bench:
-            _check_registration(bench, cal, cal_path, plan, log)
-    if request.magnitude is not None:
-        loaded = with_simulation(loaded, magnitude=request.magnitude)
-    elif request.snr is not None:
-        rows, _ = open_bench(loaded).slm.pupil_slices
-        modes_probe = SLMModes(rows.stop - rows.start, cal.metadata["n_modes"], cal.metadata["mode_grid_px"])
-        magnitude = magnitude_for_snr(
-            loaded, cal, modes_probe.to_slm(turbulence.phase(0, modes_probe.grid_px)), request.snr
-        )
-        log(f"source magnitude {magnitude:.2f} gives WFS SNR {request.snr:g}")
-        loaded = with_simulation(loaded, magnitude=magnitude)
-
-    settings = LoopSettings(
-        frames=frames,
-        rate_hz=rate,
-        close_at_frame=close_at,
-        gain=request.gain if request.gain is not None else lc.gain,
-        leak=request.leak if request.leak is not None else lc.leak,
-        clip_rad=lc.clip_rad,
-        divergence_residual_ratio=lc.divergence_residual_ratio,
-        divergence_command_rad=lc.divergence_command_rad,
-    )
-    with open_bench(loaded) as bench:
+    magnitude = request.magnitude
+    with open_bench(loaded) as bench:  # the one time this command opens the bench
+        cal_path = _resolve_calibration(loaded, request, bench, plan, log)
+        if cal_path is None:
+            log("no calibration of this bench yet: calibrating the simulated bench first")
+            cal_path = calibrate_bench(loaded, bench=bench, log=log)
+        cal = load_calibration(cal_path)
         problems = check_compatible(cal, bench_geometry(bench, plan))
         if problems:
             raise CalibrationError(
                 f"{cal_path}: calibration does not match this bench: {'; '.join(problems)}; "
                 "recalibrate with 'benchctl calibrate'"
             )
-        if request.magnitude is None and request.snr is None:
-            _check_registration(bench, cal, cal_path, plan, log)
+        # A lab checks the pupils with the source as calibrated (bright): at SNR < 1 the
+        # registration cannot be fitted on the dimmed source's frames.
+        _check_registration(bench, cal, cal_path, plan, log)
         rows, _ = bench.slm.pupil_slices
         modes = SLMModes(rows.stop - rows.start, cal.metadata["n_modes"], cal.metadata["mode_grid_px"])
+        if request.snr is not None or request.magnitude is not None:
+            camera = _simulated_source(bench)
+            if request.snr is not None:
+                camera.set_source_magnitude(None)
+                bench.slm.write(modes.to_slm(turbulence.phase(0, modes.grid_px)))
+                noiseless = average_frames(bench.wfs_camera, 1, cal.metadata["settle_frames"])
+                magnitude = magnitude_for_snr(noiseless, camera, cal, request.snr)
+                log(f"source magnitude {magnitude:.2f} gives WFS SNR {request.snr:g}")
+            camera.set_source_magnitude(magnitude)
+        elif sim is not None:
+            magnitude = sim.source.magnitude
         psf_reference = _psf_reference(bench)
         truth = (
             WavefrontTruth(
                 ModelGridTruth(modes.basis.pupil, plan.preset.subpupil_px, modes),
-                int(cfg.simulation.get("latency_frames", 0)),
+                sim.latency_frames,
             )
-            if simulated
+            if sim is not None
             else None
         )
         reconstructor = make_reconstructor(
@@ -209,9 +180,9 @@ def run_session(request: LoopRequest, log=print, progress: bool = False, on_fram
                 f"{datetime.now(timezone.utc):%Y%m%dT%H%M%SZ}-r0-{request.r0_550_m * 100:g}cm-{rec_name}.mcap"
             )
             path.parent.mkdir(parents=True, exist_ok=True)
-            metadata = _metadata(loaded, cal, request, settings, spec, plan, rec_name)
+            metadata = _metadata(loaded, cal, request, settings, spec, plan, magnitude)
             recorder = SessionWriter(path, metadata, compression=request.compression)
-        bar = _progress(frames) if progress else None
+        bar = _progress(settings.frames) if progress else None
 
         def each_frame(k, telemetry):
             if on_frame is not None:
@@ -253,9 +224,7 @@ def run_session(request: LoopRequest, log=print, progress: bool = False, on_fram
             if recorder is not None:
                 recorder.close()
                 _report_drops(recorder.stats, path, log)
-    return SessionOutcome(
-        result, live_summary(result, request, settings, psf_reference, rec_name), path, Path(cal_path)
-    )
+    return SessionOutcome(result, live_summary(result, request, settings, psf_reference), path, Path(cal_path))
 
 
 def _report_drops(stats, path: Path, log) -> None:
@@ -278,6 +247,15 @@ def _check_registration(bench, cal, cal_path, plan, log) -> None:
     log(f"calibration {cal.id}: registration drift {drift['shift_px']:.3f} px, {drift['rotation_deg']:+.3f} deg")
 
 
+def _simulated_source(bench) -> SimulatedSource:
+    if not isinstance(bench.wfs_camera, SimulatedSource):
+        raise ValueError(
+            f"WFS camera {bench.wfs_camera.serial} has no simulated source to dim; --snr and --mag "
+            "are for simulated benches"
+        )
+    return bench.wfs_camera
+
+
 def _psf_reference(bench) -> np.ndarray:
     from drivers.protocols import PSFReference
 
@@ -295,7 +273,7 @@ def _progress(total: int):
     return tqdm(total=total, desc="close-loop", unit="frame", dynamic_ncols=True, file=sys.stderr, mininterval=0.5)
 
 
-def _metadata(loaded, cal, request, settings, spec, plan, rec_name) -> dict:
+def _metadata(loaded, cal, request, settings: LoopSettings, spec, plan, magnitude: float | None) -> dict:
     import mcap
 
     import benchctl
@@ -304,7 +282,8 @@ def _metadata(loaded, cal, request, settings, spec, plan, rec_name) -> dict:
         "config": loaded.config.model_dump(mode="json"),
         "config_source": loaded.source,
         "calibration_id": cal.id,
-        "reconstructor": rec_name,
+        "loop": settings.model_dump(mode="json"),
+        "reconstructor": settings.reconstructor.name,
         "gain": settings.gain,
         "leak": settings.leak,
         "r0_m": request.r0_550_m,
@@ -315,7 +294,7 @@ def _metadata(loaded, cal, request, settings, spec, plan, rec_name) -> dict:
         "wind_directions_deg": list(spec.wind_directions_deg),
         "seed": spec.seed,
         "snr": request.snr,
-        "magnitude": (loaded.config.simulation or {}).get("source", {}).get("magnitude"),
+        "magnitude": magnitude,
         "wavelength_m": loaded.config.telescope.wavelength_m,
         "pupil_pixel_scale_m": loaded.config.telescope.diameter_m / plan.preset.subpupil_px,
         "simulated": loaded.config.simulation is not None,
@@ -328,22 +307,22 @@ def _metadata(loaded, cal, request, settings, spec, plan, rec_name) -> dict:
     }
 
 
-def live_summary(
-    result: LoopResult, request: LoopRequest, settings: LoopSettings, psf_reference: np.ndarray, reconstructor: str
-) -> dict:
+def live_summary(result: LoopResult, request: LoopRequest, settings: LoopSettings, psf_reference: np.ndarray) -> dict:
     """The replay summary's fields, from the values the loop computed as it ran."""
     closed = result.closed_at
     strehl = result.strehl[closed:] if closed is not None else []
     residual = [r for r in (result.residual_nm[closed:] if closed is not None else []) if r is not None]
+    inner = [r for r in (result.residual_inner_nm[closed:] if closed is not None else []) if r is not None]
     times = result.frame_times_s
     return {
         "frames": result.frames_run,
         "closed_at": closed,
         "r0_m": request.r0_550_m,
-        "reconstructor": reconstructor,
+        "reconstructor": settings.reconstructor.name,
         "gain": settings.gain,
         "strehl_mean_closed": float(np.mean(strehl)) if strehl else None,
         "residual_rms_nm_mean_closed": float(np.mean(residual)) if residual else None,
+        "residual_inner_rms_nm_mean_closed": float(np.mean(inner)) if inner else None,
         "loop_rate_hz": (len(times) - 1) / (times[-1] - times[0]) if len(times) > 1 and times[-1] > times[0] else None,
         "latency_ms_p50": float(np.percentile(result.latency_ms, 50)) if result.latency_ms else None,
         "latency_ms_p99": float(np.percentile(result.latency_ms, 99)) if result.latency_ms else None,
@@ -355,6 +334,7 @@ def live_summary(
         ),
         "fitting_residual_nm": result.fitting_residual_nm,
         "open_loop_residual_nm": result.open_loop_residual_nm,
+        "open_loop_strehl": result.open_loop_strehl,
         "state": result.state,
         "reason": result.reason,
     }

@@ -19,24 +19,22 @@ import hashlib
 import json
 import math
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path, PurePosixPath, PureWindowsPath
-from typing import Annotated, Any, Literal, get_args
+from typing import TYPE_CHECKING, Any, Literal, get_args
 
 import yaml
-from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
-from benchctl.optics.units import (
-    Frequency_hz,
-    Length_m,
-    Phase_rad,
-    parse_angle_deg,
-    parse_list,
-    parse_speed_m_s,
-)
+from benchctl.loop.settings import LoopSettings
+from benchctl.optics.units import Length_m, Phase_rad
 from drivers import registry
 from drivers.bench import ROLES as DEVICE_ROLES  # device key of a bench config → the driver kind it needs
 from drivers.bench import build_bench
 from drivers.protocols import DriverContext
+
+if TYPE_CHECKING:
+    from drivers.sim.light_path import SimulationSettings
 
 PATH_SUFFIXES = ("_path", "_file", "_dir")
 DEFAULT_CONFIG = "sim.yaml"
@@ -44,14 +42,6 @@ DEFAULT_CONFIG = "sim.yaml"
 
 class ConfigError(ValueError):
     """A config that cannot be used; the message is one line naming the file, the key and the fix."""
-
-
-Speeds_m_s = Annotated[
-    list[Annotated[float, Field(ge=0, le=100)]], BeforeValidator(lambda v: parse_list(v, parse_speed_m_s))
-]
-Angles_deg = Annotated[
-    list[Annotated[float, Field(ge=-360, le=360)]], BeforeValidator(lambda v: parse_list(v, parse_angle_deg))
-]
 
 
 class _Strict(BaseModel):
@@ -102,61 +92,6 @@ class CalibrationConfig(_Strict):
     )
 
 
-class ReconstructorConfig(_Strict):
-    name: str = Field(
-        "linear",
-        pattern=r"^[A-Za-z0-9][A-Za-z0-9_.\-]*$",
-        description="installed reconstructor (entry-point group benchctl.reconstructors): linear, "
-        "truth (simulation only), or a plugin's name",
-    )
-    checkpoint: str | None = Field(
-        None,
-        min_length=1,
-        description="the estimator's model file, relative to the config file's folder; null: its default",
-    )
-
-
-class LoopConfig(_Strict):
-    reconstructor: ReconstructorConfig = Field(
-        default_factory=ReconstructorConfig, description="the estimator: {name, checkpoint}"
-    )
-    gain: float = Field(0.5, gt=0, le=1, description="integrator gain (0 < g <= 1)")
-    leak: float = Field(0.0, ge=0, lt=1, description="integrator leak per frame (0 <= leak < 1)")
-    clip_rad: Phase_rad = Field(10.0, gt=0, le=1e3, description="per-mode command clip, rad rms (0 < clip <= 1000)")
-    close_at_frame: int = Field(100, ge=0, le=10**7, description="frame at which the loop closes")
-    frames: int = Field(1000, ge=1, le=10**7, description="frames per loop run (1 to 1e7)")
-    rate_hz: Frequency_hz = Field(250.0, gt=0, le=1e4, description="loop rate, Hz (0 < f <= 10 kHz)")
-    wind_speeds_m_s: Speeds_m_s = Field(
-        [5.0, 10.0],
-        min_length=1,
-        max_length=10,
-        description="frozen-flow layer speeds, m/s (one per layer, 0 to 100 m/s)",
-    )
-    wind_directions_deg: Angles_deg = Field(
-        [0.0, 90.0], min_length=1, max_length=10, description="frozen-flow layer directions, deg (one per layer)"
-    )
-    L0_m: Length_m = Field(25.0, gt=0, le=1e4, description="turbulence outer scale, m (0 < L0 <= 10 km)")
-    divergence_residual_ratio: float = Field(
-        1.5,
-        gt=1,
-        le=100,
-        description="simulated bench: open the loop when the residual rms passes this multiple "
-        "of the uncorrected turbulence rms of the same frame (the truth is known only in simulation)",
-    )
-    divergence_command_rad: Phase_rad = Field(
-        50.0, gt=0, le=1e4, description="open the loop when the command norm passes this, rad"
-    )
-
-    @model_validator(mode="after")
-    def _one_direction_per_layer(self) -> LoopConfig:
-        if len(self.wind_speeds_m_s) != len(self.wind_directions_deg):
-            raise ValueError(
-                f"wind_speeds_m_s has {len(self.wind_speeds_m_s)} layers but wind_directions_deg has "
-                f"{len(self.wind_directions_deg)}; give one direction per speed"
-            )
-        return self
-
-
 class BenchConfig(_Strict):
     name: str = Field(min_length=1, max_length=100, description="bench name, written into calibrations and recordings")
     preset: Literal["compact", "paper"] = Field(
@@ -170,7 +105,7 @@ class BenchConfig(_Strict):
         None, description="the simulated twin's settings (drivers.sim.light_path); absent for a real bench"
     )
     calibration: CalibrationConfig = Field(default_factory=CalibrationConfig)
-    loop: LoopConfig = Field(default_factory=LoopConfig)
+    loop: LoopSettings = Field(default_factory=LoopSettings)
     data_dir: str = Field(
         "benchctl-data",
         min_length=1,
@@ -201,6 +136,16 @@ class LoadedConfig:
     @property
     def hash(self) -> str:
         return config_hash(self.config)
+
+    @cached_property
+    def simulation(self) -> SimulationSettings | None:
+        """The simulated twin's settings, typed (None on a real bench); ``config.simulation``
+        holds the same, validated, as plain data for hashing and recording."""
+        if self.config.simulation is None:
+            return None
+        from drivers.sim.light_path import SimulationSettings
+
+        return SimulationSettings.model_validate(self.config.simulation)
 
 
 # -- loading ---------------------------------------------------------------------------------

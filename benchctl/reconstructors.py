@@ -133,7 +133,11 @@ def make_reconstructor(name: str, context: ReconstructorContext) -> Reconstructo
 
 
 class LinearReconstructor:
-    """The calibrated reconstructor matrix (n_modes, n_valid): one MVM of the signal."""
+    """The calibrated reconstructor matrix (n_modes, n_valid): one MVM of the signal.
+
+    The ``linear`` factory filters the pupil-rim directions out of it (``loop.rim_filter_energy``,
+    benchmarks/pupil_rim.py): directions the sensor cannot hold in closed loop.
+    """
 
     name = "linear"
     input_kind = "signal"
@@ -155,7 +159,16 @@ def linear(context: ReconstructorContext) -> LinearReconstructor:
             f"the linear reconstructor takes no checkpoint (got {context.checkpoint}): its "
             "matrix is the calibration's; leave --checkpoint out"
         )
-    return LinearReconstructor(context.calibration.reconstructor)
+    matrix = context.calibration.reconstructor
+    fraction = context.config.loop.rim_filter_energy if context.config is not None else None
+    if fraction is not None:
+        from benchctl.loop.modal_filter import rim_filter
+        from benchctl.optics.zernike import zernike_basis
+
+        meta = context.calibration.metadata
+        basis = zernike_basis(int(meta["mode_grid_px"]), j_max=context.n_modes + 1)
+        matrix = rim_filter(basis, context.preset.subpupil_px, fraction) @ matrix
+    return LinearReconstructor(matrix)
 
 
 class TruthReconstructor:

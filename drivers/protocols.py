@@ -120,3 +120,18 @@ class PSFReference(Protocol):
     scale (noiseless, offset removed), so Strehl ratios can be computed from its images."""
 
     def psf_reference(self) -> np.ndarray: ...
+
+
+@runtime_checkable
+class SimulatedSource(Protocol):
+    """A simulated camera whose star can be dimmed on the opened bench (``--mag``, ``--snr``)
+    and whose detector's noise model is known: ADU = gain·e⁻ + offset, read noise in e⁻ rms.
+    Every camera of one simulated bench shares the source."""
+
+    gain_adu_per_e: float
+    offset_adu: float
+    read_noise_e: float
+
+    def set_source_magnitude(self, magnitude: float | None) -> None:
+        """None: noiseless images of a magnitude-0 source."""
+        ...

@@ -56,7 +56,12 @@ TELEMETRY_SCHEMA = {
         "loop_closed": {"type": "boolean"},
         "state": {"type": "string", "description": "loop state machine state"},
         "strehl": {**_NUMBER_OR_NULL, "description": "science Strehl ratio"},
-        "residual_rms_nm": {**_NUMBER_OR_NULL, "description": "residual wavefront rms, nm"},
+        "residual_rms_nm": {**_NUMBER_OR_NULL, "description": "residual wavefront rms over the full pupil, nm"},
+        "residual_inner_rms_nm": {**_NUMBER_OR_NULL, "description": "residual rms over the inner pupil r < 0.9 R, nm"},
+        "fitting_residual_nm": {
+            **_NUMBER_OR_NULL,
+            "description": "209-mode fitting residual of the turbulence, nm (every 10th closed frame, else null)",
+        },
         "timings_ms": {
             "type": "object",
             "additionalProperties": {"type": "number"},

@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from benchctl.optics.psf import peak_strehl
-from benchctl.optics.pupil import weighted_rms
+from benchctl.optics.pupil import inner_pupil, weighted_rms
 from sessions import schemas
 from sessions.reader import ImageMessage, SessionReader, SessionReadError
 
@@ -27,9 +27,12 @@ def summarize(reader: SessionReader) -> dict[str, Any]:
     Keys: ``frames`` (telemetry messages), ``closed_at`` (frame the loop closed, or None),
     ``r0_m``, ``reconstructor``, ``gain`` (from metadata), ``strehl_mean_closed`` (mean
     per-frame SR over frames closed_at...last), ``strehl_integrated`` (SR of the science
-    images summed over frames [closed_at, closed_at + 200)), ``residual_rms_nm_mean_closed``
-    (mean over closed frames of the residual rms in nm; None without truth, i.e. on the real
-    bench), ``loop_rate_hz``, ``latency_ms_p50``, ``latency_ms_p99``, ``dropped_frames``
+    images summed over frames [closed_at, closed_at + 200)), ``residual_rms_nm_mean_closed`` and
+    ``residual_inner_rms_nm_mean_closed`` (mean over closed frames of the residual rms in nm
+    over the full pupil and over the inner pupil r < 0.9 R; None without truth, i.e. on the
+    real bench), ``fitting_residual_nm`` (mean of the 209-mode fitting residuals the loop
+    sampled in closed loop), ``open_loop_strehl`` (mean SR of the frames before closed_at),
+    ``loop_rate_hz``, ``latency_ms_p50``, ``latency_ms_p99``, ``dropped_frames``
     (last telemetry value), ``truncated``. Values with nothing to compute them from are None.
     An image's frame is its ``frame_id``.
     """
@@ -43,6 +46,10 @@ def summarize(reader: SessionReader) -> dict[str, Any]:
     n_integrated = 0
     nm_per_rad = None
     residuals_nm: list[float] = []
+    inner_nm: list[float] = []
+    fitting_nm: list[float] = []
+    open_strehls: list[float] = []
+    inner = None
 
     pending_residual: dict[int, np.ndarray] = {}
     topics = [schemas.LOOP_TELEMETRY, schemas.SCIENCE_IMAGE, schemas.TRUTH_RESIDUAL, schemas.TRUTH_WEIGHT]
@@ -54,9 +61,16 @@ def summarize(reader: SessionReader) -> dict[str, Any]:
             frames += 1
             latencies_ms.append(message.data["latency_ms"])
             dropped_frames = message.data["dropped_frames"]
+            fit = message.data.get("fitting_residual_nm")
+            if fit is not None and closed_at is not None and message.data["frame"] >= closed_at:
+                fitting_nm.append(fit)
             continue
         frame = int(message.frame_id)
         if closed_at is None or frame < closed_at:
+            if message.topic == schemas.SCIENCE_IMAGE:
+                if reference is None:
+                    reference = _psf_reference(reader, message.array.shape)
+                open_strehls.append(peak_strehl(message.array, reference))
             continue
         if message.topic == schemas.SCIENCE_IMAGE:
             if reference is None:
@@ -74,7 +88,10 @@ def summarize(reader: SessionReader) -> dict[str, Any]:
                 nm_per_rad = _metadata(reader, "wavelength_m") / (2 * math.pi) * 1e9
             residual = pending_residual.pop(frame, None)
             if residual is not None:
+                if inner is None:
+                    inner = inner_pupil(residual.shape[0])
                 residuals_nm.append(weighted_rms(residual, message.array) * nm_per_rad)
+                inner_nm.append(weighted_rms(residual, message.array * inner) * nm_per_rad)
 
     p50, p99 = np.percentile(latencies_ms, [50, 99]) if latencies_ms else (None, None)
     return {
@@ -90,6 +107,9 @@ def summarize(reader: SessionReader) -> dict[str, Any]:
             else None
         ),
         "residual_rms_nm_mean_closed": _mean(residuals_nm),
+        "residual_inner_rms_nm_mean_closed": _mean(inner_nm),
+        "fitting_residual_nm": _mean(fitting_nm),
+        "open_loop_strehl": _mean(open_strehls),
         "loop_rate_hz": (frames - 1) / ((last_ns - first_ns) * 1e-9) if last_ns > first_ns else None,
         "latency_ms_p50": _float(p50),
         "latency_ms_p99": _float(p99),

@@ -364,3 +364,38 @@ def test_drivers_list_marks_a_broken_plugin_and_fails(monkeypatch, capsys):
         "BROKEN: driver 'acme-broken' (acme:Gone) failed to import: No module named 'acme'",
     ]
     assert rows["sim-slm"][1] == "slm"
+
+
+def _readme_commands() -> list[tuple[list[str], set[str]]]:
+    """(subcommand words, options) of each command the README's Commands table names."""
+    import re
+
+    text = (Path(__file__).resolve().parents[1] / "README.md").read_text(encoding="utf-8")
+    section = text.split("## Commands", 1)[1].split("\n## ", 1)[0]
+    found = []
+    for row in section.splitlines():
+        if not row.startswith("| `benchctl"):
+            continue
+        for usage in re.findall(r"`(benchctl [^`]*)`", row.split("|")[1]) + re.findall(
+            r"/ `(config [^`]*)`", row.split("|")[1]
+        ):
+            words = [w for w in usage.split() if w != "benchctl"]
+            command = [w for w in words if re.fullmatch(r"[a-z][a-z-]*", w)][:2]
+            found.append((command, set(re.findall(r"--[a-z][a-z0-9-]*", usage))))
+    text_options = re.findall(r"The commands that run a bench \(([^)]*)\) take `(--[a-z-]+)", section)
+    for names, option in text_options:
+        for name in re.findall(r"`([a-z-]+)`", names):
+            found.append(([name], {option}))
+    return found
+
+
+def test_every_readme_command_accepts_the_options_the_readme_gives_it(tmp_path):
+    commands = _readme_commands()
+    assert len(commands) >= 8 and any(words == ["close-loop"] and "--checkpoint" in opts for words, opts in commands)
+    for words, options in commands:
+        # A subcommand with actions ("drivers list", "config show") keeps both words.
+        args = words if words[0] in ("drivers", "config") else words[:1]
+        done = benchctl(*args, "--help", cwd=tmp_path)
+        assert done.returncode == 0, (args, done.stderr)
+        for option in options:
+            assert option in done.stdout, f"README says 'benchctl {' '.join(args)} {option}'; --help lacks it"

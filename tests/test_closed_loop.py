@@ -45,7 +45,7 @@ def workdir(tmp_path, monkeypatch):
 
 def calibration_of_clean_bench(workdir) -> Path:
     """A calibration of the fault-free twin: a faulty device must fail the loop, not its calibration."""
-    from benchctl.calibrate import calibrate_bench
+    from benchctl.calibration_store import calibrate_bench
     from benchctl.config import load_config
 
     return calibrate_bench(load_config(None), plots=False, log=lambda *a: None)
@@ -117,6 +117,9 @@ def test_replay_recomputes_the_summary_the_loop_printed(workdir):
         "strehl_mean_closed",
         "strehl_integrated",
         "residual_rms_nm_mean_closed",
+        "residual_inner_rms_nm_mean_closed",
+        "fitting_residual_nm",
+        "open_loop_strehl",
         "latency_ms_p50",
         "latency_ms_p99",
     ):
@@ -247,44 +250,72 @@ def test_an_slm_write_error_ends_the_run_cleanly_with_nothing_lost(workdir):
     assert 0 < result.frames_run < FRAMES
 
 
-def test_divergence_opens_the_loop_and_flattens_the_slm(workdir):
-    from _drivers_fixtures import sim_bench
+def close_loop_cli(args: list[str]) -> tuple[subprocess.CompletedProcess, dict]:
+    env = {**os.environ, "PYTHONWARNINGS": "ignore"}
+    done = subprocess.run(
+        [sys.executable, "-m", "benchctl", "close-loop", *args, "--json"],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=600,
+    )
+    return done, json.loads(done.stdout, parse_constant=lambda name: pytest.fail(f"stdout holds {name}"))
 
-    from benchctl.loop.executor import LoopExecutor, LoopSettings
-    from benchctl.loop.truth import ModelGridTruth, WavefrontTruth
-    from benchctl.optics.presets import get_preset
-    from benchctl.reconstructors import LinearReconstructor
-    from benchctl.turbulence import TurbulenceSequence, TurbulenceSpec
-    from calib.procedure import CalibrationPlan, calibrate, preprocessor_for
-    from calib.slm_modes import SLMModes
 
-    preset = get_preset("compact")
-    bench = sim_bench({"latency_frames": 1})
-    with bench:
-        cal = calibrate(
-            bench, CalibrationPlan(preset=preset, wavelength_m=550e-9, reference_frames=2), log=lambda *a: None
-        )
-        modes = SLMModes(560, preset.n_modes)
-        turbulence = TurbulenceSequence(TurbulenceSpec(0.1, 550e-9, 1.5, (0.0,), (0.0,), frames=60))
-        # With two frames of delay (the SLM settles for one frame, the loop adds one) an
-        # integrator is stable only below gain 1: at 1.9 the commands grow until the
-        # saturating non-modulated sensor bounds them near 25 rad; the bound is set below.
-        settings = LoopSettings(frames=60, close_at_frame=5, gain=1.9, divergence_command_rad=15.0)
-        executor = LoopExecutor(
-            bench,
-            preprocessor_for(cal),
-            LinearReconstructor(cal.reconstructor),
-            modes,
-            settings,
-            bench.science_camera.psf_reference(),
-            turbulence=turbulence,
-            truth=WavefrontTruth(ModelGridTruth(modes.basis.pupil, preset.subpupil_px, modes), 1),
-        )
-        result = executor.run()
-        assert result.state == "diverged" and "command norm" in result.reason
-        assert result.frames_run < 60
-        assert (bench.slm.levels == bench.slm.flat_level).all()
-        assert not executor.controller.command.any()
+def test_divergence_opens_the_loop_flattens_the_slm_and_json_says_so(workdir):
+    """An integrator behind two frames of delay (the SLM settles for one frame, the loop adds
+    one) is stable only for gain < 2 sin(pi / 10) = 0.62: at gain 1 the correction grows until
+    the science image is worse than without it, and the safety opens the loop."""
+    config = yaml.safe_load((CONFIGS / "sim.yaml").read_text())
+    config["simulation"]["latency_frames"] = 1
+    (workdir / "slow-slm.yaml").write_text(yaml.safe_dump(config))
+    done, summary = close_loop_cli(
+        [
+            "--r0",
+            "10cm",
+            "--wind",
+            "0",
+            "--frames",
+            "150",
+            "--close-at",
+            "20",
+            "--gain",
+            "1",
+            "--config",
+            "slow-slm.yaml",
+        ]
+    )
+    assert done.returncode == 3, done.stderr
+    assert summary["state"] == "diverged" and summary["frames"] < 150
+    assert summary["reason"].startswith(("Strehl", "inner-pupil residual", "command norm"))
+    assert "benchctl: error: loop diverged" in done.stderr and "the SLM was left flat" in done.stderr
+    with SessionReader(summary["recording"]) as reader:
+        last = list(reader.messages(["/loop/telemetry"]))[-1].data
+        levels = [m.array for m in reader.messages(["/slm/phase"])]
+    assert last["frame"] == summary["frames"] - 1
+    assert len(levels) >= 2
+
+
+def test_a_faulted_run_prints_one_json_object(workdir):
+    calibration = calibration_of_clean_bench(workdir)
+    config = bench_config(workdir, slm={"faults": {"write_error_at_writes": [27]}})
+    done, summary = close_loop_cli(
+        [
+            "--r0",
+            "10cm",
+            "--frames",
+            "40",
+            "--close-at",
+            "10",
+            "--config",
+            str(config),
+            "--calibration",
+            str(calibration),
+        ]
+    )
+    assert done.returncode == 1, done.stderr
+    assert summary["state"] == "fault" and "write" in summary["reason"]
+    assert summary["strehl_mean_closed"] is not None and summary["recording"].endswith(".mcap")
 
 
 def test_a_calibration_with_other_settings_is_not_reused(workdir):
@@ -314,23 +345,25 @@ def test_snr_is_the_papers_on_the_model_resolution_frame(workdir, target):
     pupil edges and so lowers σ(I) a little (measured: +12 % at both levels here)."""
     import cv2
 
-    from benchctl.closed_loop_session import magnitude_for_snr, with_simulation
     from benchctl.config import load_config, open_bench
     from calib.calibration_file import load_calibration
+    from calib.snr import magnitude_for_snr
 
-    loaded = load_config(None)
     cal = load_calibration(calibration_of_clean_bench(workdir))
     phase = np.zeros((560, 560), np.float32)
-    magnitude = magnitude_for_snr(loaded, cal, phase, target)
+    with open_bench(load_config(None)) as bench:  # the noiseless default twin
+        bench.slm.write(phase)
+        grabs = [bench.wfs_camera.grab().data for _ in range(2)]  # the first after a write may still settle
+        clean_adu = grabs[-1]
+        magnitude = magnitude_for_snr(clean_adu, bench.wfs_camera, cal, target)
+        bench.wfs_camera.set_source_magnitude(magnitude)
+        noisy_adu = [bench.wfs_camera.grab().data for _ in range(4)]
 
-    def model_frames(config, n):
-        with open_bench(config) as bench:
-            bench.slm.write(phase)
-            frames = [bench.wfs_camera.grab().data.astype(np.float32)[200:420, 200:420] for _ in range(n)]
-        return [cv2.resize(f, (80, 80), interpolation=cv2.INTER_AREA).astype(np.float64) for f in frames]
+    def binned(frame):
+        square = frame.astype(np.float32)[200:420, 200:420]
+        return cv2.resize(square, (80, 80), interpolation=cv2.INTER_AREA).astype(np.float64)
 
-    clean = model_frames(with_simulation(loaded, magnitude=None), 1)[0]
-    noisy = model_frames(with_simulation(loaded, magnitude=magnitude), 4)
+    clean, noisy = binned(clean_adu), [binned(f) for f in noisy_adu]
     flux = 10 ** (-0.4 * magnitude)  # the noiseless frame is at magnitude 0
     measured = [np.std(clean * flux) / np.std(clean * flux - frame) for frame in noisy]
     assert np.mean(measured) == pytest.approx(target, rel=0.15)

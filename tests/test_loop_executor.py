@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from benchctl.loop.executor import LoopExecutor, LoopSettings
+from benchctl.loop.safety import DivergenceMonitor
 from benchctl.loop.truth import WavefrontTruth
 from drivers.protocols import DeviceError, DeviceTimeout
 
@@ -58,8 +59,14 @@ class FakeWFS:
 
 
 class FakeScience:
+    """A "Strehl" that falls as the phase the SLM shows grows: 1 / (1 + rms)."""
+
+    def __init__(self, slm: FakeSLM):
+        self.slm = slm
+
     def grab(self, timeout_s):
-        return SimpleNamespace(data=np.ones((4, 4), np.float32))
+        rms = float(np.sqrt(np.mean(self.slm.shown.astype(np.float64) ** 2)))
+        return SimpleNamespace(data=np.full((4, 4), 1.0 / (1.0 + rms), np.float32))
 
 
 class FakeModes:
@@ -127,14 +134,13 @@ class FakeRecorder:
 
 def run(reconstructor, frames=8, close_at=3, gain=0.5, timeouts=(), recorder=None, fail_at_write=None, **settings):
     slm = FakeSLM(fail_at_write)
-    bench = SimpleNamespace(slm=slm, wfs_camera=FakeWFS(slm, timeouts), science_camera=FakeScience())
+    bench = SimpleNamespace(slm=slm, wfs_camera=FakeWFS(slm, timeouts), science_camera=FakeScience(slm))
     pre = FakePre()
     loop_settings = LoopSettings(
         frames=frames,
         close_at_frame=close_at,
         gain=gain,
         leak=0.0,
-        divergence_min_closed_frames=settings.pop("min_closed", 10),
         **settings,
     )
     executor = LoopExecutor(
@@ -181,10 +187,11 @@ def test_warm_up_comes_once_before_the_first_estimate_and_the_input_kind_picks_t
 
 def test_a_wrong_sign_estimator_trips_the_command_safety_and_flattens_the_slm():
     rec = EchoReconstructor(sign=-1.0)  # positive feedback: the command grows as 1.5^k
-    result, slm, _ = run(rec, frames=200, close_at=2, gain=0.5, min_closed=0, divergence_command_rad=1e3, clip_rad=1e4)
+    result, slm, _ = run(rec, frames=200, close_at=2, gain=0.5, divergence_command_rad=500.0, clip_rad=1e3)
     assert result.state == "diverged" and "command norm" in result.reason
-    # |c_k| grows by 1.5 per closed frame from ~|phase| ~ 25: past 1000 within a dozen frames.
-    assert result.frames_run < 20
+    # |c_k| grows by 1.5 per closed frame from ~|phase| ~ 25: past 500 after 8 closed frames,
+    # when the safety starts judging (divergence_window_frames) and the Strehl has fallen.
+    assert result.frames_run < 20 and result.open_loop_strehl is not None
     kinds = [kind for kind, _ in slm.calls]
     assert kinds[-2:] == ["safe_state", "safe_state"] and "write" not in kinds[kinds.index("safe_state") :]
 
@@ -266,3 +273,52 @@ def test_wavefront_truth_sees_the_write_that_the_twin_shows(latency):
         truth.wfs_grabbed()
         np.testing.assert_array_equal(truth.residual, writes[max(k - latency, 0)])
         np.testing.assert_array_equal(truth.residual_modes(), writes[max(k - latency, 0)].ravel())
+
+
+def monitor(**kw):
+    values = dict(residual_ratio=1.5, strehl_ratio=0.5, command_rad=50.0, min_closed_frames=5, window_frames=5)
+    return DivergenceMonitor(**{**values, **kw})
+
+
+def test_a_loop_at_its_best_strehl_is_never_opened():
+    safety = monitor()
+    for _ in range(20):
+        safety.open_frame(0.1)
+    # Strehl rising all along while the command norm and the inner residual are past their bounds.
+    for k in range(50):
+        assert safety.closed_frame(k, 0.1 + 0.01 * k, 1e3, 10.0, 1e4) == ""
+
+
+def test_strehl_collapse_below_the_open_loop_level_opens_the_loop():
+    safety = monitor()
+    for _ in range(20):
+        safety.open_frame(0.10)
+    strehls = [0.3] * 10 + [0.04] * 20  # a good loop, then the correction wrecks the image
+    why = [safety.closed_frame(k, sr, None, None, 1.0) for k, sr in enumerate(strehls)]
+    first = next(k for k, w in enumerate(why) if w)
+    # The 5-frame mean passes below 0.5 x 0.10 once 4 of its 5 frames are at 0.04: (0.3 + 4 x 0.04) / 5 = 0.092
+    # is not enough; 5 of 5 (0.04) is.
+    assert first == 14 and "Strehl" in why[first] and "open-loop 0.1" in why[first]
+    assert not any(why[:first])
+
+
+def test_a_loop_worse_than_best_but_better_than_open_loop_stays_closed():
+    safety = monitor()
+    for _ in range(10):
+        safety.open_frame(0.10)
+    strehls = [0.6] * 10 + [0.2] * 40  # lost half its Strehl, still twice the open loop
+    assert not any(safety.closed_frame(k, sr, 30.0, 100.0, 1.0) for k, sr in enumerate(strehls))
+
+
+def test_inner_residual_growth_and_command_norm_trip_only_once_past_the_best():
+    safety = monitor()
+    safety.open_frame(0.1)
+    for k in range(5):
+        assert safety.closed_frame(k, 0.5, 20.0, 100.0, 1.0) == ""
+    assert "inner-pupil residual 160 nm" in safety.closed_frame(5, 0.45, 160.0, 100.0, 1.0)
+    assert "command norm 60.0 rad" in safety.closed_frame(6, 0.45, 20.0, 100.0, 60.0)
+    assert safety.closed_frame(7, 0.45, 20.0, 100.0, 1.0) == ""
+    # Nothing is judged in the first min_closed_frames closed frames, however bad.
+    fresh = monitor()
+    fresh.open_frame(0.1)
+    assert all(fresh.closed_frame(k, 0.5 - 0.1 * k, 1e3, 1.0, 1e3) == "" for k in range(4))

@@ -27,7 +27,7 @@ def plugin_dir(tmp_path_factory) -> Path:
 @pytest.fixture(scope="module")
 def calibrated(tmp_path_factory) -> Path:
     """A working folder holding a calibration of the default simulated bench."""
-    from benchctl.calibrate import calibrate_bench
+    from benchctl.calibration_store import calibrate_bench
     from benchctl.config import load_config
 
     folder = tmp_path_factory.mktemp("bench")

@@ -64,10 +64,10 @@ loop:
     name: linear               # the estimator (installed reconstructors: linear, truth, plugins')
     checkpoint: null           # its model file, relative to this file; null: the estimator's default
   gain: 0.5                    # integrator gain (the paper's simulations)
-  leak: 0.01                   # integrator leak per frame: without it the partly seen rim ring of the
-                               # pupil drifts without bound; with 0.01 it levels off. Why: mode
-                               # combinations living in the outer rim of the pupil, which the
-                               # sensor sees around a flat wavefront but hardly in closed loop
+  leak: 0                      # integrator leak per frame: none needed, the rim filter holds the rim
+  rim_filter_energy: 0.95      # linear reconstructor: leave out the command directions with > 95 % of
+                               # their energy in the outermost ring of model pixels, which the sensor
+                               # sees around a flat wavefront but not in closed loop, so they drift
                                # (README, "Pupil rim"; benchmarks/results/pupil_rim.json, remedies)
   clip_rad: 10                 # per-mode command clip, rad rms
   close_at_frame: 100          # open-loop frames before the loop closes
@@ -76,7 +76,11 @@ loop:
   wind_speeds_m_s: [5, 10]     # two frozen-flow layers (the paper's 5 and 10 m/s)
   wind_directions_deg: [0, 90] # one direction per layer
   L0_m: 25m                    # outer scale of the von Karman turbulence
-  divergence_residual_ratio: 1.5 # sim: open the loop, SLM flat, when the residual passes 1.5x the turbulence of that frame
-  divergence_command_rad: 50   # command norm past which the same happens
+  divergence_residual_ratio: 1.5 # sim: open the loop, SLM flat, when the inner-pupil residual passes 1.5x
+                               # the turbulence there in that frame ...
+  divergence_strehl_ratio: 0.5 # ... or the Strehl (mean of the last divergence_window_frames) falls
+                               # below half the open-loop Strehl ...
+  divergence_command_rad: 50   # ... or the command norm passes 50 rad; never at the loop's best Strehl
+  divergence_window_frames: 10
 
 data_dir: benchctl-data        # calibrations, recordings, plots; relative to the working directory

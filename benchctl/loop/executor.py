@@ -5,11 +5,16 @@ correction k); the command computed from that WFS frame is written together with
 k+1, so the loop has the usual one-frame delay. Every stage is timed; the per-frame latency
 is WFS grab start → SLM write done.
 
-Safety: when the loop is closed and the residual (simulated truth) grows past
-``divergence_residual_ratio`` × its open-loop level, or the command norm past
-``divergence_command_rad``, the loop opens, the SLM is flattened and the run ends as
-"diverged". Ctrl-C and device faults end the run cleanly: the recording is finalised and
-the SLM left flat by the bench's close().
+Safety (benchctl.loop.safety): once closed, the loop opens, the SLM is flattened and the run
+ends as "diverged" when the science image gets worse than without correction (windowed
+Strehl below a fraction of the open-loop Strehl; on a simulated bench also the inner-pupil
+residual above a multiple of the same frame's turbulence) or the command norm passes its
+bound, never while the loop is at its best Strehl. Ctrl-C and device faults end the run
+cleanly: the recording is finalised and the SLM left flat by the bench's close().
+
+Residuals (simulated benches) are light-weighted rms over the full model pupil and over the
+inner pupil (r < 0.9 R); the 209-mode fitting residual of the turbulence is sampled every
+``FIT_EVERY`` closed frames and averaged.
 """
 
 from __future__ import annotations
@@ -21,31 +26,17 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from benchctl.loop.controller import Integrator
+from benchctl.loop.safety import DivergenceMonitor
+from benchctl.loop.settings import LoopSettings
 from benchctl.loop.truth import WavefrontTruth
 from benchctl.optics.psf import peak_strehl
-from benchctl.optics.pupil import weighted_rms
+from benchctl.optics.pupil import inner_pupil, weighted_rms
 from benchctl.reconstructors import EstimateError
 from drivers.protocols import DeviceError, DeviceTimeout
 from sessions.summary import INTEGRATION_FRAMES
 
+FIT_EVERY = 10  # closed frames between two 209-mode fits of the turbulence (one lstsq each)
 STAGES = ("grab", "preprocess", "estimate", "control", "slm_write", "science", "record")
-
-
-@dataclass(frozen=True)
-class LoopSettings:
-    frames: int = 1000
-    rate_hz: float = 250.0  # frame rate of the turbulence sequence (simulated time)
-    close_at_frame: int = 100
-    gain: float = 0.5
-    leak: float = 0.0
-    clip_rad: float = 10.0
-    divergence_residual_ratio: float = 1.5
-    divergence_command_rad: float = 50.0
-    divergence_min_closed_frames: int = 10
-    camera_timeout_s: float = 1.0
-    on_camera_timeout: str = "skip"  # "skip": hold the command and go on; "abort": end the run
-    max_consecutive_timeouts: int = 5
-    slm_phase_every: int = 10  # decimation of /slm/phase
 
 
 @dataclass
@@ -57,12 +48,14 @@ class LoopResult:
     reason: str = ""
     closed_at: int | None = None
     strehl: list = field(default_factory=list)
-    residual_nm: list = field(default_factory=list)
+    residual_nm: list = field(default_factory=list)  # full pupil, light-weighted, per frame (None: no truth)
+    residual_inner_nm: list = field(default_factory=list)  # inner pupil r < 0.9 R, per frame
     latency_ms: list = field(default_factory=list)
     frame_times_s: list = field(default_factory=list)
     dropped_frames: int = 0
-    fitting_residual_nm: float | None = None
+    fitting_residual_nm: float | None = None  # mean over the closed frames (sampled every FIT_EVERY)
     open_loop_residual_nm: float | None = None
+    open_loop_strehl: float | None = None
     integrated_science: np.ndarray | None = None  # sum of science images over the integration window
     integrated_frames: int = 0  # how many images that sum holds
 
@@ -98,6 +91,14 @@ class LoopExecutor:
         self.psf_reference = psf_reference.astype(np.float64)
         self.nm_per_rad = wavelength_m / (2 * math.pi) * 1e9
         self.controller = Integrator(slm_modes.n_modes, settings.gain, settings.leak, settings.clip_rad)
+        self.safety = DivergenceMonitor(
+            settings.divergence_residual_ratio,
+            settings.divergence_strehl_ratio,
+            settings.divergence_command_rad,
+            settings.divergence_window_frames,
+            settings.divergence_window_frames,
+        )
+        self._inner = inner_pupil(truth.model.model_pupil.shape[0]) if truth is not None else None
         self._input = preprocessor.signal if reconstructor.input_kind == "signal" else preprocessor.network_input
 
     def _turbulence_grid(self, k: int) -> np.ndarray:
@@ -108,7 +109,7 @@ class LoopExecutor:
 
     def run(self) -> LoopResult:
         s, bench, result = self.s, self.bench, LoopResult()
-        closed, open_loop_rms, consecutive_timeouts = False, [], 0
+        closed, open_loop_rms, fitting_nm, consecutive_timeouts = False, [], [], 0
         turb = self._turbulence_grid(0)
         self.rec.warm_up()
         bench.slm.write(self.modes.to_slm(turb))
@@ -159,17 +160,18 @@ class LoopExecutor:
                     )
                     result.integrated_frames += 1
 
-                residual_nm = turbulence_nm = turb_model = residual_model = weight = None
+                residual_nm = inner_nm = inner_turbulence_nm = fit_nm = None
+                turb_model = residual_model = weight = None
                 if self.truth is not None:
                     # What the cameras saw: the SLM state this frame's WFS exposure showed.
                     turb_model, turb_weight = self.truth.model.to_model(self.truth.turbulence)
-                    turbulence_nm = weighted_rms(turb_model, turb_weight) * self.nm_per_rad
+                    inner_turbulence_nm = weighted_rms(turb_model, turb_weight * self._inner) * self.nm_per_rad
                     residual_model, weight = self.truth.residual_model()
                     residual_nm = weighted_rms(residual_model, weight) * self.nm_per_rad
-                    if k == 0:
-                        result.fitting_residual_nm = (
-                            self.truth.model.fitting_residual_rad(self.truth.turbulence) * self.nm_per_rad
-                        )
+                    inner_nm = weighted_rms(residual_model, weight * self._inner) * self.nm_per_rad
+                    if closed and (k - result.closed_at) % FIT_EVERY == 0:
+                        fit_nm = self.truth.model.fitting_residual_rad(self.truth.turbulence) * self.nm_per_rad
+                        fitting_nm.append(fit_nm)
                     if not closed:
                         open_loop_rms.append(residual_nm)
                 command_norm = float(np.linalg.norm(command))
@@ -192,6 +194,8 @@ class LoopExecutor:
                     "state": "closed" if closed else "open",
                     "strehl": strehl,
                     "residual_rms_nm": residual_nm,
+                    "residual_inner_rms_nm": inner_nm,
+                    "fitting_residual_nm": fit_nm,
                     "timings_ms": {},
                     "latency_ms": latency_ms,
                     "dropped_frames": result.dropped_frames + bench.wfs_camera.stats.drops,
@@ -207,14 +211,21 @@ class LoopExecutor:
                 result.frames_run = k + 1
                 result.strehl.append(strehl)
                 result.residual_nm.append(residual_nm)
+                result.residual_inner_nm.append(inner_nm)
                 result.latency_ms.append(latency_ms)
                 result.frame_times_s.append(time.perf_counter())
                 if self.on_frame is not None:
                     self.on_frame(k, telemetry)
 
-                why = self._diverged(k, closed, residual_nm, turbulence_nm, command_norm, result)
+                if not closed:
+                    self.safety.open_frame(strehl)
+                    why = ""
+                else:
+                    why = self.safety.closed_frame(
+                        k - result.closed_at, strehl, inner_nm, inner_turbulence_nm, command_norm
+                    )
                 if why:
-                    result.state, result.reason = "diverged", why
+                    result.state, result.reason = "diverged", f"{why} at frame {k}"
                     self.controller.reset()
                     bench.slm.safe_state()
                     break
@@ -232,6 +243,9 @@ class LoopExecutor:
         result.dropped_frames += bench.wfs_camera.stats.drops
         if open_loop_rms:
             result.open_loop_residual_nm = float(np.mean(open_loop_rms))
+        if fitting_nm:
+            result.fitting_residual_nm = float(np.mean(fitting_nm))
+        result.open_loop_strehl = self.safety.open_loop_strehl
         return result
 
     def _checked(self, estimate) -> np.ndarray:
@@ -243,25 +257,6 @@ class LoopExecutor:
                 f"({self.modes.n_modes},) finite modes in rad rms"
             )
         return estimate.astype(np.float32, copy=False)
-
-    def _diverged(self, k, closed, residual_nm, turbulence_nm, command_norm, result) -> str:
-        # The residual is compared with this frame's turbulence, not with the open-loop mean:
-        # at D/r0 ~ 25 the turbulence rms itself wanders by 50 % over a few hundred frames
-        # (tip-tilt of a 25 m outer scale), and a loop is diverging when its correction adds
-        # aberration, whatever the turbulence does meanwhile.
-        s = self.s
-        if not closed or k - result.closed_at < s.divergence_min_closed_frames:
-            return ""
-        if command_norm > s.divergence_command_rad:
-            return f"command norm {command_norm:.1f} rad exceeds {s.divergence_command_rad} rad at frame {k}"
-        if residual_nm is not None and turbulence_nm:
-            bound = s.divergence_residual_ratio * turbulence_nm
-            if residual_nm > bound:
-                return (
-                    f"residual {residual_nm:.0f} nm exceeds {s.divergence_residual_ratio}x the uncorrected "
-                    f"turbulence ({turbulence_nm:.0f} nm) at frame {k}"
-                )
-        return ""
 
     def _record(self, k, wfs_frame, science, estimate, command, turb_model, residual_model, weight, telemetry, t):
         # One record for the frame's essential topics; the decimated SLM levels on their own,

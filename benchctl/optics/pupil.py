@@ -27,6 +27,16 @@ def circular_pupil(n_px: int, obstruction: float = 0.0) -> np.ndarray:
     return (r <= 1.0) & (r >= obstruction)
 
 
+INNER_PUPIL_FRACTION = 0.9  # "inner pupil": r < 0.9 R, away from the partly lit rim
+
+
+def inner_pupil(n_px: int, fraction: float = INNER_PUPIL_FRACTION) -> np.ndarray:
+    """Boolean (n_px, n_px): the pixels whose centre lies at r < ``fraction`` of the pupil
+    radius (the inner pupil; its complement inside the pupil is the outer ring)."""
+    y, x = pixel_coordinates(n_px)
+    return np.hypot(x, y) < fraction
+
+
 def weighted_rms(phase: np.ndarray, weight: np.ndarray) -> float:
     """Piston-removed rms of ``phase`` over the pixels with ``weight`` > 0, each weighted
     (e.g. by the light it carries); same units as ``phase``."""

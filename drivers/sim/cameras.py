@@ -45,6 +45,24 @@ class _SimCamera(CameraBase):
         """The source as this camera sees it."""
         return self.light_path.settings.source
 
+    # -- drivers.protocols.SimulatedSource ------------------------------------------------
+    @property
+    def gain_adu_per_e(self) -> float:
+        return self.settings.gain_adu_per_e
+
+    @property
+    def offset_adu(self) -> float:
+        return self.settings.offset_adu
+
+    @property
+    def read_noise_e(self) -> float:
+        return self.settings.read_noise_e
+
+    def set_source_magnitude(self, magnitude: float | None) -> None:
+        # The detectors hold the light path's Source itself (the science twin a noiseless
+        # copy unless it has photon noise), so the change reaches every camera of the bench.
+        self.light_path.settings.source.magnitude = magnitude
+
     @property
     def serial(self) -> str:
         return self.settings.serial

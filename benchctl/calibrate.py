@@ -17,6 +17,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="push-pull amplitude per mode: 0.1rad, 0.1 (default: the config's)")
     parser.add_argument("--averages", type=whole_number(1), help="frames averaged per push and per pull")
     parser.add_argument("--out", type=Path, metavar="FILE", help="calibration file (default: <data_dir>/calibrations/<id>.npz)")
+    parser.add_argument("--force", action="store_true", help="replace --out (and its plots) if it exists")
     parser.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
 
 
@@ -26,20 +27,36 @@ def progress_bar(total: int, desc: str):
     return tqdm(total=total, desc=desc, unit="mode", dynamic_ncols=True, leave=True)
 
 
-def calibrate_bench(loaded, out: Path | None = None, plots: bool = True, log=print, **overrides) -> Path:
-    """Calibrate the bench of ``loaded`` and save the file; returns its path."""
+def plots_folder(path: Path) -> Path:
+    """Where the plots of the calibration file ``path`` go."""
+    return path.parent / f"{path.stem}-plots"
+
+
+def calibrate_bench(loaded, out: Path | None = None, plots: bool = True, log=print, force: bool = False,
+                    **overrides) -> Path:
+    """Calibrate the bench of ``loaded`` and save the file; returns its path. ``out`` (and its
+    plots folder) is checked before the calibration starts: an existing file is refused
+    unless ``force``."""
     from benchctl.calibration_store import calibrations_dir, plan_from_config
     from benchctl.config import open_bench
+    from benchctl.files import OutputExistsError, check_new
     from calib.procedure import calibrate
 
     plan = plan_from_config(loaded, **overrides)
     if plan.n_modes > plan.preset.n_modes * 4:
         raise ValueError(f"--modes {plan.n_modes} is more than the {plan.preset.name} preset's pupil can carry")
+    if out is not None:
+        if out.suffix != ".npz":
+            raise ValueError(f"--out {out}: a calibration file is an .npz; give a name ending in .npz")
+        check_new(out, force, "calibration file")
+        if plots and plots_folder(out).exists() and not force:
+            raise OutputExistsError(f"{plots_folder(out)}: exists (the plots of {out}); choose another --out, "
+                                    "pass --no-plots, or --force to replace them")
     started = time.perf_counter()
     with open_bench(loaded) as bench:
         cal = calibrate(bench, plan, progress=lambda n: progress_bar(n, "push-pull"), log=log)
     path = out or calibrations_dir(loaded) / f"{cal.id}.npz"
-    cal.save(path)
+    cal.save(path, force=force)
     m = cal.metadata
     log(f"calibration written to {path}")
     log(f"  valid pixels {m['n_valid']}, modes {m['n_modes']} ({m['modes_kept']} kept, {m['method']}), "
@@ -47,7 +64,7 @@ def calibrate_bench(loaded, out: Path | None = None, plots: bool = True, log=pri
     if plots:
         from benchctl.calibration_plots import write_calibration_plots
 
-        for p in write_calibration_plots(cal, path.parent / f"{path.stem}-plots"):
+        for p in write_calibration_plots(cal, plots_folder(path)):
             log(f"  plot {p}")
     return path
 
@@ -59,5 +76,5 @@ def run(args: argparse.Namespace) -> int:
     for warning in loaded.warnings:
         print(f"benchctl: warning: {warning}")
     calibrate_bench(loaded, args.out, plots=not args.no_plots, n_modes=args.modes, amplitude_rad=args.amplitude,
-                    averages=args.averages)
+                    averages=args.averages, force=args.force)
     return 0

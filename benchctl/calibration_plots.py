@@ -6,6 +6,8 @@ from pathlib import Path
 
 import numpy as np
 
+from benchctl.files import atomic_output
+
 
 def write_calibration_plots(cal, folder: Path) -> list[Path]:
     """Three PNGs in ``folder``; returns their paths."""
@@ -29,7 +31,8 @@ def write_calibration_plots(cal, folder: Path) -> list[Path]:
     ax.set_title(f"registration: centre ({cx:.2f}, {cy:.2f}) px, r = {reg.radius_px:.2f} px, "
                  f"rot {reg.rotation_deg:+.3f}°", fontsize=9)
     paths.append(folder / "registration.png")
-    fig.savefig(paths[-1])
+    with atomic_output(paths[-1], force=True, suffix=".png") as tmp:  # the command checked the destination
+        fig.savefig(tmp)
 
     fig = Figure(figsize=(6, 4), dpi=100, layout="constrained")
     ax = fig.add_subplot()
@@ -42,7 +45,8 @@ def write_calibration_plots(cal, folder: Path) -> list[Path]:
     ax.set_title(f"interaction matrix singular values (condition {cal.metadata['condition_number']:.1f})", fontsize=9)
     ax.legend()
     paths.append(folder / "singular_values.png")
-    fig.savefig(paths[-1])
+    with atomic_output(paths[-1], force=True, suffix=".png") as tmp:  # the command checked the destination
+        fig.savefig(tmp)
 
     fig = Figure(figsize=(9, 5), dpi=100, layout="constrained")
     columns = [0, 1, 2, 3, 9, 20, 54, 208]
@@ -56,5 +60,6 @@ def write_calibration_plots(cal, folder: Path) -> list[Path]:
         ax.set_axis_off()
     fig.suptitle("interaction matrix columns (normalised-frame signal per rad rms)", fontsize=10)
     paths.append(folder / "interaction_matrix.png")
-    fig.savefig(paths[-1])
+    with atomic_output(paths[-1], force=True, suffix=".png") as tmp:  # the command checked the destination
+        fig.savefig(tmp)
     return paths

@@ -3,6 +3,7 @@ bench, and the plan a bench config implies."""
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 from benchctl.optics.presets import get_preset
@@ -42,19 +43,49 @@ def _same_plan(recorded: dict, plan: CalibrationPlan | None) -> bool:
     return all(recorded.get(k) == getattr(plan, k) for k in keys)
 
 
-def find_calibration(loaded, geometry: dict, plan: CalibrationPlan | None = None):
+def find_calibration(loaded, geometry: dict, plan: CalibrationPlan | None = None, warn=None):
     """The newest calibration under the data folder made with this config (same hash) and
-    geometry, and, given ``plan``, with the same calibration settings; or None. Unreadable
-    files are skipped: they are not this bench's."""
+    geometry, and, given ``plan``, with the same calibration settings; or None. A damaged file
+    is skipped, with one line to ``warn`` naming it and its problem (a valid calibration
+    beside it is still found)."""
     folder = calibrations_dir(loaded)
     if not folder.is_dir():
         return None
-    for path in sorted(folder.glob("*.npz"), key=lambda p: p.stat().st_mtime, reverse=True):
+
+    def newest_first(path: Path) -> float:
+        try:
+            return path.stat().st_mtime
+        except OSError:  # removed meanwhile: load_calibration will say so
+            return 0.0
+
+    for path in sorted(folder.glob("*.npz"), key=newest_first, reverse=True):
+        if path.name.startswith("."):
+            continue  # a temporary file of a calibration being written (benchctl.files.atomic_output)
         try:
             cal = load_calibration(path)
-        except CalibrationError:
+        except CalibrationError as exc:
+            if warn is not None:
+                warn(f"benchctl: warning: skipping a damaged calibration: {exc}")
             continue
         if (cal.metadata.get("config_hash") == loaded.hash and not check_compatible(cal, geometry)
                 and _same_plan(cal.metadata.get("plan", {}), plan)):
             return path
     return None
+
+
+def check_made_for(cal, loaded, plan: CalibrationPlan) -> tuple[list[str], list[str]]:
+    """(refusals, warnings) for using ``cal`` on the bench of ``loaded``: a calibration made
+    with another sensor modulation is wrong for this one (its interaction matrix and
+    registration template are another sensor's); one made on another config (other hash) may
+    fit, so it is only a warning."""
+    recorded = cal.metadata.get("template_modulation_lambda_over_d")
+    refusals, warnings = [], []
+    if isinstance(recorded, (int, float)) and not math.isclose(recorded, plan.template_modulation_lambda_over_d,
+                                                               abs_tol=1e-9):
+        refusals.append(f"it was made with a {recorded:g} lambda/D modulated sensor, this bench's is "
+                        f"{plan.template_modulation_lambda_over_d:g} lambda/D")
+    made_on = cal.metadata.get("config_hash")
+    if made_on != loaded.hash:
+        warnings.append(f"it was made on another bench config (hash {str(made_on)[:12]}, this one "
+                        f"{loaded.hash[:12]}); check it is meant for this bench")
+    return refusals, warnings

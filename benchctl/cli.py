@@ -11,7 +11,7 @@ and one line in ``COMMANDS`` below: ``Command(name, "package.module[:object]", s
 
 A command reports an expected failure by raising: ``ValueError`` (bad input, usage or config:
 exit 2; ``ConfigError`` and ``UnitError`` are ValueErrors), ``FileNotFoundError`` or
-``UnknownDriverError`` (exit 2), an ``OSError``, ``DriverLoadError`` or a ``RuntimeError``
+``UnknownDriverError``, or an output that exists or is a folder (exit 2), an ``OSError``, ``DriverLoadError`` or a ``RuntimeError``
 defined in benchctl's packages, such as ``DeviceError`` (exit 1). Each becomes one line,
 ``benchctl: error: ...``, with no traceback; anything else is a bug and keeps its traceback.
 """
@@ -110,9 +110,15 @@ class ConfigCommand:
     def run(args: argparse.Namespace) -> int:
         import yaml
 
-        from benchctl.config import load_config
+        from benchctl.config import ConfigError, load_config, missing_files
 
         loaded = load_config(args.file)
+        if args.action == "validate":
+            # Checking is this command's job: what other commands only warn about fails it.
+            problems = list(loaded.warnings) + missing_files(loaded)
+            if problems:
+                more = f" [and {len(problems) - 1} more problem(s)]" if len(problems) > 1 else ""
+                raise ConfigError(problems[0] + more)
         for warning in loaded.warnings:
             print(f"benchctl: warning: {warning}", file=sys.stderr)
         if args.action == "show":
@@ -120,9 +126,7 @@ class ConfigCommand:
             print(yaml.safe_dump(loaded.config.model_dump(mode="json"), sort_keys=False, allow_unicode=True), end="")
         else:
             config = loaded.config
-            note = f", {len(loaded.warnings)} warning(s)" if loaded.warnings else ""
-            print(f"{loaded.source}: ok: bench {config.name!r}, preset {config.preset}, "
-                  f"hash {loaded.hash[:12]}{note}")
+            print(f"{loaded.source}: ok: bench {config.name!r}, preset {config.preset}, hash {loaded.hash[:12]}")
         return 0
 
 
@@ -150,7 +154,8 @@ def _exit_status(exc: BaseException) -> int | None:
     """2 for bad input, 1 for a failure while running, None for a bug (see the module docstring)."""
     from drivers.registry import DriverLoadError, UnknownDriverError
 
-    if isinstance(exc, (ValueError, FileNotFoundError, UnknownDriverError)):
+    if isinstance(exc, (ValueError, FileNotFoundError, FileExistsError, IsADirectoryError, NotADirectoryError,
+                        UnknownDriverError)):
         return 2
     ours = type(exc).__module__.split(".")[0] in OUR_PACKAGES
     if isinstance(exc, (OSError, DriverLoadError)) or (isinstance(exc, RuntimeError) and ours):
@@ -170,9 +175,10 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("no command given; choose one of " + ", ".join(c.name for c in COMMANDS))
     try:
         return int(command.load().run(args) or 0)
-    except KeyboardInterrupt:
-        print("benchctl: interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as exc:  # Ctrl-C, or a stop signal during a run's set-up (benchctl.loop.stop)
+        signum = getattr(exc, "signum", 2)
+        print(f"benchctl: interrupted ({'SIGINT' if signum == 2 else exc}); nothing was recorded", file=sys.stderr)
+        return 128 + signum
     except Exception as exc:
         status = _exit_status(exc)
         if status is None or args.traceback:

@@ -4,19 +4,23 @@ Turbulence (frozen-flow layers, r0 at 550 nm) and the wrapped correction are wri
 SLM together, as on the PULPOS bench. On the simulated bench a missing calibration is made
 first; on a real bench it must exist. The run ends with a summary (the same fields as
 ``benchctl replay``) and exit status 0 (completed), 3 (diverged: loop opened, SLM flat),
-130 (interrupted) or 1 (device fault); the recording is finalised in every case.
+1 (device fault), or 128 + the signal's number when a signal stopped it: 130 (SIGINT,
+Ctrl-C), 143 (SIGTERM), 129 (SIGHUP); the SLM is left flat and the recording finalised with
+its end state in every case.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import signal
 from pathlib import Path
 
+from benchctl.loop.stop import exit_status
 from benchctl.optics.units import (argparse_type, number_in, parse_frequency_hz, parse_length_m, parse_list,
                                    parse_speed_m_s, whole_number)
 
-EXIT = {"completed": 0, "diverged": 3, "interrupted": 130, "fault": 1}
+EXIT = {"completed": 0, "diverged": 3, "interrupted": 130, "fault": 1}  # interrupted: 128 + signal number
 
 
 def _wind(text: str) -> list[float]:
@@ -30,8 +34,9 @@ def _wind(text: str) -> list[float]:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--r0", type=argparse_type(parse_length_m, positive=True), required=True, metavar="LENGTH",
-                        help="Fried parameter at 550 nm: 6cm, 0.06, 60mm")
+    parser.add_argument("--r0", type=argparse_type(parse_length_m, positive=True, bare_max=1.0), required=True,
+                        metavar="LENGTH", help="Fried parameter at 550 nm: 6cm, 0.06, 60mm (a bare number is metres, "
+                                               "at most 1; above that write the unit)")
     parser.add_argument("--config", metavar="FILE", help="bench config (default: the packaged sim.yaml)")
     parser.add_argument("--reconstructor", default="linear", help="estimator: linear (default)")
     parser.add_argument("--gain", type=number_in(1e-6, 1.0), help="integrator gain (default: the config's)")
@@ -46,6 +51,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="loop rate of the turbulence sequence, e.g. 250Hz")
     parser.add_argument("--calibration", type=Path, metavar="FILE", help="calibration file (default: newest matching one)")
     parser.add_argument("--out", type=Path, metavar="FILE", help="recording (default: <data_dir>/recordings/<stamp>.mcap)")
+    parser.add_argument("--force", action="store_true", help="replace --out if it exists (once the run is recorded)")
     parser.add_argument("--seed", type=whole_number(0), help="turbulence seed (default: the config's simulation seed or 0)")
     parser.add_argument("--no-record", action="store_true", help="run without recording")
     parser.add_argument("--json", action="store_true", help="print the summary as one JSON object")
@@ -57,19 +63,26 @@ def run(args: argparse.Namespace) -> int:
     request = LoopRequest(r0_550_m=args.r0, config=args.config, reconstructor=args.reconstructor, gain=args.gain,
                           leak=args.leak, frames=args.frames, close_at=args.close_at, snr=args.snr, magnitude=args.mag,
                           wind_m_s=args.wind, rate_hz=args.rate, calibration=args.calibration, out=args.out,
-                          seed=args.seed, record=not args.no_record)
+                          seed=args.seed, record=not args.no_record, force=args.force)
     outcome = run_session(request, log=print, progress=True)
-    summary = outcome.summary
-    if args.json:
-        print(json.dumps(summary))
-    else:
-        print(format_summary(summary))
-    if outcome.path is not None:
-        print(f"recording: {outcome.path}")
-    if outcome.result.state != "completed":
-        print(f"benchctl: error: loop {outcome.result.state}: {outcome.result.reason}; the SLM was left flat"
-              + (f" and the recording {outcome.path} is complete up to that frame" if outcome.path else ""))
-    return EXIT[outcome.result.state]
+    result, summary = outcome.result, outcome.summary
+    try:
+        if args.json:
+            print(json.dumps(summary))
+        else:
+            print(format_summary(summary))
+        if outcome.path is not None:
+            print(f"recording: {outcome.path}")
+        if result.state != "completed":
+            slm = (f"the SLM could not be flattened ({summary['close_error']}): check it" if "close_error" in summary
+                   else "the SLM was left flat")
+            print(f"benchctl: error: loop {result.state}: {result.reason}; {slm}"
+                  + (f"; the recording {outcome.path} is complete up to that frame" if outcome.path else ""))
+    except OSError:
+        pass  # the terminal went away (SIGHUP): the recording holds the summary's data and the end state
+    if result.state == "interrupted" and result.signal:
+        return exit_status(signal.Signals[result.signal])
+    return EXIT[result.state]
 
 
 def format_summary(summary: dict) -> str:

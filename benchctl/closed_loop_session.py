@@ -5,6 +5,7 @@ from __future__ import annotations
 import io
 import math
 import sys
+import uuid
 from dataclasses import dataclass, replace
 from datetime import datetime, timezone
 from pathlib import Path
@@ -12,9 +13,11 @@ from pathlib import Path
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from benchctl.calibration_store import data_dir, find_calibration, plan_from_config
+from benchctl.calibration_store import check_made_for, data_dir, find_calibration, plan_from_config
+from benchctl.files import check_new, publish
 from benchctl.config import LoadedConfig, load_config, open_bench
 from benchctl.loop.executor import LoopExecutor, LoopResult, LoopSettings
+from benchctl.loop.stop import StopSignals
 from benchctl.loop.truth import ModelGridTruth
 from benchctl.optics.noise import flux_scale_for_snr
 from benchctl.optics.psf import peak_strehl
@@ -24,6 +27,8 @@ from calib.calibration_file import CalibrationError, check_compatible, check_reg
 from calib.procedure import bench_geometry, current_registration, preprocessor_for
 from calib.registration import CameraToModel
 from calib.slm_modes import SLMModes
+from drivers.protocols import DeviceError
+from sessions.schemas import END_STATE, MAX_FAULTS_RECORDED
 
 
 @dataclass(frozen=True)
@@ -46,6 +51,7 @@ class LoopRequest:
     seed: int | None = None
     record: bool = True
     compression: str = "zstd"
+    force: bool = False  # replace an existing ``out``
 
 
 @dataclass
@@ -90,7 +96,7 @@ def _resolve_calibration(loaded, request, bench, plan, log) -> Path | None:
     """The calibration to use, or None where the simulated bench should be calibrated first."""
     if request.calibration is not None:
         return request.calibration
-    found = find_calibration(loaded, bench_geometry(bench, plan), plan)
+    found = find_calibration(loaded, bench_geometry(bench, plan), plan, warn=log)
     if found is not None:
         return found
     if loaded.config.simulation is None:
@@ -101,7 +107,17 @@ def _resolve_calibration(loaded, request, bench, plan, log) -> Path | None:
 
 def run_session(request: LoopRequest, log=print, progress: bool = False, on_frame=None) -> SessionOutcome:
     """Run the loop a request describes (calibrating a simulated bench first if it has no
-    calibration yet). ``on_frame(k, telemetry)``, if given, sees every frame's telemetry."""
+    calibration yet). ``on_frame(k, telemetry)``, if given, sees every frame's telemetry.
+
+    SIGINT, SIGTERM and SIGHUP end it alike (``benchctl.loop.stop``): during set-up they
+    raise ``Stopped`` (a KeyboardInterrupt) out of here with the devices closed and nothing
+    recorded; once the loop runs, the outcome says "interrupted", the SLM is flat and the
+    recording is finalised with its end state."""
+    with StopSignals(log) as stop:
+        return _run_session(request, log, progress, on_frame, stop)
+
+
+def _run_session(request: LoopRequest, log, progress: bool, on_frame, stop: StopSignals) -> SessionOutcome:
     loaded = load_config(request.config)
     for warning in loaded.warnings:
         log(f"benchctl: warning: {warning}")
@@ -112,6 +128,13 @@ def run_session(request: LoopRequest, log=print, progress: bool = False, on_fram
     lc = cfg.loop
     frames = request.frames or lc.frames
     close_at = lc.close_at_frame if request.close_at is None else request.close_at
+    if close_at >= frames:
+        raise ValueError(f"the loop closes at frame {close_at} but the run has {frames} frames (0 .. {frames - 1}), "
+                         "so it would never close; give --close-at below --frames")
+    if request.record and request.out is not None:
+        if request.out.suffix != ".mcap":
+            raise ValueError(f"--out {request.out}: a recording is an .mcap file; give a name ending in .mcap")
+        check_new(request.out, request.force, "recording")
     wind = request.wind_m_s if request.wind_m_s is not None else lc.wind_speeds_m_s
     directions = lc.wind_directions_deg if len(lc.wind_directions_deg) == len(wind) else [0.0] * len(wind)
     rate = request.rate_hz or lc.rate_hz
@@ -129,6 +152,13 @@ def run_session(request: LoopRequest, log=print, progress: bool = False, on_fram
         log("no calibration of this bench yet: calibrating the simulated bench first")
         cal_path = calibrate_bench(loaded, log=log)
     cal = load_calibration(cal_path)
+    if request.calibration is not None:
+        refusals, warnings = check_made_for(cal, loaded, plan)
+        if refusals:
+            raise CalibrationError(f"{cal_path}: calibration does not fit this bench: {'; '.join(refusals)}; "
+                                   "recalibrate with 'benchctl calibrate'")
+        for warning in warnings:
+            log(f"benchctl: warning: {cal_path}: {warning}")
 
     if request.magnitude is not None or request.snr is not None:
         # A lab checks the pupils with the source as calibrated (bright): at SNR < 1 the
@@ -149,58 +179,145 @@ def run_session(request: LoopRequest, log=print, progress: bool = False, on_fram
                             leak=request.leak if request.leak is not None else lc.leak,
                             clip_rad=lc.clip_rad, divergence_residual_ratio=lc.divergence_residual_ratio,
                             divergence_command_rad=lc.divergence_command_rad)
-    with open_bench(loaded) as bench:
-        problems = check_compatible(cal, bench_geometry(bench, plan))
-        if problems:
-            raise CalibrationError(f"{cal_path}: calibration does not match this bench: {'; '.join(problems)}; "
-                                   "recalibrate with 'benchctl calibrate'")
-        if request.magnitude is None and request.snr is None:
-            _check_registration(bench, cal, cal_path, plan, log)
-        rows, _ = bench.slm.pupil_slices
-        modes = SLMModes(rows.stop - rows.start, cal.metadata["n_modes"], cal.metadata["mode_grid_px"])
-        psf_reference = _psf_reference(bench)
-        truth = ModelGridTruth(modes.basis.pupil, plan.preset.subpupil_px, modes) if simulated else None
-        recorder, path = None, None
-        if request.record:
-            from sessions.writer import SessionWriter
+    bench = open_bench(loaded)
+    result, recording, close_error = None, None, None
+    try:
+        with bench:
+            problems = check_compatible(cal, bench_geometry(bench, plan))
+            if problems:
+                raise CalibrationError(f"{cal_path}: calibration does not match this bench: {'; '.join(problems)}; "
+                                       "recalibrate with 'benchctl calibrate'")
+            if request.magnitude is None and request.snr is None:
+                _check_registration(bench, cal, cal_path, plan, log)
+            rows, _ = bench.slm.pupil_slices
+            modes = SLMModes(rows.stop - rows.start, cal.metadata["n_modes"], cal.metadata["mode_grid_px"])
+            psf_reference = _psf_reference(bench)
+            truth = ModelGridTruth(modes.basis.pupil, plan.preset.subpupil_px, modes) if simulated else None
+            bar = _progress(frames) if progress else None
 
-            path = request.out or data_dir(loaded) / "recordings" / (
-                f"{datetime.now(timezone.utc):%Y%m%dT%H%M%SZ}-r0-{request.r0_550_m * 100:g}cm-{request.reconstructor}.mcap")
-            path.parent.mkdir(parents=True, exist_ok=True)
-            metadata = _metadata(loaded, cal, request, settings, spec, plan)
-            recorder = SessionWriter(path, metadata, compression=request.compression)
-        bar = _progress(frames) if progress else None
+            def each_frame(k, telemetry):
+                if on_frame is not None:
+                    on_frame(k, telemetry)
+                if bar is not None:
+                    bar.update(1)
+                    if k % 25 == 0 and telemetry["strehl"] is not None:
+                        bar.set_postfix(state=telemetry["state"], SR=f"{telemetry['strehl']:.3f}", refresh=False)
 
-        def each_frame(k, telemetry):
-            if on_frame is not None:
-                on_frame(k, telemetry)
-            if bar is not None:
-                bar.update(1)
-                if k % 25 == 0:
-                    bar.set_postfix(state=telemetry["state"], SR=f"{telemetry['strehl']:.3f}", refresh=False)
+            # From here a stop signal ends the run at a frame boundary, and the recording, once
+            # open, is always finalised with the run's end state.
+            stop.loop_starts()
+            try:
+                if request.record:
+                    recording = _Recording.open(request, loaded, _metadata(loaded, cal, request, settings, spec, plan))
+                    _attach(recording.writer, cal_path, psf_reference)
+                executor = LoopExecutor(bench, preprocessor_for(cal), make_reconstructor(request.reconstructor, cal),
+                                        modes, settings, psf_reference, turbulence=turbulence, truth=truth,
+                                        recorder=recording.writer if recording else None,
+                                        wavelength_m=cfg.telescope.wavelength_m, on_frame=each_frame, stop=stop)
+                # One BLAS thread for the loop: its matrices are small, and on a 2-core machine an
+                # idle OpenBLAS worker spins on the core the recording process needs (measured:
+                # recording cost 35 % with the default threads, 8 % with one).
+                with threadpool_limits(limits=1, user_api="blas"):
+                    result = executor.run()
+            finally:
+                stop.shutting_down()
+                if bar is not None:
+                    bar.close()
+                if recording is not None:
+                    recording.finish(result, settings, log)
+    except DeviceError as exc:
+        if result is None:
+            raise
+        # The loop ended and was recorded; closing the devices failed afterwards (an SLM that
+        # went away cannot be flattened). The outcome is still the user's.
+        close_error = str(exc)
+        if result.state == "completed":
+            result.state, result.reason = "fault", close_error
+    summary = live_summary(result, request, settings, psf_reference)
+    if close_error is not None:
+        summary["close_error"] = close_error
+    return SessionOutcome(result, summary, recording.path if recording else None, Path(cal_path))
 
-        executor = LoopExecutor(bench, preprocessor_for(cal), make_reconstructor(request.reconstructor, cal), modes,
-                                settings, psf_reference, turbulence=turbulence, truth=truth, recorder=recorder,
-                                wavelength_m=cfg.telescope.wavelength_m, on_frame=each_frame)
+
+def _attach(writer, cal_path, psf_reference: np.ndarray) -> None:
+    writer.attach("calibration.npz", Path(cal_path).read_bytes(), "application/octet-stream", 0)
+    buffer = io.BytesIO()
+    np.save(buffer, psf_reference)
+    writer.attach("psf_reference.npy", buffer.getvalue(), "application/x-npy", 0)
+
+
+@dataclass
+class _Recording:
+    """The session's recording: ``writer`` records to ``tmp`` (``path`` itself unless an
+    existing file is being replaced with --force), published at ``finish``."""
+
+    writer: object
+    path: Path | None
+    tmp: Path
+    force: bool
+
+    @classmethod
+    def open(cls, request: LoopRequest, loaded, metadata: dict) -> "_Recording":
+        from sessions.writer import SessionFileExists, SessionWriter
+
+        if request.out is not None:
+            # Checked before the set-up; written beside it when it is to be replaced.
+            replace = request.force and request.out.exists()
+            tmp = request.out.with_name(f".{request.out.name}.{uuid.uuid4().hex[:8]}.partial.mcap") if replace \
+                else request.out
+            request.out.parent.mkdir(parents=True, exist_ok=True)
+            writer = SessionWriter(tmp, metadata, compression=request.compression)
+            writer.open()
+            return cls(writer, request.out, tmp, replace)
+        # The default name: the UTC second, then -2, -3 ... where a concurrent run took it.
+        folder = data_dir(loaded) / "recordings"
+        folder.mkdir(parents=True, exist_ok=True)
+        stem = f"{datetime.now(timezone.utc):%Y%m%dT%H%M%SZ}-r0-{request.r0_550_m * 100:g}cm-{request.reconstructor}"
+        for attempt in range(1, 1000):
+            path = folder / (f"{stem}.mcap" if attempt == 1 else f"{stem}-{attempt}.mcap")
+            writer = SessionWriter(path, metadata, compression=request.compression)
+            try:
+                writer.open()
+            except SessionFileExists:
+                continue
+            return cls(writer, path, path, False)
+        raise FileExistsError(f"{folder}: 999 recordings named {stem}*.mcap already; give --out")
+
+    def finish(self, result: LoopResult | None, settings: LoopSettings, log) -> None:
+        """Write the end state, finalise the file and publish it. A run stopped before its
+        first frame leaves no recording: it holds nothing to replay."""
+        writer = self.writer
         try:
-            if recorder is not None:
-                recorder.open()
-                recorder.attach("calibration.npz", Path(cal_path).read_bytes(), "application/octet-stream", 0)
-                buffer = io.BytesIO()
-                np.save(buffer, psf_reference)
-                recorder.attach("psf_reference.npy", buffer.getvalue(), "application/x-npy", 0)
-            # One BLAS thread for the loop: its matrices are small, and on a 2-core machine an
-            # idle OpenBLAS worker spins on the core the recording process needs (measured:
-            # recording cost 35 % with the default threads, 8 % with one).
-            with threadpool_limits(limits=1, user_api="blas"):
-                result = executor.run()
+            if result is not None:
+                writer.write_metadata(END_STATE, end_state(result, settings))
         finally:
-            if bar is not None:
-                bar.close()
-            if recorder is not None:
-                recorder.close()
-                _report_drops(recorder.stats, path, log)
-    return SessionOutcome(result, live_summary(result, request, settings, psf_reference), path, Path(cal_path))
+            writer.close()
+        _report_drops(writer.stats, self.path, log)
+        if result is None or (result.frames_run == 0 and result.state == "interrupted"):
+            self.tmp.unlink(missing_ok=True)
+            log(f"benchctl: no frame was run; the recording {self.path} was not kept")
+            self.path = None
+        elif self.tmp != self.path:
+            publish(self.tmp, self.path, force=True)
+
+
+def end_state(result: LoopResult, settings: LoopSettings) -> dict:
+    """The ``benchctl.end`` record (``sessions.schemas.END_STATE``) of a run."""
+    return {"state": result.state, "reason": result.reason, "signal": result.signal,
+            "frames_run": result.frames_run, "frames_planned": settings.frames,
+            "closed_at": result.closed_at, "close_frame_planned": settings.close_at_frame,
+            "ended_utc": datetime.now(timezone.utc).isoformat(timespec="milliseconds"),
+            "dropped_frames": result.dropped_frames, "fault_counts": fault_counts(result.faults),
+            "faults": result.faults[:MAX_FAULTS_RECORDED]}
+
+
+def fault_counts(faults: list[dict]) -> dict[str, int]:
+    """"device kind" -> how many, e.g. {"wfs_camera timeout": 2}."""
+    counts: dict[str, int] = {}
+    for fault in faults:
+        key = f"{fault['device']} {fault['kind']}"
+        counts[key] = counts.get(key, 0) + 1
+    return counts
 
 
 def _report_drops(stats, path: Path, log) -> None:
@@ -255,7 +372,7 @@ def _metadata(loaded, cal, request, settings, spec, plan) -> dict:
 def live_summary(result: LoopResult, request: LoopRequest, settings: LoopSettings, psf_reference: np.ndarray) -> dict:
     """The replay summary's fields, from the values the loop computed as it ran."""
     closed = result.closed_at
-    strehl = result.strehl[closed:] if closed is not None else []
+    strehl = [v for v in (result.strehl[closed:] if closed is not None else []) if v is not None]
     residual = [r for r in (result.residual_nm[closed:] if closed is not None else []) if r is not None]
     times = result.frame_times_s
     return {
@@ -270,5 +387,5 @@ def live_summary(result: LoopResult, request: LoopRequest, settings: LoopSetting
         "strehl_integrated": (peak_strehl(result.integrated_science, psf_reference, frames=result.integrated_frames)
                               if result.integrated_science is not None else None),
         "fitting_residual_nm": result.fitting_residual_nm, "open_loop_residual_nm": result.open_loop_residual_nm,
-        "state": result.state, "reason": result.reason,
+        "state": result.state, "reason": result.reason, "faults": fault_counts(result.faults),
     }

@@ -170,7 +170,10 @@ def load_config(path: str | Path | None = None) -> LoadedConfig:
     """
     source, config_dir, text = _read(path)
     nodes = _compose(text, source)
-    data = yaml.safe_load(text)
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:  # what composing lets through: a value no constructor takes
+        raise ConfigError(_yaml_problem(exc, source, "YAML value error", "write a plain value there")) from None
     if data is None:
         raise ConfigError(f"{source}: the file is empty; start from `benchctl config show > {source}`")
     if not isinstance(data, dict):
@@ -224,7 +227,12 @@ def _read(path: str | Path | None) -> tuple[str, Path, str]:
     path = Path(path)
     if path.is_dir():
         raise ConfigError(f"{path}: is a folder; give the bench config's .yaml file")
+    if path.exists() and not path.is_file():
+        raise ConfigError(f"{path}: is not a regular file (a device or a pipe); give the bench config's .yaml file")
     try:
+        if path.stat().st_size > MAX_CONFIG_BYTES:
+            raise ConfigError(f"{path}: {path.stat().st_size} bytes is too large for a bench config (at most "
+                              f"{MAX_CONFIG_BYTES}); give the config's .yaml file")
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
         raise ConfigError(f"{path}: config file not found; check the path, name a packaged config "
@@ -236,21 +244,91 @@ def _read(path: str | Path | None) -> tuple[str, Path, str]:
     return str(path), path.resolve().parent, text
 
 
+# The YAML a config may use: plain scalars, mappings, sequences, merge keys (``<<: *base``).
+# Anything else (``!!python/object``, ``!!set``, a custom ``!tag``) is refused by name before
+# a constructor sees it.
+_YAML_TAGS = frozenset(f"tag:yaml.org,2002:{name}" for name in
+                       ("str", "int", "float", "bool", "null", "map", "seq", "merge", "timestamp"))
+# Nodes a config may expand to, aliases counted as the copies they stand for: the packaged
+# configs have ~200; an alias bomb (each level aliasing the one above twice) has 2^depth.
+MAX_YAML_NODES = 100_000
+MAX_CONFIG_BYTES = 1 << 20
+
+
 def _compose(text: str, source: str) -> yaml.Node | None:
-    """The YAML node tree (for line numbers); syntax errors and duplicate keys raise ConfigError."""
+    """The YAML node tree (for line numbers); syntax errors, duplicate keys, foreign tags,
+    complex keys, recursive aliases and alias bombs raise ConfigError."""
     try:
         root = yaml.compose(text, Loader=yaml.SafeLoader)
     except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        where = f"{source}:{mark.line + 1}" if mark is not None else source
-        problem = " ".join(str(getattr(exc, "problem", None) or exc).split())
-        raise ConfigError(f"{where}: YAML syntax error: {problem}; fix the indentation or quoting there") from None
-    _reject_duplicate_keys(root, source, ())
+        raise ConfigError(_yaml_problem(exc, source, "YAML syntax error", "fix the indentation or quoting there")) from None
+    except RecursionError:
+        raise ConfigError(f"{source}: YAML nested too deeply; a config is a few levels of keys") from None
+    if root is not None:
+        _check_nodes(root, source)
+        _reject_duplicate_keys(root, source, ())
     return root
 
 
-def _reject_duplicate_keys(node: yaml.Node | None, source: str, loc: tuple) -> None:
+def _yaml_problem(exc: yaml.YAMLError, source: str, what: str, fix: str) -> str:
+    mark = getattr(exc, "problem_mark", None)
+    where = f"{source}:{mark.line + 1}" if mark is not None else source
+    problem = " ".join(str(getattr(exc, "problem", None) or exc).split())
+    return f"{where}: {what}: {problem}; {fix}"
+
+
+def _check_nodes(root: yaml.Node, source: str) -> None:
+    """Walk each node once (an alias is the same node object as its anchor): foreign tags,
+    non-scalar keys and cycles are refused, and the size the tree expands to is bounded."""
+    sizes: dict[int, int] = {}
+    on_path: set[int] = set()
+
+    def line(node: yaml.Node) -> str:
+        return f"{source}:{node.start_mark.line + 1}"
+
+    def size(node: yaml.Node) -> int:
+        known = sizes.get(id(node))
+        if known is not None:
+            return known
+        if id(node) in on_path:
+            raise ConfigError(f"{line(node)}: a YAML alias refers to a node that contains it (a recursive "
+                              "alias); write the value out")
+        if node.tag not in _YAML_TAGS:
+            raise ConfigError(f"{line(node)}: YAML tag {node.tag!r} is not allowed in a bench config; remove it "
+                              "(plain values, mappings and lists only)")
+        total = 1
+        if isinstance(node, (yaml.MappingNode, yaml.SequenceNode)):
+            on_path.add(id(node))
+            children = node.value if isinstance(node, yaml.SequenceNode) else [n for kv in node.value for n in kv]
+            if isinstance(node, yaml.MappingNode):
+                for key, _ in node.value:
+                    if not isinstance(key, yaml.ScalarNode):
+                        raise ConfigError(f"{line(key)}: a mapping key must be a plain name, not a "
+                                          f"{'list' if isinstance(key, yaml.SequenceNode) else 'mapping'}; "
+                                          "write the key as text")
+            for child in children:
+                total += size(child)
+                if total > MAX_YAML_NODES:
+                    raise ConfigError(f"{line(node)}: the YAML expands to more than {MAX_YAML_NODES} values through "
+                                      "its aliases; a bench config has a few hundred, remove the aliases")
+            on_path.discard(id(node))
+        sizes[id(node)] = total
+        return total
+
+    try:
+        size(root)
+    except RecursionError:
+        raise ConfigError(f"{source}: YAML nested too deeply; a config is a few levels of keys") from None
+
+
+def _reject_duplicate_keys(node: yaml.Node | None, source: str, loc: tuple, seen_nodes: set | None = None) -> None:
     # PyYAML keeps the last of two equal keys silently; in a config that hides a typo or a merge slip.
+    # Each node is visited once: an alias is the node it names, and walking it again as a copy
+    # would take exponential time on an alias bomb.
+    seen_nodes = set() if seen_nodes is None else seen_nodes
+    if id(node) in seen_nodes:
+        return
+    seen_nodes.add(id(node))
     if isinstance(node, yaml.MappingNode):
         seen = set()
         for key, value in node.value:
@@ -258,10 +336,27 @@ def _reject_duplicate_keys(node: yaml.Node | None, source: str, loc: tuple) -> N
                 dotted = ".".join(map(str, loc + (key.value,)))
                 raise ConfigError(f"{source}:{key.start_mark.line + 1}: {dotted}: duplicate key; keep one of them")
             seen.add(key.value)
-            _reject_duplicate_keys(value, source, loc + (key.value,))
+            _reject_duplicate_keys(value, source, loc + (key.value,), seen_nodes)
     elif isinstance(node, yaml.SequenceNode):
         for i, item in enumerate(node.value):
-            _reject_duplicate_keys(item, source, loc + (i,))
+            _reject_duplicate_keys(item, source, loc + (i,), seen_nodes)
+
+
+def missing_files(loaded: LoadedConfig) -> list[str]:
+    """One line per device setting naming a file or folder (``*_file``, ``*_path``, ``*_dir``)
+    that does not exist (paths are resolved against the config's folder by now)."""
+    problems = []
+
+    def walk(settings: dict, loc: tuple) -> None:
+        for key, value in settings.items():
+            if isinstance(value, dict):
+                walk(value, loc + (key,))
+            elif isinstance(value, str) and value and _is_path_key(key) and not Path(value).exists():
+                problems.append(f"{loaded.source}: {'.'.join(loc + (key,))}: {value} does not exist; fix the path")
+
+    for role, device in loaded.config.devices().items():
+        walk(device.settings, (role, "settings"))
+    return problems
 
 
 def _is_path_key(key: str) -> bool:

@@ -11,6 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
+from benchctl.files import atomic_output
+
 
 def save_image(path: Path, image: np.ndarray, title: str, colorbar_label: str, *, cmap: str = "viridis",
                log_floor: float | None = None, extent: tuple[float, float, float, float] | None = None,
@@ -42,5 +44,6 @@ def save_image(path: Path, image: np.ndarray, title: str, colorbar_label: str, *
     ax.set_xlabel(axis_label or "px")
     ax.set_ylabel(axis_label or "px")
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
+    with atomic_output(path, force=True, suffix=".png") as tmp:  # the command checked the destination
+        fig.savefig(tmp)
     return path

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 
@@ -14,12 +15,27 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from benchctl.close_loop import format_summary
+    from benchctl.files import not_a_file
     from sessions.reader import SessionReader
     from sessions.summary import summarize
 
-    if not args.file.is_file():
-        raise FileNotFoundError(f"{args.file}: no such session file")
+    problem = not_a_file(args.file, "session file")
+    if problem is not None:
+        raise (FileNotFoundError if not args.file.exists() else ValueError)(problem)
     with SessionReader(args.file) as reader:
         summary = summarize(reader)
+    recovered = recovery_warning(args.file, summary, reader)
+    if recovered:
+        print(f"benchctl: warning: {recovered}", file=sys.stderr)
     print(json.dumps(summary) if args.json else format_summary(summary))
     return 0
+
+
+def recovery_warning(path: Path, summary: dict, reader) -> str | None:
+    """One line saying what of a damaged or cut-short recording was recovered, or None."""
+    if summary["damage"] is None and not reader.truncated:
+        return None
+    run = (reader.end_state or {}).get("frames_run")
+    of = f" of the {run} the loop ran" if run is not None else ""
+    why = summary["damage"] or "it was cut short (no footer); read up to its last complete chunk"
+    return f"{path}: {why}; {summary['frames']} frames recovered{of}"

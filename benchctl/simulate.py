@@ -29,13 +29,14 @@ SCREEN_OVERSIZE = 4  # screen side / pupil side: keeps the FFT screen's periodic
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", metavar="FILE", help="bench config (default: the packaged sim.yaml)")
-    parser.add_argument("--r0", type=argparse_type(parse_length_m, positive=True), default=DEFAULT_R0_M,
+    parser.add_argument("--r0", type=argparse_type(parse_length_m, positive=True, bare_max=1.0), default=DEFAULT_R0_M,
                         metavar="LENGTH", help="Fried parameter at 550 nm: 6cm, 0.06, 60mm (default 6cm)")
     parser.add_argument("--modulation", type=argparse_type(parse_lambda_over_d, positive=True), metavar="RADIUS",
                         help="radius of the modulated image: 3lambda/D or 3 (default: the config's modulation, "
                              f"or {DEFAULT_MODULATION_LAMBDA_OVER_D:g} lambda/D when the bench is not modulated)")
     parser.add_argument("--seed", type=whole_number(0), help="seed of the phase screen (default: the config's simulation seed)")
     parser.add_argument("--out", metavar="DIR", type=Path, help="output folder (default: <data_dir>/simulate)")
+    parser.add_argument("--force", action="store_true", help="replace the PNGs of an earlier run in that folder")
 
 
 @dataclass(frozen=True)
@@ -115,6 +116,9 @@ def snapshot(config, simulation: dict, r0_550_m: float, modulation_lambda_over_d
                     wavelength_m=telescope.wavelength_m)
 
 
+FIGURES = ("phase.png", "pywfs-unmodulated.png", "pywfs-modulated.png", "psf.png")
+
+
 def write_figures(shot: Snapshot, out_dir: Path) -> list[Path]:
     """The phase, the two PyWFS frames and the PSF as PNGs in ``out_dir``."""
     from benchctl.plots import save_image
@@ -138,6 +142,20 @@ def write_figures(shot: Snapshot, out_dir: Path) -> list[Path]:
     return paths
 
 
+def check_outputs(out_dir: Path, force: bool) -> None:
+    """Refuse, before any work, a folder that holds this command's PNGs already (unless ``force``)."""
+    from benchctl.files import OutputExistsError, check_new
+
+    if out_dir.exists() and not out_dir.is_dir():
+        raise NotADirectoryError(f"--out {out_dir}: is a file; give a folder for the PNGs")
+    existing = [name for name in FIGURES if (out_dir / name).exists()]
+    if existing and not force:
+        raise OutputExistsError(f"{out_dir}: holds {', '.join(existing)} of an earlier run; choose another --out, "
+                                "or pass --force to replace them")
+    for name in FIGURES:
+        check_new(out_dir / name, force=True, what="PNG")
+
+
 def run(args: argparse.Namespace) -> int:
     from benchctl.config import load_config
 
@@ -150,8 +168,9 @@ def run(args: argparse.Namespace) -> int:
         simulation = SimulationSettings(preset=config.preset).model_dump(mode="json")
     modulation = args.modulation or simulation["modulation_lambda_over_d"] or DEFAULT_MODULATION_LAMBDA_OVER_D
     seed = simulation["seed"] if args.seed is None else args.seed
-    shot = snapshot(config, simulation, args.r0, modulation, seed)
     out_dir = args.out if args.out is not None else Path(config.data_dir) / "simulate"
+    check_outputs(out_dir, args.force)
+    shot = snapshot(config, simulation, args.r0, modulation, seed)
     for path in write_figures(shot, out_dir):
         print(path)
     print(f"D/r0 {shot.d_over_r0:.2f} at 550 nm (r0 {args.r0 * 100:g} cm, D {config.telescope.diameter_m:g} m); "

@@ -270,10 +270,7 @@ class SLMBase(abc.ABC):
             path = Path(self.context.config_dir) / path
         n = 2**self.bit_depth
         where = f"{self._name}: lut_file {str(path)!r}"
-        try:
-            table = np.loadtxt(path, ndmin=2)
-        except (OSError, ValueError) as exc:
-            raise ValueError(f"{where} cannot be read ({exc}); fix the path or the file") from None
+        table = _read_table(path, where)
         if table.shape[1] not in (1, 2):
             raise ValueError(f"{where} has {table.shape[1]} columns; expected 1 (phase per level) or 2 (level, phase)")
         if table.shape[0] != n:
@@ -291,6 +288,40 @@ class SLMBase(abc.ABC):
     @staticmethod
     def _flat_level_of(lut: np.ndarray) -> int:
         return int(np.argmin(np.abs(np.angle(np.exp(1j * lut)))))
+
+
+_MAX_LUT_BYTES = 1 << 20  # a 12-bit two-column LUT is ~100 kB
+
+
+def _read_table(path: Path, where: str) -> np.ndarray:
+    """The numbers of a text LUT as a (rows, columns) array. Errors name the line, never
+    quote it: a wrong ``lut_file`` must not print what another file holds."""
+    if path.is_dir() or (path.exists() and not path.is_file()):
+        raise ValueError(f"{where} is not a regular file; give the LUT's text file")
+    try:
+        if path.stat().st_size > _MAX_LUT_BYTES:
+            raise ValueError(f"{where} is {path.stat().st_size} bytes, too large for a LUT; check the path")
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ValueError(f"{where} does not exist; fix the path (relative to the config file)") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ValueError(f"{where} cannot be read ({type(exc).__name__}); fix the path or the file") from None
+    rows = []
+    for number, line in enumerate(text.splitlines(), 1):
+        line = line.split("#", 1)[0].strip()
+        if not line:
+            continue
+        try:
+            rows.append([float(v) for v in line.replace(",", " ").split()])
+        except ValueError:
+            raise ValueError(f"{where}: line {number} is not numbers; a LUT holds one phase (rad) per line, "
+                             "or a level and a phase") from None
+        if len(rows[-1]) != len(rows[0]):
+            raise ValueError(f"{where}: line {number} has {len(rows[-1])} columns, line 1 of the table "
+                             f"{len(rows[0])}; give every line the same columns")
+    if not rows:
+        raise ValueError(f"{where} holds no numbers; a LUT holds one phase (rad) per level")
+    return np.array(rows, np.float64)
 
 
 def _nearest_levels(lut: np.ndarray, phase: np.ndarray) -> np.ndarray:

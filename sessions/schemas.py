@@ -28,6 +28,12 @@ TRUTH_RESIDUAL = "/sim/truth/residual"
 TRUTH_WEIGHT = "/sim/truth/weight"
 
 SESSION_METADATA = "benchctl.session"
+# How the run ended, written once when the loop has stopped (absent from a file cut short):
+# state (completed | diverged | interrupted | fault), reason, signal, frames_run, closed_at
+# (the frame the loop really closed at, or null), ended_utc, dropped_frames, fault_counts
+# (kind -> count) and faults (up to MAX_FAULTS_RECORDED of {frame, device, kind, detail}).
+END_STATE = "benchctl.end"
+MAX_FAULTS_RECORDED = 1000
 PSF_REFERENCE = "psf_reference.npy"  # diffraction-limited science PSF, same grid as /science/image
 
 IMAGE_TOPICS = frozenset({WFS_IMAGE, SCIENCE_IMAGE, SLM_PHASE, TRUTH_TURBULENCE, TRUTH_RESIDUAL, TRUTH_WEIGHT})

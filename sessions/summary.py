@@ -24,16 +24,26 @@ INTEGRATION_FRAMES = 200  # frames summed for strehl_integrated (the paper's int
 def summarize(reader: SessionReader) -> dict[str, Any]:
     """The replay summary as a JSON-ready dict.
 
-    Keys: ``frames`` (telemetry messages), ``closed_at`` (frame the loop closed, or None),
+    Keys: ``frames`` (telemetry messages), ``closed_at`` (frame the loop really closed at: the
+    end-state record's, else the first telemetry frame with the loop closed; None if it never
+    closed),
     ``r0_m``, ``reconstructor``, ``gain`` (from metadata), ``strehl_mean_closed`` (mean
     per-frame SR over frames closed_at...last), ``strehl_integrated`` (SR of the science
     images summed over frames [closed_at, closed_at + 200)), ``residual_rms_nm_mean_closed``
     (mean over closed frames of the residual rms in nm; None without truth, i.e. on the real
     bench), ``loop_rate_hz``, ``latency_ms_p50``, ``latency_ms_p99``, ``dropped_frames``
-    (last telemetry value), ``truncated``. Values with nothing to compute them from are None.
-    An image's frame is its ``frame_id``.
+    (the end state's, else the last telemetry value), ``truncated``, ``state``, ``reason`` and
+    ``faults`` (device and kind -> count) from the end-state record (state "unknown" when the
+    file has none: cut short), ``damage`` (the reader's report of damaged parts skipped, or
+    None). Values with nothing to compute them from are None. An image's
+    frame is its ``frame_id``.
     """
-    closed_at = _metadata(reader, "close_frame")
+    # The loop closes at the planned frame if it gets there: images are taken from there on,
+    # and kept only if the telemetry (or the end state) says the loop did close.
+    planned = _metadata(reader, "close_frame")
+    end = reader.end_state or {}
+    closed_at = planned
+    closed_seen = None
     frames, first_ns, last_ns = 0, 0, 0
     latencies_ms: list[float] = []
     dropped_frames = None
@@ -53,6 +63,8 @@ def summarize(reader: SessionReader) -> dict[str, Any]:
             frames += 1
             latencies_ms.append(message.data["latency_ms"])
             dropped_frames = message.data["dropped_frames"]
+            if closed_seen is None and message.data.get("loop_closed"):
+                closed_seen = message.data["frame"]
             continue
         frame = int(message.frame_id)
         if closed_at is None or frame < closed_at:
@@ -76,9 +88,14 @@ def summarize(reader: SessionReader) -> dict[str, Any]:
                 residuals_nm.append(weighted_rms(residual, message.array) * nm_per_rad)
 
     p50, p99 = np.percentile(latencies_ms, [50, 99]) if latencies_ms else (None, None)
+    actually_closed = end["closed_at"] if "closed_at" in end else closed_seen
+    if actually_closed is None:  # the run ended before the planned frame: nothing was closed-loop
+        strehls, residuals_nm, integrated = [], [], None
+    if "dropped_frames" in end:
+        dropped_frames = end["dropped_frames"]
     return {
         "frames": frames,
-        "closed_at": closed_at,
+        "closed_at": actually_closed,
         "r0_m": _metadata(reader, "r0_m"),
         "reconstructor": _metadata(reader, "reconstructor"),
         "gain": _metadata(reader, "gain"),
@@ -90,6 +107,10 @@ def summarize(reader: SessionReader) -> dict[str, Any]:
         "latency_ms_p99": _float(p99),
         "dropped_frames": dropped_frames,
         "truncated": reader.truncated,
+        "state": end.get("state", "unknown"),
+        "reason": end.get("reason", "the recording has no end state: it was cut short (crash, kill, power loss)"),
+        "faults": end.get("fault_counts", {}),
+        "damage": reader.damage_report(),
     }
 
 

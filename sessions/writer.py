@@ -29,6 +29,7 @@ interpreter importing numpy, mcap and protobuf). POSIX only.
 
 from __future__ import annotations
 
+import errno
 import json
 import mmap
 import os
@@ -58,6 +59,10 @@ _PICKLE = pickle.HIGHEST_PROTOCOL
 
 class SessionWriteError(RuntimeError):
     """Recording a session failed; the message names the file and the cause."""
+
+
+class SessionFileExists(SessionWriteError):
+    """``open()`` found the session file already there: another run's, never replaced."""
 
 
 @dataclass(frozen=True)
@@ -146,11 +151,17 @@ class SessionWriter:
         try:
             file = open(self.path, "xb")
         except FileExistsError:
-            raise SessionWriteError(f"{self.path}: file exists; record each session to a new file") from None
+            raise SessionFileExists(f"{self.path}: file exists; record each session to a new file") from None
         except OSError as exc:
             raise SessionWriteError(f"{self.path}: cannot create the session file ({exc.strerror})") from exc
-        with file:  # the writer process has its own descriptor of it
-            self._start(file.fileno())
+        try:
+            with file:  # the writer process has its own descriptor of it
+                self._start(file.fileno())
+        except BaseException:
+            # Nothing was recorded: a stub (0 bytes or a bare header) would only block the
+            # next run's name and read as a session that never ran.
+            os.unlink(self.path)
+            raise
         return self
 
     def _start(self, file_fd: int) -> None:
@@ -161,7 +172,15 @@ class SessionWriter:
         shared_fd = -1
         try:
             try:
-                shared_fd = _shared_memory(size)
+                try:
+                    shared_fd = _shared_memory(size)
+                except OSError as exc:
+                    if exc.errno != errno.EFBIG:
+                        raise
+                    raise SessionWriteError(f"{self.path}: the process's file-size limit (ulimit -f) is below the "
+                                            f"{size / 2**20:.0f} MiB shared-memory buffer of the recording, which "
+                                            "counts against it; raise the limit (ulimit -f unlimited) or record "
+                                            "with a smaller buffer_bytes") from None
                 self._shared = mmap.mmap(shared_fd, size)
                 self._view = memoryview(self._shared)
                 self._stats = self._view[:STATS_BYTES].cast("Q")
@@ -179,6 +198,8 @@ class SessionWriter:
         except BaseException as exc:  # EOFError: it exited before reporting; or a Ctrl-C while waiting
             code = self._shutdown()
             self._process = None  # as if never opened: close() has nothing to do
+            if isinstance(exc, SessionWriteError):
+                raise
             if isinstance(exc, EOFError):
                 raise SessionWriteError(f"{self.path}: the session writer process exited (code {code}) before "
                                         "writing the header; its error is on stderr") from None
@@ -314,6 +335,11 @@ class SessionWriter:
         topics = [item[1] for item in items]
         droppable = all(topic in self._droppable for topic in topics)
         return self._put(", ".join(topics), ("messages", log_time_ns, items), arrays, droppable, len(items))
+
+    def write_metadata(self, name: str, metadata: Mapping[str, Any]) -> bool:
+        """Queue an MCAP metadata record ``name`` (e.g. the end state, ``schemas.END_STATE``),
+        each value JSON-encoded as in the session metadata."""
+        return self._put(f"metadata {name}", ("metadata", name, _encode_metadata(metadata)), b"", False, 1)
 
     def attach(self, name: str, data: bytes, media_type: str, log_time_ns: int) -> bool:
         """Queue an attachment (e.g. the calibration file, ``psf_reference.npy``); one larger

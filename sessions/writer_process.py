@@ -8,8 +8,8 @@ session file. A record is its head's length (``_HEAD_LENGTH``), the head pickled
 8 bytes and the payload. Heads: ``(metadata, compression, chunk_size)`` for the first record,
 then ``("messages", log_time_ns, items)``, items being ``("image", topic, frame_id, encoding,
 height, width)`` (its pixels in the payload, each image 8-aligned after the one before) and
-``("json", topic, value)``, or ``("attachment", name, media_type, log_time_ns)`` (payload:
-its bytes).
+``("json", topic, value)``, ``("metadata", name, {key: JSON text})`` (no payload) or
+``("attachment", name, media_type, log_time_ns)`` (payload: its bytes).
 
 Here run the protobuf/JSON serialisation, chunk compression and file I/O. The first failure
 is sent back as ``("error", type name, message, pickled exception or None)``, then flagged
@@ -192,6 +192,10 @@ class _Session:
                     _, topic, value = item
                     data = json.dumps(jsonable(value), allow_nan=False, separators=(",", ":")).encode()
                     self._write_message(topic, log_time_ns, data)
+        elif kind == "metadata":
+            _, name, metadata = head
+            self._mcap.add_metadata(name, metadata)
+            self._file.flush()
         else:
             _, name, media_type, log_time_ns = head
             self._mcap.add_attachment(log_time_ns, log_time_ns, name, media_type, bytes(payload))

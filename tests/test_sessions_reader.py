@@ -137,17 +137,67 @@ def test_empty_non_mcap_missing_and_foreign_files_are_refused_with_the_file_name
     _assert_one_line_error(foreign, "no 'benchctl.session' metadata")
 
 
-@pytest.mark.parametrize("compression", ["zstd", "none"])
-def test_damaged_chunk_is_reported_as_a_read_error(tmp_path, compression):
-    path = tmp_path / "damaged.mcap"
-    _write_images(path, 10, compression)
+def _chunks(path: Path) -> list:
     with open(path, "rb") as file:
-        chunk = make_reader(file).get_summary().chunk_indexes[0]
+        return sorted(make_reader(file).get_summary().chunk_indexes, key=lambda c: c.chunk_start_offset)
+
+
+def _frames_by_chunk(chunks) -> list[list[int]]:
+    # _write_images stamps frame f at log time f, so a chunk holds its time range's frames.
+    return [list(range(c.message_start_time, c.message_end_time + 1)) for c in chunks]
+
+
+@pytest.mark.parametrize("compression", ["zstd", "none"])
+def test_a_damaged_chunk_is_skipped_and_every_other_chunk_read(tmp_path, compression):
+    path = tmp_path / "damaged.mcap"
+    _write_images(path, 40, compression)
+    chunks = _chunks(path)
     data = bytearray(path.read_bytes())
-    middle = chunk.chunk_start_offset + chunk.chunk_length // 2
+    middle = chunks[1].chunk_start_offset + chunks[1].chunk_length // 2
     data[middle:middle + 64] = bytes(64)  # the chunk CRC (or the decompressor) catches it
     path.write_bytes(bytes(data))
-    _assert_one_line_error(path, "corrupt MCAP data")
+    lost = _frames_by_chunk(chunks)[1]
+    with SessionReader(path) as reader:
+        frames = [int(m.frame_id) for m in reader.messages()]
+        report = reader.damage_report()
+    assert frames == [f for f in range(40) if f not in lost] and lost
+    assert list(reader.damaged) == [chunks[1].chunk_start_offset]
+    assert report.startswith("1 damaged part(s) skipped (at byte ") and "\n" not in report
+
+
+def test_a_damaged_summary_section_is_not_used_and_every_frame_is_read(tmp_path):
+    path = tmp_path / "summary.mcap"
+    _write_images(path, 40)
+    data = bytearray(path.read_bytes())
+    data_end = max(c.chunk_start_offset + c.chunk_length for c in _chunks(path))
+    rng = np.random.default_rng(3)
+    for offset in rng.choice(np.arange(data_end + 40, len(data) - 60), 10, replace=False):  # ten flipped bytes
+        data[offset] ^= 0xFF
+    path.write_bytes(bytes(data))
+    with SessionReader(path) as reader:
+        frames = [int(m.frame_id) for m in reader.messages()]
+        assert reader.summary_damaged and not reader.truncated
+        assert reader.attachments == {"calibration.npz": b"cal"}
+        counts = reader.topics()
+    assert frames == list(range(40)) and counts == {schemas.WFS_IMAGE: (schemas.IMAGE_SCHEMA_NAME, 40)}
+    assert "summary section is damaged" in reader.damage_report()
+
+
+def test_a_damaged_record_length_without_a_summary_resumes_at_the_next_chunk(tmp_path):
+    path = tmp_path / "length.mcap"
+    _write_images(path, 40)
+    chunks = _chunks(path)
+    data = bytearray(path.read_bytes())
+    cut = len(data) - 30  # the footer gone: no summary to find the chunks with
+    start = chunks[2].chunk_start_offset
+    data[start + 1:start + 9] = (2**40).to_bytes(8, "little")  # the chunk's length, nonsense now
+    path.write_bytes(bytes(data[:cut]))
+    lost = _frames_by_chunk(chunks)[2]
+    with SessionReader(path) as reader:
+        frames = [int(m.frame_id) for m in reader.messages()]
+        assert reader.truncated
+    assert frames == [f for f in range(40) if f not in lost]
+    assert start in reader.damaged
 
 
 def test_images_with_padded_rows_from_other_writers_are_unpadded(tmp_path):

@@ -8,13 +8,21 @@ is WFS grab start → SLM write done.
 Safety: when the loop is closed and the residual (simulated truth) grows past
 ``divergence_residual_ratio`` × its open-loop level, or the command norm past
 ``divergence_command_rad``, the loop opens, the SLM is flattened and the run ends as
-"diverged". Ctrl-C and device faults end the run cleanly: the recording is finalised and
-the SLM left flat by the bench's close().
+"diverged". A stop signal (``benchctl.loop.stop``: SIGINT, SIGTERM, SIGHUP) ends the run
+"interrupted" at the next frame boundary; a device fault ends it "fault"; in every case the
+SLM is flattened here and again by the bench's close().
+
+Faults are reported, never integrated silently: each camera timeout, device frame drop, stuck
+WFS frame (the same pixels as the previous frame although the SLM changed) and device error
+is one entry of ``LoopResult.faults`` with its frame number. A timed-out or stuck WFS frame
+holds the command; a timed-out science frame leaves that frame's Strehl unknown. Either
+camera tolerates ``max_consecutive_timeouts`` in a row (``on_camera_timeout="abort"``: none).
 """
 
 from __future__ import annotations
 
 import math
+import signal
 import time
 from dataclasses import dataclass, field
 
@@ -24,7 +32,7 @@ from benchctl.loop.controller import Integrator
 from benchctl.loop.truth import ModelGridTruth
 from benchctl.optics.psf import peak_strehl
 from benchctl.optics.pupil import weighted_rms
-from drivers.protocols import DeviceError, DeviceTimeout
+from drivers.protocols import DeviceDisconnected, DeviceError, DeviceTimeout
 from sessions.summary import INTEGRATION_FRAMES
 
 STAGES = ("grab", "preprocess", "estimate", "control", "slm_write", "science", "record")
@@ -49,11 +57,16 @@ class LoopSettings:
 
 @dataclass
 class LoopResult:
-    """How the run ended: ``state`` completed | diverged | interrupted | fault; ``reason`` says why."""
+    """How the run ended: ``state`` completed | diverged | interrupted | fault; ``reason`` says
+    why; ``signal`` the stop signal's name when interrupted by one; ``faults`` one dict per
+    fault seen: ``frame``, ``device`` (slm, wfs_camera, science_camera), ``kind`` (timeout,
+    dropped, stuck, error, disconnected, flatten_failed), ``detail``."""
 
     frames_run: int = 0
     state: str = "completed"
     reason: str = ""
+    signal: str | None = None
+    faults: list = field(default_factory=list)
     closed_at: int | None = None
     strehl: list = field(default_factory=list)
     residual_nm: list = field(default_factory=list)
@@ -73,14 +86,16 @@ class LoopExecutor:
     ``slm_modes``: calib.slm_modes.SLMModes; ``turbulence``: ``phase(frame, n_px)`` on the
     command grid or None (static bench aberrations only); ``psf_reference``: the
     diffraction-limited science image; ``truth``: ModelGridTruth where the bench is simulated;
-    ``recorder``: sessions.writer.SessionWriter or None; ``on_frame(k, telemetry)`` for progress.
+    ``recorder``: sessions.writer.SessionWriter or None; ``on_frame(k, telemetry)`` for progress;
+    ``stop``: benchctl.loop.stop.StopSignals or None.
     """
 
     def __init__(self, bench, preprocessor, reconstructor, slm_modes, settings: LoopSettings, psf_reference: np.ndarray,
                  turbulence=None, truth: ModelGridTruth | None = None, recorder=None, wavelength_m: float = 550e-9,
-                 on_frame=None):
+                 on_frame=None, stop=None):
         self.bench, self.pre, self.rec, self.modes, self.s = bench, preprocessor, reconstructor, slm_modes, settings
         self.turbulence, self.truth, self.recorder, self.on_frame = turbulence, truth, recorder, on_frame
+        self.stop = stop
         self.psf_reference = psf_reference.astype(np.float64)
         self.nm_per_rad = wavelength_m / (2 * math.pi) * 1e9
         self.controller = Integrator(slm_modes.n_modes, settings.gain, settings.leak, settings.clip_rad)
@@ -93,26 +108,39 @@ class LoopExecutor:
 
     def run(self) -> LoopResult:
         s, bench, result = self.s, self.bench, LoopResult()
-        closed, open_loop_rms, consecutive_timeouts = False, [], 0
+        closed, open_loop_rms = False, []
+        timeouts = {"wfs_camera": 0, "science_camera": 0}  # consecutive, per camera
+        faults = _FaultLog(result, bench.wfs_camera)
         turb = self._turbulence_grid(0)
         applied_grid = np.zeros_like(turb)  # correction phase now on the SLM (command grid)
+        stage = "slm_write"
         bench.slm.write(self.modes.to_slm(turb))
         wfs_frame = None
+        stuck = _StuckFrames()
         try:
             for k in range(s.frames):
+                name = self.stop.requested() if self.stop is not None else None
+                if name:
+                    result.state, result.signal = "interrupted", name
+                    result.reason = f"{name} received; the loop stopped before frame {k}"
+                    break
                 t = dict.fromkeys(STAGES, 0.0)
                 if k == s.close_at_frame:
                     closed, result.closed_at = True, k
                 t0 = time.perf_counter()
+                stage = "grab"
                 try:
                     wfs_frame = bench.wfs_camera.grab(s.camera_timeout_s)
-                    consecutive_timeouts = 0
+                    timeouts["wfs_camera"] = 0
                 except DeviceTimeout as exc:
                     result.dropped_frames += 1
-                    consecutive_timeouts += 1
-                    if s.on_camera_timeout == "abort" or consecutive_timeouts > s.max_consecutive_timeouts:
-                        result.state, result.reason = "fault", f"WFS camera timed out at frame {k}: {exc}"
+                    wfs_frame = None
+                    if self._timed_out(k, "wfs_camera", exc, timeouts, faults, result):
                         break
+                faults.drops(k)
+                if wfs_frame is not None and stuck.check(wfs_frame.data, turb + applied_grid):
+                    faults.add(k, "wfs_camera", "stuck", "the WFS frame repeats the previous one's pixels although "
+                               "the SLM changed; it is not used")
                     wfs_frame = None
                 t1 = time.perf_counter()
                 t["grab"] = t1 - t0
@@ -131,11 +159,18 @@ class LoopExecutor:
                 # What the cameras see now: turbulence k + correction written last frame.
                 seen_grid = turb + applied_grid
                 t4 = time.perf_counter()
-                science = bench.science_camera.grab(s.camera_timeout_s)
+                stage = "science"
+                try:
+                    science = bench.science_camera.grab(s.camera_timeout_s)
+                    timeouts["science_camera"] = 0
+                except DeviceTimeout as exc:
+                    science = None
+                    if self._timed_out(k, "science_camera", exc, timeouts, faults, result):
+                        break
                 t5 = time.perf_counter()
                 t["science"] = t5 - t4
-                strehl = peak_strehl(science.data, self.psf_reference)
-                if closed and k - result.closed_at < INTEGRATION_FRAMES:
+                strehl = peak_strehl(science.data, self.psf_reference) if science is not None else None
+                if science is not None and closed and k - result.closed_at < INTEGRATION_FRAMES:
                     data = science.data.astype(np.float64)
                     result.integrated_science = data if result.integrated_science is None else result.integrated_science + data
                     result.integrated_frames += 1
@@ -154,6 +189,7 @@ class LoopExecutor:
 
                 # Next SLM state: turbulence k+1 plus the new command.
                 t6 = time.perf_counter()
+                stage = "slm_write"
                 applied_grid = self.modes.grid_phase(command)
                 turb = self._turbulence_grid(k + 1)
                 bench.slm.write(self.modes.to_slm(turb + applied_grid))
@@ -166,6 +202,7 @@ class LoopExecutor:
                              "timings_ms": {}, "latency_ms": latency_ms,
                              "dropped_frames": result.dropped_frames + bench.wfs_camera.stats.drops,
                              "command_norm_rad": command_norm}
+                stage = "record"
                 if self.recorder is not None:
                     self._record(k, wfs_frame, science, estimate, command, turb_model, residual_model, weight, telemetry, t)
                 t["record"] = time.perf_counter() - t7
@@ -185,19 +222,40 @@ class LoopExecutor:
                     self.controller.reset()
                     bench.slm.safe_state()
                     break
-        except KeyboardInterrupt:
-            result.state, result.reason = "interrupted", f"interrupted by the user at frame {result.frames_run}"
+        except KeyboardInterrupt as exc:  # a Ctrl-C without StopSignals, or a second signal the loop did not see
+            signum = getattr(exc, "signum", None)
+            result.signal = signal.Signals(signum).name if signum else "SIGINT"
+            result.state = "interrupted"
+            result.reason = f"{result.signal} received; the loop stopped during frame {result.frames_run}"
         except DeviceError as exc:
+            device = _STAGE_DEVICE.get(stage, "unknown device")
+            kind = "disconnected" if isinstance(exc, DeviceDisconnected) else "error"
+            faults.add(result.frames_run, device, kind, str(exc))
             result.state, result.reason = "fault", f"device fault at frame {result.frames_run}: {exc}"
         finally:
+            if self.stop is not None:
+                self.stop.shutting_down()
             try:
                 bench.slm.safe_state()
-            except DeviceError:
-                pass  # the bench's close() tries again; the fault is already the result
+            except DeviceError as exc:
+                # The bench's close() tries again; the fault is already the result.
+                faults.add(result.frames_run, "slm", "flatten_failed", f"flattening the SLM failed: {exc}")
+        faults.drops(result.frames_run)
         result.dropped_frames += bench.wfs_camera.stats.drops
         if open_loop_rms:
             result.open_loop_residual_nm = float(np.mean(open_loop_rms))
         return result
+
+    def _timed_out(self, k, device, exc, timeouts, faults, result) -> bool:
+        """Count a camera timeout; True when it ends the run (too many in a row, or "abort")."""
+        timeouts[device] += 1
+        faults.add(k, device, "timeout", str(exc))
+        if self.s.on_camera_timeout == "abort" or timeouts[device] > self.s.max_consecutive_timeouts:
+            what = "WFS" if device == "wfs_camera" else "science"
+            result.state = "fault"
+            result.reason = f"{what} camera timed out at frame {k} ({timeouts[device]} in a row): {exc}"
+            return True
+        return False
 
     def _diverged(self, k, closed, residual_nm, turbulence_nm, command_norm, result) -> str:
         # The residual is compared with this frame's turbulence, not with the open-loop mean:
@@ -220,7 +278,7 @@ class LoopExecutor:
         # One record for the frame's essential topics; the decimated SLM levels on their own,
         # so that back-pressure can drop them alone.
         rec, now, frame_id = self.recorder, time.time_ns(), str(k)
-        images = [("/science/image", science.data, frame_id)]
+        images = [("/science/image", science.data, frame_id)] if science is not None else []
         if wfs_frame is not None:
             images.insert(0, ("/wfs/image", wfs_frame.data, frame_id))
         if turb_model is not None:
@@ -234,3 +292,46 @@ class LoopExecutor:
         if k % self.s.slm_phase_every == 0:
             levels = self.bench.slm.levels[self.bench.slm.pupil_slices]
             rec.write_image("/slm/phase", levels, now, frame_id)
+
+
+_STAGE_DEVICE = {"grab": "wfs_camera", "science": "science_camera", "slm_write": "slm"}
+
+
+class _FaultLog:
+    """Appends faults to ``result.faults``; ``drops(k)`` turns the WFS camera's frame-id gaps
+    since the last call into one "dropped" entry at frame ``k``."""
+
+    def __init__(self, result: LoopResult, wfs_camera):
+        self.result, self.camera, self._drops = result, wfs_camera, wfs_camera.stats.drops
+
+    def add(self, frame: int, device: str, kind: str, detail: str) -> None:
+        self.result.faults.append({"frame": frame, "device": device, "kind": kind, "detail": detail})
+
+    def drops(self, frame: int) -> None:
+        drops = self.camera.stats.drops
+        if drops > self._drops:
+            self.add(frame, "wfs_camera", "dropped", f"{drops - self._drops} device frame(s) skipped (frame id gap)")
+            self._drops = drops
+
+
+class _StuckFrames:
+    """A WFS frame is stuck when its pixels equal the previous frame's although the SLM phase
+    changed in each of the two writes before it: a camera that keeps delivering an old
+    buffer. (With the phase unchanged, a noiseless twin repeats its image legitimately; two
+    changes make it robust to a frame of SLM latency.) Rows are compared on a 1-in-8 sample,
+    copied, since a driver may reuse its buffer."""
+
+    ROWS = 8
+
+    def __init__(self):
+        self._rows: np.ndarray | None = None
+        self._phases: list[np.ndarray] = []  # the last two SLM phases written before a grab
+
+    def check(self, data: np.ndarray, phase_before_grab: np.ndarray) -> bool:
+        rows = np.array(data[:: self.ROWS])
+        self._phases = (self._phases + [phase_before_grab])[-3:]
+        changed = len(self._phases) == 3 and not (np.array_equal(self._phases[0], self._phases[1])
+                                                   or np.array_equal(self._phases[1], self._phases[2]))
+        repeated = self._rows is not None and np.array_equal(rows, self._rows)
+        self._rows = rows
+        return bool(changed and repeated)

@@ -50,7 +50,7 @@ def _parse(value: object, units: dict[str, float], default_unit: str, what: str)
     example = f"'1{default_unit}'"
     # numbers.Real takes numpy scalars too; bool is an int to Python but never a quantity.
     if isinstance(value, numbers.Real) and not isinstance(value, bool):
-        return float(value) * units[default_unit]
+        return _finite(float(value) * units[default_unit], value, what)
     if not isinstance(value, str):
         raise UnitError(f"{what}: expected a number or a string like {example}, got {value!r}")
     match = _QUANTITY.match(value)
@@ -62,7 +62,14 @@ def _parse(value: object, units: dict[str, float], default_unit: str, what: str)
         near = [name for name in units if name.lower() == unit.replace(" ", "").lower()]
         hint = f" (m is milli, M is mega: did you mean {near[0]!r}?)" if near else ""
         raise UnitError(f"{what}: unknown unit {unit!r} in {value!r}; use one of {', '.join(units)}{hint}")
-    return number * scale
+    return _finite(number * scale, value, what)
+
+
+def _finite(result: float, value: object, what: str) -> float:
+    # float("1e400") is inf: a quantity too large for a double is no quantity at all.
+    if not math.isfinite(result):
+        raise UnitError(f"{what}: {value!r} is not a finite number; write an ordinary value, e.g. '6cm'")
+    return result
 
 
 def parse_length_m(value: object) -> float:
@@ -112,9 +119,11 @@ def parse_list(value: object, item_parser) -> list[float]:
     return [item_parser(value)]
 
 
-def argparse_type(item_parser, positive: bool = False):
+def argparse_type(item_parser, positive: bool = False, bare_max: float | None = None):
     """An argparse ``type=`` from a parser above (``--r0 6cm`` → 0.06), its errors reported as
-    argparse usage errors with this module's message; ``positive`` also rejects values <= 0."""
+    argparse usage errors with this module's message; ``positive`` also rejects values <= 0;
+    ``bare_max`` rejects a number written without a unit above it (``--r0 6`` is 6 m, most
+    likely a forgotten ``cm``: a unit says it was meant)."""
     from argparse import ArgumentTypeError
 
     def parse(text: str) -> float:
@@ -124,6 +133,10 @@ def argparse_type(item_parser, positive: bool = False):
             raise ArgumentTypeError(str(exc)) from None
         if positive and not value > 0:
             raise ArgumentTypeError(f"must be positive, got {text!r}")
+        match = _QUANTITY.match(text)
+        if bare_max is not None and match and not match.group(2) and value > bare_max:
+            raise ArgumentTypeError(f"{text!r} without a unit is {value:g} in SI units, above {bare_max:g}; "
+                                    f"write the unit to mean it (e.g. '{text}cm' or '{text}m')")
         return value
 
     return parse
@@ -147,6 +160,8 @@ def whole_number(minimum: int):
             value = int(text)
         except ValueError:
             raise ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+        if value > 2**53:  # beyond any count of frames or modes, and past exact floats
+            raise ArgumentTypeError(f"{value} is too large; give at most {2**53}")
         if value < minimum:
             raise ArgumentTypeError(f"must be at least {minimum}, got {value}")
         return value
@@ -163,7 +178,7 @@ def number_in(lo: float, hi: float):
             value = float(text)
         except ValueError:
             raise ArgumentTypeError(f"expected a number, got {text!r}") from None
-        if not lo <= value <= hi:
+        if not lo <= value <= hi:  # NaN and inf fail this too
             raise ArgumentTypeError(f"must be in [{lo}, {hi}], got {value}")
         return value
 

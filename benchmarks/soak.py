@@ -1,0 +1,264 @@
+"""Soak: many thousand recorded closed-loop frames on the simulated bench with every fault the
+twins can inject, and nothing lost beyond the faults.
+
+    python benchmarks/soak.py                    # 20 000 frames (sessions of 2500)
+    python benchmarks/soak.py --frames 600 --session-frames 300 --out /tmp/soak.json   # the CI form
+
+Faults are drawn from a seeded generator at configured rates per loop frame: WFS timeouts,
+WFS stuck frames, science timeouts, WFS device frame drops (every n-th frame id), SLM write
+errors, SLM disconnects. A write error or a disconnect ends the session ("fault", SLM flat,
+recording finalised), and the next session opens the devices again: the reconnect. Each
+session records an MCAP file, read back afterwards.
+
+Per session and in total: frames produced (the loop's) against frames recorded (telemetry
+messages and WFS images read back from the file), faults injected (from the drawn schedule,
+counted over the frames the session reached) against faults reported (the end-state record
+in the recording), messages the recorder dropped. Over time: loop rate and latency p99 per
+window of frames, and the resident memory of every process (the loop's, the recording
+writer's) sampled as the run goes. Nothing here is asserted; ``tests/test_soak.py`` runs the
+short form and asserts the accounting. JSON: benchmarks/results/soak.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from _common import RESULTS_DIR, format_table, machine_description, write_json  # noqa: E402
+
+# Grabs and writes the twins count before loop frame 0 (drivers.sim.faults numbers them from
+# open()): the registration check takes 1 settle + 10 reference WFS frames and writes one
+# flat; the SLM's write 0 is open()'s flat, write 2 the first turbulence frame. So loop frame
+# k is WFS grab k + 12, science grab k + 1, and ends with SLM write k + 3.
+PRE_LOOP_WFS_GRABS = 11
+PRE_LOOP_SLM_WRITES = 3
+
+DEFAULT_RATES = {  # per loop frame
+    "wfs_timeout": 2e-3, "wfs_stuck": 2e-3, "science_timeout": 1e-3, "slm_write_error": 1e-4,
+    "slm_disconnect": 5e-5,
+}
+DROP_EVERY = 997  # the WFS twin skips every n-th device frame id
+
+
+def schedule(rng: np.random.Generator, frames: int, rates: dict[str, float]) -> dict[str, list[int]]:
+    """Loop frames at which each fault fires (sorted, at most one fault per frame and device)."""
+    drawn = {kind: sorted(int(k) for k in np.flatnonzero(rng.random(frames) < rate)) for kind, rate in rates.items()}
+    # One WFS fault per frame: a stuck grab that also times out is one fault, not two.
+    drawn["wfs_stuck"] = [k for k in drawn["wfs_stuck"] if k not in set(drawn["wfs_timeout"]) and k > 0]
+    return drawn
+
+
+def session_config(folder: Path, index: int, faults: dict[str, list[int]]) -> Path:
+    import yaml
+    from importlib.resources import files
+
+    config = yaml.safe_load((files("benchctl") / "configs" / "sim.yaml").read_text())
+    slm_writes = [k + PRE_LOOP_SLM_WRITES for k in faults["slm_write_error"]]
+    disconnects = [k + PRE_LOOP_SLM_WRITES for k in faults["slm_disconnect"]]
+    config["slm"]["settings"]["faults"] = {"write_error_at_writes": slm_writes,
+                                           "disconnect_at_write": disconnects[0] if disconnects else None}
+    config["wfs_camera"]["settings"]["faults"] = {
+        "timeout_at_frames": [k + PRE_LOOP_WFS_GRABS + 1 for k in faults["wfs_timeout"]],
+        "stuck_at_frames": [k + PRE_LOOP_WFS_GRABS + 1 for k in faults["wfs_stuck"]],
+        "drop_every": DROP_EVERY}
+    config["science_camera"]["settings"]["faults"] = {"timeout_at_frames": [k + 1 for k in faults["science_timeout"]]}
+    path = folder / f"soak-{index}.yaml"
+    path.write_text(yaml.safe_dump(config))
+    return path
+
+
+def expected_drops(delivered_before: int, delivered_total: int, every: int) -> int:
+    """Device frame ids the WFS twin skips while delivering frames delivered_before+1 ...
+    delivered_total: it skips id n·every, so ids run one ahead per skip (independent count)."""
+    def skipped(delivered: int) -> int:
+        frame_id, skips = 0, 0
+        for _ in range(delivered):
+            frame_id += 1
+            if frame_id % every == 0:
+                frame_id += 1
+                skips += 1
+        return skips
+
+    return skipped(delivered_total) - skipped(delivered_before)
+
+
+def rss_mib(pid: int) -> float | None:
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        return None
+    return None
+
+
+def children(pid: int) -> list[int]:
+    try:
+        return [int(p) for p in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
+    except OSError:
+        return []
+
+
+def injected_counts(faults: dict[str, list[int]], frames_run: int) -> dict[str, int]:
+    """Faults of the schedule that fired within the frames a session ran. An SLM fault ends
+    the session during the frame it fires in, so that frame is not finished but counted."""
+    reached = frames_run + 1
+    counts = {"wfs_camera timeout": sum(k < reached for k in faults["wfs_timeout"]),
+              "wfs_camera stuck": sum(k < reached for k in faults["wfs_stuck"]),
+              "science_camera timeout": sum(k < reached for k in faults["science_timeout"]),
+              "slm error": sum(k < reached for k in faults["slm_write_error"]),
+              "slm disconnected": int(any(k < reached for k in faults["slm_disconnect"][:1]))}
+    return {key: n for key, n in counts.items() if n}
+
+
+def run_soak(total_frames: int, session_frames: int, rates: dict[str, float], seed: int, window: int,
+             folder: Path, log=print) -> dict:
+    from benchctl.calibrate import calibrate_bench
+    from benchctl.closed_loop_session import LoopRequest, run_session
+    from benchctl.config import load_config
+    from sessions.reader import SessionReader
+
+    os.chdir(folder)
+    calibration = calibrate_bench(load_config(None), plots=False, log=lambda *a: None)
+    rng = np.random.default_rng(seed)
+    sessions, samples, windows = [], [], []
+    done, started = 0, time.perf_counter()
+    while done < total_frames:
+        frames = min(session_frames, total_frames - done)
+        faults = schedule(rng, frames, rates)
+        config = session_config(folder, len(sessions), faults)
+        window_times: list[float] = []
+        window_latency: list[float] = []
+
+        def on_frame(k, telemetry):
+            window_times.append(time.perf_counter())
+            window_latency.append(telemetry["latency_ms"])
+            if len(window_times) == window:
+                span = window_times[-1] - window_times[0]
+                windows.append({"frame": done + k + 1, "rate_hz": (window - 1) / span if span > 0 else None,
+                                "latency_ms_p99": float(np.percentile(window_latency, 99))})
+                window_times.clear()
+                window_latency.clear()
+            if k % window == 0:
+                loop_pid = os.getpid()
+                writers = children(loop_pid)
+                samples.append({"frame": done + k, "loop_rss_mib": rss_mib(loop_pid),
+                                "writer_rss_mib": sum(filter(None, (rss_mib(p) for p in writers))) or None})
+
+        lines: list[str] = []
+        outcome = run_session(LoopRequest(r0_550_m=0.1, config=config, calibration=calibration, frames=frames,
+                                          close_at=min(50, frames - 1)), log=lines.append, on_frame=on_frame)
+        result = outcome.result
+        with SessionReader(outcome.path) as reader:
+            counts = {topic: n for topic, (_, n) in reader.topics().items()}
+            reported = dict(reader.end_state["fault_counts"])
+        delivered_before = PRE_LOOP_WFS_GRABS
+        grabs_run = result.frames_run + (1 if result.state == "fault" else 0)
+        wfs_timeouts = sum(k < grabs_run for k in faults["wfs_timeout"])
+        delivered = PRE_LOOP_WFS_GRABS + grabs_run - wfs_timeouts
+        injected = injected_counts(faults, result.frames_run)
+        drops = expected_drops(delivered_before, delivered, DROP_EVERY)
+        if drops:
+            injected["wfs_camera dropped"] = drops
+        dropped_reported = sum(int(f["detail"].split()[0]) for f in result.faults if f["kind"] == "dropped")
+        # A lost SLM also fails the executor's flattening: a consequence, not a fault injected.
+        reported_by_kind = {k: v for k, v in reported.items() if k not in ("wfs_camera dropped", "slm flatten_failed")}
+        if dropped_reported:
+            reported_by_kind["wfs_camera dropped"] = dropped_reported
+        recording_lost = [line for line in lines if "dropped" in line and "recording" in line]
+        sessions.append({
+            "session": len(sessions), "state": result.state, "frames_produced": result.frames_run,
+            "telemetry_recorded": counts.get("/loop/telemetry", 0), "wfs_images_recorded": counts.get("/wfs/image", 0),
+            "wfs_images_expected": result.frames_run - injected.get("wfs_camera timeout", 0)
+            - injected.get("wfs_camera stuck", 0),
+            "faults_injected": injected, "faults_reported": reported_by_kind,
+            "recorder_dropped_messages": len(recording_lost), "file_mib": outcome.path.stat().st_size / 2**20,
+        })
+        log(f"session {len(sessions) - 1}: {result.state} after {result.frames_run} frames; injected {injected}, "
+            f"reported {reported_by_kind}")
+        outcome.path.unlink()  # ~1 GB per 2500 frames: read back, then freed
+        done += max(result.frames_run, 1)
+    elapsed = time.perf_counter() - started
+    totals = {
+        "frames_produced": sum(s["frames_produced"] for s in sessions),
+        "telemetry_recorded": sum(s["telemetry_recorded"] for s in sessions),
+        "wfs_images_recorded": sum(s["wfs_images_recorded"] for s in sessions),
+        "wfs_images_expected": sum(s["wfs_images_expected"] for s in sessions),
+        "faults_injected": _sum_counts(s["faults_injected"] for s in sessions),
+        "faults_reported": _sum_counts(s["faults_reported"] for s in sessions),
+        "sessions": len(sessions), "sessions_ended_by_slm_fault": sum(s["state"] == "fault" for s in sessions),
+        "recorder_dropped_messages": sum(s["recorder_dropped_messages"] for s in sessions),
+        "wall_s": elapsed,
+    }
+    return {"totals": totals, "sessions": sessions, "windows": windows, "memory": samples}
+
+
+def _sum_counts(counts) -> dict[str, int]:
+    total: dict[str, int] = {}
+    for c in counts:
+        for key, n in c.items():
+            total[key] = total.get(key, 0) + n
+    return dict(sorted(total.items()))
+
+
+def growth(samples: list[dict], key: str) -> float | None:
+    """Resident memory of the last quarter of samples minus that of the second, MiB (the first
+    quarter holds the start-up: imports, the first calibration's caches)."""
+    values = [s[key] for s in samples if s.get(key) is not None]
+    if len(values) < 8:
+        return None
+    quarter = len(values) // 4
+    return float(np.median(values[-quarter:]) - np.median(values[quarter:2 * quarter]))
+
+
+def main(argv: list[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--frames", type=int, default=20_000)
+    parser.add_argument("--session-frames", type=int, default=2500)
+    parser.add_argument("--window", type=int, default=250, help="frames per rate/latency/memory sample")
+    parser.add_argument("--seed", type=int, default=11)
+    parser.add_argument("--out", type=Path, default=RESULTS_DIR / "soak.json")
+    for kind, rate in DEFAULT_RATES.items():
+        parser.add_argument(f"--{kind.replace('_', '-')}-rate", type=float, default=rate, dest=kind,
+                            help=f"{kind} per loop frame (default {rate:g})")
+    args = parser.parse_args(argv)
+    rates = {kind: getattr(args, kind) for kind in DEFAULT_RATES}
+    machine = machine_description()
+    with tempfile.TemporaryDirectory(prefix="benchctl-soak-") as folder:
+        here = Path.cwd()
+        try:
+            results = run_soak(args.frames, args.session_frames, rates, args.seed, args.window, Path(folder))
+        finally:
+            os.chdir(here)
+    results["memory_growth_mib"] = {"loop": growth(results["memory"], "loop_rss_mib"),
+                                    "writer": growth(results["memory"], "writer_rss_mib")}
+    totals = results["totals"]
+    print(format_table([totals], [("frames_produced", "frames"), ("telemetry_recorded", "telemetry rec."),
+                                  ("wfs_images_recorded", "WFS images rec."), ("wfs_images_expected", "expected"),
+                                  ("sessions", "sessions"), ("sessions_ended_by_slm_fault", "ended by SLM"),
+                                  ("recorder_dropped_messages", "rec. drops"), ("wall_s", "wall s")]))
+    kinds = sorted(set(totals["faults_injected"]) | set(totals["faults_reported"]))
+    print(format_table([{"kind": k, "injected": totals["faults_injected"].get(k, 0),
+                         "reported": totals["faults_reported"].get(k, 0)} for k in kinds],
+                       [("kind", "fault"), ("injected", "injected"), ("reported", "reported")]))
+    print(format_table(results["windows"][:: max(1, len(results["windows"]) // 10)],
+                       [("frame", "frame"), ("rate_hz", "frames/s"), ("latency_ms_p99", "latency p99 ms")]))
+    print(f"memory growth (second to last quarter): loop {results['memory_growth_mib']['loop']} MiB, "
+          f"writer {results['memory_growth_mib']['writer']} MiB")
+    write_json(args.out, "soak", results, settings={"frames": args.frames, "session_frames": args.session_frames,
+                                                    "rates_per_frame": rates, "drop_every": DROP_EVERY,
+                                                    "seed": args.seed, "window": args.window}, machine=machine)
+    print(f"wrote {args.out}")
+    return results
+
+
+if __name__ == "__main__":
+    main()

@@ -12,11 +12,19 @@ from benchctl.optics.units import argparse_type, parse_phase_rad, whole_number
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", metavar="FILE", help="bench config (default: the packaged sim.yaml)")
-    parser.add_argument("--modes", type=whole_number(1), help="Noll modes j = 2 .. modes+1 (default: the config's, 209)")
-    parser.add_argument("--amplitude", type=argparse_type(parse_phase_rad, positive=True), metavar="PHASE",
-                        help="push-pull amplitude per mode: 0.1rad, 0.1 (default: the config's)")
+    parser.add_argument(
+        "--modes", type=whole_number(1), help="Noll modes j = 2 .. modes+1 (default: the config's, 209)"
+    )
+    parser.add_argument(
+        "--amplitude",
+        type=argparse_type(parse_phase_rad, positive=True),
+        metavar="PHASE",
+        help="push-pull amplitude per mode: 0.1rad, 0.1 (default: the config's)",
+    )
     parser.add_argument("--averages", type=whole_number(1), help="frames averaged per push and per pull")
-    parser.add_argument("--out", type=Path, metavar="FILE", help="calibration file (default: <data_dir>/calibrations/<id>.npz)")
+    parser.add_argument(
+        "--out", type=Path, metavar="FILE", help="calibration file (default: <data_dir>/calibrations/<id>.npz)"
+    )
     parser.add_argument("--force", action="store_true", help="replace --out (and its plots) if it exists")
     parser.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
 
@@ -32,8 +40,9 @@ def plots_folder(path: Path) -> Path:
     return path.parent / f"{path.stem}-plots"
 
 
-def calibrate_bench(loaded, out: Path | None = None, plots: bool = True, log=print, force: bool = False,
-                    **overrides) -> Path:
+def calibrate_bench(
+    loaded, out: Path | None = None, plots: bool = True, log=print, force: bool = False, **overrides
+) -> Path:
     """Calibrate the bench of ``loaded`` and save the file; returns its path. ``out`` (and its
     plots folder) is checked before the calibration starts: an existing file is refused
     unless ``force``."""
@@ -50,8 +59,10 @@ def calibrate_bench(loaded, out: Path | None = None, plots: bool = True, log=pri
             raise ValueError(f"--out {out}: a calibration file is an .npz; give a name ending in .npz")
         check_new(out, force, "calibration file")
         if plots and plots_folder(out).exists() and not force:
-            raise OutputExistsError(f"{plots_folder(out)}: exists (the plots of {out}); choose another --out, "
-                                    "pass --no-plots, or --force to replace them")
+            raise OutputExistsError(
+                f"{plots_folder(out)}: exists (the plots of {out}); choose another --out, "
+                "pass --no-plots, or --force to replace them"
+            )
     started = time.perf_counter()
     with open_bench(loaded) as bench:
         cal = calibrate(bench, plan, progress=lambda n: progress_bar(n, "push-pull"), log=log)
@@ -59,8 +70,10 @@ def calibrate_bench(loaded, out: Path | None = None, plots: bool = True, log=pri
     cal.save(path, force=force)
     m = cal.metadata
     log(f"calibration written to {path}")
-    log(f"  valid pixels {m['n_valid']}, modes {m['n_modes']} ({m['modes_kept']} kept, {m['method']}), "
-        f"condition number {m['condition_number']:.1f}, {time.perf_counter() - started:.1f} s")
+    log(
+        f"  valid pixels {m['n_valid']}, modes {m['n_modes']} ({m['modes_kept']} kept, {m['method']}), "
+        f"condition number {m['condition_number']:.1f}, {time.perf_counter() - started:.1f} s"
+    )
     if plots:
         from benchctl.calibration_plots import write_calibration_plots
 
@@ -75,6 +88,13 @@ def run(args: argparse.Namespace) -> int:
     loaded = load_config(args.config)
     for warning in loaded.warnings:
         print(f"benchctl: warning: {warning}")
-    calibrate_bench(loaded, args.out, plots=not args.no_plots, n_modes=args.modes, amplitude_rad=args.amplitude,
-                    averages=args.averages, force=args.force)
+    calibrate_bench(
+        loaded,
+        args.out,
+        plots=not args.no_plots,
+        n_modes=args.modes,
+        amplitude_rad=args.amplitude,
+        averages=args.averages,
+        force=args.force,
+    )
     return 0

@@ -10,10 +10,11 @@ and one line in ``COMMANDS`` below: ``Command(name, "package.module[:object]", s
 (torch, cv2, matplotlib, scipy) stay out of it; only the chosen command's module is imported.
 
 A command reports an expected failure by raising: ``ValueError`` (bad input, usage or config:
-exit 2; ``ConfigError`` and ``UnitError`` are ValueErrors), ``FileNotFoundError`` or
-``UnknownDriverError``, or an output that exists or is a folder (exit 2), an ``OSError``, ``DriverLoadError`` or a ``RuntimeError``
-defined in benchctl's packages, such as ``DeviceError`` (exit 1). Each becomes one line,
-``benchctl: error: ...``, with no traceback; anything else is a bug and keeps its traceback.
+exit 2; ``ConfigError`` and ``UnitError`` are ValueErrors), ``FileNotFoundError``,
+``UnknownDriverError``, or an output that exists or is a folder (exit 2), an ``OSError``,
+``DriverLoadError`` or a ``RuntimeError`` defined in benchctl's packages, such as
+``DeviceError`` (exit 1). Each becomes one line, ``benchctl: error: ...``, with no traceback;
+anything else is a bug and keeps its traceback.
 """
 
 from __future__ import annotations
@@ -66,8 +67,11 @@ class DriversCommand:
     @staticmethod
     def add_arguments(parser: argparse.ArgumentParser) -> None:
         actions = parser.add_subparsers(dest="action", metavar="ACTION", required=True)
-        actions.add_parser("list", help="list installed drivers (imports each, opens none)",
-                           description="List the drivers installed in entry-point group benchctl.drivers.")
+        actions.add_parser(
+            "list",
+            help="list installed drivers (imports each, opens none)",
+            description="List the drivers installed in entry-point group benchctl.drivers.",
+        )
 
     @staticmethod
     def run(args: argparse.Namespace) -> int:
@@ -82,12 +86,14 @@ class DriversCommand:
                 broken += 1
                 rows.append((name, "?", info.distribution, f"BROKEN: {exc}"))
         if len(rows) == 1:
-            print("benchctl: error: no drivers installed; install benchctl (pip install -e .) for the simulated "
-                  "ones", file=sys.stderr)
+            print(
+                "benchctl: error: no drivers installed; install benchctl (pip install -e .) for the simulated ones",
+                file=sys.stderr,
+            )
             return 1
         widths = [max(len(row[i]) for row in rows) for i in range(3)]
         for row in rows:
-            print("  ".join(cell.ljust(width) for cell, width in zip(row, widths)) + "  " + row[3])
+            print("  ".join(cell.ljust(width) for cell, width in zip(row[:3], widths, strict=True)) + "  " + row[3])
         return 1 if broken else 0
 
 
@@ -97,13 +103,17 @@ class ConfigCommand:
     @staticmethod
     def add_arguments(parser: argparse.ArgumentParser) -> None:
         actions = parser.add_subparsers(dest="action", metavar="ACTION", required=True)
-        validate = actions.add_parser("validate", help="check a bench config without opening any device",
-                                      description="Check a bench config, its drivers' settings and its simulation "
-                                                  "section; no device is opened.")
+        validate = actions.add_parser(
+            "validate",
+            help="check a bench config without opening any device",
+            description="Check a bench config, its drivers' settings and its simulation section; no device is opened.",
+        )
         validate.add_argument("file", metavar="FILE", help="bench config (.yaml)")
-        show = actions.add_parser("show", help="print a bench config as YAML with every default filled in",
-                                  description="Print the validated config as YAML, defaults filled in and "
-                                              "paths resolved.")
+        show = actions.add_parser(
+            "show",
+            help="print a bench config as YAML with every default filled in",
+            description="Print the validated config as YAML, defaults filled in and paths resolved.",
+        )
         show.add_argument("file", metavar="FILE", nargs="?", help="bench config (default: the packaged sim.yaml)")
 
     @staticmethod
@@ -154,8 +164,9 @@ def _exit_status(exc: BaseException) -> int | None:
     """2 for bad input, 1 for a failure while running, None for a bug (see the module docstring)."""
     from drivers.registry import DriverLoadError, UnknownDriverError
 
-    if isinstance(exc, (ValueError, FileNotFoundError, FileExistsError, IsADirectoryError, NotADirectoryError,
-                        UnknownDriverError)):
+    if isinstance(
+        exc, (ValueError, FileNotFoundError, FileExistsError, IsADirectoryError, NotADirectoryError, UnknownDriverError)
+    ):
         return 2
     ours = type(exc).__module__.split(".")[0] in OUR_PACKAGES
     if isinstance(exc, (OSError, DriverLoadError)) or (isinstance(exc, RuntimeError) and ours):

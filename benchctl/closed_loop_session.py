@@ -14,8 +14,8 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from benchctl.calibration_store import check_made_for, data_dir, find_calibration, plan_from_config
-from benchctl.files import check_new, publish
 from benchctl.config import LoadedConfig, load_config, open_bench
+from benchctl.files import check_new, publish
 from benchctl.loop.executor import LoopExecutor, LoopResult, LoopSettings
 from benchctl.loop.stop import StopSignals
 from benchctl.loop.truth import ModelGridTruth
@@ -100,8 +100,10 @@ def _resolve_calibration(loaded, request, bench, plan, log) -> Path | None:
     if found is not None:
         return found
     if loaded.config.simulation is None:
-        raise CalibrationError("no calibration for this bench under "
-                               f"{data_dir(loaded) / 'calibrations'}; run 'benchctl calibrate --config ...' first")
+        raise CalibrationError(
+            "no calibration for this bench under "
+            f"{data_dir(loaded) / 'calibrations'}; run 'benchctl calibrate --config ...' first"
+        )
     return None
 
 
@@ -129,8 +131,10 @@ def _run_session(request: LoopRequest, log, progress: bool, on_frame, stop: Stop
     frames = request.frames or lc.frames
     close_at = lc.close_at_frame if request.close_at is None else request.close_at
     if close_at >= frames:
-        raise ValueError(f"the loop closes at frame {close_at} but the run has {frames} frames (0 .. {frames - 1}), "
-                         "so it would never close; give --close-at below --frames")
+        raise ValueError(
+            f"the loop closes at frame {close_at} but the run has {frames} frames (0 .. {frames - 1}), "
+            "so it would never close; give --close-at below --frames"
+        )
     if request.record and request.out is not None:
         if request.out.suffix != ".mcap":
             raise ValueError(f"--out {request.out}: a recording is an .mcap file; give a name ending in .mcap")
@@ -139,9 +143,17 @@ def _run_session(request: LoopRequest, log, progress: bool, on_frame, stop: Stop
     directions = lc.wind_directions_deg if len(lc.wind_directions_deg) == len(wind) else [0.0] * len(wind)
     rate = request.rate_hz or lc.rate_hz
     seed = request.seed if request.seed is not None else int((cfg.simulation or {}).get("seed", 0))
-    spec = TurbulenceSpec(r0_550_m=request.r0_550_m, wavelength_m=cfg.telescope.wavelength_m,
-                          diameter_m=cfg.telescope.diameter_m, wind_speeds_m_s=tuple(wind),
-                          wind_directions_deg=tuple(directions), L0_m=lc.L0_m, rate_hz=rate, frames=frames, seed=seed)
+    spec = TurbulenceSpec(
+        r0_550_m=request.r0_550_m,
+        wavelength_m=cfg.telescope.wavelength_m,
+        diameter_m=cfg.telescope.diameter_m,
+        wind_speeds_m_s=tuple(wind),
+        wind_directions_deg=tuple(directions),
+        L0_m=lc.L0_m,
+        rate_hz=rate,
+        frames=frames,
+        seed=seed,
+    )
     plan = plan_from_config(loaded)
     turbulence = TurbulenceSequence(spec)
 
@@ -155,8 +167,10 @@ def _run_session(request: LoopRequest, log, progress: bool, on_frame, stop: Stop
     if request.calibration is not None:
         refusals, warnings = check_made_for(cal, loaded, plan)
         if refusals:
-            raise CalibrationError(f"{cal_path}: calibration does not fit this bench: {'; '.join(refusals)}; "
-                                   "recalibrate with 'benchctl calibrate'")
+            raise CalibrationError(
+                f"{cal_path}: calibration does not fit this bench: {'; '.join(refusals)}; "
+                "recalibrate with 'benchctl calibrate'"
+            )
         for warning in warnings:
             log(f"benchctl: warning: {cal_path}: {warning}")
 
@@ -170,23 +184,32 @@ def _run_session(request: LoopRequest, log, progress: bool, on_frame, stop: Stop
     elif request.snr is not None:
         rows, _ = open_bench(loaded).slm.pupil_slices
         modes_probe = SLMModes(rows.stop - rows.start, cal.metadata["n_modes"], cal.metadata["mode_grid_px"])
-        magnitude = magnitude_for_snr(loaded, cal, modes_probe.to_slm(turbulence.phase(0, modes_probe.grid_px)), request.snr)
+        magnitude = magnitude_for_snr(
+            loaded, cal, modes_probe.to_slm(turbulence.phase(0, modes_probe.grid_px)), request.snr
+        )
         log(f"source magnitude {magnitude:.2f} gives WFS SNR {request.snr:g}")
         loaded = with_simulation(loaded, magnitude=magnitude)
 
-    settings = LoopSettings(frames=frames, rate_hz=rate, close_at_frame=close_at,
-                            gain=request.gain if request.gain is not None else lc.gain,
-                            leak=request.leak if request.leak is not None else lc.leak,
-                            clip_rad=lc.clip_rad, divergence_residual_ratio=lc.divergence_residual_ratio,
-                            divergence_command_rad=lc.divergence_command_rad)
+    settings = LoopSettings(
+        frames=frames,
+        rate_hz=rate,
+        close_at_frame=close_at,
+        gain=request.gain if request.gain is not None else lc.gain,
+        leak=request.leak if request.leak is not None else lc.leak,
+        clip_rad=lc.clip_rad,
+        divergence_residual_ratio=lc.divergence_residual_ratio,
+        divergence_command_rad=lc.divergence_command_rad,
+    )
     bench = open_bench(loaded)
     result, recording, close_error = None, None, None
     try:
         with bench:
             problems = check_compatible(cal, bench_geometry(bench, plan))
             if problems:
-                raise CalibrationError(f"{cal_path}: calibration does not match this bench: {'; '.join(problems)}; "
-                                       "recalibrate with 'benchctl calibrate'")
+                raise CalibrationError(
+                    f"{cal_path}: calibration does not match this bench: {'; '.join(problems)}; "
+                    "recalibrate with 'benchctl calibrate'"
+                )
             if request.magnitude is None and request.snr is None:
                 _check_registration(bench, cal, cal_path, plan, log)
             rows, _ = bench.slm.pupil_slices
@@ -210,13 +233,24 @@ def _run_session(request: LoopRequest, log, progress: bool, on_frame, stop: Stop
                 if request.record:
                     recording = _Recording.open(request, loaded, _metadata(loaded, cal, request, settings, spec, plan))
                     _attach(recording.writer, cal_path, psf_reference)
-                executor = LoopExecutor(bench, preprocessor_for(cal), make_reconstructor(request.reconstructor, cal),
-                                        modes, settings, psf_reference, turbulence=turbulence, truth=truth,
-                                        recorder=recording.writer if recording else None,
-                                        wavelength_m=cfg.telescope.wavelength_m, on_frame=each_frame, stop=stop)
+                executor = LoopExecutor(
+                    bench,
+                    preprocessor_for(cal),
+                    make_reconstructor(request.reconstructor, cal),
+                    modes,
+                    settings,
+                    psf_reference,
+                    turbulence=turbulence,
+                    truth=truth,
+                    recorder=recording.writer if recording else None,
+                    wavelength_m=cfg.telescope.wavelength_m,
+                    on_frame=each_frame,
+                    stop=stop,
+                )
                 # One BLAS thread for the loop: its matrices are small, and on a 2-core machine an
-                # idle OpenBLAS worker spins on the core the recording process needs (measured:
-                # recording cost 35 % with the default threads, 8 % with one).
+                # idle OpenBLAS worker spins on the core the recording process needs, which multiplies
+                # the recording cost several times (``recording_cost`` in benchmarks/results/closed_loop.json
+                # is measured with one).
                 with threadpool_limits(limits=1, user_api="blas"):
                     result = executor.run()
             finally:
@@ -257,14 +291,17 @@ class _Recording:
     force: bool
 
     @classmethod
-    def open(cls, request: LoopRequest, loaded, metadata: dict) -> "_Recording":
+    def open(cls, request: LoopRequest, loaded, metadata: dict) -> _Recording:
         from sessions.writer import SessionFileExists, SessionWriter
 
         if request.out is not None:
             # Checked before the set-up; written beside it when it is to be replaced.
             replace = request.force and request.out.exists()
-            tmp = request.out.with_name(f".{request.out.name}.{uuid.uuid4().hex[:8]}.partial.mcap") if replace \
+            tmp = (
+                request.out.with_name(f".{request.out.name}.{uuid.uuid4().hex[:8]}.partial.mcap")
+                if replace
                 else request.out
+            )
             request.out.parent.mkdir(parents=True, exist_ok=True)
             writer = SessionWriter(tmp, metadata, compression=request.compression)
             writer.open()
@@ -303,16 +340,23 @@ class _Recording:
 
 def end_state(result: LoopResult, settings: LoopSettings) -> dict:
     """The ``benchctl.end`` record (``sessions.schemas.END_STATE``) of a run."""
-    return {"state": result.state, "reason": result.reason, "signal": result.signal,
-            "frames_run": result.frames_run, "frames_planned": settings.frames,
-            "closed_at": result.closed_at, "close_frame_planned": settings.close_at_frame,
-            "ended_utc": datetime.now(timezone.utc).isoformat(timespec="milliseconds"),
-            "dropped_frames": result.dropped_frames, "fault_counts": fault_counts(result.faults),
-            "faults": result.faults[:MAX_FAULTS_RECORDED]}
+    return {
+        "state": result.state,
+        "reason": result.reason,
+        "signal": result.signal,
+        "frames_run": result.frames_run,
+        "frames_planned": settings.frames,
+        "closed_at": result.closed_at,
+        "close_frame_planned": settings.close_at_frame,
+        "ended_utc": datetime.now(timezone.utc).isoformat(timespec="milliseconds"),
+        "dropped_frames": result.dropped_frames,
+        "fault_counts": fault_counts(result.faults),
+        "faults": result.faults[:MAX_FAULTS_RECORDED],
+    }
 
 
 def fault_counts(faults: list[dict]) -> dict[str, int]:
-    """"device kind" -> how many, e.g. {"wfs_camera timeout": 2}."""
+    """ "device kind" -> how many, e.g. {"wfs_camera timeout": 2}."""
     counts: dict[str, int] = {}
     for fault in faults:
         key = f"{fault['device']} {fault['kind']}"
@@ -323,16 +367,20 @@ def fault_counts(faults: list[dict]) -> dict[str, int]:
 def _report_drops(stats, path: Path, log) -> None:
     """Say what the recording lost to back-pressure (the writer process fell behind the loop)."""
     if stats.dropped_essential or stats.dropped_droppable:
-        log(f"benchctl: warning: {path}: the recording dropped {stats.dropped_essential + stats.dropped_droppable} "
+        log(
+            f"benchctl: warning: {path}: the recording dropped {stats.dropped_essential + stats.dropped_droppable} "
             f"messages ({stats.dropped_droppable} of them the decimated /slm/phase): the writer fell behind the loop "
-            "or a message did not fit its buffer; record at a lower frame rate or to a faster disk")
+            "or a message did not fit its buffer; record at a lower frame rate or to a faster disk"
+        )
 
 
 def _check_registration(bench, cal, cal_path, plan, log) -> None:
     drift, problems = check_registration(cal, current_registration(bench, plan, cal.dark))
     if problems:
-        raise CalibrationError(f"{cal_path}: the pupils moved since calibration: {'; '.join(problems)}; "
-                               "recalibrate with 'benchctl calibrate'")
+        raise CalibrationError(
+            f"{cal_path}: the pupils moved since calibration: {'; '.join(problems)}; "
+            "recalibrate with 'benchctl calibrate'"
+        )
     log(f"calibration {cal.id}: registration drift {drift['shift_px']:.3f} px, {drift['rotation_deg']:+.3f} deg")
 
 
@@ -340,8 +388,10 @@ def _psf_reference(bench) -> np.ndarray:
     from drivers.protocols import PSFReference
 
     if not isinstance(bench.science_camera, PSFReference):
-        raise ValueError(f"science camera {bench.science_camera.serial} gives no diffraction-limited reference PSF; "
-                         "a real science camera needs one measured or modelled on its pixel grid")
+        raise ValueError(
+            f"science camera {bench.science_camera.serial} gives no diffraction-limited reference PSF; "
+            "a real science camera needs one measured or modelled on its pixel grid"
+        )
     return np.asarray(bench.science_camera.psf_reference(), np.float64)
 
 
@@ -356,17 +406,32 @@ def _metadata(loaded, cal, request, settings, spec, plan) -> dict:
 
     import benchctl
 
-    return {"config": loaded.config.model_dump(mode="json"), "config_source": loaded.source,
-            "calibration_id": cal.id, "reconstructor": request.reconstructor, "gain": settings.gain,
-            "leak": settings.leak, "r0_m": request.r0_550_m, "close_frame": settings.close_at_frame,
-            "frames": settings.frames, "rate_hz": settings.rate_hz, "wind_speeds_m_s": list(spec.wind_speeds_m_s),
-            "wind_directions_deg": list(spec.wind_directions_deg), "seed": spec.seed, "snr": request.snr,
-            "magnitude": (loaded.config.simulation or {}).get("source", {}).get("magnitude"),
-            "wavelength_m": loaded.config.telescope.wavelength_m,
-            "pupil_pixel_scale_m": loaded.config.telescope.diameter_m / plan.preset.subpupil_px,
-            "simulated": loaded.config.simulation is not None,
-            "versions": {"benchctl": benchctl.__version__, "numpy": np.__version__, "mcap": getattr(mcap, "__version__", "?"),
-                         "python": sys.version.split()[0]}}
+    return {
+        "config": loaded.config.model_dump(mode="json"),
+        "config_source": loaded.source,
+        "calibration_id": cal.id,
+        "reconstructor": request.reconstructor,
+        "gain": settings.gain,
+        "leak": settings.leak,
+        "r0_m": request.r0_550_m,
+        "close_frame": settings.close_at_frame,
+        "frames": settings.frames,
+        "rate_hz": settings.rate_hz,
+        "wind_speeds_m_s": list(spec.wind_speeds_m_s),
+        "wind_directions_deg": list(spec.wind_directions_deg),
+        "seed": spec.seed,
+        "snr": request.snr,
+        "magnitude": (loaded.config.simulation or {}).get("source", {}).get("magnitude"),
+        "wavelength_m": loaded.config.telescope.wavelength_m,
+        "pupil_pixel_scale_m": loaded.config.telescope.diameter_m / plan.preset.subpupil_px,
+        "simulated": loaded.config.simulation is not None,
+        "versions": {
+            "benchctl": benchctl.__version__,
+            "numpy": np.__version__,
+            "mcap": getattr(mcap, "__version__", "?"),
+            "python": sys.version.split()[0],
+        },
+    }
 
 
 def live_summary(result: LoopResult, request: LoopRequest, settings: LoopSettings, psf_reference: np.ndarray) -> dict:
@@ -376,16 +441,25 @@ def live_summary(result: LoopResult, request: LoopRequest, settings: LoopSetting
     residual = [r for r in (result.residual_nm[closed:] if closed is not None else []) if r is not None]
     times = result.frame_times_s
     return {
-        "frames": result.frames_run, "closed_at": closed, "r0_m": request.r0_550_m,
-        "reconstructor": request.reconstructor, "gain": settings.gain,
+        "frames": result.frames_run,
+        "closed_at": closed,
+        "r0_m": request.r0_550_m,
+        "reconstructor": request.reconstructor,
+        "gain": settings.gain,
         "strehl_mean_closed": float(np.mean(strehl)) if strehl else None,
         "residual_rms_nm_mean_closed": float(np.mean(residual)) if residual else None,
         "loop_rate_hz": (len(times) - 1) / (times[-1] - times[0]) if len(times) > 1 and times[-1] > times[0] else None,
         "latency_ms_p50": float(np.percentile(result.latency_ms, 50)) if result.latency_ms else None,
         "latency_ms_p99": float(np.percentile(result.latency_ms, 99)) if result.latency_ms else None,
         "dropped_frames": result.dropped_frames,
-        "strehl_integrated": (peak_strehl(result.integrated_science, psf_reference, frames=result.integrated_frames)
-                              if result.integrated_science is not None else None),
-        "fitting_residual_nm": result.fitting_residual_nm, "open_loop_residual_nm": result.open_loop_residual_nm,
-        "state": result.state, "reason": result.reason, "faults": fault_counts(result.faults),
+        "strehl_integrated": (
+            peak_strehl(result.integrated_science, psf_reference, frames=result.integrated_frames)
+            if result.integrated_science is not None
+            else None
+        ),
+        "fitting_residual_nm": result.fitting_residual_nm,
+        "open_loop_residual_nm": result.open_loop_residual_nm,
+        "state": result.state,
+        "reason": result.reason,
+        "faults": fault_counts(result.faults),
     }

@@ -49,15 +49,14 @@ def check_new(path: str | os.PathLike[str], force: bool = False, what: str = "fi
     ``OutputExistsError`` or ``OSError`` with one line naming the path and the fix."""
     path = Path(path)
     if path.is_dir():
-        raise IsADirectoryError(f"{path}: is a folder; give a {what} name inside it, "
-                                              f"e.g. {path / ('out' + (path.suffix or ''))}")
+        raise IsADirectoryError(
+            f"{path}: is a folder; give a {what} name inside it, e.g. {path / ('out' + (path.suffix or ''))}"
+        )
     if path.exists() or path.is_symlink():
         if not force:
-            raise OutputExistsError(f"{path}: exists; choose another name, or pass --force "
-                                                  "to replace it")
+            raise OutputExistsError(f"{path}: exists; choose another name, or pass --force to replace it")
         if not path.is_file():
-            raise OSError(f"{path}: exists and is not a regular file; it is not replaced "
-                                        "even with --force")
+            raise OSError(f"{path}: exists and is not a regular file; it is not replaced even with --force")
     folder = path.parent
     for ancestor in (folder, *folder.parents):  # the nearest existing folder must be writable
         if ancestor.exists():
@@ -106,15 +105,17 @@ def publish(tmp: Path, path: Path, force: bool) -> None:
     try:
         os.link(tmp, path)
     except FileExistsError:
-        raise OutputExistsError(f"{path}: was created by another process while this one was "
-                                              f"writing; the result is kept as {tmp}") from None
+        raise OutputExistsError(
+            f"{path}: was created by another process while this one was writing; the result is kept as {tmp}"
+        ) from None
     except OSError as exc:
         if exc.errno not in (errno.EPERM, errno.EOPNOTSUPP, errno.EXDEV, errno.EMLINK):
             raise
         # A file system without hard links (FAT, some network mounts): check, then rename.
         if path.exists():
-            raise OutputExistsError(f"{path}: was created by another process while this one was "
-                                                  f"writing; the result is kept as {tmp}") from None
+            raise OutputExistsError(
+                f"{path}: was created by another process while this one was writing; the result is kept as {tmp}"
+            ) from None
         os.replace(tmp, path)
         return
     tmp.unlink()

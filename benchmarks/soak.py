@@ -32,7 +32,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from _common import RESULTS_DIR, format_table, machine_description, write_json  # noqa: E402
+from _common import RESULTS_DIR, format_table, machine_description, write_json
 
 # Grabs and writes the twins count before loop frame 0 (drivers.sim.faults numbers them from
 # open()): the registration check takes 1 settle + 10 reference WFS frames and writes one
@@ -42,7 +42,10 @@ PRE_LOOP_WFS_GRABS = 11
 PRE_LOOP_SLM_WRITES = 3
 
 DEFAULT_RATES = {  # per loop frame
-    "wfs_timeout": 2e-3, "wfs_stuck": 2e-3, "science_timeout": 1e-3, "slm_write_error": 1e-4,
+    "wfs_timeout": 2e-3,
+    "wfs_stuck": 2e-3,
+    "science_timeout": 1e-3,
+    "slm_write_error": 1e-4,
     "slm_disconnect": 5e-5,
 }
 DROP_EVERY = 997  # the WFS twin skips every n-th device frame id
@@ -57,18 +60,22 @@ def schedule(rng: np.random.Generator, frames: int, rates: dict[str, float]) -> 
 
 
 def session_config(folder: Path, index: int, faults: dict[str, list[int]]) -> Path:
-    import yaml
     from importlib.resources import files
+
+    import yaml
 
     config = yaml.safe_load((files("benchctl") / "configs" / "sim.yaml").read_text())
     slm_writes = [k + PRE_LOOP_SLM_WRITES for k in faults["slm_write_error"]]
     disconnects = [k + PRE_LOOP_SLM_WRITES for k in faults["slm_disconnect"]]
-    config["slm"]["settings"]["faults"] = {"write_error_at_writes": slm_writes,
-                                           "disconnect_at_write": disconnects[0] if disconnects else None}
+    config["slm"]["settings"]["faults"] = {
+        "write_error_at_writes": slm_writes,
+        "disconnect_at_write": disconnects[0] if disconnects else None,
+    }
     config["wfs_camera"]["settings"]["faults"] = {
         "timeout_at_frames": [k + PRE_LOOP_WFS_GRABS + 1 for k in faults["wfs_timeout"]],
         "stuck_at_frames": [k + PRE_LOOP_WFS_GRABS + 1 for k in faults["wfs_stuck"]],
-        "drop_every": DROP_EVERY}
+        "drop_every": DROP_EVERY,
+    }
     config["science_camera"]["settings"]["faults"] = {"timeout_at_frames": [k + 1 for k in faults["science_timeout"]]}
     path = folder / f"soak-{index}.yaml"
     path.write_text(yaml.safe_dump(config))
@@ -78,6 +85,7 @@ def session_config(folder: Path, index: int, faults: dict[str, list[int]]) -> Pa
 def expected_drops(delivered_before: int, delivered_total: int, every: int) -> int:
     """Device frame ids the WFS twin skips while delivering frames delivered_before+1 ...
     delivered_total: it skips id n·every, so ids run one ahead per skip (independent count)."""
+
     def skipped(delivered: int) -> int:
         frame_id, skips = 0, 0
         for _ in range(delivered):
@@ -111,16 +119,19 @@ def injected_counts(faults: dict[str, list[int]], frames_run: int) -> dict[str, 
     """Faults of the schedule that fired within the frames a session ran. An SLM fault ends
     the session during the frame it fires in, so that frame is not finished but counted."""
     reached = frames_run + 1
-    counts = {"wfs_camera timeout": sum(k < reached for k in faults["wfs_timeout"]),
-              "wfs_camera stuck": sum(k < reached for k in faults["wfs_stuck"]),
-              "science_camera timeout": sum(k < reached for k in faults["science_timeout"]),
-              "slm error": sum(k < reached for k in faults["slm_write_error"]),
-              "slm disconnected": int(any(k < reached for k in faults["slm_disconnect"][:1]))}
+    counts = {
+        "wfs_camera timeout": sum(k < reached for k in faults["wfs_timeout"]),
+        "wfs_camera stuck": sum(k < reached for k in faults["wfs_stuck"]),
+        "science_camera timeout": sum(k < reached for k in faults["science_timeout"]),
+        "slm error": sum(k < reached for k in faults["slm_write_error"]),
+        "slm disconnected": int(any(k < reached for k in faults["slm_disconnect"][:1])),
+    }
     return {key: n for key, n in counts.items() if n}
 
 
-def run_soak(total_frames: int, session_frames: int, rates: dict[str, float], seed: int, window: int,
-             folder: Path, log=print) -> dict:
+def run_soak(
+    total_frames: int, session_frames: int, rates: dict[str, float], seed: int, window: int, folder: Path, log=print
+) -> dict:
     from benchctl.calibrate import calibrate_bench
     from benchctl.closed_loop_session import LoopRequest, run_session
     from benchctl.config import load_config
@@ -135,27 +146,15 @@ def run_soak(total_frames: int, session_frames: int, rates: dict[str, float], se
         frames = min(session_frames, total_frames - done)
         faults = schedule(rng, frames, rates)
         config = session_config(folder, len(sessions), faults)
-        window_times: list[float] = []
-        window_latency: list[float] = []
-
-        def on_frame(k, telemetry):
-            window_times.append(time.perf_counter())
-            window_latency.append(telemetry["latency_ms"])
-            if len(window_times) == window:
-                span = window_times[-1] - window_times[0]
-                windows.append({"frame": done + k + 1, "rate_hz": (window - 1) / span if span > 0 else None,
-                                "latency_ms_p99": float(np.percentile(window_latency, 99))})
-                window_times.clear()
-                window_latency.clear()
-            if k % window == 0:
-                loop_pid = os.getpid()
-                writers = children(loop_pid)
-                samples.append({"frame": done + k, "loop_rss_mib": rss_mib(loop_pid),
-                                "writer_rss_mib": sum(filter(None, (rss_mib(p) for p in writers))) or None})
-
+        sampler = _Sampler(done, window, windows, samples)
         lines: list[str] = []
-        outcome = run_session(LoopRequest(r0_550_m=0.1, config=config, calibration=calibration, frames=frames,
-                                          close_at=min(50, frames - 1)), log=lines.append, on_frame=on_frame)
+        outcome = run_session(
+            LoopRequest(
+                r0_550_m=0.1, config=config, calibration=calibration, frames=frames, close_at=min(50, frames - 1)
+            ),
+            log=lines.append,
+            on_frame=sampler,
+        )
         result = outcome.result
         with SessionReader(outcome.path) as reader:
             counts = {topic: n for topic, (_, n) in reader.topics().items()}
@@ -174,16 +173,26 @@ def run_soak(total_frames: int, session_frames: int, rates: dict[str, float], se
         if dropped_reported:
             reported_by_kind["wfs_camera dropped"] = dropped_reported
         recording_lost = [line for line in lines if "dropped" in line and "recording" in line]
-        sessions.append({
-            "session": len(sessions), "state": result.state, "frames_produced": result.frames_run,
-            "telemetry_recorded": counts.get("/loop/telemetry", 0), "wfs_images_recorded": counts.get("/wfs/image", 0),
-            "wfs_images_expected": result.frames_run - injected.get("wfs_camera timeout", 0)
-            - injected.get("wfs_camera stuck", 0),
-            "faults_injected": injected, "faults_reported": reported_by_kind,
-            "recorder_dropped_messages": len(recording_lost), "file_mib": outcome.path.stat().st_size / 2**20,
-        })
-        log(f"session {len(sessions) - 1}: {result.state} after {result.frames_run} frames; injected {injected}, "
-            f"reported {reported_by_kind}")
+        sessions.append(
+            {
+                "session": len(sessions),
+                "state": result.state,
+                "frames_produced": result.frames_run,
+                "telemetry_recorded": counts.get("/loop/telemetry", 0),
+                "wfs_images_recorded": counts.get("/wfs/image", 0),
+                "wfs_images_expected": result.frames_run
+                - injected.get("wfs_camera timeout", 0)
+                - injected.get("wfs_camera stuck", 0),
+                "faults_injected": injected,
+                "faults_reported": reported_by_kind,
+                "recorder_dropped_messages": len(recording_lost),
+                "file_mib": outcome.path.stat().st_size / 2**20,
+            }
+        )
+        log(
+            f"session {len(sessions) - 1}: {result.state} after {result.frames_run} frames; injected {injected}, "
+            f"reported {reported_by_kind}"
+        )
         outcome.path.unlink()  # ~1 GB per 2500 frames: read back, then freed
         done += max(result.frames_run, 1)
     elapsed = time.perf_counter() - started
@@ -194,11 +203,47 @@ def run_soak(total_frames: int, session_frames: int, rates: dict[str, float], se
         "wfs_images_expected": sum(s["wfs_images_expected"] for s in sessions),
         "faults_injected": _sum_counts(s["faults_injected"] for s in sessions),
         "faults_reported": _sum_counts(s["faults_reported"] for s in sessions),
-        "sessions": len(sessions), "sessions_ended_by_slm_fault": sum(s["state"] == "fault" for s in sessions),
+        "sessions": len(sessions),
+        "sessions_ended_by_slm_fault": sum(s["state"] == "fault" for s in sessions),
         "recorder_dropped_messages": sum(s["recorder_dropped_messages"] for s in sessions),
         "wall_s": elapsed,
     }
     return {"totals": totals, "sessions": sessions, "windows": windows, "memory": samples}
+
+
+class _Sampler:
+    """The loop's ``on_frame``: loop rate and latency p99 per ``window`` frames, and the
+    resident memory of the loop process and its children (the recording writer)."""
+
+    def __init__(self, offset: int, window: int, windows: list, samples: list):
+        self.offset, self.window, self.windows, self.samples = offset, window, windows, samples
+        self.times: list[float] = []
+        self.latency: list[float] = []
+
+    def __call__(self, k: int, telemetry: dict) -> None:
+        self.times.append(time.perf_counter())
+        self.latency.append(telemetry["latency_ms"])
+        if len(self.times) == self.window:
+            span = self.times[-1] - self.times[0]
+            self.windows.append(
+                {
+                    "frame": self.offset + k + 1,
+                    "rate_hz": (self.window - 1) / span if span > 0 else None,
+                    "latency_ms_p99": float(np.percentile(self.latency, 99)),
+                }
+            )
+            self.times.clear()
+            self.latency.clear()
+        if k % self.window == 0:
+            loop_pid = os.getpid()
+            writers = [rss_mib(pid) for pid in children(loop_pid)]
+            self.samples.append(
+                {
+                    "frame": self.offset + k,
+                    "loop_rss_mib": rss_mib(loop_pid),
+                    "writer_rss_mib": sum(filter(None, writers)) or None,
+                }
+            )
 
 
 def _sum_counts(counts) -> dict[str, int]:
@@ -216,7 +261,7 @@ def growth(samples: list[dict], key: str) -> float | None:
     if len(values) < 8:
         return None
     quarter = len(values) // 4
-    return float(np.median(values[-quarter:]) - np.median(values[quarter:2 * quarter]))
+    return float(np.median(values[-quarter:]) - np.median(values[quarter : 2 * quarter]))
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -227,8 +272,13 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--seed", type=int, default=11)
     parser.add_argument("--out", type=Path, default=RESULTS_DIR / "soak.json")
     for kind, rate in DEFAULT_RATES.items():
-        parser.add_argument(f"--{kind.replace('_', '-')}-rate", type=float, default=rate, dest=kind,
-                            help=f"{kind} per loop frame (default {rate:g})")
+        parser.add_argument(
+            f"--{kind.replace('_', '-')}-rate",
+            type=float,
+            default=rate,
+            dest=kind,
+            help=f"{kind} per loop frame (default {rate:g})",
+        )
     args = parser.parse_args(argv)
     rates = {kind: getattr(args, kind) for kind in DEFAULT_RATES}
     machine = machine_description()
@@ -238,24 +288,64 @@ def main(argv: list[str] | None = None) -> dict:
             results = run_soak(args.frames, args.session_frames, rates, args.seed, args.window, Path(folder))
         finally:
             os.chdir(here)
-    results["memory_growth_mib"] = {"loop": growth(results["memory"], "loop_rss_mib"),
-                                    "writer": growth(results["memory"], "writer_rss_mib")}
+    results["memory_growth_mib"] = {
+        "loop": growth(results["memory"], "loop_rss_mib"),
+        "writer": growth(results["memory"], "writer_rss_mib"),
+    }
     totals = results["totals"]
-    print(format_table([totals], [("frames_produced", "frames"), ("telemetry_recorded", "telemetry rec."),
-                                  ("wfs_images_recorded", "WFS images rec."), ("wfs_images_expected", "expected"),
-                                  ("sessions", "sessions"), ("sessions_ended_by_slm_fault", "ended by SLM"),
-                                  ("recorder_dropped_messages", "rec. drops"), ("wall_s", "wall s")]))
+    print(
+        format_table(
+            [totals],
+            [
+                ("frames_produced", "frames"),
+                ("telemetry_recorded", "telemetry rec."),
+                ("wfs_images_recorded", "WFS images rec."),
+                ("wfs_images_expected", "expected"),
+                ("sessions", "sessions"),
+                ("sessions_ended_by_slm_fault", "ended by SLM"),
+                ("recorder_dropped_messages", "rec. drops"),
+                ("wall_s", "wall s"),
+            ],
+        )
+    )
     kinds = sorted(set(totals["faults_injected"]) | set(totals["faults_reported"]))
-    print(format_table([{"kind": k, "injected": totals["faults_injected"].get(k, 0),
-                         "reported": totals["faults_reported"].get(k, 0)} for k in kinds],
-                       [("kind", "fault"), ("injected", "injected"), ("reported", "reported")]))
-    print(format_table(results["windows"][:: max(1, len(results["windows"]) // 10)],
-                       [("frame", "frame"), ("rate_hz", "frames/s"), ("latency_ms_p99", "latency p99 ms")]))
-    print(f"memory growth (second to last quarter): loop {results['memory_growth_mib']['loop']} MiB, "
-          f"writer {results['memory_growth_mib']['writer']} MiB")
-    write_json(args.out, "soak", results, settings={"frames": args.frames, "session_frames": args.session_frames,
-                                                    "rates_per_frame": rates, "drop_every": DROP_EVERY,
-                                                    "seed": args.seed, "window": args.window}, machine=machine)
+    print(
+        format_table(
+            [
+                {
+                    "kind": k,
+                    "injected": totals["faults_injected"].get(k, 0),
+                    "reported": totals["faults_reported"].get(k, 0),
+                }
+                for k in kinds
+            ],
+            [("kind", "fault"), ("injected", "injected"), ("reported", "reported")],
+        )
+    )
+    print(
+        format_table(
+            results["windows"][:: max(1, len(results["windows"]) // 10)],
+            [("frame", "frame"), ("rate_hz", "frames/s"), ("latency_ms_p99", "latency p99 ms")],
+        )
+    )
+    print(
+        f"memory growth (second to last quarter): loop {results['memory_growth_mib']['loop']} MiB, "
+        f"writer {results['memory_growth_mib']['writer']} MiB"
+    )
+    write_json(
+        args.out,
+        "soak",
+        results,
+        settings={
+            "frames": args.frames,
+            "session_frames": args.session_frames,
+            "rates_per_frame": rates,
+            "drop_every": DROP_EVERY,
+            "seed": args.seed,
+            "window": args.window,
+        },
+        machine=machine,
+    )
     print(f"wrote {args.out}")
     return results
 

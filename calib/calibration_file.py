@@ -20,7 +20,16 @@ from calib.registration import Registration
 
 FORMAT_VERSION = 1
 ARRAYS = ("reference_camera", "reference_model", "valid_mask", "interaction_matrix", "singular_values", "reconstructor")
-GEOMETRY_KEYS = ("preset", "frame_px", "subpupil_px", "camera_shape", "slm_shape", "slm_pupil_px", "wavelength_m", "n_modes")
+GEOMETRY_KEYS = (
+    "preset",
+    "frame_px",
+    "subpupil_px",
+    "camera_shape",
+    "slm_shape",
+    "slm_pupil_px",
+    "wavelength_m",
+    "n_modes",
+)
 
 
 class CalibrationError(ValueError):
@@ -80,9 +89,10 @@ def load_calibration(path: Path) -> Calibration:
         with np.load(path, allow_pickle=False) as data:
             contents = {k: data[k] for k in data.files}
     except _UNREADABLE as exc:
-        raise CalibrationError(damaged(path, f"not a readable calibration file ({type(exc).__name__}: {exc})",
-                                       _RECALIBRATE)) from exc
-    missing = [k for k in ("metadata",) + ARRAYS if k not in contents]
+        raise CalibrationError(
+            damaged(path, f"not a readable calibration file ({type(exc).__name__}: {exc})", _RECALIBRATE)
+        ) from exc
+    missing = [k for k in ("metadata", *ARRAYS) if k not in contents]
     if missing:
         raise CalibrationError(damaged(path, f"calibration file lacks {', '.join(missing)}", _RECALIBRATE))
     try:
@@ -98,14 +108,24 @@ def load_calibration(path: Path) -> Calibration:
     cal = Calibration(metadata=meta, dark=dark, **arrays)
     f = meta["frame_px"]
     n_valid = int(cal.valid_mask.sum())
-    expected = {"reference_model": (f, f), "valid_mask": (f, f), "interaction_matrix": (n_valid, meta["n_modes"]),
-                "reconstructor": (meta["n_modes"], n_valid), "reference_camera": tuple(meta["camera_shape"])}
+    expected = {
+        "reference_model": (f, f),
+        "valid_mask": (f, f),
+        "interaction_matrix": (n_valid, meta["n_modes"]),
+        "reconstructor": (meta["n_modes"], n_valid),
+        "reference_camera": tuple(meta["camera_shape"]),
+    }
     if dark is not None:
         expected["dark"] = tuple(meta["camera_shape"])
     for name, shape in expected.items():
         if getattr(cal, name).shape != shape:
-            raise CalibrationError(damaged(path, f"{name} has shape {getattr(cal, name).shape}, expected {shape}",
-                                           "the file is corrupt, " + _RECALIBRATE))
+            raise CalibrationError(
+                damaged(
+                    path,
+                    f"{name} has shape {getattr(cal, name).shape}, expected {shape}",
+                    "the file is corrupt, " + _RECALIBRATE,
+                )
+            )
     if not all(np.isfinite(getattr(cal, name)).all() for name in ("interaction_matrix", "reconstructor")):
         raise CalibrationError(damaged(path, "the interaction matrix or reconstructor holds NaN/inf", _RECALIBRATE))
     return cal
@@ -113,15 +133,18 @@ def load_calibration(path: Path) -> Calibration:
 
 def _checked_metadata(path: Path, meta: object) -> dict:
     """The metadata record if every field the loop reads is there with the right type."""
+
     def bad(problem: str) -> CalibrationError:
         return CalibrationError(damaged(path, f"calibration metadata: {problem}", _RECALIBRATE))
 
     if not isinstance(meta, dict):
         raise bad(f"expected a JSON object, got a JSON {type(meta).__name__}")
     if meta.get("format_version") != FORMAT_VERSION:
-        raise CalibrationError(f"{path}: calibration format {meta.get('format_version')!r}, this benchctl reads "
-                               f"{FORMAT_VERSION}; {_RECALIBRATE}")
-    absent = [k for k in GEOMETRY_KEYS + ("registration", "id", "mode_grid_px") if k not in meta]
+        raise CalibrationError(
+            f"{path}: calibration format {meta.get('format_version')!r}, this benchctl reads "
+            f"{FORMAT_VERSION}; {_RECALIBRATE}"
+        )
+    absent = [k for k in (*GEOMETRY_KEYS, "registration", "id", "mode_grid_px") if k not in meta]
     if absent:
         raise bad(f"lacks {', '.join(absent)}")
 
@@ -134,12 +157,18 @@ def _checked_metadata(path: Path, meta: object) -> dict:
         whole(key)
     for key in ("camera_shape", "slm_shape"):
         value = meta[key]
-        if not (isinstance(value, list) and len(value) == 2
-                and all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in value)):
+        if not (
+            isinstance(value, list)
+            and len(value) == 2
+            and all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in value)
+        ):
             raise bad(f"{key} must be two positive whole numbers, got {value!r}")
     wavelength = meta["wavelength_m"]
-    if isinstance(wavelength, bool) or not isinstance(wavelength, (int, float)) or not (
-            math.isfinite(wavelength) and wavelength > 0):
+    if (
+        isinstance(wavelength, bool)
+        or not isinstance(wavelength, (int, float))
+        or not (math.isfinite(wavelength) and wavelength > 0)
+    ):
         raise bad(f"wavelength_m must be a positive number, got {wavelength!r}")
     if not isinstance(meta["id"], str) or not meta["id"]:
         raise bad(f"id must be a non-empty string, got {meta['id']!r}")
@@ -149,8 +178,13 @@ def _checked_metadata(path: Path, meta: object) -> dict:
         registration = Registration.from_dict(meta["registration"])
     except (KeyError, TypeError, ValueError, AttributeError) as exc:
         raise bad(f"registration is malformed ({type(exc).__name__}: {exc})") from None
-    numbers = [*registration.centre_xy, registration.scale, registration.rotation_deg, registration.radius_px,
-               *(v for c in registration.subpupil_centres_xy for v in c)]
+    numbers = [
+        *registration.centre_xy,
+        registration.scale,
+        registration.rotation_deg,
+        registration.radius_px,
+        *(v for c in registration.subpupil_centres_xy for v in c),
+    ]
     if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in numbers) or registration.scale <= 0:
         raise bad("registration holds a non-finite number or a non-positive scale")
     return meta
@@ -161,14 +195,16 @@ def check_compatible(cal: Calibration, geometry: dict) -> list[str]:
     problems = []
     for key in GEOMETRY_KEYS:
         have, want = cal.metadata.get(key), geometry.get(key)
+        if key == "wavelength_m":
+            if want is not None and (have is None or not np.isclose(have, want, rtol=1e-6)):
+                have_nm = "none" if have is None else f"{have * 1e9:.1f} nm"
+                problems.append(f"wavelength: calibration {have_nm}, bench {want * 1e9:.1f} nm")
+            continue
         if isinstance(have, list):
             have = tuple(have)
         if isinstance(want, list):
             want = tuple(want)
-        if key == "wavelength_m":
-            if want is not None and not np.isclose(have, want, rtol=1e-6):
-                problems.append(f"wavelength: calibration {have * 1e9:.1f} nm, bench {want * 1e9:.1f} nm")
-        elif want is not None and have != want:
+        if want is not None and have != want:
             problems.append(f"{key}: calibration {have}, bench {want}")
     return problems
 
@@ -182,7 +218,9 @@ class DriftTolerance:
     scale_rel: float = 0.005
 
 
-def check_registration(cal: Calibration, current: Registration, tol: DriftTolerance = DriftTolerance()) -> tuple[dict, list[str]]:
+def check_registration(
+    cal: Calibration, current: Registration, tol: DriftTolerance = DriftTolerance()
+) -> tuple[dict, list[str]]:
     """(drift, problems): drift of ``current`` from the calibration's registration and what exceeds ``tol``."""
     drift = current.drift_from(cal.registration)
     problems = []
@@ -191,5 +229,7 @@ def check_registration(cal: Calibration, current: Registration, tol: DriftTolera
     if abs(drift["rotation_deg"]) > tol.rotation_deg:
         problems.append(f"pupil rotation changed {drift['rotation_deg']:+.2f} deg (tolerance {tol.rotation_deg} deg)")
     if abs(drift["scale_rel"]) > tol.scale_rel:
-        problems.append(f"pupil magnification changed {100 * drift['scale_rel']:+.2f} % (tolerance {100 * tol.scale_rel} %)")
+        problems.append(
+            f"pupil magnification changed {100 * drift['scale_rel']:+.2f} % (tolerance {100 * tol.scale_rel} %)"
+        )
     return drift, problems

@@ -22,7 +22,7 @@ from collections import Counter
 from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import IO, Any
+from typing import IO, Any, cast
 
 import numpy as np
 import zstandard
@@ -41,10 +41,21 @@ from sessions import schemas
 _RECORD_HEAD = struct.Struct("<BQ")  # opcode, record length
 _FOOTER_BYTES = _RECORD_HEAD.size + 8 + 8 + 4  # summary start, summary offset start, summary CRC
 # Top-level records of a data section, and what may follow one.
-_DATA_OPCODES = frozenset({Opcode.SCHEMA, Opcode.CHANNEL, Opcode.MESSAGE, Opcode.CHUNK, Opcode.MESSAGE_INDEX,
-                           Opcode.ATTACHMENT, Opcode.METADATA, Opcode.DATA_END})
-_RESYNC_OPCODES = re.compile(bytes([b"["[0], Opcode.CHUNK, Opcode.ATTACHMENT, Opcode.METADATA, Opcode.DATA_END,
-                                    b"]"[0]]))
+_DATA_OPCODES = frozenset(
+    {
+        Opcode.SCHEMA,
+        Opcode.CHANNEL,
+        Opcode.MESSAGE,
+        Opcode.CHUNK,
+        Opcode.MESSAGE_INDEX,
+        Opcode.ATTACHMENT,
+        Opcode.METADATA,
+        Opcode.DATA_END,
+    }
+)
+_RESYNC_OPCODES = re.compile(
+    bytes([b"["[0], Opcode.CHUNK, Opcode.ATTACHMENT, Opcode.METADATA, Opcode.DATA_END, b"]"[0]])
+)
 _RESYNC_BLOCK = 4 << 20
 # What the mcap library and the decompressors raise on damaged data.
 _CORRUPT = (McapError, ValueError, LookupError, struct.error, DecodeError, zstandard.ZstdError, RuntimeError)
@@ -79,9 +90,10 @@ class SessionReader:
 
     After ``open()``: ``metadata`` (the ``benchctl.session`` record, values JSON-decoded),
     ``end_state`` (the ``benchctl.end`` record, decoded likewise; None when the run did not
-    get to write it: a file cut short), ``attachments``, ``summary_damaged``, ``damaged``
-    (offset -> problem of each damaged part skipped so far; complete once the messages have
-    been read; ``damage_report()`` says it in one line), ``attachments`` (name -> bytes), ``truncated`` (True when the file has no footer).
+    get to write it: a file cut short), ``attachments`` (name -> bytes), ``truncated`` (True
+    when the file has no footer), ``summary_damaged``, ``damaged`` (offset -> problem of each
+    damaged part skipped so far; complete once the messages have been read;
+    ``damage_report()`` says it in one line).
     """
 
     def __init__(self, path: str | os.PathLike[str]):
@@ -135,8 +147,10 @@ class SessionReader:
         if self.damaged:
             where = ", ".join(str(offset) for offset in sorted(self.damaged)[:5])
             more = ", ..." if len(self.damaged) > 5 else ""
-            parts.append(f"{len(self.damaged)} damaged part(s) skipped (at byte {where}{more}: "
-                         f"{self.damaged[min(self.damaged)]})")
+            parts.append(
+                f"{len(self.damaged)} damaged part(s) skipped (at byte {where}{more}: "
+                f"{self.damaged[min(self.damaged)]})"
+            )
         if self.summary_damaged:
             parts.append("its summary section is damaged and was not used")
         return "; ".join(parts) or None
@@ -153,12 +167,14 @@ class SessionReader:
     def topics(self) -> dict[str, tuple[str, int]]:
         """topic -> (schema name, message count)."""
         if self._topics is None:
-            statistics = self._summary.statistics if self._summary is not None else None
-            if statistics is not None:
-                summary = self._summary
+            summary = self._summary
+            statistics = summary.statistics if summary is not None else None
+            if summary is not None and statistics is not None:
                 self._topics = {
-                    channel.topic: (_schema_name(summary.schemas.get(channel.schema_id)),
-                                    statistics.channel_message_counts.get(channel.id, 0))
+                    channel.topic: (
+                        _schema_name(summary.schemas.get(channel.schema_id)),
+                        statistics.channel_message_counts.get(channel.id, 0),
+                    )
                     for channel in summary.channels.values()
                 }
             else:
@@ -191,7 +207,7 @@ class SessionReader:
                 data = file.read(end - offset)
                 try:
                     records = _parse(data)
-                except _CORRUPT + (zlib.error, EOFError) as exc:
+                except (*_CORRUPT, zlib.error, EOFError) as exc:
                     self.damaged[offset] = f"{type(exc).__name__}: {' '.join(str(exc).split())[:120]}"
                     continue
                 for record in records:
@@ -226,7 +242,7 @@ class SessionReader:
             file.seek(offset)
             opcode, length = _RECORD_HEAD.unpack(file.read(_RECORD_HEAD.size))
             end = offset + _RECORD_HEAD.size + length
-            if opcode not in _DATA_OPCODES and opcode != Opcode.HEADER or end > limit:
+            if (opcode not in _DATA_OPCODES and opcode != Opcode.HEADER) or end > limit:
                 resumed = _resync(file, offset + 1, limit)
                 if resumed is None:
                     return  # the end of the last complete record: where the file was cut
@@ -256,7 +272,8 @@ class SessionReader:
             if opcode in (Opcode.METADATA, Opcode.ATTACHMENT):
                 file.seek(offset)
                 try:
-                    records.append(next(StreamReader(io.BytesIO(file.read(end - offset)), skip_magic=True).records))
+                    record = next(StreamReader(io.BytesIO(file.read(end - offset)), skip_magic=True).records)
+                    records.append(cast("Metadata | Attachment", record))
                 except _CORRUPT as exc:
                     self.damaged[offset] = f"a metadata or attachment record ({type(exc).__name__})"
             data_end = end
@@ -287,7 +304,10 @@ class SessionReader:
     def _decode(self, schema: Schema | None, channel: Channel, message: Message) -> ImageMessage | JsonMessage:
         if channel.message_encoding == schemas.JSON_MESSAGE_ENCODING:
             return JsonMessage(channel.topic, message.log_time, json.loads(message.data))
-        if channel.message_encoding == schemas.IMAGE_MESSAGE_ENCODING and _schema_name(schema) == schemas.IMAGE_SCHEMA_NAME:
+        if (
+            channel.message_encoding == schemas.IMAGE_MESSAGE_ENCODING
+            and _schema_name(schema) == schemas.IMAGE_SCHEMA_NAME
+        ):
             image = RawImage.FromString(message.data)
             return ImageMessage(channel.topic, message.log_time, image.frame_id, self._pixels(channel.topic, image))
         raise SessionReadError(
@@ -298,13 +318,17 @@ class SessionReader:
     def _pixels(self, topic: str, image: RawImage) -> np.ndarray:
         dtype = schemas.ENCODING_DTYPES.get(image.encoding)
         if dtype is None:
-            raise SessionReadError(f"{self.path}: {topic} image encoding {image.encoding!r} is not one of "
-                                   f"{sorted(schemas.ENCODING_DTYPES)}")
+            raise SessionReadError(
+                f"{self.path}: {topic} image encoding {image.encoding!r} is not one of "
+                f"{sorted(schemas.ENCODING_DTYPES)}"
+            )
         row_bytes = image.width * dtype.itemsize
         step = image.step or row_bytes
         if step < row_bytes or len(image.data) < step * image.height:
-            raise SessionReadError(f"{self.path}: {topic} image of {len(image.data)} bytes does not hold "
-                                   f"{image.height} rows of {image.width} {image.encoding} pixels (step {step})")
+            raise SessionReadError(
+                f"{self.path}: {topic} image of {len(image.data)} bytes does not hold "
+                f"{image.height} rows of {image.width} {image.encoding} pixels (step {step})"
+            )
         rows = np.frombuffer(image.data, np.uint8, count=step * image.height).reshape(image.height, step)
         return rows[:, :row_bytes].view(dtype)  # drops any row padding (step > row bytes)
 
@@ -328,7 +352,11 @@ def _footer(file: IO[bytes], size: int) -> tuple[int, int] | None:
     file.seek(size - len(MCAP0_MAGIC) - _FOOTER_BYTES)
     tail = file.read(_FOOTER_BYTES + len(MCAP0_MAGIC))
     opcode, length = _RECORD_HEAD.unpack_from(tail)
-    if opcode != Opcode.FOOTER or length != _FOOTER_BYTES - _RECORD_HEAD.size or tail[-len(MCAP0_MAGIC):] != MCAP0_MAGIC:
+    if (
+        opcode != Opcode.FOOTER
+        or length != _FOOTER_BYTES - _RECORD_HEAD.size
+        or tail[-len(MCAP0_MAGIC) :] != MCAP0_MAGIC
+    ):
         return None
     summary_start, _, summary_crc = struct.unpack_from("<QQI", tail, _RECORD_HEAD.size)
     return (summary_start if summary_start < size else 0), summary_crc

@@ -14,11 +14,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
+from test_cli import CONFIGS, assert_one_line_error, benchctl
 
 from benchctl.config import ConfigError, load_config
 from benchctl.files import OutputExistsError, atomic_output, check_new
 from calib.calibration_file import CalibrationError, load_calibration
-from test_cli import CONFIGS, assert_one_line_error, benchctl
 
 
 @pytest.fixture(scope="module")
@@ -63,15 +63,18 @@ def metadata_of(path: Path) -> dict:
         return json.loads(str(data["metadata"]))
 
 
-@pytest.mark.parametrize("damage", ["deflate", "registration_empty", "metadata_list", "shape_not_numbers",
-                                    "object_array"])
+@pytest.mark.parametrize(
+    "damage", ["deflate", "registration_empty", "metadata_list", "shape_not_numbers", "object_array"]
+)
 def test_each_damaged_calibration_is_one_line_naming_file_and_problem(calibration, tmp_path, damage):
     target = tmp_path / "damaged.npz"
     if damage == "deflate":
         flip_inside_a_compressed_array(calibration, target)
         fragment = "not a readable calibration file"
     elif damage == "registration_empty":
-        rewrite_npz(calibration, target, metadata=np.array(json.dumps({**metadata_of(calibration), "registration": {}})))
+        rewrite_npz(
+            calibration, target, metadata=np.array(json.dumps({**metadata_of(calibration), "registration": {}}))
+        )
         fragment = "registration is malformed"
     elif damage == "metadata_list":
         rewrite_npz(calibration, target, metadata=np.array(json.dumps([1, 2])))
@@ -107,8 +110,9 @@ def test_the_automatic_search_skips_a_damaged_calibration_with_a_warning(calibra
     plan = plan_from_config(loaded)
     found = find_calibration(loaded, bench_geometry(open_bench(loaded), plan), plan, warn=warnings.append)
     assert found == good
-    assert len(warnings) == 2 and all(w.startswith("benchctl: warning: skipping a damaged calibration: ")
-                                      for w in warnings)
+    assert len(warnings) == 2 and all(
+        w.startswith("benchctl: warning: skipping a damaged calibration: ") for w in warnings
+    )
     assert {str(bad), str(listed)} == {w.split(": ")[3] for w in warnings}
 
 
@@ -123,25 +127,34 @@ def test_calibration_inputs_that_are_not_files(tmp_path):
 
 
 ALIAS_BOMB = "a: &a [x, x, x, x, x, x, x, x, x]\n" + "".join(
-    f"{chr(98 + i)}: &{chr(98 + i)} [{', '.join([f'*{chr(97 + i)}'] * 9)}]\n" for i in range(8))
+    f"{chr(98 + i)}: &{chr(98 + i)} [{', '.join([f'*{chr(97 + i)}'] * 9)}]\n" for i in range(8)
+)
 
 
-@pytest.mark.parametrize("text, fragment", [
-    (ALIAS_BOMB, "expands to more than 100000 values"),
-    ("name: &x [*x]\n", "recursive alias"),
-    ("name: !!python/object/apply:os.system [echo hi]\n", "tag 'tag:yaml.org,2002:python/object/apply:os.system'"),
-    ("name: !custom 3\n", "tag '!custom' is not allowed"),
-    ("name: !!set {a}\n", "tag 'tag:yaml.org,2002:set' is not allowed"),
-    ("? [a, b]\n: 1\n", "a mapping key must be a plain name, not a list"),
-    ("? {a: 1}\n: 1\n", "not a mapping"),
-    ("name: " + "[" * 3000 + "]" * 3000 + "\n", "nested too deeply"),
-])
+@pytest.mark.parametrize(
+    "text, fragment",
+    [
+        (ALIAS_BOMB, "expands to more than 100000 values"),
+        ("name: &x [*x]\n", "recursive alias"),
+        ("name: !!python/object/apply:os.system [echo hi]\n", "tag 'tag:yaml.org,2002:python/object/apply:os.system'"),
+        ("name: !custom 3\n", "tag '!custom' is not allowed"),
+        ("name: !!set {a}\n", "tag 'tag:yaml.org,2002:set' is not allowed"),
+        ("? [a, b]\n: 1\n", "a mapping key must be a plain name, not a list"),
+        ("? {a: 1}\n: 1\n", "not a mapping"),
+        ("name: " + "[" * 3000 + "]" * 3000 + "\n", "nested too deeply"),
+    ],
+)
 def test_hostile_yaml_is_one_config_error_quickly(tmp_path, text, fragment):
     path = tmp_path / "bench.yaml"
     path.write_text(text)
     assert len(ALIAS_BOMB) < 600  # the bomb was 521 bytes
-    done = subprocess.run([sys.executable, "-m", "benchctl", "config", "validate", str(path)], capture_output=True,
-                          text=True, timeout=60, cwd=tmp_path)
+    done = subprocess.run(
+        [sys.executable, "-m", "benchctl", "config", "validate", str(path)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=tmp_path,
+    )
     assert_one_line_error(done, 2, fragment)
 
 
@@ -156,10 +169,18 @@ def test_config_validate_fails_on_a_missing_lut_and_an_uninstalled_driver(tmp_pa
     config = yaml.safe_load((CONFIGS / "sim.yaml").read_text())
     config["slm"]["settings"]["lut_file"] = "missing.lut"
     (tmp_path / "lut.yaml").write_text(yaml.safe_dump(config))
-    assert_one_line_error(benchctl("config", "validate", "lut.yaml", cwd=tmp_path), 2,
-                          "slm.settings.lut_file", "missing.lut does not exist")
-    assert_one_line_error(benchctl("config", "validate", str(CONFIGS / "pulpos.yaml"), cwd=tmp_path), 2,
-                          "driver 'meadowlark-slm' is not installed", "more problem(s)")
+    assert_one_line_error(
+        benchctl("config", "validate", "lut.yaml", cwd=tmp_path),
+        2,
+        "slm.settings.lut_file",
+        "missing.lut does not exist",
+    )
+    assert_one_line_error(
+        benchctl("config", "validate", str(CONFIGS / "pulpos.yaml"), cwd=tmp_path),
+        2,
+        "driver 'meadowlark-slm' is not installed",
+        "more problem(s)",
+    )
 
 
 def test_a_lut_error_names_the_line_and_never_prints_the_file(tmp_path):
@@ -168,21 +189,26 @@ def test_a_lut_error_names_the_line_and_never_prints_the_file(tmp_path):
 
     secret = tmp_path / "secret.txt"
     secret.write_text("root:SECRET-HASH:19000:0:99999:7:::\n")
-    slm = SimSLM(SimSLM.Settings(lut_file=str(secret)), DriverContext(config_dir=str(tmp_path), simulation={}, shared={}))
+    slm = SimSLM(
+        SimSLM.Settings(lut_file=str(secret)), DriverContext(config_dir=str(tmp_path), simulation={}, shared={})
+    )
     with pytest.raises(ValueError) as err:
-        slm.lut
+        _ = slm.lut
     assert "SECRET" not in str(err.value) and "line 1 is not numbers" in str(err.value)
 
 
 # -- numbers on the command line ----------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("args, fragment", [
-    (["--r0", "1e400m"], "is not a finite number"),
-    (["--r0", "6"], "without a unit is 6 in SI units"),
-    (["--r0", "10cm", "--gain", "nan"], "must be in"),
-    (["--r0", "10cm", "--frames", "9" * 30], "too large"),
-])
+@pytest.mark.parametrize(
+    "args, fragment",
+    [
+        (["--r0", "1e400m"], "is not a finite number"),
+        (["--r0", "6"], "without a unit is 6 in SI units"),
+        (["--r0", "10cm", "--gain", "nan"], "must be in"),
+        (["--r0", "10cm", "--frames", "9" * 30], "too large"),
+    ],
+)
 def test_numbers_that_are_not_quantities_are_usage_errors(tmp_path, args, fragment):
     done = benchctl("close-loop", *args, cwd=tmp_path)
     assert done.returncode == 2 and fragment in done.stderr and "Traceback" not in done.stderr
@@ -190,8 +216,9 @@ def test_numbers_that_are_not_quantities_are_usage_errors(tmp_path, args, fragme
 
 
 def test_r0_with_a_unit_above_a_metre_is_meant():
-    from benchctl.close_loop import add_arguments
     import argparse
+
+    from benchctl.close_loop import add_arguments
 
     parser = argparse.ArgumentParser()
     add_arguments(parser)
@@ -199,8 +226,11 @@ def test_r0_with_a_unit_above_a_metre_is_meant():
 
 
 def test_close_at_past_the_last_frame_is_one_line(tmp_path):
-    assert_one_line_error(benchctl("close-loop", "--r0", "10cm", "--frames", "50", "--close-at", "100", cwd=tmp_path),
-                          2, "would never close")
+    assert_one_line_error(
+        benchctl("close-loop", "--r0", "10cm", "--frames", "50", "--close-at", "100", cwd=tmp_path),
+        2,
+        "would never close",
+    )
 
 
 # -- nothing overwritten --------------------------------------------------------------------------------
@@ -281,8 +311,9 @@ def test_simulate_refuses_to_overwrite_its_earlier_pngs(tmp_path):
     first = benchctl("simulate", "--r0", "6cm", "--out", "shots", cwd=tmp_path)
     assert first.returncode == 0, first.stderr
     before = {p.name: p.stat().st_mtime_ns for p in (tmp_path / "shots").iterdir()}
-    assert_one_line_error(benchctl("simulate", "--r0", "6cm", "--out", "shots", cwd=tmp_path), 2,
-                          "holds phase.png", "--force")
+    assert_one_line_error(
+        benchctl("simulate", "--r0", "6cm", "--out", "shots", cwd=tmp_path), 2, "holds phase.png", "--force"
+    )
     assert {p.name: p.stat().st_mtime_ns for p in (tmp_path / "shots").iterdir()} == before
     assert benchctl("simulate", "--r0", "6cm", "--out", "shots", "--force", cwd=tmp_path).returncode == 0
 

@@ -25,16 +25,26 @@ from sessions.reader import SessionReader, SessionReadError
 from sessions.writer import SessionWriter
 
 CONFIGS = Path(__file__).resolve().parents[1] / "benchctl" / "configs"
-FUZZ = settings(max_examples=60, deadline=None, derandomize=True, database=None,
-                suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
+FUZZ = settings(
+    max_examples=60,
+    deadline=None,
+    derandomize=True,
+    database=None,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture],
+)
 FEW = settings(FUZZ, max_examples=25)
 
 QUANTITY_TEXT = st.one_of(
     st.text(max_size=20),
-    st.builds(lambda n, u: f"{n}{u}", st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.integers(),
-                                                 st.sampled_from(["1e400", "-1e400", "1e-400", "nan", "inf", ".5",
-                                                                  "5.", "1e", "--1"])),
-              st.sampled_from(["", "m", "cm", " mm", "µm", "nm", "km", "Mm", "rad", "m/s", "km/h", "x", " "])),
+    st.builds(
+        lambda n, u: f"{n}{u}",
+        st.one_of(
+            st.floats(allow_nan=True, allow_infinity=True),
+            st.integers(),
+            st.sampled_from(["1e400", "-1e400", "1e-400", "nan", "inf", ".5", "5.", "1e", "--1"]),
+        ),
+        st.sampled_from(["", "m", "cm", " mm", "µm", "nm", "km", "Mm", "rad", "m/s", "km/h", "x", " "]),
+    ),
 )
 
 
@@ -56,8 +66,18 @@ def test_a_quantity_is_a_finite_number_or_a_unit_error(text):
         assert all(math.isfinite(v) for v in values)
 
 
-CLOSE_LOOP_OPTIONS = ("--r0", "--gain", "--leak", "--frames", "--close-at", "--snr", "--mag", "--wind", "--rate",
-                      "--seed")
+CLOSE_LOOP_OPTIONS = (
+    "--r0",
+    "--gain",
+    "--leak",
+    "--frames",
+    "--close-at",
+    "--snr",
+    "--mag",
+    "--wind",
+    "--rate",
+    "--seed",
+)
 
 
 @FUZZ
@@ -87,9 +107,43 @@ def test_a_close_loop_option_value_parses_finite_or_is_a_one_line_usage_error(op
 
 SIM_YAML = (CONFIGS / "sim.yaml").read_text()
 SIM_LINES = SIM_YAML.splitlines(keepends=True)
-YAML_NOISE = st.sampled_from(["", "-", ":", "&a", "*a", "!x", "!!python/object:os.system", "[", "]", "{", "}",
-                              "? ", "<<: *a", "'", '"', "1e400", "-1", "null", "~", "\t", "  ", "é", "\x00", "%YAML",
-                              "---", "...", "yes", "0x10", ".inf", ".nan", "2001-01-01", "|", ">"])
+YAML_NOISE = st.sampled_from(
+    [
+        "",
+        "-",
+        ":",
+        "&a",
+        "*a",
+        "!x",
+        "!!python/object:os.system",
+        "[",
+        "]",
+        "{",
+        "}",
+        "? ",
+        "<<: *a",
+        "'",
+        '"',
+        "1e400",
+        "-1",
+        "null",
+        "~",
+        "\t",
+        "  ",
+        "é",
+        "\x00",
+        "%YAML",
+        "---",
+        "...",
+        "yes",
+        "0x10",
+        ".inf",
+        ".nan",
+        "2001-01-01",
+        "|",
+        ">",
+    ]
+)
 
 
 @st.composite
@@ -157,13 +211,16 @@ def calibration_bytes(tmp_path_factory) -> bytes:
 
 def damage(data: bytes, draw_positions: list[int], flips: list[int], cut: int | None) -> bytes:
     damaged = bytearray(data)
-    for position, flip in zip(draw_positions, flips):
+    for position, flip in zip(draw_positions, flips, strict=False):
         damaged[position % len(damaged)] ^= flip
     return bytes(damaged[:cut] if cut is not None else damaged)
 
 
-DAMAGE = st.tuples(st.lists(st.integers(0, 2**31), max_size=12), st.lists(st.integers(1, 255), max_size=12),
-                   st.one_of(st.none(), st.integers(0, 2**31)))
+DAMAGE = st.tuples(
+    st.lists(st.integers(0, 2**31), max_size=12),
+    st.lists(st.integers(1, 255), max_size=12),
+    st.one_of(st.none(), st.integers(0, 2**31)),
+)
 
 
 @FEW
@@ -196,10 +253,23 @@ def recording_bytes(tmp_path_factory) -> bytes:
         writer.attach(schemas.PSF_REFERENCE, buffer.getvalue(), "application/x-npy", 0)
         for frame in range(30):
             image = np.full((16, 16), frame, np.uint16)
-            writer.write_messages(frame, [(schemas.SCIENCE_IMAGE, image, frame), (schemas.WFS_IMAGE, image, frame)],
-                                  [(schemas.LOOP_TELEMETRY, {"frame": frame, "t_s": frame / 250, "state": "open",
-                                                             "loop_closed": frame >= 2, "latency_ms": 1.0,
-                                                             "dropped_frames": 0})])
+            writer.write_messages(
+                frame,
+                [(schemas.SCIENCE_IMAGE, image, frame), (schemas.WFS_IMAGE, image, frame)],
+                [
+                    (
+                        schemas.LOOP_TELEMETRY,
+                        {
+                            "frame": frame,
+                            "t_s": frame / 250,
+                            "state": "open",
+                            "loop_closed": frame >= 2,
+                            "latency_ms": 1.0,
+                            "dropped_frames": 0,
+                        },
+                    )
+                ],
+            )
         writer.write_metadata(schemas.END_STATE, {"state": "completed", "closed_at": 2, "frames_run": 30})
     return path.read_bytes()
 
@@ -237,8 +307,9 @@ def test_random_bytes_as_a_recording_are_one_read_error(tmp_path_factory, data):
 
 
 def test_replay_of_a_damaged_recording_warns_with_the_frames_recovered(recording_bytes, tmp_path, capsys):
-    from benchctl import cli
     from mcap.reader import make_reader
+
+    from benchctl import cli
 
     path = tmp_path / "s.mcap"
     path.write_bytes(recording_bytes)
@@ -246,7 +317,7 @@ def test_replay_of_a_damaged_recording_warns_with_the_frames_recovered(recording
         chunks = sorted(make_reader(file).get_summary().chunk_indexes, key=lambda c: c.chunk_start_offset)
     data = bytearray(recording_bytes)
     middle = chunks[1].chunk_start_offset + chunks[1].chunk_length // 2
-    data[middle:middle + 16] = bytes(16)
+    data[middle : middle + 16] = bytes(16)
     path.write_bytes(bytes(data))
     assert cli.main(["replay", str(path), "--json"]) == 0
     captured = capsys.readouterr()

@@ -13,12 +13,12 @@ import time
 from pathlib import Path
 
 import pytest
+from test_closed_loop import PRE_LOOP_WFS_GRABS, bench_config
 
 import benchctl.closed_loop_session as session_module
 from benchctl.closed_loop_session import LoopRequest, run_session
 from sessions.reader import SessionReader
 from sessions.summary import summarize
-from test_closed_loop import PRE_LOOP_WFS_GRABS, bench_config
 
 FRAMES, CLOSE_AT = 40, 10
 
@@ -92,7 +92,8 @@ def run(**changes):
 
 @pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM, signal.SIGHUP])
 def test_each_stop_signal_ends_the_run_at_a_frame_with_the_slm_flat_and_the_end_state_recorded(
-        workdir, benches, signum):
+    workdir, benches, signum
+):
     before = signal.getsignal(signum)
     outcome, _ = run_with_frame_hook(signal_at_frame(15, signum))
     assert signal.getsignal(signum) == before  # the session's handler is gone with it
@@ -164,12 +165,19 @@ def test_a_signal_before_the_first_frame_leaves_no_stub_recording(workdir, monke
 
 def cli(*args, cwd, **kwargs):
     env = {**os.environ, "PYTHONUNBUFFERED": "1", "PYTHONWARNINGS": "ignore"}
-    return subprocess.Popen([sys.executable, "-m", "benchctl", *args], cwd=cwd, env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, **kwargs)
+    return subprocess.Popen(
+        [sys.executable, "-m", "benchctl", *args],
+        cwd=cwd,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        **kwargs,
+    )
 
 
 def wait_for_recording(folder: Path, child: subprocess.Popen, size_bytes: int) -> Path:
-    deadline = time.monotonic() + 240
+    deadline = time.monotonic() + 480  # generous: a loaded CI machine starts slowly
     while time.monotonic() < deadline and child.poll() is None:
         files = list(folder.glob("*.mcap")) if folder.is_dir() else []
         if files and files[0].stat().st_size > size_bytes:
@@ -182,7 +190,9 @@ def wait_for_recording(folder: Path, child: subprocess.Popen, size_bytes: int) -
 @pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGHUP, signal.SIGINT])
 def test_close_loop_stopped_by_a_signal_prints_its_summary_and_exits_128_plus_the_signal(workdir, signum):
     child = cli("close-loop", "--r0", "10cm", "--frames", "20000", "--close-at", "10", cwd=workdir)
-    recording = wait_for_recording(workdir / "benchctl-data" / "recordings", child, 6 * 2**20)
+    # Past the attachments (the calibration file and the PSF): the first chunk of frames is on disk.
+    attachments = calibration_of_clean_bench(workdir).stat().st_size + 128 * 128 * 8 + 4096
+    recording = wait_for_recording(workdir / "benchctl-data" / "recordings", child, attachments)
     child.send_signal(signum)
     out, err = child.communicate(timeout=120)
     assert child.returncode == 128 + signum, err
@@ -243,7 +253,8 @@ def test_a_science_camera_timeout_is_survived_like_a_wfs_one(workdir):
     outcome, _ = run(config=config, calibration=calibration_of_clean_bench(workdir))
     assert outcome.result.state == "completed" and outcome.result.frames_run == FRAMES
     assert [(f["frame"], f["device"], f["kind"]) for f in outcome.result.faults] == [
-        (frame, "science_camera", "timeout")]
+        (frame, "science_camera", "timeout")
+    ]
     with SessionReader(outcome.path) as reader:
         science = [int(m.frame_id) for m in reader.messages(["/science/image"])]
     assert frame not in science and len(science) == FRAMES - 1

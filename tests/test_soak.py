@@ -10,19 +10,45 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 
-import soak  # noqa: E402
+import soak
 
 
 def test_short_soak_loses_nothing_beyond_the_injected_faults(tmp_path):
     out = tmp_path / "soak.json"
-    results = soak.main(["--frames", "600", "--session-frames", "300", "--window", "50", "--seed", "5",
-                         "--out", str(out), "--wfs-timeout-rate", "0.01", "--wfs-stuck-rate", "0.01",
-                         "--science-timeout-rate", "0.01", "--slm-write-error-rate", "0.002",
-                         "--slm-disconnect-rate", "0.002"])
+    results = soak.main(
+        [
+            "--frames",
+            "600",
+            "--session-frames",
+            "300",
+            "--window",
+            "50",
+            "--seed",
+            "5",
+            "--out",
+            str(out),
+            "--wfs-timeout-rate",
+            "0.01",
+            "--wfs-stuck-rate",
+            "0.01",
+            "--science-timeout-rate",
+            "0.01",
+            "--slm-write-error-rate",
+            "0.002",
+            "--slm-disconnect-rate",
+            "0.002",
+        ]
+    )
     totals = results["totals"]
     # The seed makes every kind fire; a draw that missed one would test less, so it is asserted.
-    assert set(totals["faults_injected"]) == {"wfs_camera timeout", "wfs_camera stuck", "wfs_camera dropped",
-                                              "science_camera timeout", "slm error", "slm disconnected"}
+    assert set(totals["faults_injected"]) == {
+        "wfs_camera timeout",
+        "wfs_camera stuck",
+        "wfs_camera dropped",
+        "science_camera timeout",
+        "slm error",
+        "slm disconnected",
+    }
     assert totals["sessions_ended_by_slm_fault"] >= 2 and totals["frames_produced"] >= 600
     for session in results["sessions"]:
         assert session["telemetry_recorded"] == session["frames_produced"], session

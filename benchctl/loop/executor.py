@@ -22,7 +22,6 @@ camera tolerates ``max_consecutive_timeouts`` in a row (``on_camera_timeout="abo
 from __future__ import annotations
 
 import math
-import signal
 import time
 from dataclasses import dataclass, field
 
@@ -90,9 +89,21 @@ class LoopExecutor:
     ``stop``: benchctl.loop.stop.StopSignals or None.
     """
 
-    def __init__(self, bench, preprocessor, reconstructor, slm_modes, settings: LoopSettings, psf_reference: np.ndarray,
-                 turbulence=None, truth: ModelGridTruth | None = None, recorder=None, wavelength_m: float = 550e-9,
-                 on_frame=None, stop=None):
+    def __init__(
+        self,
+        bench,
+        preprocessor,
+        reconstructor,
+        slm_modes,
+        settings: LoopSettings,
+        psf_reference: np.ndarray,
+        turbulence=None,
+        truth: ModelGridTruth | None = None,
+        recorder=None,
+        wavelength_m: float = 550e-9,
+        on_frame=None,
+        stop=None,
+    ):
         self.bench, self.pre, self.rec, self.modes, self.s = bench, preprocessor, reconstructor, slm_modes, settings
         self.turbulence, self.truth, self.recorder, self.on_frame = turbulence, truth, recorder, on_frame
         self.stop = stop
@@ -139,8 +150,12 @@ class LoopExecutor:
                         break
                 faults.drops(k)
                 if wfs_frame is not None and stuck.check(wfs_frame.data, turb + applied_grid):
-                    faults.add(k, "wfs_camera", "stuck", "the WFS frame repeats the previous one's pixels although "
-                               "the SLM changed; it is not used")
+                    faults.add(
+                        k,
+                        "wfs_camera",
+                        "stuck",
+                        "the WFS frame repeats the previous one's pixels although the SLM changed; it is not used",
+                    )
                     wfs_frame = None
                 t1 = time.perf_counter()
                 t["grab"] = t1 - t0
@@ -172,7 +187,9 @@ class LoopExecutor:
                 strehl = peak_strehl(science.data, self.psf_reference) if science is not None else None
                 if science is not None and closed and k - result.closed_at < INTEGRATION_FRAMES:
                     data = science.data.astype(np.float64)
-                    result.integrated_science = data if result.integrated_science is None else result.integrated_science + data
+                    result.integrated_science = (
+                        data if result.integrated_science is None else result.integrated_science + data
+                    )
                     result.integrated_frames += 1
 
                 residual_nm = turbulence_nm = turb_model = residual_model = weight = None
@@ -197,14 +214,23 @@ class LoopExecutor:
                 t["slm_write"] = t7 - t6
                 latency_ms = (t7 - t0) * 1e3
 
-                telemetry = {"frame": k, "t_s": k / s.rate_hz, "loop_closed": closed, "state": "closed" if closed else "open",
-                             "strehl": strehl, "residual_rms_nm": residual_nm,
-                             "timings_ms": {}, "latency_ms": latency_ms,
-                             "dropped_frames": result.dropped_frames + bench.wfs_camera.stats.drops,
-                             "command_norm_rad": command_norm}
+                telemetry = {
+                    "frame": k,
+                    "t_s": k / s.rate_hz,
+                    "loop_closed": closed,
+                    "state": "closed" if closed else "open",
+                    "strehl": strehl,
+                    "residual_rms_nm": residual_nm,
+                    "timings_ms": {},
+                    "latency_ms": latency_ms,
+                    "dropped_frames": result.dropped_frames + bench.wfs_camera.stats.drops,
+                    "command_norm_rad": command_norm,
+                }
                 stage = "record"
                 if self.recorder is not None:
-                    self._record(k, wfs_frame, science, estimate, command, turb_model, residual_model, weight, telemetry, t)
+                    self._record(
+                        k, wfs_frame, science, estimate, command, turb_model, residual_model, weight, telemetry, t
+                    )
                 t["record"] = time.perf_counter() - t7
                 telemetry["timings_ms"] = {name: v * 1e3 for name, v in t.items()}
 
@@ -270,8 +296,10 @@ class LoopExecutor:
         if residual_nm is not None and turbulence_nm:
             bound = s.divergence_residual_ratio * turbulence_nm
             if residual_nm > bound:
-                return (f"residual {residual_nm:.0f} nm exceeds {s.divergence_residual_ratio}x the uncorrected "
-                        f"turbulence ({turbulence_nm:.0f} nm) at frame {k}")
+                return (
+                    f"residual {residual_nm:.0f} nm exceeds {s.divergence_residual_ratio}x the uncorrected "
+                    f"turbulence ({turbulence_nm:.0f} nm) at frame {k}"
+                )
         return ""
 
     def _record(self, k, wfs_frame, science, estimate, command, turb_model, residual_model, weight, telemetry, t):
@@ -282,10 +310,15 @@ class LoopExecutor:
         if wfs_frame is not None:
             images.insert(0, ("/wfs/image", wfs_frame.data, frame_id))
         if turb_model is not None:
-            images += [("/sim/truth/turbulence", turb_model, frame_id), ("/sim/truth/residual", residual_model, frame_id),
-                       ("/sim/truth/weight", weight, frame_id)]
-        messages = [("/loop/command", {"frame": k, "modes_rad": command}),
-                    ("/loop/telemetry", {**telemetry, "timings_ms": {name: v * 1e3 for name, v in t.items()}})]
+            images += [
+                ("/sim/truth/turbulence", turb_model, frame_id),
+                ("/sim/truth/residual", residual_model, frame_id),
+                ("/sim/truth/weight", weight, frame_id),
+            ]
+        messages = [
+            ("/loop/command", {"frame": k, "modes_rad": command}),
+            ("/loop/telemetry", {**telemetry, "timings_ms": {name: v * 1e3 for name, v in t.items()}}),
+        ]
         if estimate is not None:
             messages.insert(0, ("/loop/estimate", {"frame": k, "modes_rad": estimate}))
         rec.write_messages(now, images, messages)
@@ -329,9 +362,10 @@ class _StuckFrames:
 
     def check(self, data: np.ndarray, phase_before_grab: np.ndarray) -> bool:
         rows = np.array(data[:: self.ROWS])
-        self._phases = (self._phases + [phase_before_grab])[-3:]
-        changed = len(self._phases) == 3 and not (np.array_equal(self._phases[0], self._phases[1])
-                                                   or np.array_equal(self._phases[1], self._phases[2]))
+        self._phases = ([*self._phases, phase_before_grab])[-3:]
+        changed = len(self._phases) == 3 and not (
+            np.array_equal(self._phases[0], self._phases[1]) or np.array_equal(self._phases[1], self._phases[2])
+        )
         repeated = self._rows is not None and np.array_equal(rows, self._rows)
         self._rows = rows
         return bool(changed and repeated)

@@ -87,10 +87,12 @@ class StopSignals:
             self._signum = signum
         name = signal.Signals(signum).name
         if self._phase == self.SHUTDOWN:
-            self._log(f"benchctl: {name} received while shutting down: ignored until the SLM is flat and the "
-                      "recording finalised")
+            self._log(
+                f"benchctl: {name} received while shutting down: ignored until the SLM is flat and the "
+                "recording finalised"
+            )
             return
-        if self._phase == self.SETUP or not first and not self._seen:
+        if self._phase == self.SETUP or (not first and not self._seen):
             self._phase = self.SHUTDOWN
             raise Stopped(self._signum)
         # LOOP, first signal: the executor ends the run at the next frame boundary.

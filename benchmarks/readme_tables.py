@@ -273,6 +273,59 @@ def _generate(name: str, results: Results, indent: str) -> list[str]:
     return [f"{indent}{line}".rstrip() + "\n" for line in body.split("\n")]
 
 
+@table("soak")
+def soak(results: Results) -> str:
+    data = results["soak"]["results"]
+    totals, settings = data["totals"], results["soak"]["settings"]
+    kinds = sorted(set(totals["faults_injected"]) | set(totals["faults_reported"]))
+    faults = markdown_table(
+        ["fault", "injected", "reported"],
+        [[k, str(totals["faults_injected"].get(k, 0)), str(totals["faults_reported"].get(k, 0))] for k in kinds],
+    )
+    rates = [w["rate_hz"] for w in data["windows"] if w["rate_hz"]]
+    p99 = [w["latency_ms_p99"] for w in data["windows"]]
+    growth = data["memory_growth_mib"]
+    loop_rss = [m["loop_rss_mib"] for m in data["memory"] if m["loop_rss_mib"]]
+    writer_rss = [m["writer_rss_mib"] for m in data["memory"] if m["writer_rss_mib"]]
+    lines = [
+        f"{totals['frames_produced']} frames in {totals['sessions']} sessions "
+        f"({totals['sessions_ended_by_slm_fault']} ended by an SLM write error or disconnect, each followed by a "
+        f"fresh session: the reconnect); {totals['telemetry_recorded']} frames recorded, "
+        f"{totals['wfs_images_recorded']} WFS images recorded of {totals['wfs_images_expected']} expected "
+        f"(frames less timed-out and stuck ones), {totals['recorder_dropped_messages']} messages dropped by the "
+        f"recorder.",
+        "",
+        faults,
+        "",
+        f"Loop rate per {settings['window']} frames {min(rates):.0f}–{max(rates):.0f} frames/s (median "
+        f"{statistics.median(rates):.0f}), latency p99 {min(p99):.1f}–{max(p99):.1f} ms; resident memory "
+        f"of the loop process {min(loop_rss):.0f}–{max(loop_rss):.0f} MiB (growth from the second to the last "
+        f"quarter {growth['loop']:+.1f} MiB), of the recording writer {min(writer_rss):.0f}–{max(writer_rss):.0f} "
+        f"MiB ({growth['writer']:+.1f} MiB). " + source(results, "soak"),
+    ]
+    return "\n".join(lines)
+
+
+@table("crash")
+def crash(results: Results) -> str:
+    rows = []
+    for way in ("SIGKILL", "SIGTERM", "SIGHUP", "SIGINT"):
+        runs = [r for r in results["crash"]["results"] if r["way"] == way]
+        rows.append(
+            [
+                way,
+                str(len(runs)),
+                ", ".join(str(r["frames_finished"]) for r in runs),
+                ", ".join(str(r["lost"]) for r in runs),
+                "yes" if all(r["finalised"] for r in runs) else "no (cut short)",
+                ", ".join(sorted({str(r["end_state"]) for r in runs})),
+                ", ".join(sorted({str(r["exit_status"]) for r in runs})),
+            ]
+        )
+    headers = ["ended by", "runs", "frames run", "frames lost", "finalised", "end state", "exit status"]
+    return markdown_table(headers, rows) + "\n\n" + source(results, "crash")
+
+
 def render(readme: str, results: Results) -> str:
     """``readme`` with every marked block regenerated. A marker is a line of its own (indented
     inside a list item, the block is indented alike); raises TableError on an unknown name,

@@ -122,13 +122,13 @@ def test_config_validate_accepts_the_packaged_sim_configs(tmp_path, name):
     assert done.stdout.startswith(f"{CONFIGS / name}: ok: bench ") and "hash " in done.stdout
 
 
-def test_config_validate_warns_about_drivers_not_installed(tmp_path):
-    done = benchctl("config", "validate", str(CONFIGS / "pulpos.yaml"), cwd=tmp_path)
+def test_config_show_warns_about_drivers_not_installed(tmp_path):
+    # `config validate` fails on them (tests/test_bad_inputs.py); `show` prints what it can.
+    done = benchctl("config", "show", str(CONFIGS / "pulpos.yaml"), cwd=tmp_path)
     assert done.returncode == 0
     warnings = done.stderr.splitlines()
     assert len(warnings) == 3 and all(w.startswith("benchctl: warning: ") for w in warnings)
     assert "slm.driver: driver 'meadowlark-slm' is not installed; its settings are not checked" in warnings[0]
-    assert "3 warning(s)" in done.stdout
 
 
 def test_config_validate_errors(tmp_path):

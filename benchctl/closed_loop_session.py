@@ -18,10 +18,10 @@ from benchctl.config import LoadedConfig, load_config, open_bench
 from benchctl.files import check_new, publish
 from benchctl.loop.executor import LoopExecutor, LoopResult, LoopSettings
 from benchctl.loop.stop import StopSignals
-from benchctl.loop.truth import ModelGridTruth
+from benchctl.loop.truth import ModelGridTruth, WavefrontTruth
 from benchctl.optics.noise import flux_scale_for_snr
 from benchctl.optics.psf import peak_strehl
-from benchctl.reconstructors import make_reconstructor
+from benchctl.reconstructors import ReconstructorContext, make_reconstructor
 from benchctl.turbulence import TurbulenceSequence, TurbulenceSpec
 from calib.calibration_file import CalibrationError, check_compatible, check_registration, load_calibration
 from calib.procedure import bench_geometry, current_registration, preprocessor_for
@@ -37,7 +37,8 @@ class LoopRequest:
 
     r0_550_m: float
     config: str | Path | None = None
-    reconstructor: str = "linear"
+    reconstructor: str | None = None  # None: the config's loop.reconstructor.name
+    checkpoint: Path | None = None
     gain: float | None = None
     leak: float | None = None
     frames: int | None = None
@@ -128,6 +129,14 @@ def _run_session(request: LoopRequest, log, progress: bool, on_frame, stop: Stop
     if (request.snr is not None or request.magnitude is not None) and not simulated:
         raise ValueError("--snr and --mag set the simulated source; on a real bench the source is what it is")
     lc = cfg.loop
+    rec_name = request.reconstructor or lc.reconstructor.name
+    checkpoint = (
+        request.checkpoint
+        if request.checkpoint is not None
+        else (Path(lc.reconstructor.checkpoint) if lc.reconstructor.checkpoint else None)
+    )
+    if checkpoint is not None and not checkpoint.is_file():
+        raise FileNotFoundError(f"{checkpoint}: no such checkpoint file; give --checkpoint an existing model file")
     frames = request.frames or lc.frames
     close_at = lc.close_at_frame if request.close_at is None else request.close_at
     if close_at >= frames:
@@ -215,7 +224,25 @@ def _run_session(request: LoopRequest, log, progress: bool, on_frame, stop: Stop
             rows, _ = bench.slm.pupil_slices
             modes = SLMModes(rows.stop - rows.start, cal.metadata["n_modes"], cal.metadata["mode_grid_px"])
             psf_reference = _psf_reference(bench)
-            truth = ModelGridTruth(modes.basis.pupil, plan.preset.subpupil_px, modes) if simulated else None
+            truth = (
+                WavefrontTruth(
+                    ModelGridTruth(modes.basis.pupil, plan.preset.subpupil_px, modes),
+                    int(cfg.simulation.get("latency_frames", 0)),
+                )
+                if simulated
+                else None
+            )
+            reconstructor = make_reconstructor(
+                rec_name,
+                ReconstructorContext(
+                    calibration=cal,
+                    checkpoint=checkpoint,
+                    preset=plan.preset,
+                    simulated=simulated,
+                    truth=truth,
+                    config=cfg,
+                ),
+            )
             bar = _progress(frames) if progress else None
 
             def each_frame(k, telemetry):
@@ -231,12 +258,13 @@ def _run_session(request: LoopRequest, log, progress: bool, on_frame, stop: Stop
             stop.loop_starts()
             try:
                 if request.record:
-                    recording = _Recording.open(request, loaded, _metadata(loaded, cal, request, settings, spec, plan))
+                    metadata = _metadata(loaded, cal, request, settings, spec, plan, rec_name)
+                    recording = _Recording.open(request, loaded, rec_name, metadata)
                     _attach(recording.writer, cal_path, psf_reference)
                 executor = LoopExecutor(
                     bench,
                     preprocessor_for(cal),
-                    make_reconstructor(request.reconstructor, cal),
+                    reconstructor,
                     modes,
                     settings,
                     psf_reference,
@@ -267,7 +295,7 @@ def _run_session(request: LoopRequest, log, progress: bool, on_frame, stop: Stop
         close_error = str(exc)
         if result.state == "completed":
             result.state, result.reason = "fault", close_error
-    summary = live_summary(result, request, settings, psf_reference)
+    summary = live_summary(result, request, settings, psf_reference, rec_name)
     if close_error is not None:
         summary["close_error"] = close_error
     return SessionOutcome(result, summary, recording.path if recording else None, Path(cal_path))
@@ -291,7 +319,7 @@ class _Recording:
     force: bool
 
     @classmethod
-    def open(cls, request: LoopRequest, loaded, metadata: dict) -> _Recording:
+    def open(cls, request: LoopRequest, loaded, reconstructor: str, metadata: dict) -> _Recording:
         from sessions.writer import SessionFileExists, SessionWriter
 
         if request.out is not None:
@@ -309,7 +337,7 @@ class _Recording:
         # The default name: the UTC second, then -2, -3 ... where a concurrent run took it.
         folder = data_dir(loaded) / "recordings"
         folder.mkdir(parents=True, exist_ok=True)
-        stem = f"{datetime.now(timezone.utc):%Y%m%dT%H%M%SZ}-r0-{request.r0_550_m * 100:g}cm-{request.reconstructor}"
+        stem = f"{datetime.now(timezone.utc):%Y%m%dT%H%M%SZ}-r0-{request.r0_550_m * 100:g}cm-{reconstructor}"
         for attempt in range(1, 1000):
             path = folder / (f"{stem}.mcap" if attempt == 1 else f"{stem}-{attempt}.mcap")
             writer = SessionWriter(path, metadata, compression=request.compression)
@@ -401,7 +429,7 @@ def _progress(total: int):
     return tqdm(total=total, desc="close-loop", unit="frame", dynamic_ncols=True, file=sys.stderr, mininterval=0.5)
 
 
-def _metadata(loaded, cal, request, settings, spec, plan) -> dict:
+def _metadata(loaded, cal, request, settings, spec, plan, rec_name) -> dict:
     import mcap
 
     import benchctl
@@ -410,7 +438,7 @@ def _metadata(loaded, cal, request, settings, spec, plan) -> dict:
         "config": loaded.config.model_dump(mode="json"),
         "config_source": loaded.source,
         "calibration_id": cal.id,
-        "reconstructor": request.reconstructor,
+        "reconstructor": rec_name,
         "gain": settings.gain,
         "leak": settings.leak,
         "r0_m": request.r0_550_m,
@@ -434,7 +462,9 @@ def _metadata(loaded, cal, request, settings, spec, plan) -> dict:
     }
 
 
-def live_summary(result: LoopResult, request: LoopRequest, settings: LoopSettings, psf_reference: np.ndarray) -> dict:
+def live_summary(
+    result: LoopResult, request: LoopRequest, settings: LoopSettings, psf_reference: np.ndarray, reconstructor: str
+) -> dict:
     """The replay summary's fields, from the values the loop computed as it ran."""
     closed = result.closed_at
     strehl = [v for v in (result.strehl[closed:] if closed is not None else []) if v is not None]
@@ -444,7 +474,7 @@ def live_summary(result: LoopResult, request: LoopRequest, settings: LoopSetting
         "frames": result.frames_run,
         "closed_at": closed,
         "r0_m": request.r0_550_m,
-        "reconstructor": request.reconstructor,
+        "reconstructor": reconstructor,
         "gain": settings.gain,
         "strehl_mean_closed": float(np.mean(strehl)) if strehl else None,
         "residual_rms_nm_mean_closed": float(np.mean(residual)) if residual else None,

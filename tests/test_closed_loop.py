@@ -147,9 +147,8 @@ def test_cli_close_loop_then_replay_json(workdir):
         timeout=300,
     )
     assert done.returncode == 0, done.stderr
-    lines = done.stdout.strip().splitlines()
-    live = json.loads(next(line for line in lines if line.startswith("{")))
-    path = next(line.split(": ", 1)[1] for line in lines if line.startswith("recording: "))
+    live = json.loads(done.stdout)  # with --json stdout is the one summary object
+    path = live["recording"]
     replay = subprocess.run(
         [sys.executable, "-m", "benchctl", "replay", path, "--json"],
         capture_output=True,
@@ -252,7 +251,7 @@ def test_divergence_opens_the_loop_and_flattens_the_slm(workdir):
     from _drivers_fixtures import sim_bench
 
     from benchctl.loop.executor import LoopExecutor, LoopSettings
-    from benchctl.loop.truth import ModelGridTruth
+    from benchctl.loop.truth import ModelGridTruth, WavefrontTruth
     from benchctl.optics.presets import get_preset
     from benchctl.reconstructors import LinearReconstructor
     from benchctl.turbulence import TurbulenceSequence, TurbulenceSpec
@@ -279,7 +278,7 @@ def test_divergence_opens_the_loop_and_flattens_the_slm(workdir):
             settings,
             bench.science_camera.psf_reference(),
             turbulence=turbulence,
-            truth=ModelGridTruth(modes.basis.pupil, preset.subpupil_px, modes),
+            truth=WavefrontTruth(ModelGridTruth(modes.basis.pupil, preset.subpupil_px, modes), 1),
         )
         result = executor.run()
         assert result.state == "diverged" and "command norm" in result.reason

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import signal
 import sys
 from dataclasses import dataclass
 
@@ -184,12 +185,17 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if command is None:
         parser.error("no command given; choose one of " + ", ".join(c.name for c in COMMANDS))
+    from benchctl.loop.stop import StopSignals, exit_status
+
     try:
-        return int(command.load().run(args) or 0)
-    except KeyboardInterrupt as exc:  # Ctrl-C, or a stop signal during a run's set-up (benchctl.loop.stop)
-        signum = getattr(exc, "signum", 2)
-        print(f"benchctl: interrupted ({'SIGINT' if signum == 2 else exc}); nothing was recorded", file=sys.stderr)
-        return 128 + signum
+        # SIGTERM and SIGHUP unwind every command as Ctrl-C does (devices closed, SLM flat,
+        # no partial output); close-loop's run has its own, finer handling inside.
+        with StopSignals():
+            return int(command.load().run(args) or 0)
+    except KeyboardInterrupt as exc:  # Ctrl-C, or a stop signal (benchctl.loop.stop.Stopped)
+        signum = getattr(exc, "signum", signal.SIGINT)
+        print(f"benchctl: stopped by {signal.Signals(signum).name}; nothing was written", file=sys.stderr)
+        return exit_status(signum)
     except Exception as exc:
         status = _exit_status(exc)
         if status is None or args.traceback:

@@ -54,8 +54,9 @@ DROP_EVERY = 997  # the WFS twin skips every n-th device frame id
 def schedule(rng: np.random.Generator, frames: int, rates: dict[str, float]) -> dict[str, list[int]]:
     """Loop frames at which each fault fires (sorted, at most one fault per frame and device)."""
     drawn = {kind: sorted(int(k) for k in np.flatnonzero(rng.random(frames) < rate)) for kind, rate in rates.items()}
-    # One WFS fault per frame: a stuck grab that also times out is one fault, not two.
-    drawn["wfs_stuck"] = [k for k in drawn["wfs_stuck"] if k not in set(drawn["wfs_timeout"]) and k > 0]
+    # One WFS fault per frame (a stuck grab that also times out is one fault, not two), and none
+    # stuck before frame 2: the loop tells a stuck frame by the two SLM writes before it.
+    drawn["wfs_stuck"] = [k for k in drawn["wfs_stuck"] if k not in set(drawn["wfs_timeout"]) and k > 1]
     return drawn
 
 
@@ -130,8 +131,17 @@ def injected_counts(faults: dict[str, list[int]], frames_run: int) -> dict[str, 
 
 
 def run_soak(
-    total_frames: int, session_frames: int, rates: dict[str, float], seed: int, window: int, folder: Path, log=print
+    total_frames: int,
+    session_frames: int,
+    rates: dict[str, float],
+    seed: int,
+    window: int,
+    folder: Path,
+    log=print,
+    after_session=None,
 ) -> dict:
+    """Sessions until ``total_frames`` loop frames have run; ``after_session(results)`` gets
+    the results so far after each (the full soak takes long: partial figures are kept)."""
     from benchctl.calibrate import calibrate_bench
     from benchctl.closed_loop_session import LoopRequest, run_session
     from benchctl.config import load_config
@@ -195,7 +205,12 @@ def run_soak(
         )
         outcome.path.unlink()  # ~1 GB per 2500 frames: read back, then freed
         done += max(result.frames_run, 1)
-    elapsed = time.perf_counter() - started
+        if after_session is not None:
+            after_session(_results(sessions, windows, samples, time.perf_counter() - started))
+    return _results(sessions, windows, samples, time.perf_counter() - started)
+
+
+def _results(sessions: list, windows: list, samples: list, elapsed: float) -> dict:
     totals = {
         "frames_produced": sum(s["frames_produced"] for s in sessions),
         "telemetry_recorded": sum(s["telemetry_recorded"] for s in sessions),
@@ -282,16 +297,38 @@ def main(argv: list[str] | None = None) -> dict:
     args = parser.parse_args(argv)
     rates = {kind: getattr(args, kind) for kind in DEFAULT_RATES}
     machine = machine_description()
+    settings = {
+        "frames": args.frames,
+        "session_frames": args.session_frames,
+        "rates_per_frame": rates,
+        "drop_every": DROP_EVERY,
+        "seed": args.seed,
+        "window": args.window,
+    }
+
+    def save(results: dict, complete: bool) -> None:
+        results["memory_growth_mib"] = {
+            "loop": growth(results["memory"], "loop_rss_mib"),
+            "writer": growth(results["memory"], "writer_rss_mib"),
+        }
+        results["complete"] = complete  # False while the soak runs: the frames so far
+        write_json(args.out, "soak", results, settings=settings, machine=machine)
+
     with tempfile.TemporaryDirectory(prefix="benchctl-soak-") as folder:
         here = Path.cwd()
         try:
-            results = run_soak(args.frames, args.session_frames, rates, args.seed, args.window, Path(folder))
+            results = run_soak(
+                args.frames,
+                args.session_frames,
+                rates,
+                args.seed,
+                args.window,
+                Path(folder),
+                after_session=lambda partial: save(partial, complete=False),
+            )
         finally:
             os.chdir(here)
-    results["memory_growth_mib"] = {
-        "loop": growth(results["memory"], "loop_rss_mib"),
-        "writer": growth(results["memory"], "writer_rss_mib"),
-    }
+    save(results, complete=True)
     totals = results["totals"]
     print(
         format_table(
@@ -331,20 +368,6 @@ def main(argv: list[str] | None = None) -> dict:
     print(
         f"memory growth (second to last quarter): loop {results['memory_growth_mib']['loop']} MiB, "
         f"writer {results['memory_growth_mib']['writer']} MiB"
-    )
-    write_json(
-        args.out,
-        "soak",
-        results,
-        settings={
-            "frames": args.frames,
-            "session_frames": args.session_frames,
-            "rates_per_frame": rates,
-            "drop_every": DROP_EVERY,
-            "seed": args.seed,
-            "window": args.window,
-        },
-        machine=machine,
     )
     print(f"wrote {args.out}")
     return results

@@ -204,19 +204,24 @@ def test_close_loop_stopped_by_a_signal_prints_its_summary_and_exits_128_plus_th
         assert not reader.truncated and reader.end_state["signal"] == name
 
 
-def test_a_signal_during_setup_ends_with_its_status_and_nothing_written(tmp_path):
+@pytest.mark.parametrize("command", ["close-loop", "calibrate"])
+def test_a_signal_during_setup_ends_with_its_status_and_nothing_written(tmp_path, command):
     workdir = tmp_path
-    child = cli("close-loop", "--r0", "10cm", "--frames", "50", "--close-at", "10", cwd=workdir)
-    deadline = time.monotonic() + 120
+    args = (
+        ("close-loop", "--r0", "10cm", "--frames", "50", "--close-at", "10")
+        if command == "close-loop"
+        else ("calibrate",)
+    )
+    child = cli(*args, cwd=workdir)
+    deadline = time.monotonic() + 300
     line = ""
-    while "calibrating the simulated bench first" not in line and time.monotonic() < deadline:
+    while "registration:" not in line and time.monotonic() < deadline:  # the calibration has begun
         line = child.stdout.readline()
         assert line or child.poll() is None, child.communicate()
-    time.sleep(0.5)  # inside the calibration now
-    child.send_signal(signal.SIGTERM)
+    child.send_signal(signal.SIGTERM)  # the push-pull is under way
     _, err = child.communicate(timeout=120)
     assert child.returncode == 143
-    assert err.strip().splitlines()[-1] == "benchctl: interrupted (SIGTERM); nothing was recorded"
+    assert err.strip().splitlines()[-1] == "benchctl: stopped by SIGTERM; nothing was written"
     assert "Traceback" not in err
     data = workdir / "benchctl-data"
     assert not list(data.rglob("*.mcap")) and not list(data.rglob("*.npz"))

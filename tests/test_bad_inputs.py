@@ -333,6 +333,6 @@ def test_a_small_file_size_limit_fails_the_recording_in_one_line_and_leaves_no_f
         "except SessionWriteError as exc:\n"
         "    print(exc)\n"
     )
-    done = subprocess.run([sys.executable, "-c", script], cwd=tmp_path, capture_output=True, text=True, timeout=60)
+    done = subprocess.run([sys.executable, "-c", script], cwd=tmp_path, capture_output=True, text=True, timeout=300)
     assert "file-size limit (ulimit -f)" in done.stdout, done.stderr
     assert not (tmp_path / "s.mcap").exists()

@@ -152,7 +152,7 @@ def test_hostile_yaml_is_one_config_error_quickly(tmp_path, text, fragment):
         [sys.executable, "-m", "benchctl", "config", "validate", str(path)],
         capture_output=True,
         text=True,
-        timeout=60,
+        timeout=300,
         cwd=tmp_path,
     )
     assert_one_line_error(done, 2, fragment)

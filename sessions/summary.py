@@ -89,7 +89,7 @@ def summarize(reader: SessionReader) -> dict[str, Any]:
                 residuals_nm.append(weighted_rms(residual, message.array) * nm_per_rad)
 
     p50, p99 = np.percentile(latencies_ms, [50, 99]) if latencies_ms else (None, None)
-    actually_closed = end.get("closed_at", closed_seen)
+    actually_closed = end.get("closed_at", closed_seen) if planned is not None else None
     if actually_closed is None:  # the run ended before the planned frame: nothing was closed-loop
         strehls, residuals_nm, integrated = [], [], None
     if "dropped_frames" in end:

@@ -20,8 +20,8 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from benchctl.optics.units import Time_s
 from drivers.protocols import CameraStats, DeviceError, DeviceTimeout, DriverContext, Frame
 
-PixelFormat = Literal["Mono8", "Mono12", "Mono16"]
-BITS: dict[str, int] = {"Mono8": 8, "Mono12": 12, "Mono16": 16}
+PixelFormat = Literal["Mono8", "Mono10", "Mono12", "Mono16"]
+BITS: dict[str, int] = {"Mono8": 8, "Mono10": 10, "Mono12": 12, "Mono16": 16}
 
 
 class CameraSettings(BaseModel):
@@ -32,7 +32,7 @@ class CameraSettings(BaseModel):
     exposure_s: Time_s = Field(1e-3, gt=0, description="exposure at open(), s (accepts '1ms')")
     exposure_min_s: Time_s = Field(10e-6, gt=0, description="shortest exposure the device accepts, s")
     exposure_max_s: Time_s = Field(1.0, gt=0, description="longest exposure the device accepts, s")
-    pixel_format: PixelFormat = Field("Mono8", description="Mono8 → uint8; Mono12/Mono16 → uint16, LSB-aligned")
+    pixel_format: PixelFormat = Field("Mono8", description="Mono8 → uint8; Mono10/Mono12/Mono16 → uint16, LSB-aligned")
 
     @model_validator(mode="after")
     def _exposure_in_bounds(self) -> "CameraSettings":
@@ -45,7 +45,8 @@ class CameraSettings(BaseModel):
 class Acquisition(NamedTuple):
     """What ``_acquire`` returns (or a plain ``(data, device_timestamp_ns)`` tuple): ``data``
     (shape, device dtype), the device clock in ns, and the device's frame counter if it has
-    one (gaps in it are counted as drops); with ``None`` the base numbers frames 1, 2, 3 …"""
+    one (gaps in it are counted as drops, across its wrap where the driver sets
+    ``frame_id_modulus``); with ``None`` the base numbers frames 1, 2, 3 …"""
 
     data: np.ndarray
     device_timestamp_ns: int
@@ -61,6 +62,10 @@ class CameraBase(abc.ABC):
     kind: ClassVar[str] = "camera"
     summary: ClassVar[str] = "mono camera"
     Settings: ClassVar[type[CameraSettings]] = CameraSettings
+    # A device counter that wraps (GigE Vision's 16-bit block id): ids are taken modulo this,
+    # and with ``frame_id_skips_zero`` the counter goes 65535 → 1 (GVSP reserves block id 0).
+    frame_id_modulus: int | None = None
+    frame_id_skips_zero: bool = False
 
     def __init__(self, settings: CameraSettings, context: DriverContext):
         self.settings = settings
@@ -69,6 +74,7 @@ class CameraBase(abc.ABC):
         self._is_open = False
         self._stats = CameraStats()
         self._last_frame_id: int | None = None
+        self._last_raw_id: int | None = None
 
     # -- hardware hooks -------------------------------------------------------------------
     @property
@@ -138,7 +144,7 @@ class CameraBase(abc.ABC):
             self._close_device()
             raise
         self._stats = CameraStats()
-        self._last_frame_id = None
+        self._last_frame_id = self._last_raw_id = None
         self._is_open = True
 
     def close(self) -> None:
@@ -184,12 +190,26 @@ class CameraBase(abc.ABC):
                               f"{np.dtype(self.dtype)} for {self.pixel_format}; check the driver's ROI/pixel format")
         if device_id is None:
             device_id = (self._last_frame_id or 0) + 1
-        elif self._last_frame_id is not None and device_id > self._last_frame_id + 1:
-            self._stats.drops += device_id - self._last_frame_id - 1
+        else:
+            device_id = self._unwrapped(int(device_id))
+            if self._last_frame_id is not None and device_id > self._last_frame_id + 1:
+                self._stats.drops += device_id - self._last_frame_id - 1
         self._last_frame_id = device_id
         self._stats.frames += 1
         return Frame(data=data, frame_id=device_id, device_timestamp_ns=int(device_ns),
                      host_timestamp_ns=time.time_ns(), exposure_s=self._exposure_s, pixel_format=self.pixel_format)
+
+    def _unwrapped(self, raw: int) -> int:
+        """The device counter extended past its wrap (monotonic while no more than a whole
+        wrap of frames is lost between two grabs); unchanged where the counter does not wrap."""
+        modulus, last_raw = self.frame_id_modulus, self._last_raw_id
+        self._last_raw_id = raw
+        if modulus is None or last_raw is None or self._last_frame_id is None:
+            return raw
+        step = (raw - last_raw) % modulus
+        if self.frame_id_skips_zero and raw < last_raw:
+            step -= 1  # 65535 → 1 is one frame when id 0 is never sent
+        return self._last_frame_id + step
 
     @property
     def _name(self) -> str:

@@ -28,8 +28,9 @@ class DeviceDisconnected(DeviceError):
 class Frame:
     """One camera frame.
 
-    ``data`` is in the device's own dtype and shape (uint8 for Mono8, uint16 for Mono12
-    LSB-aligned), ``frame_id`` the device counter, ``device_timestamp_ns`` the device clock
+    ``data`` is in the device's own dtype and shape (uint8 for Mono8, uint16 for Mono10/12/16
+    LSB-aligned), ``frame_id`` the device counter (extended past its wrap where it wraps,
+    as GigE Vision's 16-bit block id does), ``device_timestamp_ns`` the device clock
     (simulated clock for twins), ``host_timestamp_ns`` when the host received it,
     ``exposure_s`` the exposure it was taken with.
     """
@@ -58,7 +59,7 @@ class Camera(Protocol):
     @property
     def shape(self) -> tuple[int, int]: ...  # (height, width) of delivered frames, px
     @property
-    def pixel_format(self) -> str: ...  # "Mono8" | "Mono12" | "Mono16"
+    def pixel_format(self) -> str: ...  # "Mono8" | "Mono10" | "Mono12" | "Mono16"
     @property
     def exposure_s(self) -> float: ...
     @property

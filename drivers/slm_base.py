@@ -252,17 +252,27 @@ class SLMBase(abc.ABC):
     def _load_lut(self) -> None:
         if self._lut is not None:
             return
-        lut = self._read_lut() if self.settings.lut_file else TWO_PI * np.arange(2**self.bit_depth) / 2**self.bit_depth
+        lut = self._read_lut() if self.settings.lut_file else self._default_lut()
         lut.flags.writeable = False
         n_bins = _BINS_PER_LEVEL * lut.size
         centres = (np.arange(n_bins) + 0.5) * (TWO_PI / n_bins)
-        self._level_table = _nearest_levels(lut, centres).astype(self._level_dtype)
+        usable = lut[:self._usable_levels()]
+        self._level_table = _nearest_levels(usable, centres).astype(self._level_dtype)
         # Phase 0 must show the truly nearest level, not that of the first bin's centre.
-        self._level_table[0] = self._flat_level_of(lut)
+        self._level_table[0] = self._flat_level_of(usable)
         self._bins_per_rad = n_bins / TWO_PI
         self._bin_offset = float(n_bins * 2**20)
         self._levels.fill(self._level_table[0])
         self._lut = lut
+
+    def _default_lut(self) -> np.ndarray:
+        """Phase per level without a ``lut_file``: linear, 2π·level/2^bits, rad."""
+        return TWO_PI * np.arange(2**self.bit_depth) / 2**self.bit_depth
+
+    def _usable_levels(self) -> int:
+        """Levels 0 … n−1 that quantisation may choose (a panel whose 2π is reached below
+        its top level shows the levels above it as phases past 2π, never needed)."""
+        return 2**self.bit_depth
 
     def _read_lut(self) -> np.ndarray:
         path = Path(self.settings.lut_file)

@@ -29,3 +29,22 @@ def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
     # broken checkout (wrong directory, an import error hidden by a filter). Make it a failure.
     if exitstatus == pytest.ExitCode.NO_TESTS_COLLECTED:
         session.exitstatus = pytest.ExitCode.TESTS_FAILED
+
+
+@pytest.fixture(scope="session")
+def blink_libraries(tmp_path_factory) -> dict:
+    """The fake Blink C wrapper of every SDK variant, compiled once per session (variant → library)."""
+    from fakes import blink
+
+    if blink.compiler() is None:
+        pytest.skip("no C compiler (cc/gcc/clang) on PATH: the fake Blink SDK libraries cannot be built")
+    root = tmp_path_factory.mktemp("blink")
+    return {variant: blink.build(variant, root / variant) for variant in blink.FORMS}
+
+
+@pytest.fixture
+def fake_blink(blink_libraries):
+    """``fake_blink(variant)``: that variant's fake library, reset (no calls logged, no failures)."""
+    from fakes.blink import FakeBlink
+
+    return lambda variant="pcie-legacy-8-8": FakeBlink(blink_libraries[variant]).reset()

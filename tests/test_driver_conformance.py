@@ -1,8 +1,8 @@
 """One contract for every registered driver, twin and real alike (parity is tested, not hoped for).
 
 Every entry point in ``benchctl.drivers`` is collected. A driver that needs more than its
-default settings and a fresh ``DriverContext`` to run in CI (a real driver with a fake
-backend) provides a classmethod ``conformance_context() -> (DriverContext, settings dict)``.
+default settings and a fresh ``DriverContext`` to run in CI (a real driver against the fake
+of its real interface) has an entry in ``tests/_driver_fakes.py``.
 """
 
 from __future__ import annotations
@@ -11,10 +11,11 @@ import numpy as np
 import pydantic
 import pytest
 
+from _driver_fakes import context_for
 from _drivers_fixtures import circular_distance
 from drivers import registry
 from drivers.camera_base import BITS, CameraBase
-from drivers.protocols import SLM, Camera, DeviceError, DriverContext
+from drivers.protocols import SLM, Camera, DeviceError
 from drivers.slm_base import SLMBase
 
 DRIVERS = sorted(registry.available())
@@ -22,12 +23,8 @@ CAMERAS = [name for name in DRIVERS if registry.load(name).kind == "camera"]
 SLMS = [name for name in DRIVERS if registry.load(name).kind == "slm"]
 
 
-def make(name: str):
-    cls = registry.load(name)
-    if hasattr(cls, "conformance_context"):
-        context, settings = cls.conformance_context()
-    else:
-        context, settings = DriverContext(), {}
+def make(name: str, request):
+    context, settings = context_for(name, request)
     return registry.build(name, settings, context)
 
 
@@ -43,7 +40,7 @@ def flat_level(lut: np.ndarray) -> int:
 
 # -- every driver ---------------------------------------------------------------------------
 @pytest.mark.parametrize("name", DRIVERS)
-def test_declares_the_driver_contract(name):
+def test_declares_the_driver_contract(name, request):
     cls = registry.load(name)
     assert isinstance(cls.summary, str) and cls.summary
     assert issubclass(cls, {"camera": CameraBase, "slm": SLMBase}[cls.kind])  # shares its kind's base
@@ -52,15 +49,15 @@ def test_declares_the_driver_contract(name):
 
 
 @pytest.mark.parametrize("name", DRIVERS)
-def test_implements_its_protocol(name):
-    device = make(name)
+def test_implements_its_protocol(name, request):
+    device = make(name, request)
     assert isinstance(device, {"camera": Camera, "slm": SLM}[device.kind])
     assert isinstance(device.serial, str) and device.serial
 
 
 @pytest.mark.parametrize("name", DRIVERS)
-def test_open_and_close_are_idempotent(name):
-    device = make(name)
+def test_open_and_close_are_idempotent(name, request):
+    device = make(name, request)
     device.close()  # closing an unopened device is harmless
     device.open()
     device.open()
@@ -73,16 +70,16 @@ def test_open_and_close_are_idempotent(name):
 
 
 @pytest.mark.parametrize("name", DRIVERS)
-def test_context_manager_opens_and_closes(name):
-    device = make(name)
+def test_context_manager_opens_and_closes(name, request):
+    device = make(name, request)
     with device as entered:
         assert entered is device and device.is_open
     assert not device.is_open
 
 
 @pytest.mark.parametrize("name", DRIVERS)
-def test_use_when_closed_raises_device_error(name):
-    device = make(name)
+def test_use_when_closed_raises_device_error(name, request):
+    device = make(name, request)
 
     def use():
         if device.kind == "camera":
@@ -100,8 +97,8 @@ def test_use_when_closed_raises_device_error(name):
 
 # -- cameras ----------------------------------------------------------------------------------
 @pytest.mark.parametrize("name", CAMERAS)
-def test_grab_delivers_device_frames(name):
-    camera = make(name)
+def test_grab_delivers_device_frames(name, request):
+    camera = make(name, request)
     with camera:
         frames = [camera.grab(timeout_s=1.0) for _ in range(3)]
         stats = camera.stats
@@ -119,8 +116,8 @@ def test_grab_delivers_device_frames(name):
 
 
 @pytest.mark.parametrize("name", CAMERAS)
-def test_stats_restart_at_open(name):
-    camera = make(name)
+def test_stats_restart_at_open(name, request):
+    camera = make(name, request)
     with camera:
         camera.grab(timeout_s=1.0)
     with camera:
@@ -130,8 +127,8 @@ def test_stats_restart_at_open(name):
 
 
 @pytest.mark.parametrize("name", CAMERAS)
-def test_exposure_is_bounds_checked(name):
-    camera = make(name)
+def test_exposure_is_bounds_checked(name, request):
+    camera = make(name, request)
     lo, hi = camera.exposure_range_s
     with camera:
         before = camera.exposure_s
@@ -147,8 +144,8 @@ def test_exposure_is_bounds_checked(name):
 
 # -- SLMs -----------------------------------------------------------------------------------
 @pytest.mark.parametrize("name", SLMS)
-def test_slm_geometry_and_lut(name):
-    slm = make(name)
+def test_slm_geometry_and_lut(name, request):
+    slm = make(name, request)
     rows, cols = slm.pupil_slices
     assert 0 <= rows.start < rows.stop <= slm.shape[0] and 0 <= cols.start < cols.stop <= slm.shape[1]
     assert slm.lut.shape == (2**slm.bit_depth,) and np.isfinite(slm.lut).all()
@@ -157,8 +154,8 @@ def test_slm_geometry_and_lut(name):
 
 
 @pytest.mark.parametrize("name", SLMS)
-def test_slm_opens_flat_and_levels_are_read_only(name):
-    slm = make(name)
+def test_slm_opens_flat_and_levels_are_read_only(name, request):
+    slm = make(name, request)
     with slm:
         assert (slm.levels == flat_level(slm.lut)).all()
         with pytest.raises(ValueError):
@@ -166,8 +163,8 @@ def test_slm_opens_flat_and_levels_are_read_only(name):
 
 
 @pytest.mark.parametrize("name", SLMS)
-def test_write_wraps_and_quantises_to_the_nearest_level(name):
-    slm = make(name)
+def test_write_wraps_and_quantises_to_the_nearest_level(name, request):
+    slm = make(name, request)
     rows, cols = slm.pupil_slices
     phase = np.random.default_rng(1).uniform(-20, 20, (rows.stop - rows.start, cols.stop - cols.start))
     with slm:
@@ -187,8 +184,8 @@ def test_write_wraps_and_quantises_to_the_nearest_level(name):
 
 
 @pytest.mark.parametrize("name", SLMS)
-def test_full_frame_write_and_pupil_write_keeps_outside_flat(name):
-    slm = make(name)
+def test_full_frame_write_and_pupil_write_keeps_outside_flat(name, request):
+    slm = make(name, request)
     flat = flat_level(slm.lut)
     with slm:
         slm.write(np.full(slm.shape, np.pi / 2))
@@ -200,8 +197,8 @@ def test_full_frame_write_and_pupil_write_keeps_outside_flat(name):
 
 @pytest.mark.parametrize("name", SLMS)
 @pytest.mark.parametrize("bad", ["wrong_shape", "1d", "3d", "complex", "nan", "inf", "text"])
-def test_bad_phase_raises_value_error_and_changes_nothing(name, bad):
-    slm = make(name)
+def test_bad_phase_raises_value_error_and_changes_nothing(name, bad, request):
+    slm = make(name, request)
     rows, cols = slm.pupil_slices
     d = (rows.stop - rows.start, cols.stop - cols.start)
     phase = {"wrong_shape": np.zeros((d[0] + 1, d[1])), "1d": np.zeros(d[0]), "3d": np.zeros((2,) + d),
@@ -216,8 +213,8 @@ def test_bad_phase_raises_value_error_and_changes_nothing(name, bad):
 
 
 @pytest.mark.parametrize("name", SLMS)
-def test_safe_state_and_exit_leave_the_slm_flat(name):
-    slm = make(name)
+def test_safe_state_and_exit_leave_the_slm_flat(name, request):
+    slm = make(name, request)
     rows, cols = slm.pupil_slices
     random = np.random.default_rng(2).uniform(0, 6, (rows.stop - rows.start, cols.stop - cols.start))
     flat = flat_level(slm.lut)

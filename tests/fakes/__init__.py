@@ -1,0 +1,1 @@
+"""Fakes that speak the real device interfaces (vendor C symbols, vendor Python wrappers), for tests."""

@@ -8,9 +8,11 @@ skipped with the reason.
 
 from __future__ import annotations
 
-import pytest
+from pathlib import Path
 
 from drivers.protocols import DriverContext
+
+FAKES = Path(__file__).resolve().parent / "fakes"
 
 
 def meadowlark(request):
@@ -18,7 +20,24 @@ def meadowlark(request):
     return DriverContext(), {"sdk_path": str(fake.folder), "sdk_lut_file": str(fake.lut)}
 
 
-CONFORMANCE = {"meadowlark-slm": meadowlark}
+def evt_world():
+    """The fake EVT_Py's camera network (imported as EVT_Py, as the driver imports it)."""
+    import sys
+
+    if str(FAKES / "evt") not in sys.path:
+        sys.path.insert(0, str(FAKES / "evt"))
+    from EVT_Py._eSDK_cffi._eSDK_cffi_wrapper import WORLD
+
+    return WORLD
+
+
+def emergent(request):
+    evt_world().reset("EMU-0001")
+    return DriverContext(), {"serial": "EMU-0001", "evt_py_dir": str(FAKES / "evt"), "pixel_format": "Mono12",
+                             "device_pixel_format": "Mono12Packed", "roi_shape_px": [48, 64], "roi_offset_px": [8, 16]}
+
+
+CONFORMANCE = {"meadowlark-slm": meadowlark, "emergent-camera": emergent}
 
 
 def context_for(name: str, request) -> tuple[DriverContext, dict]:

@@ -119,12 +119,19 @@ def test_config_validate_accepts_the_packaged_sim_configs(tmp_path, name):
 
 
 def test_config_validate_warns_about_drivers_not_installed(tmp_path):
-    done = benchctl("config", "validate", str(CONFIGS / "pulpos.yaml"), cwd=tmp_path)
+    (tmp_path / "acme.yaml").write_text(load_text("pulpos.yaml").replace("driver: meadowlark-slm", "driver: acme-slm"))
+    done = benchctl("config", "validate", "acme.yaml", cwd=tmp_path)
     assert done.returncode == 0
     warnings = done.stderr.splitlines()
-    assert len(warnings) == 3 and all(w.startswith("benchctl: warning: ") for w in warnings)
-    assert "slm.driver: driver 'meadowlark-slm' is not installed; its settings are not checked" in warnings[0]
-    assert "3 warning(s)" in done.stdout
+    assert len(warnings) == 1 and warnings[0].startswith("benchctl: warning: ")
+    assert "slm.driver: driver 'acme-slm' is not installed; its settings are not checked" in warnings[0]
+    assert "1 warning(s)" in done.stdout
+
+
+def test_config_validate_accepts_the_real_bench_config(tmp_path):
+    done = benchctl("config", "validate", str(CONFIGS / "pulpos.yaml"), cwd=tmp_path)
+    assert done.returncode == 0 and done.stderr == ""
+    assert done.stdout.startswith(f"{CONFIGS / 'pulpos.yaml'}: ok: bench 'pulpos', preset paper")
 
 
 def test_config_validate_errors(tmp_path):

@@ -89,30 +89,29 @@ def test_sim_modulated_config():
     assert loaded.config.simulation["modulation_lambda_over_d"] == 3.0
 
 
-def test_pulpos_validates_with_a_warning_per_missing_driver():
+def test_pulpos_validates_with_the_real_drivers():
     loaded = load_config(CONFIGS / "pulpos.yaml")
     config = loaded.config
     assert config.preset == "paper" and config.telescope.wavelength_m == pytest.approx(635e-9)
     assert config.simulation is None
-    assert set(loaded.missing_drivers) == {"slm", "wfs_camera", "science_camera"}
-    assert len(loaded.warnings) == 3
-    assert loaded.warnings[0] == (f"{CONFIGS / 'pulpos.yaml'}:17: slm.driver: driver 'meadowlark-slm' is not "
-                                  "installed; its settings are not checked")
-    assert "wfs_camera.driver: driver 'genicam-camera' is not installed" in loaded.warnings[1]
-    # Settings of an unchecked driver still get their paths resolved against the config's folder.
-    assert config.slm.settings["lut_file"] == str(CONFIGS / "luts" / "slm_at635.lut")
-    assert config.slm.settings["sdk_path"].startswith("C:\\Program Files")  # a Windows path is absolute
+    assert loaded.missing_drivers == {} and loaded.warnings == ()
+    assert (config.slm.driver, config.wfs_camera.driver, config.science_camera.driver) == (
+        "meadowlark-slm", "emergent-camera", "emergent-camera")
+    # Path settings are resolved against the config's folder; a Windows path is absolute as it is.
+    assert config.slm.settings["sdk_lut_file"] == str(CONFIGS / "luts" / "slm_at635.lut")
+    assert config.slm.settings["sdk_path"].startswith("C:\\Program Files")
+    assert config.science_camera.settings["psf_reference_file"] == str(CONFIGS / "psf_reference.npy")
 
 
 def test_unknown_driver_is_a_warning_to_validate_and_an_error_to_build(tmp_path):
-    path = write(tmp_path, MINIMAL.replace("driver: sim-slm", "driver: meadowlark-slm"))
+    path = write(tmp_path, MINIMAL.replace("driver: sim-slm", "driver: acme-slm"))
     loaded = load_config(path)
     assert loaded.warnings == (
-        f"{path}:3: slm.driver: driver 'meadowlark-slm' is not installed; its settings are not checked",)
+        f"{path}:3: slm.driver: driver 'acme-slm' is not installed; its settings are not checked",)
     with pytest.raises(ConfigError) as caught:
         open_bench(loaded)
     message = str(caught.value)
-    assert message.startswith(f"{path}:3: slm.driver: driver 'meadowlark-slm' is not installed (installed: ")
+    assert message.startswith(f"{path}:3: slm.driver: driver 'acme-slm' is not installed (installed: ")
     assert "sim-slm" in message and "install the package that provides it" in message
 
 

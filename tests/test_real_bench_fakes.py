@@ -1,0 +1,70 @@
+"""The real bench config end to end on fakes: ``benchctl calibrate``, a 200-frame ``benchctl
+close-loop`` and ``benchctl replay`` on ``pulpos.yaml`` with the Meadowlark driver on the
+compiled fake Blink library and the Emergent driver on the fake EVT_Py, the fake cameras'
+frames coming from the simulated light path that the fake panel's images drive
+(``tests/fakes/bench_light.py``). Only the config's path settings and nothing else change:
+where the SDKs are, and the PSF reference file.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from _driver_fakes import FAKES, evt_world
+from benchctl.cli import main
+from fakes.bench_light import FakeBenchLight
+
+PULPOS = Path(__file__).resolve().parents[1] / "benchctl" / "configs" / "pulpos.yaml"
+
+
+@pytest.fixture
+def bench_on_fakes(tmp_path, fake_blink, monkeypatch):
+    """pulpos.yaml with its SDK paths pointed at the fakes, and the light behind them."""
+    monkeypatch.chdir(tmp_path)
+    blink, world = fake_blink("pcie-legacy-8-8"), evt_world()
+    world.reset()
+    config = yaml.safe_load(PULPOS.read_text())
+    light = FakeBenchLight(blink, world, config)
+    config["slm"]["settings"].update(sdk_path=str(blink.folder), sdk_lut_file=str(blink.lut))
+    for role in ("wfs_camera", "science_camera"):
+        settings = config[role]["settings"]
+        settings.pop("emergent_dir")
+        settings["evt_py_dir"] = str(FAKES / "evt")
+    sci = config["science_camera"]["settings"]
+    np.save(tmp_path / "psf_reference.npy", light.psf_reference(tuple(sci["roi_shape_px"]), 1e-3))
+    (tmp_path / "pulpos.yaml").write_text(yaml.safe_dump(config, sort_keys=False))
+    yield tmp_path / "pulpos.yaml", blink, world
+    light.close()
+    world.reset()
+
+
+def test_calibrate_close_loop_and_replay_on_the_real_bench_config(bench_on_fakes, capsys):
+    config, blink, world = bench_on_fakes
+    assert main(["calibrate", "--config", str(config), "--averages", "1", "--no-plots"]) == 0
+    out = capsys.readouterr().out
+    calibration = next(line.split(" to ", 1)[1] for line in out.splitlines() if "calibration written to" in line)
+    assert blink.log()[-1] == "Delete_SDK()"  # the bench was closed, the SDK released
+    assert all(not camera.opened for camera in world.cameras.values())
+
+    record = config.parent / "run.mcap"
+    status = main(["close-loop", "--config", str(config), "--r0", "20cm", "--frames", "200", "--close-at", "20",
+                   "--wind", "0", "--calibration", calibration, "--out", str(record), "--json"])
+    captured = capsys.readouterr()
+    lines = captured.out.splitlines()
+    assert any(line.startswith("{") for line in lines), captured.err[-3000:]
+    summary = json.loads(next(line for line in lines if line.startswith("{")))
+    assert status == 0, lines
+    assert summary["frames"] == 200 and summary["closed_at"] == 20 and summary["dropped_frames"] == 0
+    # The correction works on the fakes' light: closed-loop Strehl well above the open loop's.
+    assert summary["strehl_mean_closed"] > 0.5
+    assert (blink.image() == 0).all() and blink.log()[-1] == "Delete_SDK()"  # left flat, SDK released
+
+    assert main(["replay", str(record), "--json"]) == 0
+    replayed = json.loads(capsys.readouterr().out)
+    assert replayed["frames"] == 200 and replayed["closed_at"] == 20
+    assert replayed["strehl_mean_closed"] == pytest.approx(summary["strehl_mean_closed"], rel=1e-6)

@@ -37,7 +37,45 @@ def emergent(request):
                              "device_pixel_format": "Mono12Packed", "roi_shape_px": [48, 64], "roi_offset_px": [8, 16]}
 
 
-CONFORMANCE = {"meadowlark-slm": meadowlark, "emergent-camera": emergent}
+def viky_cti() -> Path:
+    """The GenTL producer the ``genicam`` wheel ships (3 simulated cameras, serials 0, 1, 2)."""
+    import pytest
+
+    genicam = pytest.importorskip("genicam", reason="the genicam wheel (its viky.cti GenTL producer) is not "
+                                                    "installed: pip install 'benchctl[genicam]'")
+    pytest.importorskip("harvesters", reason="Harvesters is not installed: pip install 'benchctl[genicam]'")
+    return Path(genicam.__file__).resolve().parent / "viky.cti"
+
+
+def genicam(request):
+    # viky has no ExposureTime node: the driver runs it at its own exposure.
+    return DriverContext(), {"cti_file": str(viky_cti()), "serial": "0", "pixel_format": "Mono8",
+                             "roi_shape_px": [100, 120], "frame_rate_hz": 20, "num_buffers": 16,
+                             "exposure_control": False}
+
+
+def require_aravis() -> None:
+    """Skip, saying why, where Aravis' typelib or PyGObject is missing."""
+    import pytest
+
+    try:
+        import gi
+
+        gi.require_version("Aravis", "0.8")
+        from gi.repository import Aravis  # noqa: F401
+    except (ImportError, ValueError) as exc:
+        pytest.skip(f"Aravis through PyGObject is not available ({exc}): apt install gir1.2-aravis-0.8 and "
+                    "pip install PyGObject to run the Aravis tests against its fake camera")
+
+
+def aravis(request):
+    require_aravis()
+    return DriverContext(), {"serial": "1", "fake_interface": True, "pixel_format": "Mono16",
+                             "roi_shape_px": [48, 64], "roi_offset_px": [10, 20], "frame_rate_hz": 100}
+
+
+CONFORMANCE = {"meadowlark-slm": meadowlark, "emergent-camera": emergent, "genicam-camera": genicam,
+               "aravis-camera": aravis}
 
 
 def context_for(name: str, request) -> tuple[DriverContext, dict]:

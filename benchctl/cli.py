@@ -41,7 +41,7 @@ class Command:
 
 
 COMMANDS: list[Command] = [
-    Command("drivers", "benchctl.cli:DriversCommand", "list the installed device drivers"),
+    Command("drivers", "benchctl.cli:DriversCommand", "list the installed device drivers, or check a bench's devices"),
     Command("config", "benchctl.cli:ConfigCommand", "check a bench config or print it with its defaults"),
     Command("simulate", "benchctl.simulate", "one turbulent frame through the model PyWFS and science camera, as PNGs"),
     Command("calibrate", "benchctl.calibrate", "dark, reference, pupil registration and push-pull interaction matrix"),
@@ -68,10 +68,20 @@ class DriversCommand:
         actions = parser.add_subparsers(dest="action", metavar="ACTION", required=True)
         actions.add_parser("list", help="list installed drivers (imports each, opens none)",
                            description="List the drivers installed in entry-point group benchctl.drivers.")
+        from benchctl import drivers_check
+
+        drivers_check.add_arguments(actions.add_parser(
+            "check", help="open each device of a bench config, grab frames, write the SLM; report as a table",
+            description=drivers_check.__doc__.split("\n\n")[0].replace("``", "")))
 
     @staticmethod
     def run(args: argparse.Namespace) -> int:
         from drivers import registry
+
+        if args.action == "check":
+            from benchctl import drivers_check
+
+            return drivers_check.run(args)
 
         rows, broken = [("NAME", "KIND", "DISTRIBUTION", "SUMMARY")], 0
         for name, info in registry.available().items():

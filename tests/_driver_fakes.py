@@ -82,3 +82,32 @@ def context_for(name: str, request) -> tuple[DriverContext, dict]:
     if name in CONFORMANCE:
         return CONFORMANCE[name](request)
     return DriverContext(), {}
+
+
+PULPOS = Path(__file__).resolve().parents[1] / "benchctl" / "configs" / "pulpos.yaml"
+
+
+def pulpos_on_fakes(folder: Path, blink, edit=None):
+    """``pulpos.yaml`` with only its SDK paths (and the PSF reference it needs) pointed at the
+    fakes, written to ``folder``; ``edit(config)`` may change the copy further. Returns the
+    config path, the fake EVT_Py world and the light path behind the fakes (close it)."""
+    import numpy as np
+    import yaml
+
+    from fakes.bench_light import FakeBenchLight
+
+    world = evt_world()
+    world.reset()
+    config = yaml.safe_load(PULPOS.read_text())
+    light = FakeBenchLight(blink, world, config)
+    config["slm"]["settings"].update(sdk_path=str(blink.folder), sdk_lut_file=str(blink.lut))
+    for role in ("wfs_camera", "science_camera"):
+        settings = config[role]["settings"]
+        settings.pop("emergent_dir")
+        settings["evt_py_dir"] = str(FAKES / "evt")
+    sci = config["science_camera"]["settings"]
+    np.save(folder / "psf_reference.npy", light.psf_reference(tuple(sci["roi_shape_px"]), 1e-3))
+    if edit is not None:
+        edit(config)
+    (folder / "pulpos.yaml").write_text(yaml.safe_dump(config, sort_keys=False))
+    return folder / "pulpos.yaml", world, light

@@ -9,36 +9,18 @@ where the SDKs are, and the PSF reference file.
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
-import numpy as np
 import pytest
-import yaml
 
-from _driver_fakes import FAKES, evt_world
+from _driver_fakes import pulpos_on_fakes
 from benchctl.cli import main
-from fakes.bench_light import FakeBenchLight
-
-PULPOS = Path(__file__).resolve().parents[1] / "benchctl" / "configs" / "pulpos.yaml"
-
 
 @pytest.fixture
 def bench_on_fakes(tmp_path, fake_blink, monkeypatch):
-    """pulpos.yaml with its SDK paths pointed at the fakes, and the light behind them."""
     monkeypatch.chdir(tmp_path)
-    blink, world = fake_blink("pcie-legacy-8-8"), evt_world()
-    world.reset()
-    config = yaml.safe_load(PULPOS.read_text())
-    light = FakeBenchLight(blink, world, config)
-    config["slm"]["settings"].update(sdk_path=str(blink.folder), sdk_lut_file=str(blink.lut))
-    for role in ("wfs_camera", "science_camera"):
-        settings = config[role]["settings"]
-        settings.pop("emergent_dir")
-        settings["evt_py_dir"] = str(FAKES / "evt")
-    sci = config["science_camera"]["settings"]
-    np.save(tmp_path / "psf_reference.npy", light.psf_reference(tuple(sci["roi_shape_px"]), 1e-3))
-    (tmp_path / "pulpos.yaml").write_text(yaml.safe_dump(config, sort_keys=False))
-    yield tmp_path / "pulpos.yaml", blink, world
+    blink = fake_blink("pcie-legacy-8-8")
+    config, world, light = pulpos_on_fakes(tmp_path, blink)
+    yield config, blink, world
     light.close()
     world.reset()
 

@@ -87,10 +87,12 @@ def context_for(name: str, request) -> tuple[DriverContext, dict]:
 PULPOS = Path(__file__).resolve().parents[1] / "benchctl" / "configs" / "pulpos.yaml"
 
 
-def pulpos_on_fakes(folder: Path, blink, edit=None):
+def pulpos_on_fakes(folder: Path, blink, edit=None, light_preset: str | None = None):
     """``pulpos.yaml`` with only its SDK paths (and the PSF reference it needs) pointed at the
-    fakes, written to ``folder``; ``edit(config)`` may change the copy further. Returns the
-    config path, the fake EVT_Py world and the light path behind the fakes (close it)."""
+    fakes, written to ``folder``; ``edit(config)`` may change the copy further. The light
+    behind the fakes is modelled at the config's preset, or at ``light_preset`` (the camera
+    frames keep the bench's geometry; the model grid behind them is coarser at compact).
+    Returns the config path, the fake EVT_Py world and the light (close it)."""
     import numpy as np
     import yaml
 
@@ -99,7 +101,7 @@ def pulpos_on_fakes(folder: Path, blink, edit=None):
     world = evt_world()
     world.reset()
     config = yaml.safe_load(PULPOS.read_text())
-    light = FakeBenchLight(blink, world, config)
+    light = FakeBenchLight(blink, world, config, {"preset": light_preset} if light_preset else None)
     config["slm"]["settings"].update(sdk_path=str(blink.folder), sdk_lut_file=str(blink.lut))
     for role in ("wfs_camera", "science_camera"):
         settings = config[role]["settings"]

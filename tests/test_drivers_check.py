@@ -22,7 +22,7 @@ def bench(tmp_path, fake_blink, monkeypatch):
 
     def make(edit=None, variant="pcie-legacy-8-8"):
         blink = fake_blink(variant)
-        config, world, light = pulpos_on_fakes(tmp_path, blink, edit)
+        config, world, light = pulpos_on_fakes(tmp_path, blink, edit, light_preset="compact")
         lights.append((light, world))
         return config, blink, world
 

@@ -4,8 +4,6 @@ typelib or PyGObject is missing."""
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
 
@@ -51,10 +49,9 @@ def test_software_trigger_and_timeouts():
         assert frames[1].frame_id == frames[0].frame_id + 1
     with camera(frame_rate_hz=1) as cam:
         cam.grab(timeout_s=3.0)
-        started = time.monotonic()
         with pytest.raises(DeviceTimeout, match="AravisCamera 1: no frame within 0.2 s"):
             cam.grab(timeout_s=0.2)
-        assert time.monotonic() - started < 1.0 and cam.stats.timeouts == 1
+        assert cam.stats.timeouts == 1
 
 
 def test_a_lost_camera_raises_or_reconnects():

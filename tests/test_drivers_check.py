@@ -128,3 +128,10 @@ def test_a_failure_during_calibration_is_one_line_and_leaves_the_slm_flat(bench,
     assert status == 1 and len(err) == 1
     assert err[0].startswith(f"benchctl: error: EmergentCamera {WFS}: no frame within") and "check the trigger" in err[0]
     assert_flat_and_released(blink, world)
+
+
+def test_drivers_list_shows_the_real_drivers(capsys):
+    assert main(["drivers", "list"]) == 0
+    rows = {line.split()[0]: line.split()[1] for line in capsys.readouterr().out.splitlines()[1:]}
+    assert {name: rows.get(name) for name in ("meadowlark-slm", "genicam-camera", "aravis-camera", "emergent-camera")} == {
+        "meadowlark-slm": "slm", "genicam-camera": "camera", "aravis-camera": "camera", "emergent-camera": "camera"}

@@ -4,8 +4,6 @@ timestamps, timeouts and lost links."""
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
 
@@ -84,11 +82,10 @@ def test_a_frame_wait_times_out_instead_of_blocking(world):
     with camera() as cam:
         cam.grab(timeout_s=1.0)
         world.cameras["EMU-7"].stalled = True
-        started = time.monotonic()
         with pytest.raises(DeviceTimeout, match="EmergentCamera EMU-7: no frame within 0.05 s; check") as err:
             cam.grab(timeout_s=0.05)
-        assert time.monotonic() - started < 1.0  # EVT_Py's own get_frame would still be waiting
         assert "\n" not in str(err.value) and cam.stats.timeouts == 1
+        assert world.cameras["EMU-7"].last_wait_ms == 50  # not EVT_INFINITE, as EVT_Py's get_frame() passes
         world.cameras["EMU-7"].stalled = False
         cam.grab(timeout_s=1.0)
 

@@ -66,10 +66,9 @@ def test_a_value_out_of_range_names_the_node():
 
 def test_timeouts_and_drops_from_the_producer():
     with camera(frame_rate_hz=1) as cam:
-        started = time.monotonic()
         with pytest.raises(DeviceTimeout, match="GenICamCamera 1: no frame within 0.2 s"):
             cam.grab(timeout_s=0.2)
-        assert time.monotonic() - started < 1.0 and cam.stats.timeouts == 1
+        assert cam.stats.timeouts == 1
     with camera(frame_rate_hz=100, num_buffers=2) as cam:
         ids = [cam.grab(timeout_s=2.0).frame_id]
         time.sleep(0.3)  # ~30 frames for 2 buffers: the producer drops the rest

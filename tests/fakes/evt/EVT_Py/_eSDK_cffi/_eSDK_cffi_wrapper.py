@@ -64,6 +64,7 @@ class FakeCamera:
     streaming: bool = False
     acquiring: bool = False
     triggers: int = 0
+    last_wait_ms: int | None = None  # the timeout of the last EVT_CameraGetFrame (EVT_INFINITE = -1)
     calls: list = field(default_factory=list)
 
     def __post_init__(self):
@@ -185,6 +186,8 @@ class FakeEmergentLibrary:
 
     def EVT_CameraGetFrame(self, handle, frame, timeout_ms):
         camera = self._camera(handle)
+        if camera is not None:
+            camera.last_wait_ms = timeout_ms
         if camera is None or camera.lost:
             return EVT_ERROR_ENODEV
         if camera.link_drops:
@@ -193,7 +196,9 @@ class FakeEmergentLibrary:
         waiting = (camera.stalled or not camera.acquiring or not camera.queue
                    or (camera.enums["TriggerMode"] == "On" and camera.triggers == 0))
         if waiting:
-            time.sleep(max(0, timeout_ms) / 1000)
+            if timeout_ms < 0:
+                raise RuntimeError("EVT_CameraGetFrame(EVT_INFINITE) with no frame coming would block forever")
+            time.sleep(timeout_ms / 1000)
             return EVT_ERROR_TIMEDOUT
         camera.triggers = max(0, camera.triggers - 1)
         ptr, size, cols, rows, pixel_type = camera.queue.pop(0)

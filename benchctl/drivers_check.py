@@ -27,8 +27,13 @@ from benchctl.optics.units import argparse_type, parse_time_s, whole_number
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", metavar="FILE", help="bench config (default: the packaged sim.yaml)")
     parser.add_argument("--frames", type=whole_number(2), default=20, help="frames grabbed per camera (default 20)")
-    parser.add_argument("--timeout", type=argparse_type(parse_time_s, positive=True), default=1.0, metavar="TIME",
-                        help="wait per frame, e.g. 1s, 200ms (default 1 s)")
+    parser.add_argument(
+        "--timeout",
+        type=argparse_type(parse_time_s, positive=True),
+        default=1.0,
+        metavar="TIME",
+        help="wait per frame, e.g. 1s, 200ms (default 1 s)",
+    )
     parser.add_argument("--json", action="store_true", help="print the report as one JSON object")
 
 
@@ -56,8 +61,10 @@ def check_bench(bench, drivers: dict[str, str], frames: int, timeout_s: float) -
     """Open, exercise and close each device of an unopened ``Bench``; the report as plain data."""
     from drivers.protocols import DeviceError
 
-    rows = {role: {"role": role, "driver": drivers[role], "serial": None, "ok": False, "error": None}
-            for role in bench.devices}
+    rows = {
+        role: {"role": role, "driver": drivers[role], "serial": None, "ok": False, "error": None}
+        for role in bench.devices
+    }
     opened = {}
     slm_left = "not opened"
     try:
@@ -98,7 +105,7 @@ def _one_line(exc: BaseException) -> str:
 def _check_slm(slm, row: dict) -> None:
     from drivers.protocols import DeviceError
 
-    rows, cols = slm.pupil_slices
+    rows, _ = slm.pupil_slices
     d = rows.stop - rows.start
     row.update(shape=list(slm.shape), pupil_px=d, bit_depth=slm.bit_depth, variant=getattr(slm, "variant", None))
     try:
@@ -131,8 +138,12 @@ def _check_camera(camera, row: dict, frames: int, timeout_s: float) -> None:
     except (DeviceError, OSError) as exc:
         row["error"] = _one_line(exc)
     stats = camera.stats
-    row.update(frames=stats.frames, drops=stats.drops, timeouts=stats.timeouts,
-               timestamp_source=getattr(camera, "timestamp_source", "device"))
+    row.update(
+        frames=stats.frames,
+        drops=stats.drops,
+        timeouts=stats.timeouts,
+        timestamp_source=getattr(camera, "timestamp_source", "device"),
+    )
     if len(grabbed) >= 2:
         host = np.array([f.host_timestamp_ns for f in grabbed], np.float64) * 1e-9
         device = np.array([f.device_timestamp_ns for f in grabbed], np.float64) * 1e-9
@@ -144,8 +155,11 @@ def _check_camera(camera, row: dict, frames: int, timeout_s: float) -> None:
         row["device_timestamps_increase"] = bool(np.all(np.diff(device) > 0))
     if grabbed:
         last = grabbed[-1].data
-        row.update(min_adu=int(last.min()), max_adu=int(last.max()),
-                   saturated_px=int(np.count_nonzero(last >= 2 ** _bits(camera.pixel_format) - 1)))
+        row.update(
+            min_adu=int(last.min()),
+            max_adu=int(last.max()),
+            saturated_px=int(np.count_nonzero(last >= 2 ** _bits(camera.pixel_format) - 1)),
+        )
     row["ok"] = row["error"] is None
 
 
@@ -178,10 +192,16 @@ def _slm_response(slm, wfs, timeout_s: float) -> dict:
     change = float(np.sqrt(np.mean((pattern - flat[1]) ** 2)) / mean)
     noise = float(np.sqrt(np.mean((flat[1] - flat[0]) ** 2)) / mean)
     ok = change > 5 * noise and change > 1e-3
-    return {"ok": ok, "error": None if ok else "the WFS image does not follow the SLM (tilt change "
-                                                f"{change:.3g} of the mean, flat-to-flat {noise:.3g}): check the "
-                                                "light path and that the camera sees the SLM's pupil",
-            "tilt_change_rel": change, "flat_noise_rel": noise}
+    return {
+        "ok": ok,
+        "error": None
+        if ok
+        else "the WFS image does not follow the SLM (tilt change "
+        f"{change:.3g} of the mean, flat-to-flat {noise:.3g}): check the "
+        "light path and that the camera sees the SLM's pupil",
+        "tilt_change_rel": change,
+        "flat_noise_rel": noise,
+    }
 
 
 def _fmt(value) -> str:
@@ -190,15 +210,32 @@ def _fmt(value) -> str:
     if isinstance(value, float):
         return f"{value:.4g}"
     if isinstance(value, list):
-        return "×".join(_fmt(v) for v in value) if all(isinstance(v, int) for v in value) else \
-            "/".join(_fmt(v) for v in value)
+        return (
+            "×".join(_fmt(v) for v in value)
+            if all(isinstance(v, int) for v in value)
+            else "/".join(_fmt(v) for v in value)
+        )
     return str(value)
 
 
-_COLUMNS = [("ROLE", "role"), ("DRIVER", "driver"), ("SERIAL", "serial"), ("STATUS", "ok"), ("SHAPE", "shape"),
-            ("FORMAT", "pixel_format"), ("FPS", "frame_rate_hz"), ("DEVICE FPS", "device_frame_rate_hz"),
-            ("FRAMES", "frames"), ("DROPS", "drops"), ("TIMEOUTS", "timeouts"), ("TIMESTAMPS", "timestamp_source"),
-            ("MAX ADU", "max_adu"), ("SATURATED", "saturated_px"), ("WRITE MS", "write_ms"), ("TEMP C", "temperature_c")]
+_COLUMNS = [
+    ("ROLE", "role"),
+    ("DRIVER", "driver"),
+    ("SERIAL", "serial"),
+    ("STATUS", "ok"),
+    ("SHAPE", "shape"),
+    ("FORMAT", "pixel_format"),
+    ("FPS", "frame_rate_hz"),
+    ("DEVICE FPS", "device_frame_rate_hz"),
+    ("FRAMES", "frames"),
+    ("DROPS", "drops"),
+    ("TIMEOUTS", "timeouts"),
+    ("TIMESTAMPS", "timestamp_source"),
+    ("MAX ADU", "max_adu"),
+    ("SATURATED", "saturated_px"),
+    ("WRITE MS", "write_ms"),
+    ("TEMP C", "temperature_c"),
+]
 
 
 def format_report(report: dict) -> str:
@@ -207,7 +244,7 @@ def format_report(report: dict) -> str:
     for row in report["devices"]:
         table.append([("ok" if row["ok"] else "FAIL") if key == "ok" else _fmt(row.get(key)) for _, key in _COLUMNS])
     widths = [max(len(r[i]) for r in table) for i in range(len(_COLUMNS))]
-    lines = ["  ".join(cell.ljust(w) for cell, w in zip(r, widths)).rstrip() for r in table]
+    lines = ["  ".join(cell.ljust(w) for cell, w in zip(r, widths, strict=True)).rstrip() for r in table]
     for row in report["devices"]:
         if row["error"]:
             lines.append(f"{row['role']}: {row['error']}")
@@ -216,10 +253,15 @@ def format_report(report: dict) -> str:
         if response["error"] and "tilt_change_rel" not in response:
             lines.append(f"SLM → WFS: {response['error']}")
         else:
-            lines.append(f"SLM → WFS: a one-wave tilt changes the WFS image by {response['tilt_change_rel']:.3g} of "
-                         f"its mean; two flat frames differ by {response['flat_noise_rel']:.3g} "
-                         f"({'ok' if response['ok'] else 'FAIL'})")
-    left = {"flat": "the SLM is flat", "not opened": "the SLM was not opened",
-            "flattening failed": "setting the SLM flat FAILED: check it before use"}[report["slm_left"]]
+            lines.append(
+                f"SLM → WFS: a one-wave tilt changes the WFS image by {response['tilt_change_rel']:.3g} of "
+                f"its mean; two flat frames differ by {response['flat_noise_rel']:.3g} "
+                f"({'ok' if response['ok'] else 'FAIL'})"
+            )
+    left = {
+        "flat": "the SLM is flat",
+        "not opened": "the SLM was not opened",
+        "flattening failed": "setting the SLM flat FAILED: check it before use",
+    }[report["slm_left"]]
     lines.append(f"{'all devices ok' if report['ok'] else 'some checks FAILED'}; {left}")
     return "\n".join(lines)

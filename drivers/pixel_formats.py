@@ -27,23 +27,33 @@ class DeviceFormat:
 
 
 DEVICE_FORMATS: dict[str, DeviceFormat] = {
-    "Mono8": DeviceFormat("Mono8", 8), "Mono10": DeviceFormat("Mono10", 16), "Mono12": DeviceFormat("Mono12", 16),
-    "Mono16": DeviceFormat("Mono16", 16), "Mono10p": DeviceFormat("Mono10", 10), "Mono12p": DeviceFormat("Mono12", 12),
-    "Mono10Packed": DeviceFormat("Mono10", 12), "Mono12Packed": DeviceFormat("Mono12", 12),
-    "RGB8": DeviceFormat("Mono8", 24, 3), "BGR8": DeviceFormat("Mono8", 24, 3),
-    "RGBa8": DeviceFormat("Mono8", 32, 4), "BGRa8": DeviceFormat("Mono8", 32, 4),
+    "Mono8": DeviceFormat("Mono8", 8),
+    "Mono10": DeviceFormat("Mono10", 16),
+    "Mono12": DeviceFormat("Mono12", 16),
+    "Mono16": DeviceFormat("Mono16", 16),
+    "Mono10p": DeviceFormat("Mono10", 10),
+    "Mono12p": DeviceFormat("Mono12", 12),
+    "Mono10Packed": DeviceFormat("Mono10", 12),
+    "Mono12Packed": DeviceFormat("Mono12", 12),
+    "RGB8": DeviceFormat("Mono8", 24, 3),
+    "BGR8": DeviceFormat("Mono8", 24, 3),
+    "RGBa8": DeviceFormat("Mono8", 32, 4),
+    "BGRa8": DeviceFormat("Mono8", 32, 4),
 }
 
 
 def check_device_format(device_format: str, pixel_format: str) -> None:
     """ValueError unless ``device_format`` is known and delivers ``pixel_format``."""
     if device_format not in DEVICE_FORMATS:
-        raise ValueError(f"device_pixel_format {device_format!r} is not one this driver decodes "
-                         f"({', '.join(DEVICE_FORMATS)})")
+        raise ValueError(
+            f"device_pixel_format {device_format!r} is not one this driver decodes ({', '.join(DEVICE_FORMATS)})"
+        )
     delivered = DEVICE_FORMATS[device_format].delivered
     if delivered != pixel_format:
-        raise ValueError(f"device_pixel_format {device_format} delivers {delivered} frames but pixel_format is "
-                         f"{pixel_format}; set pixel_format: {delivered}")
+        raise ValueError(
+            f"device_pixel_format {device_format} delivers {delivered} frames but pixel_format is "
+            f"{pixel_format}; set pixel_format: {delivered}"
+        )
 
 
 def payload_bytes(device_format: str, width: int, height: int) -> int:

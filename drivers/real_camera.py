@@ -30,29 +30,37 @@ class RealCameraSettings(CameraSettings):
     serial: str | None = Field(None, min_length=1, description="the camera's serial number (DeviceSerialNumber)")
     user_id: str | None = Field(None, min_length=1, description="or its user-defined name (DeviceUserID)")
     device_pixel_format: str | None = Field(
-        None, description="PixelFormat on the wire, e.g. Mono12Packed or Mono12p; default pixel_format")
+        None, description="PixelFormat on the wire, e.g. Mono12Packed or Mono12p; default pixel_format"
+    )
     sensor_shape_px: tuple[int, int] | None = Field(None, description="(rows, cols) of the sensor, checked at open")
-    roi_shape_px: tuple[int, int] | None = Field(None, description="(rows, cols) read out; default the device's current")
+    roi_shape_px: tuple[int, int] | None = Field(
+        None, description="(rows, cols) read out; default the device's current"
+    )
     roi_offset_px: tuple[int, int] = Field((0, 0), description="(row, col) of the ROI's corner on the sensor")
     gain: float | None = Field(None, ge=0, description="analogue gain in the device's unit; null: leave as is")
     frame_rate_hz: Frequency_hz | None = Field(None, gt=0, description="free-running frame rate; null: leave as is")
     trigger: Literal["free_run", "software"] = Field(
-        "free_run", description="free_run, or software: one TriggerSoftware per grab (a frame exposed after the call)")
+        "free_run", description="free_run, or software: one TriggerSoftware per grab (a frame exposed after the call)"
+    )
     reconnect_attempts: int = Field(0, ge=0, le=10, description="times a grab re-opens a lost device before failing")
     psf_reference_file: Path | None = Field(
-        None, description="science camera: .npy diffraction-limited PSF on this camera's pixels and exposure, "
-                          "offset removed (measured or modelled), for Strehl ratios")
+        None,
+        description="science camera: .npy diffraction-limited PSF on this camera's pixels and exposure, "
+        "offset removed (measured or modelled), for Strehl ratios",
+    )
 
     @model_validator(mode="after")
-    def _identity_and_format(self) -> "RealCameraSettings":
+    def _identity_and_format(self) -> RealCameraSettings:
         if (self.serial is None) == (self.user_id is None):
             raise ValueError("give exactly one of serial and user_id to say which camera this is")
         check_device_format(self.device_pixel_format or self.pixel_format, self.pixel_format)
         if self.sensor_shape_px and self.roi_shape_px:
             (h, w), (r, c), (sh, sw) = self.roi_shape_px, self.roi_offset_px, self.sensor_shape_px
             if not (h > 0 and w > 0 and r >= 0 and c >= 0 and r + h <= sh and c + w <= sw):
-                raise ValueError(f"an roi_shape_px {self.roi_shape_px} at roi_offset_px {self.roi_offset_px} does not "
-                                 f"fit sensor_shape_px {self.sensor_shape_px}")
+                raise ValueError(
+                    f"an roi_shape_px {self.roi_shape_px} at roi_offset_px {self.roi_offset_px} does not "
+                    f"fit sensor_shape_px {self.sensor_shape_px}"
+                )
         if self.trigger == "software" and self.frame_rate_hz is not None:
             raise ValueError("frame_rate_hz applies to free_run; with trigger: software each grab makes one frame")
         return self
@@ -124,25 +132,31 @@ class RealCamera(CameraBase):
                 return self._fetch(timeout_s)
             except DeviceDisconnected as exc:
                 failure = exc
-        raise DeviceDisconnected(f"{first}; {self.settings.reconnect_attempts} reconnection(s) failed, the last "
-                                 f"with: {failure}")
+        raise DeviceDisconnected(
+            f"{first}; {self.settings.reconnect_attempts} reconnection(s) failed, the last with: {failure}"
+        )
 
     # -- science camera ------------------------------------------------------------------
     def psf_reference(self) -> np.ndarray:
         """The diffraction-limited PSF (shape, float) from ``psf_reference_file`` (``PSFReference``)."""
         path = self.settings.psf_reference_file
         if path is None:
-            raise DeviceError(f"{self._name}: no psf_reference_file; set science_camera.settings.psf_reference_file "
-                              "to a .npy diffraction-limited PSF on this camera's pixels (measured or modelled)")
+            raise DeviceError(
+                f"{self._name}: no psf_reference_file; set science_camera.settings.psf_reference_file "
+                "to a .npy diffraction-limited PSF on this camera's pixels (measured or modelled)"
+            )
         path = Path(path) if Path(path).is_absolute() else Path(self.context.config_dir) / path
         try:
             psf = np.load(path, allow_pickle=False)
         except (OSError, ValueError) as exc:
-            raise DeviceError(f"{self._name}: psf_reference_file {str(path)!r} cannot be read ({exc}); fix the path "
-                              "or the file") from None
+            raise DeviceError(
+                f"{self._name}: psf_reference_file {str(path)!r} cannot be read ({exc}); fix the path or the file"
+            ) from None
         if psf.shape != self.shape:
-            raise DeviceError(f"{self._name}: psf_reference_file {str(path)!r} is {psf.shape}, frames are "
-                              f"{self.shape}; make it on this camera's ROI")
+            raise DeviceError(
+                f"{self._name}: psf_reference_file {str(path)!r} is {psf.shape}, frames are "
+                f"{self.shape}; make it on this camera's ROI"
+            )
         return psf.astype(np.float64)
 
     @property

@@ -47,9 +47,9 @@ from sessions.ring import RingReader, padded
 
 COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
 # zstd level of the chunks. mcap's Writer calls ``zstandard.compress`` (level 3) and takes no
-# level; level 1 compresses a recorded closed-loop chunk (WFS and science images) twice as
-# fast, 1.0 against 0.5 GB/s, for a ratio of 10.8 against 11.1: 0.6 ms less CPU a compact
-# sim-bench frame in this process (1.7 -> 1.1 ms, profiled over 800 frames).
+# level; level 1 compresses a recorded closed-loop chunk (WFS and science images) about twice
+# as fast for a ratio a few per cent lower, which takes about a third off this process's CPU
+# per frame (``writer_cpu_ms_per_frame`` in benchmarks/results/closed_loop.json, ``timings``).
 ZSTD_LEVEL = 1
 RECORD, FINISH = b"\0", b"\1"
 BATCH_S = 0.005  # pause between batches of records (see _batches)
@@ -71,15 +71,15 @@ def record_bytes(head: bytes, payload_bytes: int) -> int:
 def pack_head(record: memoryview, head: bytes) -> memoryview:
     """Write the pickled ``head`` into ``record``; returns the view of the payload after it."""
     _HEAD_LENGTH.pack_into(record, 0, len(head))
-    record[_HEAD_LENGTH.size: _HEAD_LENGTH.size + len(head)] = head
-    return record[_payload_offset(len(head)):]
+    record[_HEAD_LENGTH.size : _HEAD_LENGTH.size + len(head)] = head
+    return record[_payload_offset(len(head)) :]
 
 
 def unpack_record(record: memoryview) -> tuple[tuple, memoryview]:
     """(head tuple, payload view) of a record written by ``pack_head``."""
     (length,) = _HEAD_LENGTH.unpack_from(record)
-    head = pickle.loads(record[_HEAD_LENGTH.size: _HEAD_LENGTH.size + length])
-    return head, record[_payload_offset(length):]
+    head = pickle.loads(record[_HEAD_LENGTH.size : _HEAD_LENGTH.size + length])
+    return head, record[_payload_offset(length) :]
 
 
 def _payload_offset(head_length: int) -> int:
@@ -184,10 +184,11 @@ class _Session:
                 if item[0] == "image":
                     _, topic, frame_id, encoding, height, width = item
                     size = height * width * schemas.ENCODING_DTYPES[encoding].itemsize
-                    pixels = payload[offset:offset + size]
+                    pixels = payload[offset : offset + size]
                     offset += padded(size)
-                    self._write_message(topic, log_time_ns,
-                                        _serialise_image(log_time_ns, frame_id, encoding, height, width, pixels))
+                    self._write_message(
+                        topic, log_time_ns, _serialise_image(log_time_ns, frame_id, encoding, height, width, pixels)
+                    )
                 else:
                     _, topic, value = item
                     data = json.dumps(jsonable(value), allow_nan=False, separators=(",", ":")).encode()
@@ -251,7 +252,7 @@ def _batches(wake_fd: int):
     the next gather. While the loop is recording, this process is then not blocked on the
     pipe, and the loop's writes to it wake nobody: a write that wakes its reader has the
     scheduler run the reader on the writer's core at once, which in the closed loop on 2
-    cores made the producer calls ~6 times slower (2.3 instead of 0.4 ms a frame).
+    cores made the producer calls several times slower.
     """
     while True:
         wakes = os.read(wake_fd, 65536)  # b"" once the loop process closed its end or died
@@ -274,8 +275,9 @@ def _pickled(exc: Exception) -> bytes | None:
     return data
 
 
-def _serialise_image(log_time_ns: int, frame_id: str, encoding: str, height: int, width: int,
-                     pixels: memoryview) -> bytes:
+def _serialise_image(
+    log_time_ns: int, frame_id: str, encoding: str, height: int, width: int, pixels: memoryview
+) -> bytes:
     seconds, nanos = divmod(log_time_ns, 1_000_000_000)
     fields = RawImage(
         timestamp=Timestamp(seconds=seconds, nanos=nanos),

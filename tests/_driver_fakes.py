@@ -33,25 +33,39 @@ def evt_world():
 
 def emergent(request):
     evt_world().reset("EMU-0001")
-    return DriverContext(), {"serial": "EMU-0001", "evt_py_dir": str(FAKES / "evt"), "pixel_format": "Mono12",
-                             "device_pixel_format": "Mono12Packed", "roi_shape_px": [48, 64], "roi_offset_px": [8, 16]}
+    return DriverContext(), {
+        "serial": "EMU-0001",
+        "evt_py_dir": str(FAKES / "evt"),
+        "pixel_format": "Mono12",
+        "device_pixel_format": "Mono12Packed",
+        "roi_shape_px": [48, 64],
+        "roi_offset_px": [8, 16],
+    }
 
 
 def viky_cti() -> Path:
     """The GenTL producer the ``genicam`` wheel ships (3 simulated cameras, serials 0, 1, 2)."""
     import pytest
 
-    genicam = pytest.importorskip("genicam", reason="the genicam wheel (its viky.cti GenTL producer) is not "
-                                                    "installed: pip install 'benchctl[genicam]'")
+    genicam = pytest.importorskip(
+        "genicam",
+        reason="the genicam wheel (its viky.cti GenTL producer) is not installed: pip install 'benchctl[genicam]'",
+    )
     pytest.importorskip("harvesters", reason="Harvesters is not installed: pip install 'benchctl[genicam]'")
     return Path(genicam.__file__).resolve().parent / "viky.cti"
 
 
 def genicam(request):
     # viky has no ExposureTime node: the driver runs it at its own exposure.
-    return DriverContext(), {"cti_file": str(viky_cti()), "serial": "0", "pixel_format": "Mono8",
-                             "roi_shape_px": [100, 120], "frame_rate_hz": 20, "num_buffers": 16,
-                             "exposure_control": False}
+    return DriverContext(), {
+        "cti_file": str(viky_cti()),
+        "serial": "0",
+        "pixel_format": "Mono8",
+        "roi_shape_px": [100, 120],
+        "frame_rate_hz": 20,
+        "num_buffers": 16,
+        "exposure_control": False,
+    }
 
 
 def require_aravis() -> None:
@@ -64,18 +78,30 @@ def require_aravis() -> None:
         gi.require_version("Aravis", "0.8")
         from gi.repository import Aravis  # noqa: F401
     except (ImportError, ValueError) as exc:
-        pytest.skip(f"Aravis through PyGObject is not available ({exc}): apt install gir1.2-aravis-0.8 and "
-                    "pip install PyGObject to run the Aravis tests against its fake camera")
+        pytest.skip(
+            f"Aravis through PyGObject is not available ({exc}): apt install gir1.2-aravis-0.8 and "
+            "pip install PyGObject to run the Aravis tests against its fake camera"
+        )
 
 
 def aravis(request):
     require_aravis()
-    return DriverContext(), {"serial": "1", "fake_interface": True, "pixel_format": "Mono16",
-                             "roi_shape_px": [48, 64], "roi_offset_px": [10, 20], "frame_rate_hz": 100}
+    return DriverContext(), {
+        "serial": "1",
+        "fake_interface": True,
+        "pixel_format": "Mono16",
+        "roi_shape_px": [48, 64],
+        "roi_offset_px": [10, 20],
+        "frame_rate_hz": 100,
+    }
 
 
-CONFORMANCE = {"meadowlark-slm": meadowlark, "emergent-camera": emergent, "genicam-camera": genicam,
-               "aravis-camera": aravis}
+CONFORMANCE = {
+    "meadowlark-slm": meadowlark,
+    "emergent-camera": emergent,
+    "genicam-camera": genicam,
+    "aravis-camera": aravis,
+}
 
 
 def context_for(name: str, request) -> tuple[DriverContext, dict]:
@@ -95,7 +121,6 @@ def pulpos_on_fakes(folder: Path, blink, edit=None, light_preset: str | None = N
     Returns the config path, the fake EVT_Py world and the light (close it)."""
     import numpy as np
     import yaml
-
     from fakes.bench_light import FakeBenchLight
 
     world = evt_world()

@@ -4,10 +4,12 @@ typelib or PyGObject is missing."""
 
 from __future__ import annotations
 
+from itertools import pairwise
+
 import numpy as np
 import pytest
-
 from _driver_fakes import require_aravis
+
 from drivers.protocols import DeviceDisconnected, DeviceError, DeviceTimeout, DriverContext
 
 require_aravis()
@@ -16,8 +18,13 @@ from drivers.aravis.camera import AravisCamera  # noqa: E402
 
 
 def camera(**settings) -> AravisCamera:
-    base = {"serial": "1", "fake_interface": True, "pixel_format": "Mono8", "roi_shape_px": [32, 48],
-            "frame_rate_hz": 500}
+    base = {
+        "serial": "1",
+        "fake_interface": True,
+        "pixel_format": "Mono8",
+        "roi_shape_px": [32, 48],
+        "frame_rate_hz": 500,
+    }
     return AravisCamera(AravisCamera.Settings.model_validate({**base, **settings}), DriverContext())
 
 
@@ -39,8 +46,8 @@ def test_frame_ids_cross_the_16_bit_wrap_without_drops():
         ids = [first] + [cam.grab(timeout_s=2.0).frame_id for _ in range(65535 - first + 5)]
         stats = cam.stats
     assert ids[-1] > 65535  # crossed it: 65535 → 1 became 65536
-    assert stats.drops == sum(b - a - 1 for a, b in zip(ids, ids[1:]))
-    assert all(b > a for a, b in zip(ids, ids[1:]))
+    assert stats.drops == sum(b - a - 1 for a, b in pairwise(ids))
+    assert all(b > a for a, b in pairwise(ids))
 
 
 def test_software_trigger_and_timeouts():
@@ -67,7 +74,9 @@ def test_a_lost_camera_raises_or_reconnects():
 
 
 def test_errors_name_the_camera_and_the_fix():
-    with pytest.raises(DeviceError, match="no GigE Vision camera with serial 'X9' \\(found: 1\\); fix the camera's serial"):
+    with pytest.raises(
+        DeviceError, match="no GigE Vision camera with serial 'X9' \\(found: 1\\); fix the camera's serial"
+    ):
         camera(serial="X9").open()
     with pytest.raises(DeviceError, match="setting PixelFormat to 'Mono12' failed"):
         camera(pixel_format="Mono12").open()

@@ -7,8 +7,8 @@ from __future__ import annotations
 import json
 
 import pytest
-
 from _driver_fakes import pulpos_on_fakes, viky_cti
+
 from benchctl.cli import main
 
 WFS, SCI = "WFS-SERIAL", "SCIENCE-SERIAL"
@@ -51,7 +51,11 @@ def test_every_device_passes_and_the_slm_drives_the_wfs(bench, capsys):
     assert status == 0 and err == [] and report["ok"] and report["slm_left"] == "flat"
     slm, wfs, sci = report["devices"]
     assert (slm["driver"], slm["serial"], slm["variant"], slm["temperature_c"]) == (
-        "meadowlark-slm", "5758", "pcie-legacy-8-8", 31.5)  # the fake board's serial and temperature
+        "meadowlark-slm",
+        "5758",
+        "pcie-legacy-8-8",
+        31.5,
+    )  # the fake board's serial and temperature
     for row, serial in ((wfs, WFS), (sci, SCI)):
         assert row["ok"] and row["serial"] == serial and row["shape"] == [620, 620]
         assert (row["frames"], row["drops"], row["timeouts"]) == (6, 0, 0)
@@ -62,8 +66,8 @@ def test_every_device_passes_and_the_slm_drives_the_wfs(bench, capsys):
 
 
 def test_the_table(bench, capsys):
-    config, blink, world = bench()
-    status, out, err = check(config, capsys)
+    config, _, _ = bench()
+    status, out, _ = check(config, capsys)
     lines = out.splitlines()
     assert status == 0 and lines[0].split()[:4] == ["ROLE", "DRIVER", "SERIAL", "STATUS"]
     assert lines[1].split()[:4] == ["slm", "meadowlark-slm", "5758", "ok"]
@@ -74,32 +78,66 @@ def test_the_table(bench, capsys):
 def _set(role, **settings):
     def edit(config):
         config[role]["settings"].update(settings)
+
     return edit
 
 
 def _viky_science_with_gain(config):
-    config["science_camera"] = {"driver": "genicam-camera", "settings": {
-        "cti_file": str(viky_cti()), "serial": "2", "pixel_format": "Mono8", "exposure_control": False, "gain": 2}}
+    config["science_camera"] = {
+        "driver": "genicam-camera",
+        "settings": {
+            "cti_file": str(viky_cti()),
+            "serial": "2",
+            "pixel_format": "Mono8",
+            "exposure_control": False,
+            "gain": 2,
+        },
+    }
 
 
 FAILURES = {
-    "library missing": (lambda tmp: _set("slm", sdk_path=str(tmp / "no-sdk")), None, "slm (meadowlark-slm)",
-                        "Blink SDK C wrapper not found", "set slm.settings.sdk_path to the Blink SDK folder"),
-    "wrong SDK variant": (lambda tmp: _set("slm", sdk_variant="pcie-plus-2-6"), None, "slm (meadowlark-slm)",
-                          "declares the pcie-legacy-8-8 interface but sdk_variant is 'pcie-plus-2-6'",
-                          "remove sdk_variant or point header_file at the header of this library"),
-    "write timeout": (lambda tmp: None, lambda blink, world: blink.fail("ImageWriteComplete", 2), "slm (meadowlark-slm)",
-                      "the image write did not complete within write_timeout_s 1 s",
-                      "raise slm.settings.write_timeout_s; the SLM was set flat"),
-    "camera timeout": (lambda tmp: None, lambda blink, world: setattr(world.cameras[WFS], "stalled", True),
-                       "wfs_camera (emergent-camera)", f"EmergentCamera {WFS}: no frame within 0.2 s",
-                       "check the trigger/frame rate"),
-    "device lost": (lambda tmp: None, lambda blink, world: setattr(world.cameras[SCI], "link_drops", 10**6),
-                    "science_camera (emergent-camera)", "the camera or its link is lost",
-                    "1 reconnection(s) failed"),
-    "missing node": (lambda tmp: _viky_science_with_gain, None, "science_camera (genicam-camera)",
-                     "GenICamCamera 2: the camera has no Gain node (nor GainRaw), which gain needs",
-                     "remove gain from the camera's settings"),
+    "library missing": (
+        lambda tmp: _set("slm", sdk_path=str(tmp / "no-sdk")),
+        None,
+        "slm (meadowlark-slm)",
+        "Blink SDK C wrapper not found",
+        "set slm.settings.sdk_path to the Blink SDK folder",
+    ),
+    "wrong SDK variant": (
+        lambda tmp: _set("slm", sdk_variant="pcie-plus-2-6"),
+        None,
+        "slm (meadowlark-slm)",
+        "declares the pcie-legacy-8-8 interface but sdk_variant is 'pcie-plus-2-6'",
+        "remove sdk_variant or point header_file at the header of this library",
+    ),
+    "write timeout": (
+        lambda tmp: None,
+        lambda blink, world: blink.fail("ImageWriteComplete", 2),
+        "slm (meadowlark-slm)",
+        "the image write did not complete within write_timeout_s 1 s",
+        "raise slm.settings.write_timeout_s; the SLM was set flat",
+    ),
+    "camera timeout": (
+        lambda tmp: None,
+        lambda blink, world: setattr(world.cameras[WFS], "stalled", True),
+        "wfs_camera (emergent-camera)",
+        f"EmergentCamera {WFS}: no frame within 0.2 s",
+        "check the trigger/frame rate",
+    ),
+    "device lost": (
+        lambda tmp: None,
+        lambda blink, world: setattr(world.cameras[SCI], "link_drops", 10**6),
+        "science_camera (emergent-camera)",
+        "the camera or its link is lost",
+        "1 reconnection(s) failed",
+    ),
+    "missing node": (
+        lambda tmp: _viky_science_with_gain,
+        None,
+        "science_camera (genicam-camera)",
+        "GenICamCamera 2: the camera has no Gain node (nor GainRaw), which gain needs",
+        "remove gain from the camera's settings",
+    ),
 }
 
 
@@ -126,12 +164,15 @@ def test_a_failure_during_calibration_is_one_line_and_leaves_the_slm_flat(bench,
     status = main(["calibrate", "--config", str(config), "--no-plots"])
     err = capsys.readouterr().err.strip().splitlines()
     assert status == 1 and len(err) == 1
-    assert err[0].startswith(f"benchctl: error: EmergentCamera {WFS}: no frame within") and "check the trigger" in err[0]
+    assert (
+        err[0].startswith(f"benchctl: error: EmergentCamera {WFS}: no frame within") and "check the trigger" in err[0]
+    )
     assert_flat_and_released(blink, world)
 
 
 def test_drivers_list_shows_the_real_drivers(capsys):
     assert main(["drivers", "list"]) == 0
     rows = {line.split()[0]: line.split()[1] for line in capsys.readouterr().out.splitlines()[1:]}
-    assert {name: rows.get(name) for name in ("meadowlark-slm", "genicam-camera", "aravis-camera", "emergent-camera")} == {
-        "meadowlark-slm": "slm", "genicam-camera": "camera", "aravis-camera": "camera", "emergent-camera": "camera"}
+    assert {
+        name: rows.get(name) for name in ("meadowlark-slm", "genicam-camera", "aravis-camera", "emergent-camera")
+    } == {"meadowlark-slm": "slm", "genicam-camera": "camera", "aravis-camera": "camera", "emergent-camera": "camera"}

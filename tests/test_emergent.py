@@ -6,8 +6,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from _driver_fakes import FAKES, evt_world
+
 from drivers.emergent.camera import EmergentCamera
 from drivers.protocols import DeviceDisconnected, DeviceError, DeviceTimeout, DriverContext
 
@@ -42,15 +42,26 @@ def test_frames_arrive_as_the_camera_sent_them(device_format, world):
 
     world.frame_source = source
     delivered = {8: "Mono8", 10: "Mono10", 12: "Mono12"}[BITS[device_format]]
-    cam = camera(pixel_format=delivered, device_pixel_format=device_format, roi_shape_px=[40, 60],
-                 roi_offset_px=[100, 200], exposure_s="2ms", gain=300)
+    cam = camera(
+        pixel_format=delivered,
+        device_pixel_format=device_format,
+        roi_shape_px=[40, 60],
+        roi_offset_px=[100, 200],
+        exposure_s="2ms",
+        gain=300,
+    )
     with cam:
         frames = [cam.grab(timeout_s=1.0) for _ in range(3)]
         fake = world.cameras["EMU-7"]
         assert fake.enums["PixelFormat"] == device_format
-        assert (fake.params["Height"], fake.params["Width"], fake.params["OffsetY"], fake.params["OffsetX"]) == (40, 60, 100, 200)
+        assert (fake.params["Height"], fake.params["Width"], fake.params["OffsetY"], fake.params["OffsetX"]) == (
+            40,
+            60,
+            100,
+            200,
+        )
         assert (fake.params["Exposure"], fake.params["Gain"]) == (2000, 300)
-    for frame, image in zip(frames, sent):
+    for frame, image in zip(frames, sent, strict=True):
         assert frame.data.dtype == (np.uint8 if device_format == "Mono8" else np.uint16)
         assert np.array_equal(frame.data, image)
     # Device timestamps: the fake's clock advances by the exposure (2 ms) per frame.
@@ -73,8 +84,10 @@ def test_unknown_serial_lists_what_was_found(world):
     world.add("EMU-2")
     with pytest.raises(DeviceError) as err:
         camera().open()
-    assert str(err.value) == ("EmergentCamera EMU-7: no Emergent camera with serial 'EMU-7' (found: EMU-1, EMU-2); "
-                              "fix the camera's serial setting or check its network link")
+    assert str(err.value) == (
+        "EmergentCamera EMU-7: no Emergent camera with serial 'EMU-7' (found: EMU-1, EMU-2); "
+        "fix the camera's serial setting or check its network link"
+    )
 
 
 def test_a_frame_wait_times_out_instead_of_blocking(world):
@@ -93,8 +106,9 @@ def test_a_frame_wait_times_out_instead_of_blocking(world):
 def test_a_lost_link_raises_or_reconnects_when_configured(world):
     fake = world.add("EMU-7", link_drops=1)
     with camera() as cam:
-        with pytest.raises(DeviceDisconnected, match="the camera or its link is lost; check power and cable, or set "
-                                                     "reconnect_attempts"):
+        with pytest.raises(
+            DeviceDisconnected, match="the camera or its link is lost; check power and cable, or set reconnect_attempts"
+        ):
             cam.grab(timeout_s=1.0)
     fake.link_drops = 1
     with camera(reconnect_attempts=2) as cam:
@@ -115,12 +129,18 @@ def test_software_trigger_makes_one_frame_per_grab(world):
         assert fake.triggers == 0
 
 
-@pytest.mark.parametrize("setup, settings, words", [
-    (dict(missing=("Gain",)), dict(gain=10), "set_param_uint32 'Gain' failed"),
-    (dict(formats=("Mono8",)), dict(pixel_format="Mono12", device_pixel_format="Mono12Packed"),
-     "set_enum_str 'PixelFormat' failed"),
-    ({}, dict(exposure_s="2s", exposure_max_s="3s"), "outside the camera's 5–1000000 µs"),
-])
+@pytest.mark.parametrize(
+    "setup, settings, words",
+    [
+        (dict(missing=("Gain",)), dict(gain=10), "set_param_uint32 'Gain' failed"),
+        (
+            dict(formats=("Mono8",)),
+            dict(pixel_format="Mono12", device_pixel_format="Mono12Packed"),
+            "set_enum_str 'PixelFormat' failed",
+        ),
+        ({}, dict(exposure_s="2s", exposure_max_s="3s"), "outside the camera's 5–1000000 µs"),
+    ],
+)
 def test_settings_the_camera_refuses_name_the_parameter(setup, settings, words, world):
     fake = world.add("EMU-7", **setup)
     with pytest.raises(DeviceError) as err:
@@ -137,8 +157,10 @@ def test_evt_py_missing_names_the_setting(world, tmp_path):
     for p in path:
         sys.path.remove(p)
     try:
-        with pytest.raises(DeviceError, match="EVT_Py .* cannot be imported from evt_py_dir .*; install the eSDK and "
-                                              "set the camera's evt_py_dir"):
+        with pytest.raises(
+            DeviceError,
+            match="EVT_Py .* cannot be imported from evt_py_dir .*; install the eSDK and set the camera's evt_py_dir",
+        ):
             camera(evt_py_dir=str(tmp_path)).open()
     finally:
         sys.modules.update(saved)

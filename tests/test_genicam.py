@@ -4,18 +4,24 @@ simulated cameras, serials 0, 1, 2; Mono8/RGBa8; no exposure, gain, offset or tr
 from __future__ import annotations
 
 import time
+from itertools import pairwise
 
 import numpy as np
 import pytest
-
 from _driver_fakes import viky_cti
+
 from drivers.genicam.camera import GenICamCamera
 from drivers.protocols import DeviceDisconnected, DeviceError, DeviceTimeout, DriverContext
 
 
 def camera(**settings) -> GenICamCamera:
-    base = {"cti_file": str(viky_cti()), "serial": "1", "pixel_format": "Mono8", "roi_shape_px": [100, 120],
-            "exposure_control": False}
+    base = {
+        "cti_file": str(viky_cti()),
+        "serial": "1",
+        "pixel_format": "Mono8",
+        "roi_shape_px": [100, 120],
+        "exposure_control": False,
+    }
     return GenICamCamera(GenICamCamera.Settings.model_validate({**base, **settings}), DriverContext())
 
 
@@ -35,8 +41,12 @@ def test_by_serial_roi_frame_rate_and_colour_to_mono():
 def test_a_user_id_the_producer_cannot_report_matches_nothing():
     # Harvesters' own search would skip the devices that cannot report it and pick one anyway.
     with pytest.raises(DeviceError) as err:
-        GenICamCamera(GenICamCamera.Settings.model_validate(
-            {"cti_file": str(viky_cti()), "user_id": "wfs", "exposure_control": False}), DriverContext()).open()
+        GenICamCamera(
+            GenICamCamera.Settings.model_validate(
+                {"cti_file": str(viky_cti()), "user_id": "wfs", "exposure_control": False}
+            ),
+            DriverContext(),
+        ).open()
     message = str(err.value)
     assert "no camera with user_defined_name 'wfs'" in message and "found: 0 (VikyTL_DEV_red), 1" in message
     assert "fix the camera's user_id setting" in message and "\n" not in message
@@ -44,12 +54,19 @@ def test_a_user_id_the_producer_cannot_report_matches_nothing():
         camera(serial="7").open()
 
 
-@pytest.mark.parametrize("settings, node, setting", [
-    (dict(gain=2.0), "Gain node (nor GainRaw)", "which gain needs"),
-    (dict(trigger="software"), "TriggerMode node", "which trigger: software needs"),
-    (dict(exposure_control=True), "ExposureTime node (nor ExposureTimeAbs)", "which exposure_s (or set exposure_control: false) needs"),
-    (dict(roi_offset_px=[4, 8]), "OffsetY node", "which roi_offset_px needs"),
-])
+@pytest.mark.parametrize(
+    "settings, node, setting",
+    [
+        (dict(gain=2.0), "Gain node (nor GainRaw)", "which gain needs"),
+        (dict(trigger="software"), "TriggerMode node", "which trigger: software needs"),
+        (
+            dict(exposure_control=True),
+            "ExposureTime node (nor ExposureTimeAbs)",
+            "which exposure_s (or set exposure_control: false) needs",
+        ),
+        (dict(roi_offset_px=[4, 8]), "OffsetY node", "which roi_offset_px needs"),
+    ],
+)
 def test_a_missing_node_is_named(settings, node, setting):
     with pytest.raises(DeviceError) as err:
         camera(**settings).open()
@@ -74,7 +91,7 @@ def test_timeouts_and_drops_from_the_producer():
         time.sleep(0.3)  # ~30 frames for 2 buffers: the producer drops the rest
         ids += [cam.grab(timeout_s=2.0).frame_id for _ in range(3)]
         stats = cam.stats
-    assert stats.drops == sum(b - a - 1 for a, b in zip(ids, ids[1:])) > 0
+    assert stats.drops == sum(b - a - 1 for a, b in pairwise(ids)) > 0
 
 
 def lose_stream(cam):
@@ -86,8 +103,11 @@ def test_a_lost_device_raises_or_reconnects():
     with camera() as cam:
         cam.grab(timeout_s=2.0)
         lose_stream(cam)
-        with pytest.raises(DeviceDisconnected, match="the frame wait failed .*: the camera or its stream is gone; "
-                                                     "check power and cable, or set reconnect_attempts"):
+        with pytest.raises(
+            DeviceDisconnected,
+            match="the frame wait failed .*: the camera or its stream is gone; "
+            "check power and cable, or set reconnect_attempts",
+        ):
             cam.grab(timeout_s=2.0)
     with camera(reconnect_attempts=1) as cam:
         cam.grab(timeout_s=2.0)

@@ -40,9 +40,12 @@ EXPECTED_WRITE = {
     "pcie-2-8": f"Write_image(1, image, {N_PX}, 0, 0, 0, 0, 5000)",
     "pcie-legacy-8-8": f"Write_image(1, image, {N_PX}, 0, 0, 0, 0, 5000)",
 }
-EXPECTED_CREATE = {"hdmi": "Create_SDK(1)", "hdmi-board": "Create_SDK()",
-                   "pcie-overdrive-8-6": "Create_SDK(12, n_boards*, ok*, 1, 1, 1, 20, NULL)",
-                   "pcie-legacy-8-8": "Create_SDK(12, n_boards*, ok*, 1, 1, 1, 20, NULL)"}
+EXPECTED_CREATE = {
+    "hdmi": "Create_SDK(1)",
+    "hdmi-board": "Create_SDK()",
+    "pcie-overdrive-8-6": "Create_SDK(12, n_boards*, ok*, 1, 1, 1, 20, NULL)",
+    "pcie-legacy-8-8": "Create_SDK(12, n_boards*, ok*, 1, 1, 1, 20, NULL)",
+}
 
 
 @pytest.mark.parametrize("variant", PCIE + HDMI)
@@ -120,8 +123,10 @@ def test_phase_goes_to_grey_levels_through_the_two_pi_level(two_pi_level, fake_b
 
 
 def test_nothing_is_loaded_before_open(fake_blink, tmp_path):
-    slm = MeadowlarkSLM(MeadowlarkSLM.Settings.model_validate(
-        {"sdk_path": str(tmp_path / "nowhere"), "sdk_lut_file": "x.lut"}), DriverContext())
+    slm = MeadowlarkSLM(
+        MeadowlarkSLM.Settings.model_validate({"sdk_path": str(tmp_path / "nowhere"), "sdk_lut_file": "x.lut"}),
+        DriverContext(),
+    )
     assert slm.variant is None and slm.lut.shape == (256,)
     with pytest.raises(DeviceError) as err:
         slm.open()
@@ -140,37 +145,51 @@ def test_the_variant_is_never_guessed(fake_blink, tmp_path):
     lone = tmp_path / "lib"
     lone.mkdir()
     (lone / "libBlink_C_wrapper.so").symlink_to(fake.library)
-    with pytest.raises(DeviceError, match="no Blink_C_wrapper.h next to .*set slm.settings.header_file .* or sdk_variant"):
+    with pytest.raises(
+        DeviceError, match="no Blink_C_wrapper.h next to .*set slm.settings.header_file .* or sdk_variant"
+    ):
         slm_on(fake, sdk_path=str(lone)).open()
     with slm_on(fake, sdk_path=str(lone), sdk_variant="pcie-2-8") as slm:
         slm.write(pupil(slm, 1.0))
     assert not fake.created
     # A header of another SDK than the library: the library lacks what the header's variant calls.
     wrong = tmp_path / "wrong.h"
-    wrong.write_text(header.read_text().replace("Load_LUT_file(int board, char* LUT_file)", "Load_lut(char* path)")
-                     .replace("Read_SLM_temperature(int board)", "Get_SLMTemp()")
-                     .replace("int Write_image(int board, unsigned char* image, unsigned int image_size, int wait_for_trigger,\n"
-                              "                                      int flip_immediate, int output_pulse_image_flip, int output_pulse_image_refresh, unsigned int trigger_timeout_ms);",
-                              "int Write_image(unsigned char* image, int is_8_bit);")
-                     .replace("void Create_SDK(unsigned int* n_boards_found, int *constructed_ok);", "void Create_SDK();"))
+    wrong.write_text(
+        header.read_text()
+        .replace("Load_LUT_file(int board, char* LUT_file)", "Load_lut(char* path)")
+        .replace("Read_SLM_temperature(int board)", "Get_SLMTemp()")
+        .replace(
+            "int Write_image(int board, unsigned char* image, unsigned int image_size, int wait_for_trigger,\n"
+            + " " * 38
+            + "int flip_immediate, int output_pulse_image_flip, int output_pulse_image_refresh, "
+            "unsigned int trigger_timeout_ms);",
+            "int Write_image(unsigned char* image, int is_8_bit);",
+        )
+        .replace("void Create_SDK(unsigned int* n_boards_found, int *constructed_ok);", "void Create_SDK();")
+    )
     fake.reset()
     with pytest.raises(DeviceError, match="exports no Load_lut, which the hdmi SDK variant calls"):
         slm_on(fake, header_file=str(wrong)).open()
     # An unknown interface is refused, not forced.
     odd = tmp_path / "odd.h"
-    odd.write_text("void Create_SDK(int a, int b, int c); int Write_image(int board, unsigned char* i); "
-                   "int Load_LUT_file(int board, char* f);")
+    odd.write_text(
+        "void Create_SDK(int a, int b, int c); int Write_image(int board, unsigned char* i); "
+        "int Load_LUT_file(int board, char* f);"
+    )
     with pytest.raises(DeviceError, match="no Blink SDK variant this driver knows"):
         slm_on(fake, header_file=str(odd)).open()
     assert fake.calls("Create_SDK") == []  # nothing was called on a library it could not tell
 
 
-@pytest.mark.parametrize("failure, setup, expected", [
-    ("create", lambda f: f.fail("Create_SDK"), "Create_SDK failed"),
-    ("no board", lambda f: f.set("boards", 0), "found 0 board"),
-    ("geometry", lambda f: f.set("width", 1024), "set slm.settings.shape_px to \\[1152, 1024\\]"),
-    ("lut", lambda f: f.fail("Load_LUT"), "refused sdk_lut_file"),
-])
+@pytest.mark.parametrize(
+    "failure, setup, expected",
+    [
+        ("create", lambda f: f.fail("Create_SDK"), "Create_SDK failed"),
+        ("no board", lambda f: f.set("boards", 0), "found 0 board"),
+        ("geometry", lambda f: f.set("width", 1024), "set slm.settings.shape_px to \\[1152, 1024\\]"),
+        ("lut", lambda f: f.fail("Load_LUT"), "refused sdk_lut_file"),
+    ],
+)
 def test_a_failed_open_always_deletes_the_sdk(failure, setup, expected, fake_blink):
     fake = fake_blink()
     setup(fake)
@@ -188,10 +207,13 @@ def test_missing_lut_file_names_the_setting(fake_blink, tmp_path):
     assert fake.log()[-1] == "Delete_SDK()"
 
 
-@pytest.mark.parametrize("fails, error, words", [
-    ("ImageWriteComplete", DeviceTimeout, "did not complete within write_timeout_s 0.25 s"),
-    ("Write_image", DeviceError, "Write_image failed (fake failure of Write_image"),
-])
+@pytest.mark.parametrize(
+    "fails, error, words",
+    [
+        ("ImageWriteComplete", DeviceTimeout, "did not complete within write_timeout_s 0.25 s"),
+        ("Write_image", DeviceError, "Write_image failed (fake failure of Write_image"),
+    ],
+)
 def test_a_failed_write_leaves_the_panel_flat(fails, error, words, fake_blink):
     fake = fake_blink()
     slm = slm_on(fake, write_timeout_s="250ms")

@@ -4,12 +4,20 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from drivers.pixel_formats import check_device_format, payload_bytes, to_mono
 from fakes.pixels import pack, pack_fast
 
-MONO = {"Mono8": 8, "Mono10": 10, "Mono12": 12, "Mono16": 16, "Mono10p": 10, "Mono12p": 12,
-        "Mono10Packed": 10, "Mono12Packed": 12}
+from drivers.pixel_formats import check_device_format, payload_bytes, to_mono
+
+MONO = {
+    "Mono8": 8,
+    "Mono10": 10,
+    "Mono12": 12,
+    "Mono16": 16,
+    "Mono10p": 10,
+    "Mono12p": 12,
+    "Mono10Packed": 10,
+    "Mono12Packed": 12,
+}
 
 
 @pytest.mark.parametrize("device_format", MONO)

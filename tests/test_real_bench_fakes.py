@@ -11,9 +11,10 @@ from __future__ import annotations
 import json
 
 import pytest
-
 from _driver_fakes import pulpos_on_fakes
+
 from benchctl.cli import main
+
 
 @pytest.fixture
 def bench_on_fakes(tmp_path, fake_blink, monkeypatch):
@@ -34,8 +35,26 @@ def test_calibrate_close_loop_and_replay_on_the_real_bench_config(bench_on_fakes
     assert all(not camera.opened for camera in world.cameras.values())
 
     record = config.parent / "run.mcap"
-    status = main(["close-loop", "--config", str(config), "--r0", "20cm", "--frames", "200", "--close-at", "20",
-                   "--wind", "0", "--calibration", calibration, "--out", str(record), "--json"])
+    status = main(
+        [
+            "close-loop",
+            "--config",
+            str(config),
+            "--r0",
+            "20cm",
+            "--frames",
+            "200",
+            "--close-at",
+            "20",
+            "--wind",
+            "0",
+            "--calibration",
+            calibration,
+            "--out",
+            str(record),
+            "--json",
+        ]
+    )
     captured = capsys.readouterr()
     lines = captured.out.splitlines()
     assert any(line.startswith("{") for line in lines), captured.err[-3000:]

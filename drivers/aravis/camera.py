@@ -39,10 +39,12 @@ class AravisCameraSettings(RealCameraSettings):
     frame_id_bits: Literal[16, 64] = Field(16, description="GVSP block id width: 16 (GigE Vision 1.x) or 64")
 
     @model_validator(mode="after")
-    def _found_by_serial(self) -> "AravisCameraSettings":
+    def _found_by_serial(self) -> AravisCameraSettings:
         if self.user_id is not None:
-            raise ValueError("Aravis lists cameras by serial number or address: give serial (and address if "
-                             "discovery is blocked), not user_id")
+            raise ValueError(
+                "Aravis lists cameras by serial number or address: give serial (and address if "
+                "discovery is blocked), not user_id"
+            )
         return self
 
 
@@ -67,16 +69,20 @@ class AravisCamera(RealCamera):
         self._lost = threading.Event()  # set from Aravis' heartbeat thread
 
     def _gerror(self, what: str, exc) -> DeviceError:
-        return DeviceError(f"{self._name}: {what} failed ({exc.message if hasattr(exc, 'message') else exc}); "
-                           "choose a value or feature the camera has (arv-tool-0.8 control lists them)")
+        return DeviceError(
+            f"{self._name}: {what} failed ({exc.message if hasattr(exc, 'message') else exc}); "
+            "choose a value or feature the camera has (arv-tool-0.8 control lists them)"
+        )
 
     # -- RealCamera hooks ------------------------------------------------------------------
     def _connect(self) -> tuple[int, int]:
         try:
             Aravis, GLib = _aravis()
         except (ImportError, ValueError) as exc:
-            raise DeviceError(f"{self._name}: Aravis is not available ({exc}); install the typelib "
-                              "(apt install gir1.2-aravis-0.8) and PyGObject (pip install 'benchctl[aravis]')") from None
+            raise DeviceError(
+                f"{self._name}: Aravis is not available ({exc}); install the typelib "
+                "(apt install gir1.2-aravis-0.8) and PyGObject (pip install 'benchctl[aravis]')"
+            ) from None
         s = self.settings
         if s.fake_interface:
             Aravis.enable_interface("Fake")
@@ -85,15 +91,19 @@ class AravisCamera(RealCamera):
             Aravis.update_device_list()
             found = {Aravis.get_device_serial_nbr(i): Aravis.get_device_id(i) for i in range(Aravis.get_n_devices())}
             if s.serial not in found:
-                raise DeviceError(f"{self._name}: no GigE Vision camera with serial {s.serial!r} (found: "
-                                  f"{', '.join(found) or 'none'}); fix the camera's serial setting or check its "
-                                  "network (arv-tool-0.8 lists cameras)")
+                raise DeviceError(
+                    f"{self._name}: no GigE Vision camera with serial {s.serial!r} (found: "
+                    f"{', '.join(found) or 'none'}); fix the camera's serial setting or check its "
+                    "network (arv-tool-0.8 lists cameras)"
+                )
             device_id = found[s.serial]
         try:
             self._camera = Aravis.Camera.new(device_id)
         except GLib.Error as exc:
-            raise DeviceError(f"{self._name}: Aravis cannot open {device_id!r} ({exc.message}); check the camera's "
-                              "address and that no other program controls it") from None
+            raise DeviceError(
+                f"{self._name}: Aravis cannot open {device_id!r} ({exc.message}); check the camera's "
+                "address and that no other program controls it"
+            ) from None
         self._lost.clear()
         self._signal = self._camera.get_device().connect("control-lost", lambda device: self._lost.set())
         try:
@@ -116,8 +126,10 @@ class AravisCamera(RealCamera):
 
         def need(available: bool, feature: str, setting: str) -> None:
             if not available:
-                raise DeviceError(f"{self._name}: the camera has no {feature} feature, which {setting} needs; remove "
-                                  f"{setting} from the camera's settings or use a camera that has it")
+                raise DeviceError(
+                    f"{self._name}: the camera has no {feature} feature, which {setting} needs; remove "
+                    f"{setting} from the camera's settings or use a camera that has it"
+                )
 
         try:
             cam.set_pixel_format_from_string(self.device_format)
@@ -129,8 +141,10 @@ class AravisCamera(RealCamera):
                 need(cam.is_region_offset_available(), "OffsetX/OffsetY", "roi_offset_px")
             if s.sensor_shape_px and tuple(reversed(cam.get_sensor_size())) != tuple(s.sensor_shape_px):
                 w, h = cam.get_sensor_size()
-                raise DeviceError(f"{self._name}: the sensor is {h} × {w} px, sensor_shape_px says "
-                                  f"{tuple(s.sensor_shape_px)}; fix sensor_shape_px")
+                raise DeviceError(
+                    f"{self._name}: the sensor is {h} × {w} px, sensor_shape_px says "
+                    f"{tuple(s.sensor_shape_px)}; fix sensor_shape_px"
+                )
             try:
                 cam.set_region(int(c0), int(r0), int(cols), int(rows))
             except GLib.Error as exc:
@@ -148,8 +162,11 @@ class AravisCamera(RealCamera):
                     need(cam.is_frame_rate_available(), "AcquisitionFrameRate", "frame_rate_hz")
                     cam.set_frame_rate(float(s.frame_rate_hz))
             if s.exposure_control:
-                need(cam.is_exposure_time_available(), "ExposureTime (nor ExposureTimeAbs)",
-                     "exposure_s (or set exposure_control: false)")
+                need(
+                    cam.is_exposure_time_available(),
+                    "ExposureTime (nor ExposureTimeAbs)",
+                    "exposure_s (or set exposure_control: false)",
+                )
         except GLib.Error as exc:
             raise self._gerror("configuring the camera", exc) from None
         region = cam.get_region()
@@ -175,8 +192,10 @@ class AravisCamera(RealCamera):
         lo, hi = self._camera.get_exposure_time_bounds()
         us = exposure_s * 1e6
         if not lo <= us <= hi:
-            raise DeviceError(f"{self._name}: exposure {exposure_s:g} s is outside the camera's {lo:g}–{hi:g} µs; "
-                              "set exposure_s (and exposure_min_s/max_s) within it")
+            raise DeviceError(
+                f"{self._name}: exposure {exposure_s:g} s is outside the camera's {lo:g}–{hi:g} µs; "
+                "set exposure_s (and exposure_min_s/max_s) within it"
+            )
         try:
             self._camera.set_exposure_time(us)
         except GLib.Error as exc:
@@ -185,8 +204,10 @@ class AravisCamera(RealCamera):
     def _fetch(self, timeout_s: float) -> Acquisition:
         Aravis, _ = _aravis()
         if self._camera is None or self._lost.is_set():
-            raise DeviceDisconnected(f"{self._name}: the camera stopped answering (Aravis control-lost); check power "
-                                     "and cable, or set reconnect_attempts")
+            raise DeviceDisconnected(
+                f"{self._name}: the camera stopped answering (Aravis control-lost); check power "
+                "and cable, or set reconnect_attempts"
+            )
         if self.settings.trigger == "software":
             self._camera.software_trigger()
         deadline = time.monotonic() + timeout_s
@@ -196,13 +217,16 @@ class AravisCamera(RealCamera):
             if buffer is None:
                 if self._lost.is_set():
                     return self._fetch(timeout_s)  # reports the loss
-                raise DeviceTimeout(f"{self._name}: no frame within {timeout_s:g} s; check the trigger/frame rate "
-                                    "and that exposure_s is shorter than the wait")
+                raise DeviceTimeout(
+                    f"{self._name}: no frame within {timeout_s:g} s; check the trigger/frame rate "
+                    "and that exposure_s is shorter than the wait"
+                )
             try:
                 if buffer.get_status() != Aravis.BufferStatus.SUCCESS:
                     continue  # incomplete frame: its id is missing from the sequence, a drop
-                data = to_mono(buffer.get_data(), self.device_format, buffer.get_image_height(),
-                               buffer.get_image_width())
+                data = to_mono(
+                    buffer.get_data(), self.device_format, buffer.get_image_height(), buffer.get_image_width()
+                )
                 return Acquisition(data, int(buffer.get_timestamp()), int(buffer.get_frame_id()))
             finally:
                 self._stream.push_buffer(buffer)

@@ -37,8 +37,9 @@ class GenICamCameraSettings(RealCameraSettings):
     cti_file: Path = Field(description="the GenTL producer (.cti) of the camera's vendor")
     num_buffers: int = Field(8, ge=1, le=256, description="buffers the producer fills ahead of grabs")
     exposure_control: bool = Field(True, description="program ExposureTime; false: run at the device's own exposure")
-    frame_id_bits: Literal[16, 64] = Field(64, description="width of the producer's frame id: 16 where it passes "
-                                                           "GigE Vision's block id (wraps 65535 → 1)")
+    frame_id_bits: Literal[16, 64] = Field(
+        64, description="width of the producer's frame id: 16 where it passes GigE Vision's block id (wraps 65535 → 1)"
+    )
 
 
 class _Producers:
@@ -100,8 +101,10 @@ class GenICamCamera(RealCamera):
         node = self._node(*names)
         if node is None:
             alt = f" (nor {', '.join(names[1:])})" if len(names) > 1 else ""
-            raise DeviceError(f"{self._name}: the camera has no {names[0]} node{alt}, which {setting} needs; remove "
-                              f"{setting} from the camera's settings or use a camera/producer that has it")
+            raise DeviceError(
+                f"{self._name}: the camera has no {names[0]} node{alt}, which {setting} needs; remove "
+                f"{setting} from the camera's settings or use a camera/producer that has it"
+            )
         return node
 
     def _set(self, node, value, what: str) -> None:
@@ -111,8 +114,9 @@ class GenICamCamera(RealCamera):
             node.value = value
         except (GenApiError, AttributeError, ValueError) as exc:
             detail = " ".join(str(exc).split()) or type(exc).__name__
-            raise DeviceError(f"{self._name}: setting {what} to {value!r} failed ({detail}); choose a value the "
-                              "camera accepts") from None
+            raise DeviceError(
+                f"{self._name}: setting {what} to {value!r} failed ({detail}); choose a value the camera accepts"
+            ) from None
 
     # -- RealCamera hooks ------------------------------------------------------------------
     def _connect(self) -> tuple[int, int]:
@@ -121,16 +125,22 @@ class GenICamCamera(RealCamera):
             import genicam.gentl  # noqa: F401  (Harvesters' GenTL binding)
             from harvesters.core import Harvester  # noqa: F401
         except ImportError as exc:
-            raise DeviceError(f"{self._name}: Harvesters is not installed ({exc}); pip install 'benchctl[genicam]'") from None
+            raise DeviceError(
+                f"{self._name}: Harvesters is not installed ({exc}); pip install 'benchctl[genicam]'"
+            ) from None
         cti = Path(s.cti_file)
         if not cti.is_file():
-            raise DeviceError(f"{self._name}: cti_file {str(cti)!r} does not exist; set the camera's cti_file to the "
-                              "vendor's GenTL producer (.cti)")
+            raise DeviceError(
+                f"{self._name}: cti_file {str(cti)!r} does not exist; set the camera's cti_file to the "
+                "vendor's GenTL producer (.cti)"
+            )
         try:
             self._harvester = PRODUCERS.acquire(cti, refresh=True)
         except Exception as exc:  # the producer's own exception types
-            raise DeviceError(f"{self._name}: the GenTL producer {str(cti)!r} cannot be loaded ({exc}); check it is "
-                              "the vendor's 64-bit .cti for this system") from None
+            raise DeviceError(
+                f"{self._name}: the GenTL producer {str(cti)!r} cannot be loaded ({exc}); check it is "
+                "the vendor's 64-bit .cti for this system"
+            ) from None
         try:
             self._ia = self._harvester.create(self._device_index())
             self._ia.num_buffers = s.num_buffers
@@ -148,11 +158,18 @@ class GenICamCamera(RealCamera):
         infos = [info.property_dict for info in self._harvester.device_info_list]
         matches = [i for i, info in enumerate(infos) if info.get(key) == want]
         if len(matches) != 1:
-            found = ", ".join(f"{info.get('serial_number')} ({info.get('user_defined_name') or info.get('id_')})"
-                              for info in infos) or "none"
+            found = (
+                ", ".join(
+                    f"{info.get('serial_number')} ({info.get('user_defined_name') or info.get('id_')})"
+                    for info in infos
+                )
+                or "none"
+            )
             problem = "no camera" if not matches else f"{len(matches)} cameras"
-            raise DeviceError(f"{self._name}: {problem} with {key} {want!r} on producer {str(s.cti_file)!r} "
-                              f"(found: {found}); fix the camera's {'serial' if s.serial else 'user_id'} setting")
+            raise DeviceError(
+                f"{self._name}: {problem} with {key} {want!r} on producer {str(s.cti_file)!r} "
+                f"(found: {found}); fix the camera's {'serial' if s.serial else 'user_id'} setting"
+            )
         return matches[0]
 
     def _configure(self) -> tuple[int, int]:
@@ -166,8 +183,10 @@ class GenICamCamera(RealCamera):
             if s.sensor_shape_px:
                 sensor = (self._node("HeightMax", "SensorHeight"), self._node("WidthMax", "SensorWidth"))
                 if all(n is not None for n in sensor) and tuple(n.value for n in sensor) != tuple(s.sensor_shape_px):
-                    raise DeviceError(f"{self._name}: the sensor is {sensor[0].value} × {sensor[1].value} px, "
-                                      f"sensor_shape_px says {tuple(s.sensor_shape_px)}; fix sensor_shape_px")
+                    raise DeviceError(
+                        f"{self._name}: the sensor is {sensor[0].value} × {sensor[1].value} px, "
+                        f"sensor_shape_px says {tuple(s.sensor_shape_px)}; fix sensor_shape_px"
+                    )
             (rows, cols), (r0, c0) = s.roi_shape_px, s.roi_offset_px
             self._set(self._required("roi_shape_px", "Height"), int(rows), "Height")
             self._set(self._required("roi_shape_px", "Width"), int(cols), "Width")
@@ -191,16 +210,22 @@ class GenICamCamera(RealCamera):
                 enable = self._node("AcquisitionFrameRateEnable")
                 if enable is not None:
                     self._set(enable, True, "AcquisitionFrameRateEnable")
-                self._set(self._required("frame_rate_hz", "AcquisitionFrameRate", "AcquisitionFrameRateAbs"),
-                          float(s.frame_rate_hz), "AcquisitionFrameRate")
+                self._set(
+                    self._required("frame_rate_hz", "AcquisitionFrameRate", "AcquisitionFrameRateAbs"),
+                    float(s.frame_rate_hz),
+                    "AcquisitionFrameRate",
+                )
         self._exposure_node = None
         if s.exposure_control:
             auto = self._node("ExposureAuto")
             if auto is not None:
                 self._set(auto, "Off", "ExposureAuto")
-            self._exposure_node = self._required("exposure_s (or set exposure_control: false)", "ExposureTime",
-                                                 "ExposureTimeAbs")
-        return int(self._required("the frame size", "Height").value), int(self._required("the frame size", "Width").value)
+            self._exposure_node = self._required(
+                "exposure_s (or set exposure_control: false)", "ExposureTime", "ExposureTimeAbs"
+            )
+        return int(self._required("the frame size", "Height").value), int(
+            self._required("the frame size", "Width").value
+        )
 
     def _disconnect(self) -> None:
         ia, self._ia, self._nodes = self._ia, None, None
@@ -221,8 +246,10 @@ class GenICamCamera(RealCamera):
         us = exposure_s * 1e6
         lo, hi = float(node.min), float(node.max)
         if not lo <= us <= hi:
-            raise DeviceError(f"{self._name}: exposure {exposure_s:g} s is outside the camera's {lo:g}–{hi:g} µs; "
-                              "set exposure_s (and exposure_min_s/max_s) within it")
+            raise DeviceError(
+                f"{self._name}: exposure {exposure_s:g} s is outside the camera's {lo:g}–{hi:g} µs; "
+                "set exposure_s (and exposure_min_s/max_s) within it"
+            )
         self._set(node, us, "ExposureTime")
 
     def _fetch(self, timeout_s: float) -> Acquisition:
@@ -235,11 +262,15 @@ class GenICamCamera(RealCamera):
                 self._nodes.TriggerSoftware.execute()
             buffer = self._ia.fetch(timeout=timeout_s)
         except TimeoutException:
-            raise DeviceTimeout(f"{self._name}: no frame within {timeout_s:g} s; check the trigger/frame rate and "
-                                "that exposure_s is shorter than the wait") from None
+            raise DeviceTimeout(
+                f"{self._name}: no frame within {timeout_s:g} s; check the trigger/frame rate and "
+                "that exposure_s is shorter than the wait"
+            ) from None
         except GenericException as exc:
-            raise DeviceDisconnected(f"{self._name}: the frame wait failed ({' '.join(str(exc).split())}): the camera "
-                                     "or its stream is gone; check power and cable, or set reconnect_attempts") from None
+            raise DeviceDisconnected(
+                f"{self._name}: the frame wait failed ({' '.join(str(exc).split())}): the camera "
+                "or its stream is gone; check power and cable, or set reconnect_attempts"
+            ) from None
         try:
             component = buffer.payload.components[0]
             data = self._mono(component)

@@ -19,8 +19,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
-VariantName = Literal["hdmi", "hdmi-board", "pcie-overdrive-8-6", "pcie-plus-2-6", "pcie-2-3", "pcie-2-8",
-                      "pcie-legacy-8-8"]
+VariantName = Literal[
+    "hdmi", "hdmi-board", "pcie-overdrive-8-6", "pcie-plus-2-6", "pcie-2-3", "pcie-2-8", "pcie-legacy-8-8"
+]
 LIBRARY_NAMES = ("Blink_C_wrapper.dll", "libBlink_C_wrapper.so", "Blink_C_wrapper.so")
 HEADER_NAME = "Blink_C_wrapper.h"
 
@@ -44,28 +45,22 @@ class Variant:
     source: str  # where this interface was seen
 
     @property
-    def required(self) -> tuple[str, ...]:
-        """Functions the driver calls on every open/write/close of this variant."""
-        if self.family == "hdmi":
-            return ("Create_SDK", "Delete_SDK", "Write_image", "Load_lut", "Get_Width", "Get_Height")
-        extra = ("SetWaitForTrigger", "SetFlipImmediate", "SetOutputPulse") if self.write == "three" else ()
-        return ("Create_SDK", "Delete_SDK", "Write_image", "ImageWriteComplete", "Load_LUT_file",
-                "Get_image_width", "Get_image_height") + extra
-
-    @property
     def thermometer(self) -> str:
         return "Get_SLMTemp" if self.family == "hdmi" else "Read_SLM_temperature"
 
 
-VARIANTS: dict[str, Variant] = {v.name: v for v in (
-    Variant("hdmi", "hdmi", ("none", "bool"), "hdmi2", "HDMI SDK 1.1.4.120 (1920x1152/1200 HDMI)"),
-    Variant("hdmi-board", "hdmi", ("none", "bool"), "hdmi3", "HDMI SDK 1.1.4.124"),
-    Variant("pcie-overdrive-8-6", "pcie", ("overdrive",), "size6", "OverDrive Plus SDK header (2020)"),
-    Variant("pcie-plus-2-6", "pcie", ("boards",), "plus6", "Blink Plus PCIe SDK header"),
-    Variant("pcie-2-3", "pcie", ("boards",), "three", "PCIe SDK with SetWaitForTrigger/SetFlipImmediate"),
-    Variant("pcie-2-8", "pcie", ("boards",), "eight", "PCIe SDK 1.1.4.870 (HSPDM1K)"),
-    Variant("pcie-legacy-8-8", "pcie", ("overdrive",), "eight", "PCIe SDK <= 1.1.4.867 (HSP512, HSP1920)"),
-)}
+VARIANTS: dict[str, Variant] = {
+    v.name: v
+    for v in (
+        Variant("hdmi", "hdmi", ("none", "bool"), "hdmi2", "HDMI SDK 1.1.4.120 (1920x1152/1200 HDMI)"),
+        Variant("hdmi-board", "hdmi", ("none", "bool"), "hdmi3", "HDMI SDK 1.1.4.124"),
+        Variant("pcie-overdrive-8-6", "pcie", ("overdrive",), "size6", "OverDrive Plus SDK header (2020)"),
+        Variant("pcie-plus-2-6", "pcie", ("boards",), "plus6", "Blink Plus PCIe SDK header"),
+        Variant("pcie-2-3", "pcie", ("boards",), "three", "PCIe SDK with SetWaitForTrigger/SetFlipImmediate"),
+        Variant("pcie-2-8", "pcie", ("boards",), "eight", "PCIe SDK 1.1.4.870 (HSPDM1K)"),
+        Variant("pcie-legacy-8-8", "pcie", ("overdrive",), "eight", "PCIe SDK <= 1.1.4.867 (HSP512, HSP1920)"),
+    )
+}
 
 
 class BlinkError(RuntimeError):
@@ -90,8 +85,9 @@ def parse_header(text: str) -> dict[str, Declaration]:
     text = re.sub(r"/\*.*?\*/", " ", text, flags=re.S)
     text = re.sub(r"//[^\n]*", " ", text)
     text = re.sub(r"^\s*#[^\n]*", " ", text, flags=re.M)
-    text = re.sub(r"__declspec\s*\([^)]*\)|extern\s+\"C\"|\b[A-Z_]*(?:API|EXPORT)[A-Z_]*\b|__cdecl|__stdcall",
-                  " ", text)
+    text = re.sub(
+        r"__declspec\s*\([^)]*\)|extern\s+\"C\"|\b[A-Z_]*(?:API|EXPORT)[A-Z_]*\b|__cdecl|__stdcall", " ", text
+    )
     found = {}
     for ret, name, params in _DECLARATION.findall(text):
         ret = " ".join(ret.replace("*", " * ").split()).replace(" *", "*")
@@ -132,11 +128,17 @@ def variant_from_header(decls: dict[str, Declaration], where: str) -> Variant:
     else:
         write_form = {3: "three", 8: "eight"}.get(len(write))
     for variant in VARIANTS.values():
-        if variant.write == write_form and create_form in variant.creates and variant.family == ("hdmi" if hdmi else "pcie"):
+        if (
+            variant.write == write_form
+            and create_form in variant.creates
+            and variant.family == ("hdmi" if hdmi else "pcie")
+        ):
             return variant
-    raise BlinkError(f"{where}: Create_SDK with {len(create)} and Write_image with {len(write)} arguments "
-                     f"({'HDMI' if hdmi else 'PCIe'} SDK) is no Blink SDK variant this driver knows "
-                     f"({', '.join(VARIANTS)}); report the header to benchctl rather than forcing sdk_variant")
+    raise BlinkError(
+        f"{where}: Create_SDK with {len(create)} and Write_image with {len(write)} arguments "
+        f"({'HDMI' if hdmi else 'PCIe'} SDK) is no Blink SDK variant this driver knows "
+        f"({', '.join(VARIANTS)}); report the header to benchctl rather than forcing sdk_variant"
+    )
 
 
 # -- the library -----------------------------------------------------------------------------
@@ -172,8 +174,14 @@ def load_library(path: Path) -> ctypes.CDLL:
     return _LOADED[key]
 
 
-_C_TYPES = {"double": ctypes.c_double, "float": ctypes.c_float, "int": ctypes.c_int,
-            "unsigned int": ctypes.c_uint, "unsigned long": ctypes.c_ulong, "bool": ctypes.c_bool}
+_C_TYPES = {
+    "double": ctypes.c_double,
+    "float": ctypes.c_float,
+    "int": ctypes.c_int,
+    "unsigned int": ctypes.c_uint,
+    "unsigned long": ctypes.c_ulong,
+    "bool": ctypes.c_bool,
+}
 
 
 def c_type(name: str, where: str):
@@ -192,10 +200,20 @@ class Blink:
         self.lib, self.variant = lib, variant
         u8p = ctypes.POINTER(ctypes.c_ubyte)
         i, u = ctypes.c_int, ctypes.c_uint
-        create = {"none": [], "bool": [ctypes.c_bool], "boards": [ctypes.POINTER(u), ctypes.POINTER(i)],
-                  "overdrive": [u, ctypes.POINTER(u), ctypes.POINTER(i), i, i, i, i, ctypes.c_char_p]}
-        write = {"hdmi2": [u8p, i], "hdmi3": [i, u8p, i], "size6": [i, u8p, u, i, i, u], "plus6": [i, u8p, i, i, i, u],
-                 "three": [i, u8p, u], "eight": [i, u8p, u, i, i, i, i, u]}[variant.write]
+        create = {
+            "none": [],
+            "bool": [ctypes.c_bool],
+            "boards": [ctypes.POINTER(u), ctypes.POINTER(i)],
+            "overdrive": [u, ctypes.POINTER(u), ctypes.POINTER(i), i, i, i, i, ctypes.c_char_p],
+        }
+        write = {
+            "hdmi2": [u8p, i],
+            "hdmi3": [i, u8p, i],
+            "size6": [i, u8p, u, i, i, u],
+            "plus6": [i, u8p, i, i, i, u],
+            "three": [i, u8p, u],
+            "eight": [i, u8p, u, i, i, i, i, u],
+        }[variant.write]
         self._bind("Write_image", write, i)
         self._bind("Delete_SDK", [], None)
         board = [] if variant.family == "hdmi" else [i]
@@ -223,8 +241,10 @@ class Blink:
         if func is None:
             if optional:
                 return
-            raise BlinkError(f"the library exports no {name}, which the {self.variant.name} SDK variant calls; "
-                             "the header (or sdk_variant) and the library come from different SDKs")
+            raise BlinkError(
+                f"the library exports no {name}, which the {self.variant.name} SDK variant calls; "
+                "the header (or sdk_variant) and the library come from different SDKs"
+            )
         func.argtypes, func.restype = argtypes, restype
         setattr(self, name, func)
 

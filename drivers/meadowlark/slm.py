@@ -32,27 +32,44 @@ from drivers.slm_base import TWO_PI, SLMBase, SLMSettings
 class MeadowlarkSLMSettings(SLMSettings):
     """The Blink SDK's location and how to drive the board (the YAML ``settings:`` of the SLM)."""
 
-    sdk_path: Path = Field(description="the Blink SDK folder holding Blink_C_wrapper (.dll/.so) and "
-                                       "Blink_C_wrapper.h, or the library file itself")
-    header_file: Path | None = Field(None, description="Blink_C_wrapper.h that came with the library; default: "
-                                                       "the one next to it")
+    sdk_path: Path = Field(
+        description="the Blink SDK folder holding Blink_C_wrapper (.dll/.so) and "
+        "Blink_C_wrapper.h, or the library file itself"
+    )
+    header_file: Path | None = Field(
+        None, description="Blink_C_wrapper.h that came with the library; default: the one next to it"
+    )
     sdk_variant: blink.VariantName | None = Field(
-        None, description="the C wrapper's interface, needed only where the SDK ships no header; must agree "
-                          "with the header where there is one")
+        None,
+        description="the C wrapper's interface, needed only where the SDK ships no header; must agree "
+        "with the header where there is one",
+    )
     sdk_lut_file: Path = Field(description="the panel's LUT loaded into the SDK (Meadowlark's slm<serial>_at<nm>.lut)")
     board: int = Field(1, ge=1, description="Blink board index, 1-based (PCIe)")
-    sdk_bit_depth: int = Field(12, ge=8, le=16, description="Create_SDK's SLM bit depth on 8-argument SDKs "
-                                                             "(12 for the HSP1920, 8 for the HSP512)")
-    two_pi_level: int = Field(256, ge=2, le=256, description="grey level that would show 2π at wavelength_m "
-                                                             "with sdk_lut_file loaded: 256 when the 8 bits span one wave")
+    sdk_bit_depth: int = Field(
+        12,
+        ge=8,
+        le=16,
+        description="Create_SDK's SLM bit depth on 8-argument SDKs (12 for the HSP1920, 8 for the HSP512)",
+    )
+    two_pi_level: int = Field(
+        256,
+        ge=2,
+        le=256,
+        description="grey level that would show 2π at wavelength_m "
+        "with sdk_lut_file loaded: 256 when the 8 bits span one wave",
+    )
     write_timeout_s: Time_s = Field(5.0, gt=0, le=60, description="longest wait for a write to complete, s")
     wait_for_trigger: bool = Field(False, description="hold each image until the board's external trigger")
     serial: str = Field("HSP1920", min_length=1, description="name used before open(); the board's serial after")
-    bit_depth: Literal[8] = Field(8, description="bits per pixel of the images sent: the SDK takes 8-bit images "
-                                                 "(the LUT maps them to the panel's 12-bit drive)")
+    bit_depth: Literal[8] = Field(
+        8,
+        description="bits per pixel of the images sent: the SDK takes 8-bit images "
+        "(the LUT maps them to the panel's 12-bit drive)",
+    )
 
     @model_validator(mode="after")
-    def _two_pi_fits(self) -> "MeadowlarkSLMSettings":
+    def _two_pi_fits(self) -> MeadowlarkSLMSettings:
         if self.lut_file is not None and self.two_pi_level != 256:
             raise ValueError("give either lut_file (measured phase per level) or two_pi_level, not both")
         return self
@@ -120,17 +137,21 @@ class MeadowlarkSLM(SLMBase):
         try:
             library = blink.find_library(Path(s.sdk_path))
         except blink.BlinkError as exc:
-            raise DeviceError(f"{self._name}: Blink SDK C wrapper not found: {exc}; set slm.settings.sdk_path to the "
-                              f"Blink SDK folder (or the library file) of the bench computer") from None
+            raise DeviceError(
+                f"{self._name}: Blink SDK C wrapper not found: {exc}; set slm.settings.sdk_path to the "
+                f"Blink SDK folder (or the library file) of the bench computer"
+            ) from None
         header = Path(s.header_file) if s.header_file else library.parent / blink.HEADER_NAME
         try:
             if header.is_file():
                 decls = blink.parse_header(header.read_text(encoding="utf-8", errors="replace"))
                 variant = blink.variant_from_header(decls, str(header))
                 if s.sdk_variant is not None and s.sdk_variant != variant.name:
-                    raise blink.BlinkError(f"{header} declares the {variant.name} interface but sdk_variant is "
-                                           f"{s.sdk_variant!r}; remove sdk_variant or point header_file at the "
-                                           "header of this library")
+                    raise blink.BlinkError(
+                        f"{header} declares the {variant.name} interface but sdk_variant is "
+                        f"{s.sdk_variant!r}; remove sdk_variant or point header_file at the "
+                        "header of this library"
+                    )
                 create_form = {0: "none", 1: "bool", 2: "boards", 8: "overdrive"}[len(decls["Create_SDK"].params)]
                 therm = decls.get(variant.thermometer)
                 temperature = blink.c_type(therm.returns, str(header)) if therm else None
@@ -141,9 +162,11 @@ class MeadowlarkSLM(SLMBase):
                 create_form = variant.creates[-1]
                 temperature = ctypes.c_float if variant.family == "hdmi" else ctypes.c_double
             else:
-                raise blink.BlinkError(f"no {blink.HEADER_NAME} next to {library} to tell the SDK variant from; "
-                                       "set slm.settings.header_file to the SDK's header, or sdk_variant to one of "
-                                       f"{', '.join(blink.VARIANTS)}")
+                raise blink.BlinkError(
+                    f"no {blink.HEADER_NAME} next to {library} to tell the SDK variant from; "
+                    "set slm.settings.header_file to the SDK's header, or sdk_variant to one of "
+                    f"{', '.join(blink.VARIANTS)}"
+                )
             sdk = blink.Blink(blink.load_library(library), variant, temperature or ctypes.c_double)
         except blink.BlinkError as exc:
             raise DeviceError(f"{self._name}: {exc}") from None
@@ -152,34 +175,54 @@ class MeadowlarkSLM(SLMBase):
     def _start(self, sdk: blink.Blink, boards: int, ok: bool) -> None:
         s = self.settings
         if not ok:
-            raise DeviceError(f"{self._name}: Create_SDK failed ({sdk.last_error() or 'no message'}); check the "
-                              "board is powered and its driver installed, and no other program holds it")
+            raise DeviceError(
+                f"{self._name}: Create_SDK failed ({sdk.last_error() or 'no message'}); check the "
+                "board is powered and its driver installed, and no other program holds it"
+            )
         if boards < s.board:
-            raise DeviceError(f"{self._name}: the SDK found {boards} board(s), board {s.board} was asked for; "
-                              "set slm.settings.board or check the PCIe cable and power")
+            raise DeviceError(
+                f"{self._name}: the SDK found {boards} board(s), board {s.board} was asked for; "
+                "set slm.settings.board or check the PCIe cable and power"
+            )
         hdmi = sdk.variant.family == "hdmi"
-        size = (sdk.Get_Height(), sdk.Get_Width()) if hdmi else (sdk.Get_image_height(s.board),
-                                                                 sdk.Get_image_width(s.board))
+        size = (
+            (sdk.Get_Height(), sdk.Get_Width())
+            if hdmi
+            else (sdk.Get_image_height(s.board), sdk.Get_image_width(s.board))
+        )
         if size != tuple(s.shape_px):
-            raise DeviceError(f"{self._name}: the panel is {size[0]} × {size[1]} px but shape_px is "
-                              f"{tuple(s.shape_px)}; set slm.settings.shape_px to [{size[0]}, {size[1]}]")
+            raise DeviceError(
+                f"{self._name}: the panel is {size[0]} × {size[1]} px but shape_px is "
+                f"{tuple(s.shape_px)}; set slm.settings.shape_px to [{size[0]}, {size[1]}]"
+            )
         if not hdmi and sdk.has("Get_image_depth") and sdk.Get_image_depth(s.board) > 12:
-            raise DeviceError(f"{self._name}: the board takes {sdk.Get_image_depth(s.board)}-bit images; this "
-                              "driver sends 8-bit images: use an 8-bit image mode of the SDK")
+            raise DeviceError(
+                f"{self._name}: the board takes {sdk.Get_image_depth(s.board)}-bit images; this "
+                "driver sends 8-bit images: use an 8-bit image mode of the SDK"
+            )
         lut = str(s.sdk_lut_file).encode("utf-8")
         if not Path(s.sdk_lut_file).is_file():
-            raise DeviceError(f"{self._name}: sdk_lut_file {str(s.sdk_lut_file)!r} does not exist; set "
-                              "slm.settings.sdk_lut_file to the panel's LUT (slm<serial>_at<nm>.lut)")
+            raise DeviceError(
+                f"{self._name}: sdk_lut_file {str(s.sdk_lut_file)!r} does not exist; set "
+                "slm.settings.sdk_lut_file to the panel's LUT (slm<serial>_at<nm>.lut)"
+            )
         loaded = sdk.Load_lut(lut) if hdmi else sdk.Load_LUT_file(s.board, lut)
         if loaded != 1:
-            raise DeviceError(f"{self._name}: the SDK refused sdk_lut_file {str(s.sdk_lut_file)!r} "
-                              f"({sdk.last_error() or f'returned {loaded}'}); check it is the panel's .lut file")
+            raise DeviceError(
+                f"{self._name}: the SDK refused sdk_lut_file {str(s.sdk_lut_file)!r} "
+                f"({sdk.last_error() or f'returned {loaded}'}); check it is the panel's .lut file"
+            )
         if sdk.variant.write == "three":
-            for setter, value in (("SetWaitForTrigger", s.wait_for_trigger), ("SetFlipImmediate", False),
-                                  ("SetOutputPulse", False)):
+            for setter, value in (
+                ("SetWaitForTrigger", s.wait_for_trigger),
+                ("SetFlipImmediate", False),
+                ("SetOutputPulse", False),
+            ):
                 if getattr(sdk, setter)(s.board, value) != 1:
-                    raise DeviceError(f"{self._name}: {setter} failed ({sdk.last_error() or 'no message'}); "
-                                      "check the board firmware supports it")
+                    raise DeviceError(
+                        f"{self._name}: {setter} failed ({sdk.last_error() or 'no message'}); "
+                        "check the board firmware supports it"
+                    )
         if sdk.has("SLM_power"):
             sdk.SLM_power(1)
         if sdk.has("Read_Serial_Number"):
@@ -209,7 +252,7 @@ class MeadowlarkSLM(SLMBase):
     # -- internals ---------------------------------------------------------------------------
     @property
     def _timeout_ms(self) -> int:
-        return int(round(self.settings.write_timeout_s * 1000))
+        return round(self.settings.write_timeout_s * 1000)
 
     def _write(self, image, wait: bool) -> None:
         sdk, s = self._sdk, self.settings
@@ -233,8 +276,10 @@ class MeadowlarkSLM(SLMBase):
         else:  # "eight"; flip_immediate stays off: with it on, pixels may show two images at once
             ok = sdk.Write_image(s.board, image, n, trig, 0, 0, 0, t)
         if ok != 1:
-            raise DeviceError(f"{self._name}: Write_image failed ({sdk.last_error() or f'returned {ok}'}, the DMA "
-                              "to the board did not complete); check the board with Meadowlark's Blink software")
+            raise DeviceError(
+                f"{self._name}: Write_image failed ({sdk.last_error() or f'returned {ok}'}, the DMA "
+                "to the board did not complete); check the board with Meadowlark's Blink software"
+            )
         if sdk.variant.family == "pcie":
             self._pending = True
             if wait:
@@ -244,9 +289,11 @@ class MeadowlarkSLM(SLMBase):
         self._pending = False
         if self._sdk.ImageWriteComplete(self.settings.board, self._timeout_ms) != 1:
             cause = "no external trigger arrived" if self.settings.wait_for_trigger else "the board did not finish"
-            raise DeviceTimeout(f"{self._name}: the image write did not complete within write_timeout_s "
-                                f"{self.settings.write_timeout_s:g} s ({cause}); check the trigger cable and "
-                                "wait_for_trigger, or raise slm.settings.write_timeout_s")
+            raise DeviceTimeout(
+                f"{self._name}: the image write did not complete within write_timeout_s "
+                f"{self.settings.write_timeout_s:g} s ({cause}); check the trigger cable and "
+                "wait_for_trigger, or raise slm.settings.write_timeout_s"
+            )
 
     def _flattened(self, exc: DeviceError) -> DeviceError:
         """``exc`` with what became of the panel: the flat frame is written (once, no retry of

@@ -27,12 +27,24 @@ class FakeBenchLight:
         wfs, sci = config["wfs_camera"]["settings"], config["science_camera"]["settings"]
         self.blink, self.world = blink, world
         self.serials = {wfs["serial"]: "wfs", sci["serial"]: "science"}
-        self.bench = build_bench({
-            "slm": ("sim-slm", {k: slm[k] for k in ("shape_px", "pixel_pitch_m", "pupil_diameter_px", "wavelength_m")}),
-            "wfs_camera": ("sim-wfs-camera", {"pixel_format": "Mono12", "roi_shape_px": wfs["roi_shape_px"],
-                                              "sensor_shape_px": wfs["sensor_shape_px"]}),
-            "science_camera": ("sim-science-camera", {"pixel_format": "Mono12"}),
-        }, DriverContext(simulation={"preset": config.get("preset", "compact"), **(simulation or {})}))
+        self.bench = build_bench(
+            {
+                "slm": (
+                    "sim-slm",
+                    {k: slm[k] for k in ("shape_px", "pixel_pitch_m", "pupil_diameter_px", "wavelength_m")},
+                ),
+                "wfs_camera": (
+                    "sim-wfs-camera",
+                    {
+                        "pixel_format": "Mono12",
+                        "roi_shape_px": wfs["roi_shape_px"],
+                        "sensor_shape_px": wfs["sensor_shape_px"],
+                    },
+                ),
+                "science_camera": ("sim-science-camera", {"pixel_format": "Mono12"}),
+            },
+            DriverContext(simulation={"preset": config.get("preset", "compact"), **(simulation or {})}),
+        )
         self.bench.open()
         self.light_path = self.bench.slm.light_path
         self._writes_seen = -1
@@ -63,5 +75,5 @@ def embed(image: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
         return image
     out = np.zeros(shape, image.dtype)
     r, c = (shape[0] - image.shape[0]) // 2, (shape[1] - image.shape[1]) // 2
-    out[r:r + image.shape[0], c:c + image.shape[1]] = image
+    out[r : r + image.shape[0], c : c + image.shape[1]] = image
     return out

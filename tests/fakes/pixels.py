@@ -21,7 +21,7 @@ def pack(image: np.ndarray, device_format: str) -> bytes:
         return stream.to_bytes(len(values) * bits // 8, "little")
     low_bits = {"Mono12Packed": 4, "Mono10Packed": 2}[device_format]  # GVSP: high bits whole, low bits shared
     out = bytearray()
-    for a, b in zip(values[0::2], values[1::2]):
+    for a, b in zip(values[0::2], values[1::2], strict=True):
         out += bytes([a >> low_bits, (a & ((1 << low_bits) - 1)) | ((b & ((1 << low_bits) - 1)) << 4), b >> low_bits])
     return bytes(out)
 

@@ -17,9 +17,15 @@ import numpy as np
 
 HERE = Path(__file__).resolve().parent
 # variant → (Create_SDK form, Write_image form) as fake_blink.c's macros spell them
-FORMS = {"hdmi": (1, "HDMI2"), "hdmi-board": (0, "HDMI3"), "pcie-overdrive-8-6": (8, "SIZE6"),
-         "pcie-plus-2-6": (2, "PLUS6"), "pcie-2-3": (2, "THREE"), "pcie-2-8": (2, "EIGHT"),
-         "pcie-legacy-8-8": (8, "EIGHT")}
+FORMS = {
+    "hdmi": (1, "HDMI2"),
+    "hdmi-board": (0, "HDMI3"),
+    "pcie-overdrive-8-6": (8, "SIZE6"),
+    "pcie-plus-2-6": (2, "PLUS6"),
+    "pcie-2-3": (2, "THREE"),
+    "pcie-2-8": (2, "EIGHT"),
+    "pcie-legacy-8-8": (8, "EIGHT"),
+}
 LUT_NAME = "slm5758_at635.lut"
 
 
@@ -32,9 +38,24 @@ def build(variant: str, folder: Path) -> Path:
     create, write = FORMS[variant]
     folder.mkdir(parents=True, exist_ok=True)
     library = folder / "libBlink_C_wrapper.so"
-    subprocess.run([compiler(), "-shared", "-fPIC", "-O1", "-fvisibility=hidden", f"-DCREATE_FORM={create}",
-                    f"-DWRITE_FORM={write}", "-o", str(library), str(HERE / "fake_blink.c")],
-                   check=True, capture_output=True, text=True, timeout=60)
+    subprocess.run(
+        [
+            compiler(),
+            "-shared",
+            "-fPIC",
+            "-O1",
+            "-fvisibility=hidden",
+            f"-DCREATE_FORM={create}",
+            f"-DWRITE_FORM={write}",
+            "-o",
+            str(library),
+            str(HERE / "fake_blink.c"),
+        ],
+        check=True,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     shutil.copy(HERE / "headers" / f"{variant}.h", folder / "Blink_C_wrapper.h")
     # Meadowlark's LUT format: 256 lines "<grey> <12-bit drive>".
     (folder / LUT_NAME).write_text("".join(f"{k} {k * 16}\n" for k in range(256)))
@@ -54,7 +75,7 @@ class FakeBlink:
         self.lib.fake_fail.argtypes = [ctypes.c_char_p, ctypes.c_int]
         self.lib.fake_set.argtypes = [ctypes.c_char_p, ctypes.c_double]
 
-    def reset(self) -> "FakeBlink":
+    def reset(self) -> FakeBlink:
         self.lib.fake_reset()
         return self
 

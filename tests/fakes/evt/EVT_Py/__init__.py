@@ -5,8 +5,10 @@ from enum import IntEnum
 
 from ._eSDK_cffi._eSDK_cffi_wrapper import GVSP, EvtException, _EvtContext  # noqa: F401
 
-EvtPixelFormat = IntEnum("EvtPixelFormat", {"GVSP_PIX_UNKOWN": 0, **{f"GVSP_PIX_{k.upper().replace('PACKED', '_PACKED')}": v
-                                                                    for k, v in GVSP.items()}})
+EvtPixelFormat = IntEnum(
+    "EvtPixelFormat",
+    {"GVSP_PIX_UNKOWN": 0, **{f"GVSP_PIX_{k.upper().replace('PACKED', '_PACKED')}": v for k, v in GVSP.items()}},
+)
 
 
 class EvtFrame:

@@ -15,7 +15,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from cffi import FFI
-
 from fakes.pixels import pack_fast
 
 EVT_SUCCESS = 0
@@ -30,7 +29,9 @@ _g_ffi.cdef("""
     typedef void* Camera_Handle;
     typedef struct { char currentIp[16]; char macAddress[18]; char serialNumber[16]; } LabviewDeviceInfo;
     typedef struct { int countDevice; uint64_t privateData; } LabviewDeviceSet;
-    typedef struct { bool disableHeartbeat; unsigned long long lineReorderCPUMask; int gpuDirectDeviceId; } CameraOpenParams;
+    typedef struct {
+        bool disableHeartbeat; unsigned long long lineReorderCPUMask; int gpuDirectDeviceId;
+    } CameraOpenParams;
     typedef struct EmergentFrame {
         int pixel_type; unsigned int size_x; unsigned int size_y; int stride;
         unsigned int offset_x; unsigned int offset_y; unsigned int padding_x; unsigned int padding_y;
@@ -40,8 +41,7 @@ _g_ffi.cdef("""
     } EmergentFrame;
 """)
 
-GVSP = {"Mono8": 17301505, "Mono10": 17825795, "Mono10Packed": 17563652, "Mono12": 17825797,
-        "Mono12Packed": 17563654}
+GVSP = {"Mono8": 17301505, "Mono10": 17825795, "Mono10Packed": 17563652, "Mono12": 17825797, "Mono12Packed": 17563654}
 BYTES_PER_PIXEL = {"Mono8": 1.0, "Mono10": 2.0, "Mono12": 2.0, "Mono10Packed": 1.5, "Mono12Packed": 1.5}
 BITS = {"Mono8": 8, "Mono10": 10, "Mono12": 12, "Mono10Packed": 10, "Mono12Packed": 12}
 
@@ -69,12 +69,27 @@ class FakeCamera:
 
     def __post_init__(self):
         rows, cols = self.sensor
-        self.params = {"Width": cols, "Height": rows, "OffsetX": 0, "OffsetY": 0, "Exposure": 1000, "Gain": 256,
-                       "FrameRate": 100, **self.params}
+        self.params = {
+            "Width": cols,
+            "Height": rows,
+            "OffsetX": 0,
+            "OffsetY": 0,
+            "Exposure": 1000,
+            "Gain": 256,
+            "FrameRate": 100,
+            **self.params,
+        }
         for name in self.missing:
             self.params.pop(name, None)
-        self.limits = {"Width": (4, cols), "Height": (2, rows), "OffsetX": (0, cols - 4), "OffsetY": (0, rows - 2),
-                       "Exposure": (5, 1_000_000), "Gain": (0, 4095), "FrameRate": (1, 500)}
+        self.limits = {
+            "Width": (4, cols),
+            "Height": (2, rows),
+            "OffsetX": (0, cols - 4),
+            "OffsetY": (0, rows - 2),
+            "Exposure": (5, 1_000_000),
+            "Gain": (0, 4095),
+            "FrameRate": (1, 500),
+        }
         self.enums = {"PixelFormat": "Mono8", "TriggerMode": "Off", "TriggerSource": "Software", **self.enums}
         self.next_id = self.first_frame_id
         self.clock_ns = 0
@@ -193,8 +208,12 @@ class FakeEmergentLibrary:
         if camera.link_drops:
             camera.link_drops -= 1
             return EVT_ERROR_ENODEV
-        waiting = (camera.stalled or not camera.acquiring or not camera.queue
-                   or (camera.enums["TriggerMode"] == "On" and camera.triggers == 0))
+        waiting = (
+            camera.stalled
+            or not camera.acquiring
+            or not camera.queue
+            or (camera.enums["TriggerMode"] == "On" and camera.triggers == 0)
+        )
         if waiting:
             if timeout_ms < 0:
                 raise RuntimeError("EVT_CameraGetFrame(EVT_INFINITE) with no frame coming would block forever")
@@ -207,7 +226,13 @@ class FakeEmergentLibrary:
         image = WORLD.frame_source(camera, rows, cols, BITS[fmt])
         raw = pack_fast(image, {"Mono10": "Mono10", "Mono12": "Mono12"}.get(fmt, fmt))
         _g_ffi.memmove(ptr, raw, len(raw))
-        frame.imagePtr, frame.bufferSize, frame.size_x, frame.size_y, frame.pixel_type = ptr, size, cols, rows, pixel_type
+        frame.imagePtr, frame.bufferSize, frame.size_x, frame.size_y, frame.pixel_type = (
+            ptr,
+            size,
+            cols,
+            rows,
+            pixel_type,
+        )
         while camera.next_id in camera.drop_ids:
             camera.drop_ids.discard(camera.next_id)
             camera.next_id = camera.next_id % 65535 + 1
@@ -269,7 +294,11 @@ class FakeEmergentLibrary:
     def EVT_CameraSetEnumParam(self, handle, name, value):
         camera, name = self._param(handle, name)
         value = _g_ffi.string(value).decode()
-        allowed = {"PixelFormat": camera.formats, "TriggerMode": ("On", "Off"), "TriggerSource": ("Software", "Hardware")}
+        allowed = {
+            "PixelFormat": camera.formats,
+            "TriggerMode": ("On", "Off"),
+            "TriggerSource": ("Software", "Hardware"),
+        }
         if camera.lost:
             return EVT_ERROR_ENODEV
         if name not in allowed or value not in allowed[name] or (name == "PixelFormat" and camera.streaming):
@@ -374,13 +403,23 @@ class _EvtCamera:
 
     def get_enum_str(self, param):
         out = _g_ffi.new("char[]", _ENUM_STR_MAX_SIZE)
-        _call_evt_ffi("EVT_CameraGetStringEnumParam", self._handle, _g_ffi.new("char[]", param.encode()), out,
-                      _ENUM_STR_MAX_SIZE, _g_ffi.NULL)
+        _call_evt_ffi(
+            "EVT_CameraGetStringEnumParam",
+            self._handle,
+            _g_ffi.new("char[]", param.encode()),
+            out,
+            _ENUM_STR_MAX_SIZE,
+            _g_ffi.NULL,
+        )
         return _g_ffi.string(out).decode()
 
     def set_enum_str(self, param, value):
-        _call_evt_ffi("EVT_CameraSetEnumParam", self._handle, _g_ffi.new("char[]", param.encode()),
-                      _g_ffi.new("char[]", value.encode()))
+        _call_evt_ffi(
+            "EVT_CameraSetEnumParam",
+            self._handle,
+            _g_ffi.new("char[]", param.encode()),
+            _g_ffi.new("char[]", value.encode()),
+        )
 
     def get_enum_int(self, param):
         out = _g_ffi.new("unsigned int*")

@@ -74,11 +74,7 @@ class DriversCommand:
         from benchctl import drivers_check
 
         drivers_check.add_arguments(
-            actions.add_parser(
-                "check",
-                help="open each device of a bench config, grab frames, write the SLM; report as a table",
-                description=drivers_check.__doc__.split("\n\n")[0].replace("``", ""),
-            )
+            actions.add_parser("check", help=drivers_check.SUMMARY, description=drivers_check.DESCRIPTION)
         )
 
     @staticmethod

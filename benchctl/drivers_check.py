@@ -23,6 +23,13 @@ import numpy as np
 
 from benchctl.optics.units import argparse_type, parse_time_s, whole_number
 
+SUMMARY = "open each device of a bench config, grab frames, write the SLM; report as a table"
+DESCRIPTION = (
+    "Open every device of a bench config and exercise it: grab frames from each camera, write a tilt and a "
+    "flat on the SLM, check that the tilt moves the WFS image. Prints frame rates, dropped frames, timestamps, "
+    "temperature and errors as a table (or JSON); leaves the SLM flat. Exit status 1 if any check failed."
+)
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", metavar="FILE", help="bench config (default: the packaged sim.yaml)")

@@ -207,7 +207,8 @@ def test_device_not_a_mapping(tmp_path):
 def test_driver_of_the_wrong_kind(tmp_path):
     message = error_of(tmp_path, MINIMAL.replace("driver: sim-slm", "driver: sim-wfs-camera"))
     assert (
-        ":3: slm.driver: 'sim-wfs-camera' is a driver of kind 'camera' but slm needs kind 'slm'; use one of: sim-slm"
+        ":3: slm.driver: 'sim-wfs-camera' is a driver of kind 'camera' but slm needs kind 'slm'; use one of: "
+        "meadowlark-slm, sim-slm"
     ) in message
 
 

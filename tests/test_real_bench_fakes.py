@@ -26,6 +26,9 @@ def bench_on_fakes(tmp_path, fake_blink, monkeypatch):
     world.reset()
 
 
+# About 45 s of CPU on 2 cores (a 209-mode calibration at the paper preset, then 200 frames);
+# the timeout is for a machine shared with other jobs, where that takes many times longer.
+@pytest.mark.timeout(2400)
 def test_calibrate_close_loop_and_replay_on_the_real_bench_config(bench_on_fakes, capsys):
     config, blink, world = bench_on_fakes
     assert main(["calibrate", "--config", str(config), "--averages", "1", "--no-plots"]) == 0
@@ -61,7 +64,8 @@ def test_calibrate_close_loop_and_replay_on_the_real_bench_config(bench_on_fakes
     summary = json.loads(next(line for line in lines if line.startswith("{")))
     assert status == 0, lines
     assert summary["frames"] == 200 and summary["closed_at"] == 20 and summary["dropped_frames"] == 0
-    # The correction works on the fakes' light: closed-loop Strehl well above the open loop's.
+    # The correction works on the fakes' light: at D/r0 ≈ 6 (r0 = 20 cm at 550 nm, 24 cm at 635 nm) the
+    # uncorrected phase variance is ≈ 20 rad², so without correction the Strehl ratio would be ≈ 0.
     assert summary["strehl_mean_closed"] > 0.5
     assert (blink.image() == 0).all() and blink.log()[-1] == "Delete_SDK()"  # left flat, SDK released
 

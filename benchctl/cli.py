@@ -43,7 +43,7 @@ class Command:
 
 
 COMMANDS: list[Command] = [
-    Command("drivers", "benchctl.cli:DriversCommand", "list the installed device drivers"),
+    Command("drivers", "benchctl.cli:DriversCommand", "list the installed device drivers, or check a bench's devices"),
     Command("config", "benchctl.cli:ConfigCommand", "check a bench config or print it with its defaults"),
     Command("simulate", "benchctl.simulate", "one turbulent frame through the model PyWFS and science camera, as PNGs"),
     Command("calibrate", "benchctl.calibrate", "dark, reference, pupil registration and push-pull interaction matrix"),
@@ -73,10 +73,20 @@ class DriversCommand:
             help="list installed drivers (imports each, opens none)",
             description="List the drivers installed in entry-point group benchctl.drivers.",
         )
+        from benchctl import drivers_check
+
+        drivers_check.add_arguments(
+            actions.add_parser("check", help=drivers_check.SUMMARY, description=drivers_check.DESCRIPTION)
+        )
 
     @staticmethod
     def run(args: argparse.Namespace) -> int:
         from drivers import registry
+
+        if args.action == "check":
+            from benchctl import drivers_check
+
+            return drivers_check.run(args)
 
         rows, broken = [("NAME", "KIND", "DISTRIBUTION", "SUMMARY")], 0
         for name, info in registry.available().items():
@@ -110,6 +120,12 @@ class ConfigCommand:
             description="Check a bench config, its drivers' settings and its simulation section; no device is opened.",
         )
         validate.add_argument("file", metavar="FILE", help="bench config (.yaml)")
+        validate.add_argument(
+            "--away",
+            action="store_true",
+            help="away from the bench's computer: do not require the files and folders the config names "
+            "(SDK, LUT, PSF) to exist here",
+        )
         show = actions.add_parser(
             "show",
             help="print a bench config as YAML with every default filled in",
@@ -126,7 +142,7 @@ class ConfigCommand:
         loaded = load_config(args.file)
         if args.action == "validate":
             # Checking is this command's job: what other commands only warn about fails it.
-            problems = list(loaded.warnings) + missing_files(loaded)
+            problems = list(loaded.warnings) + ([] if args.away else missing_files(loaded))
             if problems:
                 more = f" [and {len(problems) - 1} more problem(s)]" if len(problems) > 1 else ""
                 raise ConfigError(problems[0] + more)

@@ -175,11 +175,13 @@ def test_config_validate_fails_on_a_missing_lut_and_an_uninstalled_driver(tmp_pa
         "slm.settings.lut_file",
         "missing.lut does not exist",
     )
+    config["slm"]["driver"] = "acme-slm"  # installed nowhere
+    (tmp_path / "acme.yaml").write_text(yaml.safe_dump(config))
     assert_one_line_error(
-        benchctl("config", "validate", str(CONFIGS / "pulpos.yaml"), cwd=tmp_path),
+        benchctl("config", "validate", "acme.yaml", cwd=tmp_path),
         2,
-        "driver 'meadowlark-slm' is not installed",
-        "more problem(s)",
+        "driver 'acme-slm' is not installed",
+        "more problem(s)",  # the LUT is missing too
     )
 
 

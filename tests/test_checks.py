@@ -6,7 +6,13 @@ from __future__ import annotations
 import re
 import shutil
 import subprocess
+import sys
 from pathlib import Path
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:
+    import tomli as tomllib
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -28,12 +34,26 @@ def test_ci_runs_the_readme_test_command_then_the_checks():
     assert at_tests < at_checks
 
 
+def test_every_registered_driver_is_checked_statically():
+    """tests/static_conformance.py (mypy) names every class of the benchctl.drivers entry points."""
+    entry_points = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["entry-points"]["benchctl.drivers"]
+    checked = (ROOT / "tests" / "static_conformance.py").read_text()
+    missing = [
+        target
+        for target in entry_points.values()
+        if not re.search(rf"from {re.escape(target.split(':')[0])} import .*\b{target.split(':')[1]}\b", checked)
+    ]
+    assert not missing, f"add {missing} to tests/static_conformance.py"
+
+
 def _copy_tree(dest: Path) -> Path:
     skip = shutil.ignore_patterns("__pycache__", "*.egg-info", ".*_cache", "benchctl-data")
     for package in ("benchctl", "drivers", "calib", "sessions"):
         shutil.copytree(ROOT / package, dest / package, ignore=skip)
     shutil.copytree(ROOT / ".ci", dest / ".ci")
     shutil.copy(ROOT / "pyproject.toml", dest)
+    (dest / "tests").mkdir()
+    shutil.copy(ROOT / "tests" / "static_conformance.py", dest / "tests")
     return dest
 
 

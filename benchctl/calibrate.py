@@ -25,6 +25,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--out", type=Path, metavar="FILE", help="calibration file (default: <data_dir>/calibrations/<id>.npz)"
     )
+    parser.add_argument("--force", action="store_true", help="replace --out (and its plots) if it exists")
     parser.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
 
 
@@ -41,5 +42,6 @@ def run(args: argparse.Namespace) -> int:
         n_modes=args.modes,
         amplitude_rad=args.amplitude,
         averages=args.averages,
+        force=args.force,
     )
     return 0

@@ -3,6 +3,7 @@ bench, the plan a bench config implies, and making a new one."""
 
 from __future__ import annotations
 
+import math
 import time
 from pathlib import Path
 
@@ -64,17 +65,29 @@ def _same_plan(recorded: dict, plan: CalibrationPlan | None) -> bool:
     return all(recorded.get(k) == getattr(plan, k) for k in keys)
 
 
-def find_calibration(loaded, geometry: dict, plan: CalibrationPlan | None = None):
+def find_calibration(loaded, geometry: dict, plan: CalibrationPlan | None = None, warn=None):
     """The newest calibration under the data folder made with this config (same hash) and
-    geometry, and, given ``plan``, with the same calibration settings; or None. Unreadable
-    files are skipped: they are not this bench's."""
+    geometry, and, given ``plan``, with the same calibration settings; or None. A damaged file
+    is skipped, with one line to ``warn`` naming it and its problem (a valid calibration
+    beside it is still found)."""
     folder = calibrations_dir(loaded)
     if not folder.is_dir():
         return None
-    for path in sorted(folder.glob("*.npz"), key=lambda p: p.stat().st_mtime, reverse=True):
+
+    def newest_first(path: Path) -> float:
+        try:
+            return path.stat().st_mtime
+        except OSError:  # removed meanwhile: load_calibration will say so
+            return 0.0
+
+    for path in sorted(folder.glob("*.npz"), key=newest_first, reverse=True):
+        if path.name.startswith("."):
+            continue  # a temporary file of a calibration being written (benchctl.files.atomic_output)
         try:
             cal = load_calibration(path)
-        except CalibrationError:
+        except CalibrationError as exc:
+            if warn is not None:
+                warn(f"benchctl: warning: skipping a damaged calibration: {exc}")
             continue
         if (
             cal.metadata.get("config_hash") == loaded.hash
@@ -85,21 +98,62 @@ def find_calibration(loaded, geometry: dict, plan: CalibrationPlan | None = None
     return None
 
 
+def check_made_for(cal, loaded, plan: CalibrationPlan) -> tuple[list[str], list[str]]:
+    """(refusals, warnings) for using ``cal`` on the bench of ``loaded``: a calibration made
+    with another sensor modulation is wrong for this one (its interaction matrix and
+    registration template are another sensor's); one made on another config (other hash) may
+    fit, so it is only a warning."""
+    recorded = cal.metadata.get("template_modulation_lambda_over_d")
+    refusals, warnings = [], []
+    if isinstance(recorded, (int, float)) and not math.isclose(
+        recorded, plan.template_modulation_lambda_over_d, abs_tol=1e-9
+    ):
+        refusals.append(
+            f"it was made with a {recorded:g} lambda/D modulated sensor, this bench's is "
+            f"{plan.template_modulation_lambda_over_d:g} lambda/D"
+        )
+    made_on = cal.metadata.get("config_hash")
+    if made_on != loaded.hash:
+        warnings.append(
+            f"it was made on another bench config (hash {str(made_on)[:12]}, this one "
+            f"{loaded.hash[:12]}); check it is meant for this bench"
+        )
+    return refusals, warnings
+
+
 def _progress_bar(total: int, desc: str):
     from tqdm import tqdm
 
     return tqdm(total=total, desc=desc, unit="mode", dynamic_ncols=True, leave=True)
 
 
-def calibrate_bench(loaded, out: Path | None = None, plots: bool = True, log=print, bench=None, **overrides) -> Path:
+def plots_folder(path: Path) -> Path:
+    """Where the plots of the calibration file ``path`` go."""
+    return path.parent / f"{path.stem}-plots"
+
+
+def calibrate_bench(
+    loaded, out: Path | None = None, plots: bool = True, log=print, force: bool = False, bench=None, **overrides
+) -> Path:
     """Calibrate the bench of ``loaded`` (``bench``: that bench already opened; else it is
     opened here) and save the file under the data folder (or ``out``); returns its path.
-    ``overrides`` (not None) replace the config's calibration settings."""
+    ``out`` (and its plots folder) is checked before the calibration starts: an existing file
+    is refused unless ``force``. ``overrides`` (not None) replace the config's calibration settings."""
+    from benchctl.files import OutputExistsError, check_new
     from calib.procedure import calibrate
 
     plan = plan_from_config(loaded, **overrides)
     if plan.n_modes > plan.preset.n_modes * 4:
         raise ValueError(f"--modes {plan.n_modes} is more than the {plan.preset.name} preset's pupil can carry")
+    if out is not None:
+        if out.suffix != ".npz":
+            raise ValueError(f"--out {out}: a calibration file is an .npz; give a name ending in .npz")
+        check_new(out, force, "calibration file")
+        if plots and plots_folder(out).exists() and not force:
+            raise OutputExistsError(
+                f"{plots_folder(out)}: exists (the plots of {out}); choose another --out, "
+                "pass --no-plots, or --force to replace them"
+            )
     started = time.perf_counter()
     if bench is None:
         from benchctl.config import open_bench
@@ -109,7 +163,7 @@ def calibrate_bench(loaded, out: Path | None = None, plots: bool = True, log=pri
     else:
         cal = calibrate(bench, plan, progress=lambda n: _progress_bar(n, "push-pull"), log=log)
     path = out or calibrations_dir(loaded) / f"{cal.id}.npz"
-    cal.save(path)
+    cal.save(path, force=force)
     m = cal.metadata
     log(f"calibration written to {path}")
     log(
@@ -119,6 +173,6 @@ def calibrate_bench(loaded, out: Path | None = None, plots: bool = True, log=pri
     if plots:
         from benchctl.calibration_plots import write_calibration_plots
 
-        for p in write_calibration_plots(cal, path.parent / f"{path.stem}-plots"):
+        for p in write_calibration_plots(cal, plots_folder(path)):
             log(f"  plot {p}")
     return path

@@ -10,16 +10,18 @@ and one line in ``COMMANDS`` below: ``Command(name, "package.module[:object]", s
 (torch, cv2, matplotlib, scipy) stay out of it; only the chosen command's module is imported.
 
 A command reports an expected failure by raising: ``ValueError`` (bad input, usage or config:
-exit 2; ``ConfigError`` and ``UnitError`` are ValueErrors), ``FileNotFoundError`` or
-``UnknownDriverError`` (exit 2), an ``OSError``, ``DriverLoadError`` or a ``RuntimeError``
-defined in benchctl's packages, such as ``DeviceError`` (exit 1). Each becomes one line,
-``benchctl: error: ...``, with no traceback; anything else is a bug and keeps its traceback.
+exit 2; ``ConfigError`` and ``UnitError`` are ValueErrors), ``FileNotFoundError``,
+``UnknownDriverError``, or an output that exists or is a folder (exit 2), an ``OSError``,
+``DriverLoadError`` or a ``RuntimeError`` defined in benchctl's packages, such as
+``DeviceError`` (exit 1). Each becomes one line, ``benchctl: error: ...``, with no traceback;
+anything else is a bug and keeps its traceback.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import signal
 import sys
 from dataclasses import dataclass
 
@@ -41,7 +43,7 @@ class Command:
 
 
 COMMANDS: list[Command] = [
-    Command("drivers", "benchctl.cli:DriversCommand", "list the installed device drivers"),
+    Command("drivers", "benchctl.cli:DriversCommand", "list the installed device drivers, or check a bench's devices"),
     Command("config", "benchctl.cli:ConfigCommand", "check a bench config or print it with its defaults"),
     Command("simulate", "benchctl.simulate", "one turbulent frame through the model PyWFS and science camera, as PNGs"),
     Command("calibrate", "benchctl.calibrate", "dark, reference, pupil registration and push-pull interaction matrix"),
@@ -71,10 +73,20 @@ class DriversCommand:
             help="list installed drivers (imports each, opens none)",
             description="List the drivers installed in entry-point group benchctl.drivers.",
         )
+        from benchctl import drivers_check
+
+        drivers_check.add_arguments(
+            actions.add_parser("check", help=drivers_check.SUMMARY, description=drivers_check.DESCRIPTION)
+        )
 
     @staticmethod
     def run(args: argparse.Namespace) -> int:
         from drivers import registry
+
+        if args.action == "check":
+            from benchctl import drivers_check
+
+            return drivers_check.run(args)
 
         rows, broken = [("NAME", "KIND", "DISTRIBUTION", "SUMMARY")], 0
         for name, info in registry.available().items():
@@ -108,6 +120,12 @@ class ConfigCommand:
             description="Check a bench config, its drivers' settings and its simulation section; no device is opened.",
         )
         validate.add_argument("file", metavar="FILE", help="bench config (.yaml)")
+        validate.add_argument(
+            "--away",
+            action="store_true",
+            help="away from the bench's computer: do not require the files and folders the config names "
+            "(SDK, LUT, PSF) to exist here",
+        )
         show = actions.add_parser(
             "show",
             help="print a bench config as YAML with every default filled in",
@@ -119,9 +137,15 @@ class ConfigCommand:
     def run(args: argparse.Namespace) -> int:
         import yaml
 
-        from benchctl.config import load_config
+        from benchctl.config import ConfigError, load_config, missing_files
 
         loaded = load_config(args.file)
+        if args.action == "validate":
+            # Checking is this command's job: what other commands only warn about fails it.
+            problems = list(loaded.warnings) + ([] if args.away else missing_files(loaded))
+            if problems:
+                more = f" [and {len(problems) - 1} more problem(s)]" if len(problems) > 1 else ""
+                raise ConfigError(problems[0] + more)
         for warning in loaded.warnings:
             print(f"benchctl: warning: {warning}", file=sys.stderr)
         if args.action == "show":
@@ -129,8 +153,7 @@ class ConfigCommand:
             print(yaml.safe_dump(loaded.config.model_dump(mode="json"), sort_keys=False, allow_unicode=True), end="")
         else:
             config = loaded.config
-            note = f", {len(loaded.warnings)} warning(s)" if loaded.warnings else ""
-            print(f"{loaded.source}: ok: bench {config.name!r}, preset {config.preset}, hash {loaded.hash[:12]}{note}")
+            print(f"{loaded.source}: ok: bench {config.name!r}, preset {config.preset}, hash {loaded.hash[:12]}")
         return 0
 
 
@@ -158,7 +181,9 @@ def _exit_status(exc: BaseException) -> int | None:
     """2 for bad input, 1 for a failure while running, None for a bug (see the module docstring)."""
     from drivers.registry import DriverLoadError, UnknownDriverError
 
-    if isinstance(exc, (ValueError, FileNotFoundError, UnknownDriverError)):
+    if isinstance(
+        exc, (ValueError, FileNotFoundError, FileExistsError, IsADirectoryError, NotADirectoryError, UnknownDriverError)
+    ):
         return 2
     ours = type(exc).__module__.split(".")[0] in OUR_PACKAGES
     if isinstance(exc, (OSError, DriverLoadError)) or (isinstance(exc, RuntimeError) and ours):
@@ -176,11 +201,17 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if command is None:
         parser.error("no command given; choose one of " + ", ".join(c.name for c in COMMANDS))
+    from benchctl.loop.stop import StopSignals, exit_status
+
     try:
-        return int(command.load().run(args) or 0)
-    except KeyboardInterrupt:
-        print("benchctl: interrupted", file=sys.stderr)
-        return 130
+        # SIGTERM and SIGHUP unwind every command as Ctrl-C does (devices closed, SLM flat,
+        # no partial output); close-loop's run has its own, finer handling inside.
+        with StopSignals():
+            return int(command.load().run(args) or 0)
+    except KeyboardInterrupt as exc:  # Ctrl-C, or a stop signal (benchctl.loop.stop.Stopped)
+        signum = getattr(exc, "signum", signal.SIGINT)
+        print(f"benchctl: stopped by {signal.Signals(signum).name}; nothing was written", file=sys.stderr)
+        return exit_status(signum)
     except Exception as exc:
         status = _exit_status(exc)
         if status is None or args.traceback:

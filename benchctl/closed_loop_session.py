@@ -3,28 +3,33 @@
 from __future__ import annotations
 
 import io
+import math
 import sys
-from dataclasses import dataclass
+import uuid
+from dataclasses import dataclass, replace
 from datetime import datetime, timezone
 from pathlib import Path
 
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from benchctl.calibration_store import calibrate_bench, data_dir, find_calibration, plan_from_config
-from benchctl.config import load_config, open_bench
+from benchctl.calibration_store import calibrate_bench, check_made_for, data_dir, find_calibration, plan_from_config
+from benchctl.config import LoadedConfig, load_config, open_bench
+from benchctl.files import check_new, publish
 from benchctl.loop.executor import LoopExecutor, LoopResult
 from benchctl.loop.settings import LoopSettings
+from benchctl.loop.stop import StopSignals
 from benchctl.loop.truth import ModelGridTruth, WavefrontTruth
+from benchctl.optics.noise import flux_scale_for_snr
 from benchctl.optics.psf import peak_strehl
 from benchctl.reconstructors import ReconstructorContext, make_reconstructor
 from benchctl.turbulence import TurbulenceSequence, TurbulenceSpec
 from calib.calibration_file import CalibrationError, check_compatible, check_registration, load_calibration
-from calib.frames import average_frames
 from calib.procedure import bench_geometry, current_registration, preprocessor_for
+from calib.registration import CameraToModel
 from calib.slm_modes import SLMModes
-from calib.snr import magnitude_for_snr
-from drivers.protocols import SimulatedSource
+from drivers.protocols import DeviceError
+from sessions.schemas import END_STATE, MAX_FAULTS_RECORDED
 
 
 @dataclass(frozen=True)
@@ -49,6 +54,7 @@ class LoopRequest:
     seed: int | None = None
     record: bool = True
     compression: str = "zstd"
+    force: bool = False  # replace an existing ``out``
 
     def settings(self, loop: LoopSettings) -> LoopSettings:
         """``loop`` (the config's) with this request's overrides: one validated copy."""
@@ -82,11 +88,41 @@ class SessionOutcome:
     calibration_path: Path
 
 
+def with_simulation(loaded: LoadedConfig, **source) -> LoadedConfig:
+    """A copy of ``loaded`` whose simulated source has ``source`` fields replaced."""
+    sim = dict(loaded.config.simulation or {})
+    sim["source"] = {**sim.get("source", {}), **source}
+    return replace(loaded, config=loaded.config.model_copy(update={"simulation": sim}))
+
+
+def magnitude_for_snr(loaded: LoadedConfig, cal, first_phase_slm: np.ndarray, snr: float) -> float:
+    """Source magnitude at which the WFS image of ``first_phase_slm`` has the paper's SNR =
+    σ(I)/σ(I − I_noisy), I being the detector image at the model's resolution (the paper's
+    268 px frame; here the frame the reconstructor sees). The camera's noiseless magnitude-0
+    image is resampled onto that frame by the calibration's registration, and each model pixel
+    collects the photons (and read noise) of the camera pixels it covers: measured on the
+    camera's own pixels, the same magnitude reads (110 / 40) ≈ 2.8x lower at compact."""
+    noiseless = with_simulation(loaded, magnitude=None)
+    cam_settings = noiseless.config.wfs_camera.settings
+    with open_bench(noiseless) as bench:
+        bench.slm.write(first_phase_slm)
+        adu = bench.wfs_camera.grab().data.astype(np.float64)
+    gain = float(cam_settings.get("gain_adu_per_e", 1.0))
+    electrons = (adu - float(cam_settings.get("offset_adu", 0.0))) / gain
+    registration = cal.registration
+    camera_px_per_model_px = (2 * registration.radius_px / cal.metadata["subpupil_px"]) ** 2
+    resampler = CameraToModel(registration, electrons.shape)
+    model_electrons = resampler.apply(electrons).astype(np.float64) * camera_px_per_model_px
+    read_noise_e = float(cam_settings.get("read_noise_e", 0.0)) * math.sqrt(camera_px_per_model_px)
+    scale = flux_scale_for_snr(model_electrons, snr, read_noise_e)
+    return float(-2.5 * math.log10(scale))
+
+
 def _resolve_calibration(loaded, request, bench, plan, log) -> Path | None:
     """The calibration to use, or None where the simulated bench should be calibrated first."""
     if request.calibration is not None:
         return request.calibration
-    found = find_calibration(loaded, bench_geometry(bench, plan), plan)
+    found = find_calibration(loaded, bench_geometry(bench, plan), plan, warn=log)
     if found is not None:
         return found
     if loaded.config.simulation is None:
@@ -99,7 +135,17 @@ def _resolve_calibration(loaded, request, bench, plan, log) -> Path | None:
 
 def run_session(request: LoopRequest, log=print, progress: bool = False, on_frame=None) -> SessionOutcome:
     """Run the loop a request describes (calibrating a simulated bench first if it has no
-    calibration yet). ``on_frame(k, telemetry)``, if given, sees every frame's telemetry."""
+    calibration yet). ``on_frame(k, telemetry)``, if given, sees every frame's telemetry.
+
+    SIGINT, SIGTERM and SIGHUP end it alike (``benchctl.loop.stop``): during set-up they
+    raise ``Stopped`` (a KeyboardInterrupt) out of here with the devices closed and nothing
+    recorded; once the loop runs, the outcome says "interrupted", the SLM is flat and the
+    recording is finalised with its end state."""
+    with StopSignals(log) as stop:
+        return _run_session(request, log, progress, on_frame, stop)
+
+
+def _run_session(request: LoopRequest, log, progress: bool, on_frame, stop: StopSignals) -> SessionOutcome:
     loaded = load_config(request.config)
     for warning in loaded.warnings:
         log(f"benchctl: warning: {warning}")
@@ -112,6 +158,16 @@ def run_session(request: LoopRequest, log=print, progress: bool = False, on_fram
     checkpoint = Path(settings.reconstructor.checkpoint) if settings.reconstructor.checkpoint else None
     if checkpoint is not None and not checkpoint.is_file():
         raise FileNotFoundError(f"{checkpoint}: no such checkpoint file; give --checkpoint an existing model file")
+    frames, close_at = settings.frames, settings.close_at_frame
+    if close_at >= frames:
+        raise ValueError(
+            f"the loop closes at frame {close_at} but the run has {frames} frames (0 .. {frames - 1}), "
+            "so it would never close; give --close-at below --frames"
+        )
+    if request.record and request.out is not None:
+        if request.out.suffix != ".mcap":
+            raise ValueError(f"--out {request.out}: a recording is an .mcap file; give a name ending in .mcap")
+        check_new(request.out, request.force, "recording")
     sim = loaded.simulation
     seed = request.seed if request.seed is not None else (sim.seed if sim is not None else 0)
     spec = TurbulenceSpec(
@@ -122,109 +178,224 @@ def run_session(request: LoopRequest, log=print, progress: bool = False, on_fram
         wind_directions_deg=tuple(settings.wind_directions_deg),
         L0_m=settings.L0_m,
         rate_hz=settings.rate_hz,
-        frames=settings.frames,
+        frames=frames,
         seed=seed,
     )
     plan = plan_from_config(loaded)
     turbulence = TurbulenceSequence(spec)
 
-    magnitude = request.magnitude
-    with open_bench(loaded) as bench:  # the one time this command opens the bench
-        cal_path = _resolve_calibration(loaded, request, bench, plan, log)
-        if cal_path is None:
-            log("no calibration of this bench yet: calibrating the simulated bench first")
-            cal_path = calibrate_bench(loaded, bench=bench, log=log)
-        cal = load_calibration(cal_path)
-        problems = check_compatible(cal, bench_geometry(bench, plan))
-        if problems:
+    cal_path = _resolve_calibration(loaded, request, open_bench(loaded), plan, log)  # geometry only: not opened
+    if cal_path is None:
+        log("no calibration of this bench yet: calibrating the simulated bench first")
+        cal_path = calibrate_bench(loaded, log=log)
+    cal = load_calibration(cal_path)
+    if request.calibration is not None:
+        refusals, warnings = check_made_for(cal, loaded, plan)
+        if refusals:
             raise CalibrationError(
-                f"{cal_path}: calibration does not match this bench: {'; '.join(problems)}; "
+                f"{cal_path}: calibration does not fit this bench: {'; '.join(refusals)}; "
                 "recalibrate with 'benchctl calibrate'"
             )
+        for warning in warnings:
+            log(f"benchctl: warning: {cal_path}: {warning}")
+
+    if request.magnitude is not None or request.snr is not None:
         # A lab checks the pupils with the source as calibrated (bright): at SNR < 1 the
         # registration cannot be fitted on the dimmed source's frames.
-        _check_registration(bench, cal, cal_path, plan, log)
-        rows, _ = bench.slm.pupil_slices
-        modes = SLMModes(rows.stop - rows.start, cal.metadata["n_modes"], cal.metadata["mode_grid_px"])
-        if request.snr is not None or request.magnitude is not None:
-            camera = _simulated_source(bench)
-            if request.snr is not None:
-                camera.set_source_magnitude(None)
-                bench.slm.write(modes.to_slm(turbulence.phase(0, modes.grid_px)))
-                noiseless = average_frames(bench.wfs_camera, 1, cal.metadata["settle_frames"])
-                magnitude = magnitude_for_snr(noiseless, camera, cal, request.snr)
-                log(f"source magnitude {magnitude:.2f} gives WFS SNR {request.snr:g}")
-            camera.set_source_magnitude(magnitude)
-        elif sim is not None:
-            magnitude = sim.source.magnitude
-        psf_reference = _psf_reference(bench)
-        truth = (
-            WavefrontTruth(
-                ModelGridTruth(modes.basis.pupil, plan.preset.subpupil_px, modes),
-                sim.latency_frames,
+        with open_bench(loaded) as bench:
+            _check_registration(bench, cal, cal_path, plan, log)
+    if request.magnitude is not None:
+        loaded = with_simulation(loaded, magnitude=request.magnitude)
+    elif request.snr is not None:
+        rows, _ = open_bench(loaded).slm.pupil_slices
+        modes_probe = SLMModes(rows.stop - rows.start, cal.metadata["n_modes"], cal.metadata["mode_grid_px"])
+        magnitude = magnitude_for_snr(
+            loaded, cal, modes_probe.to_slm(turbulence.phase(0, modes_probe.grid_px)), request.snr
+        )
+        log(f"source magnitude {magnitude:.2f} gives WFS SNR {request.snr:g}")
+        loaded = with_simulation(loaded, magnitude=magnitude)
+
+    bench = open_bench(loaded)
+    result, recording, close_error = None, None, None
+    try:
+        with bench:
+            problems = check_compatible(cal, bench_geometry(bench, plan))
+            if problems:
+                raise CalibrationError(
+                    f"{cal_path}: calibration does not match this bench: {'; '.join(problems)}; "
+                    "recalibrate with 'benchctl calibrate'"
+                )
+            if request.magnitude is None and request.snr is None:
+                _check_registration(bench, cal, cal_path, plan, log)
+            rows, _ = bench.slm.pupil_slices
+            modes = SLMModes(rows.stop - rows.start, cal.metadata["n_modes"], cal.metadata["mode_grid_px"])
+            psf_reference = _psf_reference(bench)
+            truth = (
+                WavefrontTruth(
+                    ModelGridTruth(modes.basis.pupil, plan.preset.subpupil_px, modes),
+                    sim.latency_frames,
+                )
+                if sim is not None
+                else None
             )
-            if sim is not None
-            else None
-        )
-        reconstructor = make_reconstructor(
-            rec_name,
-            ReconstructorContext(
-                calibration=cal, checkpoint=checkpoint, preset=plan.preset, simulated=simulated, truth=truth, config=cfg
-            ),
-        )
-        recorder, path = None, None
-        if request.record:
-            from sessions.writer import SessionWriter
-
-            path = request.out or data_dir(loaded) / "recordings" / (
-                f"{datetime.now(timezone.utc):%Y%m%dT%H%M%SZ}-r0-{request.r0_550_m * 100:g}cm-{rec_name}.mcap"
+            reconstructor = make_reconstructor(
+                rec_name,
+                ReconstructorContext(
+                    calibration=cal,
+                    checkpoint=checkpoint,
+                    preset=plan.preset,
+                    simulated=simulated,
+                    truth=truth,
+                    config=cfg,
+                ),
             )
-            path.parent.mkdir(parents=True, exist_ok=True)
-            metadata = _metadata(loaded, cal, request, settings, spec, plan, magnitude)
-            recorder = SessionWriter(path, metadata, compression=request.compression)
-        bar = _progress(settings.frames) if progress else None
+            bar = _progress(frames) if progress else None
 
-        def each_frame(k, telemetry):
-            if on_frame is not None:
-                on_frame(k, telemetry)
-            if bar is not None:
-                bar.update(1)
-                if k % 25 == 0:
-                    bar.set_postfix(state=telemetry["state"], SR=f"{telemetry['strehl']:.3f}", refresh=False)
+            def each_frame(k, telemetry):
+                if on_frame is not None:
+                    on_frame(k, telemetry)
+                if bar is not None:
+                    bar.update(1)
+                    if k % 25 == 0 and telemetry["strehl"] is not None:
+                        bar.set_postfix(state=telemetry["state"], SR=f"{telemetry['strehl']:.3f}", refresh=False)
 
-        executor = LoopExecutor(
-            bench,
-            preprocessor_for(cal),
-            reconstructor,
-            modes,
-            settings,
-            psf_reference,
-            turbulence=turbulence,
-            truth=truth,
-            recorder=recorder,
-            wavelength_m=cfg.telescope.wavelength_m,
-            on_frame=each_frame,
-        )
+            # From here a stop signal ends the run at a frame boundary, and the recording, once
+            # open, is always finalised with the run's end state.
+            stop.loop_starts()
+            try:
+                if request.record:
+                    metadata = _metadata(loaded, cal, request, settings, spec, plan, rec_name)
+                    recording = _Recording.open(request, loaded, rec_name, metadata)
+                    _attach(recording.writer, cal_path, psf_reference)
+                executor = LoopExecutor(
+                    bench,
+                    preprocessor_for(cal),
+                    reconstructor,
+                    modes,
+                    settings,
+                    psf_reference,
+                    turbulence=turbulence,
+                    truth=truth,
+                    recorder=recording.writer if recording else None,
+                    wavelength_m=cfg.telescope.wavelength_m,
+                    on_frame=each_frame,
+                    stop=stop,
+                )
+                # One BLAS thread for the loop: its matrices are small, and on a 2-core machine an
+                # idle OpenBLAS worker spins on the core the recording process needs, which multiplies
+                # the recording cost several times (``recording_cost`` in benchmarks/results/closed_loop.json
+                # is measured with one).
+                with threadpool_limits(limits=1, user_api="blas"):
+                    result = executor.run()
+            finally:
+                stop.shutting_down()
+                if bar is not None:
+                    bar.close()
+                if recording is not None:
+                    recording.finish(result, settings, log)
+    except DeviceError as exc:
+        if result is None:
+            raise
+        # The loop ended and was recorded; closing the devices failed afterwards (an SLM that
+        # went away cannot be flattened). The outcome is still the user's.
+        close_error = str(exc)
+        if result.state == "completed":
+            result.state, result.reason = "fault", close_error
+    summary = live_summary(result, request, settings, psf_reference, rec_name)
+    if close_error is not None:
+        summary["close_error"] = close_error
+    return SessionOutcome(result, summary, recording.path if recording else None, Path(cal_path))
+
+
+def _attach(writer, cal_path, psf_reference: np.ndarray) -> None:
+    writer.attach("calibration.npz", Path(cal_path).read_bytes(), "application/octet-stream", 0)
+    buffer = io.BytesIO()
+    np.save(buffer, psf_reference)
+    writer.attach("psf_reference.npy", buffer.getvalue(), "application/x-npy", 0)
+
+
+@dataclass
+class _Recording:
+    """The session's recording: ``writer`` records to ``tmp`` (``path`` itself unless an
+    existing file is being replaced with --force), published at ``finish``."""
+
+    writer: object
+    path: Path | None
+    tmp: Path
+    force: bool
+
+    @classmethod
+    def open(cls, request: LoopRequest, loaded, reconstructor: str, metadata: dict) -> _Recording:
+        from sessions.writer import SessionFileExists, SessionWriter
+
+        if request.out is not None:
+            # Checked before the set-up; written beside it when it is to be replaced.
+            replace = request.force and request.out.exists()
+            tmp = (
+                request.out.with_name(f".{request.out.name}.{uuid.uuid4().hex[:8]}.partial.mcap")
+                if replace
+                else request.out
+            )
+            request.out.parent.mkdir(parents=True, exist_ok=True)
+            writer = SessionWriter(tmp, metadata, compression=request.compression)
+            writer.open()
+            return cls(writer, request.out, tmp, replace)
+        # The default name: the UTC second, then -2, -3 ... where a concurrent run took it.
+        folder = data_dir(loaded) / "recordings"
+        folder.mkdir(parents=True, exist_ok=True)
+        stem = f"{datetime.now(timezone.utc):%Y%m%dT%H%M%SZ}-r0-{request.r0_550_m * 100:g}cm-{reconstructor}"
+        for attempt in range(1, 1000):
+            path = folder / (f"{stem}.mcap" if attempt == 1 else f"{stem}-{attempt}.mcap")
+            writer = SessionWriter(path, metadata, compression=request.compression)
+            try:
+                writer.open()
+            except SessionFileExists:
+                continue
+            return cls(writer, path, path, False)
+        raise FileExistsError(f"{folder}: 999 recordings named {stem}*.mcap already; give --out")
+
+    def finish(self, result: LoopResult | None, settings: LoopSettings, log) -> None:
+        """Write the end state, finalise the file and publish it. A run stopped before its
+        first frame leaves no recording: it holds nothing to replay."""
+        writer = self.writer
         try:
-            if recorder is not None:
-                recorder.open()
-                recorder.attach("calibration.npz", Path(cal_path).read_bytes(), "application/octet-stream", 0)
-                buffer = io.BytesIO()
-                np.save(buffer, psf_reference)
-                recorder.attach("psf_reference.npy", buffer.getvalue(), "application/x-npy", 0)
-            # One BLAS thread for the loop: its matrices are small, and on a 2-core machine an
-            # idle OpenBLAS worker spins on the core the recording process needs, which multiplies
-            # the recording cost several times (``recording_cost`` in benchmarks/results/closed_loop.json
-            # is measured with one).
-            with threadpool_limits(limits=1, user_api="blas"):
-                result = executor.run()
+            if result is not None:
+                writer.write_metadata(END_STATE, end_state(result, settings))
         finally:
-            if bar is not None:
-                bar.close()
-            if recorder is not None:
-                recorder.close()
-                _report_drops(recorder.stats, path, log)
-    return SessionOutcome(result, live_summary(result, request, settings, psf_reference), path, Path(cal_path))
+            writer.close()
+        _report_drops(writer.stats, self.path, log)
+        if result is None or (result.frames_run == 0 and result.state == "interrupted"):
+            self.tmp.unlink(missing_ok=True)
+            log(f"benchctl: no frame was run; the recording {self.path} was not kept")
+            self.path = None
+        elif self.tmp != self.path:
+            publish(self.tmp, self.path, force=True)
+
+
+def end_state(result: LoopResult, settings: LoopSettings) -> dict:
+    """The ``benchctl.end`` record (``sessions.schemas.END_STATE``) of a run."""
+    return {
+        "state": result.state,
+        "reason": result.reason,
+        "signal": result.signal,
+        "frames_run": result.frames_run,
+        "frames_planned": settings.frames,
+        "closed_at": result.closed_at,
+        "close_frame_planned": settings.close_at_frame,
+        "ended_utc": datetime.now(timezone.utc).isoformat(timespec="milliseconds"),
+        "dropped_frames": result.dropped_frames,
+        "fault_counts": fault_counts(result.faults),
+        "faults": result.faults[:MAX_FAULTS_RECORDED],
+    }
+
+
+def fault_counts(faults: list[dict]) -> dict[str, int]:
+    """ "device kind" -> how many, e.g. {"wfs_camera timeout": 2}."""
+    counts: dict[str, int] = {}
+    for fault in faults:
+        key = f"{fault['device']} {fault['kind']}"
+        counts[key] = counts.get(key, 0) + 1
+    return counts
 
 
 def _report_drops(stats, path: Path, log) -> None:
@@ -247,15 +418,6 @@ def _check_registration(bench, cal, cal_path, plan, log) -> None:
     log(f"calibration {cal.id}: registration drift {drift['shift_px']:.3f} px, {drift['rotation_deg']:+.3f} deg")
 
 
-def _simulated_source(bench) -> SimulatedSource:
-    if not isinstance(bench.wfs_camera, SimulatedSource):
-        raise ValueError(
-            f"WFS camera {bench.wfs_camera.serial} has no simulated source to dim; --snr and --mag "
-            "are for simulated benches"
-        )
-    return bench.wfs_camera
-
-
 def _psf_reference(bench) -> np.ndarray:
     from drivers.protocols import PSFReference
 
@@ -273,7 +435,7 @@ def _progress(total: int):
     return tqdm(total=total, desc="close-loop", unit="frame", dynamic_ncols=True, file=sys.stderr, mininterval=0.5)
 
 
-def _metadata(loaded, cal, request, settings: LoopSettings, spec, plan, magnitude: float | None) -> dict:
+def _metadata(loaded, cal, request, settings, spec, plan, rec_name) -> dict:
     import mcap
 
     import benchctl
@@ -283,7 +445,7 @@ def _metadata(loaded, cal, request, settings: LoopSettings, spec, plan, magnitud
         "config_source": loaded.source,
         "calibration_id": cal.id,
         "loop": settings.model_dump(mode="json"),
-        "reconstructor": settings.reconstructor.name,
+        "reconstructor": rec_name,
         "gain": settings.gain,
         "leak": settings.leak,
         "r0_m": request.r0_550_m,
@@ -294,7 +456,7 @@ def _metadata(loaded, cal, request, settings: LoopSettings, spec, plan, magnitud
         "wind_directions_deg": list(spec.wind_directions_deg),
         "seed": spec.seed,
         "snr": request.snr,
-        "magnitude": magnitude,
+        "magnitude": (loaded.config.simulation or {}).get("source", {}).get("magnitude"),
         "wavelength_m": loaded.config.telescope.wavelength_m,
         "pupil_pixel_scale_m": loaded.config.telescope.diameter_m / plan.preset.subpupil_px,
         "simulated": loaded.config.simulation is not None,
@@ -307,10 +469,12 @@ def _metadata(loaded, cal, request, settings: LoopSettings, spec, plan, magnitud
     }
 
 
-def live_summary(result: LoopResult, request: LoopRequest, settings: LoopSettings, psf_reference: np.ndarray) -> dict:
+def live_summary(
+    result: LoopResult, request: LoopRequest, settings: LoopSettings, psf_reference: np.ndarray, reconstructor: str
+) -> dict:
     """The replay summary's fields, from the values the loop computed as it ran."""
     closed = result.closed_at
-    strehl = result.strehl[closed:] if closed is not None else []
+    strehl = [v for v in (result.strehl[closed:] if closed is not None else []) if v is not None]
     residual = [r for r in (result.residual_nm[closed:] if closed is not None else []) if r is not None]
     inner = [r for r in (result.residual_inner_nm[closed:] if closed is not None else []) if r is not None]
     times = result.frame_times_s
@@ -318,7 +482,7 @@ def live_summary(result: LoopResult, request: LoopRequest, settings: LoopSetting
         "frames": result.frames_run,
         "closed_at": closed,
         "r0_m": request.r0_550_m,
-        "reconstructor": settings.reconstructor.name,
+        "reconstructor": reconstructor,
         "gain": settings.gain,
         "strehl_mean_closed": float(np.mean(strehl)) if strehl else None,
         "residual_rms_nm_mean_closed": float(np.mean(residual)) if residual else None,
@@ -337,4 +501,5 @@ def live_summary(result: LoopResult, request: LoopRequest, settings: LoopSetting
         "open_loop_strehl": result.open_loop_strehl,
         "state": result.state,
         "reason": result.reason,
+        "faults": fault_counts(result.faults),
     }

@@ -261,17 +261,27 @@ class SLMBase(abc.ABC):
     def _load_lut(self) -> None:
         if self._lut is not None:
             return
-        lut = self._read_lut() if self.settings.lut_file else TWO_PI * np.arange(2**self.bit_depth) / 2**self.bit_depth
+        lut = self._read_lut() if self.settings.lut_file else self._default_lut()
         lut.flags.writeable = False
         n_bins = _BINS_PER_LEVEL * lut.size
         centres = (np.arange(n_bins) + 0.5) * (TWO_PI / n_bins)
-        self._level_table = _nearest_levels(lut, centres).astype(self._level_dtype)
+        usable = lut[: self._usable_levels()]
+        self._level_table = _nearest_levels(usable, centres).astype(self._level_dtype)
         # Phase 0 must show the truly nearest level, not that of the first bin's centre.
-        self._level_table[0] = self._flat_level_of(lut)
+        self._level_table[0] = self._flat_level_of(usable)
         self._bins_per_rad = n_bins / TWO_PI
         self._bin_offset = float(n_bins * 2**20)
         self._levels.fill(self._level_table[0])
         self._lut = lut
+
+    def _default_lut(self) -> np.ndarray:
+        """Phase per level without a ``lut_file``: linear, 2π·level/2^bits, rad."""
+        return TWO_PI * np.arange(2**self.bit_depth) / 2**self.bit_depth
+
+    def _usable_levels(self) -> int:
+        """Levels 0 … n−1 that quantisation may choose (a panel whose 2π is reached below
+        its top level shows the levels above it as phases past 2π, never needed)."""
+        return 2**self.bit_depth
 
     def _read_lut(self) -> np.ndarray:
         path = Path(self.settings.lut_file)
@@ -279,10 +289,7 @@ class SLMBase(abc.ABC):
             path = Path(self.context.config_dir) / path
         n = 2**self.bit_depth
         where = f"{self._name}: lut_file {str(path)!r}"
-        try:
-            table = np.loadtxt(path, ndmin=2)
-        except (OSError, ValueError) as exc:
-            raise ValueError(f"{where} cannot be read ({exc}); fix the path or the file") from None
+        table = _read_table(path, where)
         if table.shape[1] not in (1, 2):
             raise ValueError(f"{where} has {table.shape[1]} columns; expected 1 (phase per level) or 2 (level, phase)")
         if table.shape[0] != n:
@@ -301,6 +308,43 @@ class SLMBase(abc.ABC):
     @staticmethod
     def _flat_level_of(lut: np.ndarray) -> int:
         return int(np.argmin(np.abs(np.angle(np.exp(1j * lut)))))
+
+
+_MAX_LUT_BYTES = 1 << 20  # a 12-bit two-column LUT is ~100 kB
+
+
+def _read_table(path: Path, where: str) -> np.ndarray:
+    """The numbers of a text LUT as a (rows, columns) array. Errors name the line, never
+    quote it: a wrong ``lut_file`` must not print what another file holds."""
+    if path.is_dir() or (path.exists() and not path.is_file()):
+        raise ValueError(f"{where} is not a regular file; give the LUT's text file")
+    try:
+        if path.stat().st_size > _MAX_LUT_BYTES:
+            raise ValueError(f"{where} is {path.stat().st_size} bytes, too large for a LUT; check the path")
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ValueError(f"{where} does not exist; fix the path (relative to the config file)") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ValueError(f"{where} cannot be read ({type(exc).__name__}); fix the path or the file") from None
+    rows = []
+    for number, line in enumerate(text.splitlines(), 1):
+        line = line.split("#", 1)[0].strip()
+        if not line:
+            continue
+        try:
+            rows.append([float(v) for v in line.replace(",", " ").split()])
+        except ValueError:
+            raise ValueError(
+                f"{where}: line {number} is not numbers; a LUT holds one phase (rad) per line, or a level and a phase"
+            ) from None
+        if len(rows[-1]) != len(rows[0]):
+            raise ValueError(
+                f"{where}: line {number} has {len(rows[-1])} columns, line 1 of the table "
+                f"{len(rows[0])}; give every line the same columns"
+            )
+    if not rows:
+        raise ValueError(f"{where} holds no numbers; a LUT holds one phase (rad) per level")
+    return np.array(rows, np.float64)
 
 
 def _nearest_levels(lut: np.ndarray, phase: np.ndarray) -> np.ndarray:

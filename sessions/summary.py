@@ -24,7 +24,9 @@ INTEGRATION_FRAMES = 200  # frames summed for strehl_integrated (the paper's int
 def summarize(reader: SessionReader) -> dict[str, Any]:
     """The replay summary as a JSON-ready dict.
 
-    Keys: ``frames`` (telemetry messages), ``closed_at`` (frame the loop closed, or None),
+    Keys: ``frames`` (telemetry messages), ``closed_at`` (frame the loop really closed at: the
+    end-state record's, else the first telemetry frame with the loop closed; None if it never
+    closed),
     ``r0_m``, ``reconstructor``, ``gain`` (from metadata), ``strehl_mean_closed`` (mean
     per-frame SR over frames closed_at...last), ``strehl_integrated`` (SR of the science
     images summed over frames [closed_at, closed_at + 200)), ``residual_rms_nm_mean_closed`` and
@@ -33,10 +35,18 @@ def summarize(reader: SessionReader) -> dict[str, Any]:
     real bench), ``fitting_residual_nm`` (mean of the 209-mode fitting residuals the loop
     sampled in closed loop), ``open_loop_strehl`` (mean SR of the frames before closed_at),
     ``loop_rate_hz``, ``latency_ms_p50``, ``latency_ms_p99``, ``dropped_frames``
-    (last telemetry value), ``truncated``. Values with nothing to compute them from are None.
-    An image's frame is its ``frame_id``.
+    (the end state's, else the last telemetry value), ``truncated``, ``state``, ``reason`` and
+    ``faults`` (device and kind -> count) from the end-state record (state "unknown" when the
+    file has none: cut short), ``damage`` (the reader's report of damaged parts skipped, or
+    None). Values with nothing to compute them from are None. An image's
+    frame is its ``frame_id``.
     """
-    closed_at = _metadata(reader, "close_frame")
+    # The loop closes at the planned frame if it gets there: images are taken from there on,
+    # and kept only if the telemetry (or the end state) says the loop did close.
+    planned = _metadata(reader, "close_frame")
+    end = reader.end_state or {}
+    closed_at = planned
+    closed_seen = None
     frames, first_ns, last_ns = 0, 0, 0
     latencies_ms: list[float] = []
     dropped_frames = None
@@ -61,6 +71,8 @@ def summarize(reader: SessionReader) -> dict[str, Any]:
             frames += 1
             latencies_ms.append(message.data["latency_ms"])
             dropped_frames = message.data["dropped_frames"]
+            if closed_seen is None and message.data.get("loop_closed"):
+                closed_seen = message.data["frame"]
             fit = message.data.get("fitting_residual_nm")
             if fit is not None and closed_at is not None and message.data["frame"] >= closed_at:
                 fitting_nm.append(fit)
@@ -94,9 +106,14 @@ def summarize(reader: SessionReader) -> dict[str, Any]:
                 inner_nm.append(weighted_rms(residual, message.array * inner) * nm_per_rad)
 
     p50, p99 = np.percentile(latencies_ms, [50, 99]) if latencies_ms else (None, None)
+    actually_closed = end.get("closed_at", closed_seen) if planned is not None else None
+    if actually_closed is None:  # the run ended before the planned frame: nothing was closed-loop
+        strehls, residuals_nm, inner_nm, fitting_nm, integrated = [], [], [], [], None
+    if "dropped_frames" in end:
+        dropped_frames = end["dropped_frames"]
     return {
         "frames": frames,
-        "closed_at": closed_at,
+        "closed_at": actually_closed,
         "r0_m": _metadata(reader, "r0_m"),
         "reconstructor": _metadata(reader, "reconstructor"),
         "gain": _metadata(reader, "gain"),
@@ -115,6 +132,10 @@ def summarize(reader: SessionReader) -> dict[str, Any]:
         "latency_ms_p99": _float(p99),
         "dropped_frames": dropped_frames,
         "truncated": reader.truncated,
+        "state": end.get("state", "unknown"),
+        "reason": end.get("reason", "the recording has no end state: it was cut short (crash, kill, power loss)"),
+        "faults": end.get("fault_counts", {}),
+        "damage": reader.damage_report(),
     }
 
 

@@ -45,7 +45,7 @@ def workdir(tmp_path, monkeypatch):
 
 def calibration_of_clean_bench(workdir) -> Path:
     """A calibration of the fault-free twin: a faulty device must fail the loop, not its calibration."""
-    from benchctl.calibration_store import calibrate_bench
+    from benchctl.calibrate import calibrate_bench
     from benchctl.config import load_config
 
     return calibrate_bench(load_config(None), plots=False, log=lambda *a: None)
@@ -345,25 +345,23 @@ def test_snr_is_the_papers_on_the_model_resolution_frame(workdir, target):
     pupil edges and so lowers σ(I) a little (measured: +12 % at both levels here)."""
     import cv2
 
+    from benchctl.closed_loop_session import magnitude_for_snr, with_simulation
     from benchctl.config import load_config, open_bench
     from calib.calibration_file import load_calibration
-    from calib.snr import magnitude_for_snr
 
+    loaded = load_config(None)
     cal = load_calibration(calibration_of_clean_bench(workdir))
     phase = np.zeros((560, 560), np.float32)
-    with open_bench(load_config(None)) as bench:  # the noiseless default twin
-        bench.slm.write(phase)
-        grabs = [bench.wfs_camera.grab().data for _ in range(2)]  # the first after a write may still settle
-        clean_adu = grabs[-1]
-        magnitude = magnitude_for_snr(clean_adu, bench.wfs_camera, cal, target)
-        bench.wfs_camera.set_source_magnitude(magnitude)
-        noisy_adu = [bench.wfs_camera.grab().data for _ in range(4)]
+    magnitude = magnitude_for_snr(loaded, cal, phase, target)
 
-    def binned(frame):
-        square = frame.astype(np.float32)[200:420, 200:420]
-        return cv2.resize(square, (80, 80), interpolation=cv2.INTER_AREA).astype(np.float64)
+    def model_frames(config, n):
+        with open_bench(config) as bench:
+            bench.slm.write(phase)
+            frames = [bench.wfs_camera.grab().data.astype(np.float32)[200:420, 200:420] for _ in range(n)]
+        return [cv2.resize(f, (80, 80), interpolation=cv2.INTER_AREA).astype(np.float64) for f in frames]
 
-    clean, noisy = binned(clean_adu), [binned(f) for f in noisy_adu]
+    clean = model_frames(with_simulation(loaded, magnitude=None), 1)[0]
+    noisy = model_frames(with_simulation(loaded, magnitude=magnitude), 4)
     flux = 10 ** (-0.4 * magnitude)  # the noiseless frame is at magnitude 0
     measured = [np.std(clean * flux) / np.std(clean * flux - frame) for frame in noisy]
     assert np.mean(measured) == pytest.approx(target, rel=0.15)

@@ -37,18 +37,22 @@ class DivergenceMonitor:
     def open_loop_strehl(self) -> float | None:
         return float(np.mean(self._open)) if self._open else None
 
-    def open_frame(self, strehl: float) -> None:
-        self._open.append(strehl)
+    def open_frame(self, strehl: float | None) -> None:
+        if strehl is not None:  # None: the science frame timed out
+            self._open.append(strehl)
 
     def closed_frame(
         self,
         frames_closed: int,
-        strehl: float,
+        strehl: float | None,
         inner_residual_nm: float | None,
         inner_turbulence_nm: float | None,
         command_norm_rad: float,
     ) -> str:
-        """Why the loop must open now ("" if it need not); ``frames_closed`` counts from 0 at the close."""
+        """Why the loop must open now ("" if it need not); ``frames_closed`` counts from 0 at the
+        close; a frame without a Strehl (science timeout) is not judged."""
+        if strehl is None:
+            return ""
         self._window.append(strehl)
         if frames_closed + 1 < self.min_closed_frames:
             return ""

@@ -232,30 +232,46 @@ def pupil_rim_diagnosis(results: Results) -> str:
 
 @table("pupil_rim_remedies")
 def pupil_rim_remedies(results: Results) -> str:
-    r = results["pupil_rim"]["results"]
     rows = []
-    for remedy in r["remedies"]:
-        wind = ""
-        if "wind_sr_mean" in remedy:
-            wind = strehl(remedy["wind_sr_mean"])
-            if remedy["wind_state"] != "completed":
-                wind += f" ({remedy['wind_state']} at frame {remedy['wind_frames']})"
+    for remedy in results["pupil_rim"]["results"]["remedies"]:
+        end = remedy["state"] if remedy["state"] == "completed" else f"{remedy['state']} at frame {remedy['frames']}"
         rows.append(
             [
                 remedy["remedy"],
-                f"{remedy['leak']:g}",
-                fixed(remedy["static_sr_last50"], 2),
-                f"{remedy['static_residual_nm_end']:.0f}",
-                wind,
+                end,
+                fixed(remedy["sr_last50"], 3),
+                f"{remedy['inner_nm']:.0f}",
+                f"{remedy['outer_nm']:.0f}",
+                f"{remedy['full_nm']:.0f}",
             ]
         )
-    headers = ["remedy", "leak", "static SR, last 50", "static full-pupil nm, frame 399", "wind: mean SR"]
-    leak_1000 = r["leak_0.01_static_residual_nm_frame_1000"]
+    headers = ["remedy", "run", "SR, last 50", "inner pupil nm", "outer ring nm", "full pupil nm"]
+    fitting = results["pupil_rim"]["results"]["remedies"][0]["fitting_nm"]
     return (
         markdown_table(headers, rows)
-        + f"\n\nWith the 0.01 leak the static full-pupil residual is {leak_1000:.0f} nm at frame 1000. "
+        + f"\n\nThe 209-mode fitting residual of this turbulence is {fitting:.0f} nm. "
         + source(results, "pupil_rim")
     )
+
+
+@table("pupil_rim_wind")
+def pupil_rim_wind(results: Results) -> str:
+    rows = []
+    for run in results["pupil_rim"]["results"]["wind"]:
+        end = run["state"] if run["state"] == "completed" else f"{run['state']} at frame {run['frames'] - 1}"
+        rows.append(
+            [
+                f"{run['r0_m'] * 100:g} cm",
+                str(run["seed"]),
+                end,
+                strehl(run["sr_mean_closed"]),
+                strehl(run["open_loop_strehl"]),
+                f"{run['inner_nm']:.0f}",
+                f"{run['full_nm']:.0f}",
+            ]
+        )
+    headers = ["r0", "seed", "run", "mean SR, closed", "open-loop SR", "inner pupil nm", "full pupil nm"]
+    return markdown_table(headers, rows) + "\n\n" + source(results, "pupil_rim")
 
 
 # -- the README ---------------------------------------------------------------------------------

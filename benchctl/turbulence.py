@@ -7,15 +7,16 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import numpy as np
-
 from benchctl.optics.frozen_flow import FrozenFlow, Layer
 from benchctl.optics.phasescreen import r0_at_wavelength
 
 
 @dataclass(frozen=True)
 class TurbulenceSpec:
-    """r0 at 550 nm (m); one layer per wind speed (m/s) with equal Cn² weights; directions in deg."""
+    """r0 at 550 nm (m); one layer per wind speed (m/s) with equal Cn² weights; each layer's wind
+    blows toward its direction (deg, counter-clockwise from +x toward +y: 0° moves the pattern
+    toward increasing column, 90° toward increasing row). ``frames`` is the length the run asks
+    for (recorded with it); the sequence itself has no end."""
 
     r0_550_m: float
     wavelength_m: float
@@ -34,9 +35,11 @@ class TurbulenceSpec:
 
 
 class TurbulenceSequence:
-    """``phase(frame, n_px)`` (n_px, n_px) rad at the WFS wavelength for frame 0 … frames−1.
-
-    All-zero wind speeds give frozen (static) turbulence.
+    """``phase(frame, n_px)`` (n_px, n_px) rad at the WFS wavelength for any frame >= 0, frame k
+    at t = k / rate_hz. Cheapest in increasing frame order (each call makes only the rows the
+    wind brought in); going back further than the screens keep (≈ 12 m of travel) regenerates
+    them from the seed, so the same frame is always the same phase. Memory does not depend on
+    the length of the sequence. All-zero wind speeds give frozen (static) turbulence.
     """
 
     def __init__(self, spec: TurbulenceSpec):
@@ -46,10 +49,10 @@ class TurbulenceSequence:
         weight = 1.0 / len(spec.wind_speeds_m_s)
         layers = [Layer(weight, v, d) for v, d in zip(spec.wind_speeds_m_s, dirs)]
         self.spec = spec
-        self.duration_s = (spec.frames - 1) / spec.rate_hz
         self._flow = FrozenFlow(r0_at_wavelength(spec.r0_550_m, spec.wavelength_m), layers, spec.diameter_m,
-                                max(self.duration_s, 1e-9), np.random.default_rng(spec.seed), spec.L0_m,
-                                spec.screen_px_across)
+                                spec.seed, spec.L0_m, spec.screen_px_across)
 
     def phase(self, frame: int, n_px: int) -> np.ndarray:
-        return self._flow.phase(min(frame, self.spec.frames - 1) / self.spec.rate_hz, n_px)
+        if frame < 0:
+            raise ValueError(f"frame {frame}: turbulence frames start at 0")
+        return self._flow.phase(frame / self.spec.rate_hz, n_px)

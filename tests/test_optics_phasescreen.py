@@ -18,6 +18,8 @@ import numpy as np
 import pytest
 from scipy import integrate, special
 
+from _turbulence_theory import noll_residuals
+
 from benchctl.optics.frozen_flow import FrozenFlow, Layer
 from benchctl.optics.phasescreen import (
     kolmogorov_structure_function,
@@ -26,7 +28,7 @@ from benchctl.optics.phasescreen import (
     von_karman_psd,
     von_karman_structure_function,
 )
-from benchctl.optics.zernike import noll_to_nm, zernike_basis
+from benchctl.optics.zernike import zernike_basis
 
 # Kolmogorov in practice: L0 = 1e9 m. The brief's "L0 = 1e4 m" is not large enough for the
 # low orders: with D = 1.5 m it still lowers the tip/tilt variance by 7 % and Δ_1 by 6 % (Noll
@@ -94,34 +96,10 @@ def test_von_karman_tends_to_kolmogorov_only_slowly():
     assert von_karman_structure_function(np.array(0.0), 0.1, 25.0) == 0.0
 
 
-def _noll_theory(j_max: int, L0_over_D: float) -> np.ndarray:
-    """Δ_1 … Δ_jmax in (D/r0)^(5/3) rad² from Noll's filters integrated over the PSD:
-    var(n) = ∫ Φ(f) (n+1) [2 J_{n+1}(π f D)/(π f D)]² 2π f df, Δ_1 the piston-removed variance.
-    Dense trapezoid in x = π f D (log-spaced below 1, step 0.005 to 400, where the filters
-    have decayed as x^-17/3). Δ_1's integrand goes as x^(-2/3) at small x (the slow
-    convergence of the tilt) and as x^(-8/3) at large x: both ends beyond the grid are added
-    analytically, and 1 − (2J1(x)/x)² uses its series below x = 1e-2 (no cancellation)."""
-    x_min, x_max = 1e-8, 400.0
-    x = np.concatenate([np.logspace(np.log10(x_min), 0, 4000, endpoint=False), np.arange(1.0, x_max, 0.005)])
-    f = x / np.pi  # D = 1, r0 = 1
-    psd = 0.023 * (f**2 + L0_over_D ** -2.0) ** (-11 / 6)
-    jacobian = 2 * f  # d²f = 2π f df with df = dx/π
-    airy = 2 * special.j1(x) / x
-    piston_removed = np.where(x < 1e-2, x**2 / 4 - 5 * x**4 / 192, 1 - airy**2)
-    c = 0.023 * 2 * np.pi ** (8 / 3)  # psd · jacobian = c x^(-8/3) where L0 does not matter
-    below = c / 4 * 3 * x_min ** (1 / 3) if L0_over_D > 1e6 / x_min else 0.0
-    above = c * (3 / 5) * x_max ** (-5 / 3)
-    deltas = [integrate.trapezoid(psd * piston_removed * jacobian, x) + below + above]
-    for j in range(2, j_max + 1):
-        n = noll_to_nm(j)[0]
-        deltas.append(deltas[-1] - integrate.trapezoid(psd * (n + 1) * (2 * special.jv(n + 1, x) / x) ** 2 * jacobian, x))
-    return np.array(deltas)
-
-
 def test_noll_residuals_from_the_psd_reproduce_noll_1976():
     # Independent of the screens: Noll's table follows from our PSD normalisation. 0.023 vs the
     # exact 0.02289 adds +0.5 %, and Noll's table is given to 3 digits: tolerance 1.5 %.
-    deltas = _noll_theory(50, L0_over_D=1e12)
+    deltas = noll_residuals(50, L0_over_D=1e12)
     for j, value in NOLL_DELTA.items():
         assert deltas[j - 1] == pytest.approx(value, rel=0.015), f"Δ_{j}"
     # Noll's power law is a fit, good to ~3 % from J ≈ 20 (measured 0.5 % at 50).
@@ -130,9 +108,9 @@ def test_noll_residuals_from_the_psd_reproduce_noll_1976():
 
 
 def test_finite_outer_scale_lowers_mostly_the_low_orders():
-    inf = _noll_theory(10, 1e12)
+    inf = noll_residuals(10, 1e12)
     for L0_m, tilt_drop in ((1e4, 0.07), (25.0, 0.55)):
-        vk = _noll_theory(10, L0_m / 1.5)
+        vk = noll_residuals(10, L0_m / 1.5)
         tilt = lambda d: d[0] - d[2]  # noqa: E731 - tip + tilt variance
         # Tip/tilt falls most (measured 7.4 % at L0 = 1e4 m, 55 % at 25 m, D = 1.5 m) ...
         assert 1 - tilt(vk) / tilt(inf) == pytest.approx(tilt_drop, abs=0.02)
@@ -313,50 +291,68 @@ DIAMETER_M, FLOW_PX, SPEED_M_S = 1.5, 64, 10.0
 FLOW_PIXEL_M = DIAMETER_M / FLOW_PX
 
 
-def _flow(direction_deg: float = 0.0, seed: int = 0, duration_s: float = 0.5) -> FrozenFlow:
+def _flow(direction_deg: float = 0.0, seed: int = 0) -> FrozenFlow:
     # One output pixel = one screen pixel, so the shifts below are in screen pixels too.
-    return FrozenFlow(0.1, [Layer(1.0, SPEED_M_S, direction_deg)], DIAMETER_M, duration_s,
-                      np.random.default_rng(seed), L0_m=25.0, screen_px_across=FLOW_PX)
+    return FrozenFlow(0.1, [Layer(1.0, SPEED_M_S, direction_deg)], DIAMETER_M, seed, L0_m=25.0,
+                      screen_px_across=FLOW_PX)
 
 
 def _dt(shift_px: float) -> float:
     return shift_px * FLOW_PIXEL_M / SPEED_M_S
 
 
-T0_S = 0.013  # a generic start: the window sits at a fractional position of the strip
+T0_S = 0.013  # a generic start: the window sits at a fractional position of the screen
 
 
 def test_frozen_flow_integer_shift_reproduces_the_window():
-    # The pattern moves by v·Δt: direction 0° moves it towards −x (columns), 90° towards +y
-    # (rows), i.e. direction_deg is where the wind blows from, counter-clockwise from +x with
-    # y up. An integer shift keeps the interpolation phase, so the overlap is identical.
+    # The pattern moves by v·Δt toward the wind direction: 0° toward +x (increasing column),
+    # 90° toward +y (increasing row), 180° toward −x (docs/conventions.md). An integer shift
+    # keeps the interpolation phase, so the overlap is identical.
     flow = _flow(0.0)
     a, b = flow.phase(T0_S, FLOW_PX), flow.phase(T0_S + _dt(3), FLOW_PX)
-    assert np.abs(b[:, :-3] - a[:, 3:]).max() < 1e-5
-    assert np.abs(b[:, 3:] - a[:, :-3]).max() > 1.0  # and not the other way round
+    assert np.abs(b[:, 3:] - a[:, :-3]).max() < 1e-5
+    assert np.abs(b[:, :-3] - a[:, 3:]).max() > 1.0  # and not the other way round
     flow = _flow(90.0)
     a, b = flow.phase(T0_S, FLOW_PX), flow.phase(T0_S + _dt(2), FLOW_PX)
     assert np.abs(b[2:] - a[:-2]).max() < 1e-5
+    flow = _flow(180.0)
+    a, b = flow.phase(T0_S, FLOW_PX), flow.phase(T0_S + _dt(2), FLOW_PX)
+    assert np.abs(b[:, :-2] - a[:, 2:]).max() < 1e-5
+
+
+def test_frozen_flow_diagonal_wind_moves_along_its_direction():
+    # 45°: one step of √2 px moves the pattern by (+1, +1) px; 135°: by (−1, +1). The rotated
+    # window is interpolated everywhere, so the copy is exact only up to the bicubic kernel's
+    # placement on the 1/32-px grid: within 2 % of the one-pixel phase difference.
+    for direction, (dy, dx) in ((45.0, (1, 1)), (135.0, (1, -1))):
+        flow = _flow(direction, seed=4)
+        a, b = flow.phase(T0_S, FLOW_PX), flow.phase(T0_S + _dt(np.sqrt(2)), FLOW_PX)
+        ys, xs = slice(max(dy, 0), FLOW_PX + min(dy, 0)), slice(max(dx, 0), FLOW_PX + min(dx, 0))
+        ya, xa = slice(max(-dy, 0), FLOW_PX + min(-dy, 0)), slice(max(-dx, 0), FLOW_PX + min(-dx, 0))
+        pixel_difference = np.sqrt(((a[:, 1:] - a[:, :-1]) ** 2).mean())
+        assert np.sqrt(((b[ys, xs] - a[ya, xa]) ** 2).mean()) < 0.02 * pixel_difference, direction
+        # ... and not the mirrored move.
+        assert np.sqrt(((b[ya, xa] - a[ys, xs]) ** 2).mean()) > pixel_difference, direction
 
 
 def _shifted(image: np.ndarray, shift_px: float) -> np.ndarray:
     """Independent sub-pixel shift along x: quintic B-spline interpolation (scipy)."""
     from scipy import ndimage
 
-    return ndimage.shift(image.astype(np.float64), (0, -shift_px), order=5, mode="nearest")
+    return ndimage.shift(image.astype(np.float64), (0, shift_px), order=5, mode="nearest")
 
 
 @pytest.mark.parametrize("shift_px", [0.5, 0.25, 1.5])
 def test_frozen_flow_subpixel_shift_reproduces_the_window(shift_px):
     # phase(t + Δt) against phase(t) shifted by v·Δt with an independent interpolator. The two
     # interpolators (OpenCV bicubic, Keys a = −0.75, with 1/32 px position steps; quintic
-    # spline) disagree by ~0.066 rad rms on this rough field (D/r0 = 15, D(1 px)^½ ≈ 0.8 rad),
+    # spline) disagree by ~0.045 rad rms on this rough field (D/r0 = 15, D(1 px)^½ ≈ 0.8 rad),
     # so "reproduces" is asserted as: the commanded shift matches better than shifts 1/4 px off
-    # by at least a factor 2 (measured 0.063 vs 0.165-0.18 rad at 0.5 px), and the residual is
-    # < 15 % of the rms one-pixel phase difference (measured 10 % at 0.5 px, 7 % at 0.25 px).
+    # by at least a factor 2 (measured 0.045 vs 0.19-0.20 rad at 0.5 px), and the residual is
+    # < 15 % of the rms one-pixel phase difference (measured 6 % at 0.5 px).
     flow = _flow(0.0, seed=1)
     a, b = flow.phase(T0_S, FLOW_PX), flow.phase(T0_S + _dt(shift_px), FLOW_PX)
-    inner = (slice(None), slice(4, FLOW_PX - 6))
+    inner = (slice(None), slice(6, FLOW_PX - 4))
 
     def residual(s):
         return np.sqrt(((b - _shifted(a, s))[inner] ** 2).mean())
@@ -389,7 +385,7 @@ def test_frozen_flow_subpixel_shift_preserves_the_psd():
     shifts = np.arange(8) * 3
     p0, p5 = [], []
     for seed in range(40):
-        flow = _flow(0.0, seed=100 + seed, duration_s=_dt(30))
+        flow = _flow(0.0, seed=100 + seed)
         p0 += [flow.phase(_dt(s), FLOW_PX) for s in shifts]
         p5 += [flow.phase(_dt(s + 0.5), FLOW_PX) for s in shifts]
     ratio = _radial_psd(np.array(p5)) / _radial_psd(np.array(p0))
@@ -400,12 +396,12 @@ def test_frozen_flow_subpixel_shift_preserves_the_psd():
 def test_frozen_flow_layers_add_up_to_r0():
     # Two layers of weight 0.5 each (r0_layer = r0 · 0.5^(-3/5)) sum to the Cn² of one layer of
     # r0: the total D(4 px) matches the von Kármán formula. 30 sequences: standard error ≈ 4 %
-    # (measured); the screens' own bias at 4 px is −3 % (test_generator_method_bias...); the
-    # output is a bicubic resampling (window across 64 px): tolerance 12 %.
+    # (measured); the extruded screens are point samples of the von Kármán covariance (no
+    # band-limit bias at 4 px) and the output a bicubic resampling: tolerance 12 %.
     d = []
     for seed in range(30):
-        flow = FrozenFlow(0.1, [Layer(0.5, 5.0, 0.0), Layer(0.5, 10.0, 30.0)], DIAMETER_M, 0.01,
-                          np.random.default_rng(200 + seed), L0_m=25.0, screen_px_across=FLOW_PX)
+        flow = FrozenFlow(0.1, [Layer(0.5, 5.0, 0.0), Layer(0.5, 10.0, 30.0)], DIAMETER_M, 200 + seed, L0_m=25.0,
+                          screen_px_across=FLOW_PX)
         p = flow.phase(0.005, FLOW_PX).astype(np.float64)
         d.append(0.5 * (((p[:, 4:] - p[:, :-4]) ** 2).mean() + ((p[4:] - p[:-4]) ** 2).mean()))
     theory = von_karman_structure_function(4 * FLOW_PIXEL_M, 0.1, 25.0)
@@ -414,10 +410,12 @@ def test_frozen_flow_layers_add_up_to_r0():
 
 def test_frozen_flow_rejects_bad_input():
     with pytest.raises(ValueError):
-        FrozenFlow(0.1, [], DIAMETER_M, 0.1, np.random.default_rng(0))
+        FrozenFlow(0.1, [], DIAMETER_M, 0)
     with pytest.raises(ValueError):
-        FrozenFlow(0.1, [Layer(0.6, 5.0), Layer(0.6, 10.0)], DIAMETER_M, 0.1, np.random.default_rng(0))
-    flow = _flow(duration_s=0.01)
+        FrozenFlow(0.1, [Layer(0.6, 5.0), Layer(0.6, 10.0)], DIAMETER_M, 0)
     with pytest.raises(ValueError):
-        flow.phase(0.02, FLOW_PX)
+        FrozenFlow(0.1, [Layer(1.0, -5.0)], DIAMETER_M, 0)
+    flow = _flow()
+    with pytest.raises(ValueError):
+        flow.phase(-0.01, FLOW_PX)
     assert flow.phase(0.01, 32).shape == (32, 32) and flow.phase(0.0, 32).dtype == np.float32

@@ -30,6 +30,18 @@ def von_karman_structure_function(r_m: np.ndarray, r0_m: float, L0_m: float) -> 
     return 0.17253 * (L0_m / r0_m) ** (5 / 3) * (1.0 - bessel_term)
 
 
+def von_karman_covariance(r_m: np.ndarray, r0_m: float, L0_m: float) -> np.ndarray:
+    """Phase covariance B(r) = D(∞)/2 − D(r)/2 of von Kármán turbulence (rad²), the closed form
+    (L0/r0)^(5/3) · 2^(-5/6) Γ(11/6) π^(-8/3) [24/5 Γ(6/5)]^(5/6) · x^(5/6) K_{5/6}(x), x = 2πr/L0,
+    whose value at r = 0 is σ² = 0.0863 (L0/r0)^(5/3)."""
+    x = 2 * np.pi * np.asarray(r_m, float) / L0_m
+    c = (L0_m / r0_m) ** (5 / 3) * 2 ** (-5 / 6) * gamma(11 / 6) * np.pi ** (-8 / 3) * (24 / 5 * gamma(6 / 5)) ** (5 / 6)
+    with np.errstate(invalid="ignore"):
+        shape = np.where(x > 0, np.maximum(x, 1e-300) ** (5 / 6) * kv(5 / 6, np.maximum(x, 1e-300)),
+                         2 ** (-1 / 6) * gamma(5 / 6))
+    return c * shape
+
+
 def kolmogorov_structure_function(r_m: np.ndarray, r0_m: float) -> np.ndarray:
     """D(r) = 6.88 (r/r0)^(5/3), rad²."""
     return 6.88 * (np.asarray(r_m, float) / r0_m) ** (5 / 3)

@@ -99,7 +99,8 @@ class LoopConfig(_Strict):
     wind_speeds_m_s: Speeds_m_s = Field([5.0, 10.0], min_length=1, max_length=10,
                                         description="frozen-flow layer speeds, m/s (one per layer, 0 to 100 m/s)")
     wind_directions_deg: Angles_deg = Field([0.0, 90.0], min_length=1, max_length=10,
-                                            description="frozen-flow layer directions, deg (one per layer)")
+                                            description="direction each frozen-flow layer's wind blows toward, deg counter-clockwise "
+                                            "from +x (columns) toward +y (rows), one per layer")
     L0_m: Length_m = Field(25.0, gt=0, le=1e4, description="turbulence outer scale, m (0 < L0 <= 10 km)")
     divergence_residual_ratio: float = Field(
         1.5, gt=1, le=100, description="simulated bench: open the loop when the residual rms passes this multiple "

@@ -14,6 +14,7 @@ from benchctl.optics.presets import Preset
 from benchctl.optics.pywfs import PyramidWFS
 from calib.calibration_file import Calibration
 from calib.frames import average_frames, measure_dark, measure_reference
+from calib.im_check import check_interaction_matrix, model_interaction_matrix
 from calib.interaction import push_pull, reconstructor
 from calib.preprocess import Preprocessor
 from calib.registration import CameraToModel, Registration, register_pupils
@@ -94,6 +95,10 @@ def calibrate(bench, plan: CalibrationPlan, source=None, progress=None, log=prin
         if bar is not None:
             bar.close()
     rec = reconstructor(im, plan.method, plan.rcond, plan.tikhonov_alpha)
+    im_check = check_interaction_matrix(im, model_interaction_matrix(model_sensor(plan), modes, valid, plan.amplitude_rad),
+                                        modes.basis)
+    for line in im_check.summary():
+        log(line)
     elapsed = time.perf_counter() - started
     from benchctl import __version__
 
@@ -109,7 +114,8 @@ def calibrate(bench, plan: CalibrationPlan, source=None, progress=None, log=prin
         "method": rec.method, "regularisation": rec.regularisation, "modes_kept": rec.modes_kept,
         "condition_number": rec.condition_number, "n_valid": int(valid.sum()), "signal": "normalized_frame",
         "mode_grid_px": plan.mode_grid_px, "template_modulation_lambda_over_d": plan.template_modulation_lambda_over_d,
-        "dark": dark is not None, "duration_s": elapsed, "plan": {k: v for k, v in asdict(plan).items() if k != "preset"},
+        "dark": dark is not None, "duration_s": elapsed, "im_check": im_check.to_dict(),
+        "plan": {k: v for k, v in asdict(plan).items() if k != "preset"},
     }
     return Calibration(metadata=metadata, reference_camera=ref_cam.astype(np.float32), reference_model=reference_model,
                        valid_mask=valid, interaction_matrix=im, singular_values=rec.singular_values,

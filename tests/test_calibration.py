@@ -137,6 +137,13 @@ def test_calibration_carries_its_geometry_and_round_trips(fine_slm_calibration, 
     assert loaded.reconstructor.shape == (PRESET.n_modes, int(loaded.valid_mask.sum()))
     # R·D = I on the modes kept (all of them at this condition number).
     np.testing.assert_allclose(loaded.reconstructor @ loaded.interaction_matrix, np.eye(PRESET.n_modes), atol=1e-3)
+    # The twin's measured IM against its model (calib/im_check.py): the twin is built as the
+    # model is oriented, so no orientation error, and every mode correlates (measured: median
+    # 0.98, lowest 0.97 on the default bench; the camera resampling and the finer SLM grid are
+    # what keeps it below 1).
+    check = meta["im_check"]
+    assert check["orientation_error"] is None and check["best_orientation"] == "as modelled"
+    assert check["median_correlation"] > 0.95 and min(check["correlation"]) > 0.9
 
 
 def test_a_calibration_from_another_preset_is_refused(fine_slm_calibration):

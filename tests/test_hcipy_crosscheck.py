@@ -107,6 +107,33 @@ def test_same_circular_stop_gives_the_same_frames():
         assert np.linalg.norm(_circular_stop_fft(phase) - reference) / np.linalg.norm(reference) < 1e-6
 
 
+def test_our_image_of_phi_is_hcipys_image_of_minus_phi_rotated_by_180_degrees():
+    # The convention map itself (docs/conventions.md), on HCIPy's raw output: E = A·exp(iφ) in
+    # both codes, HCIPy's frame as it comes (no flip). Same circular focal stop on our side, so
+    # the codes must agree to rounding for the right map (measured 2e-14 relative L2) and be
+    # far apart for every other of the four sign/180° combinations (measured 0.36 for HCIPy(φ),
+    # 1.25 for R180[HCIPy(φ)], 1.28 for HCIPy(−φ)): a phase of about a radian with no
+    # symmetry (tip + astigmatism + coma) tells them apart.
+    pupil_grid, optics = _hcipy_optics()
+    amplitude = circular_pupil(N).ravel().astype(float)
+    y, x = pixel_coordinates(N)
+    phase = 1.5 * x + 1.0 * x * y + 0.8 * (3 * (x**2 + y**2) - 2) * y
+
+    def raw(p):
+        wf = hcipy.Wavefront(hcipy.Field(amplitude * np.exp(1j * p.ravel()), pupil_grid), 1.0)
+        wf.total_power = 1.0
+        return np.asarray(optics.forward(wf).power.shaped)
+
+    mine = _circular_stop_fft(phase)
+
+    def distance(frame):
+        return np.linalg.norm(mine - frame) / np.linalg.norm(mine)
+
+    assert distance(raw(-phase)[::-1, ::-1]) < 1e-6
+    for other in (raw(phase), raw(phase)[::-1, ::-1], raw(-phase)):
+        assert distance(other) > 0.2
+
+
 # -- flat wavefront ---------------------------------------------------------------------------------
 
 def test_flat_wavefront_subpupil_fluxes_agree():

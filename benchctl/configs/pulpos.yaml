@@ -66,7 +66,7 @@ loop:
   frames: 400                  # covers the paper's integrated PSF, frames 100 to 300
   rate_hz: 10Hz                # the bench loop rate in the paper
   wind_speeds_m_s: [5, 10]     # two frozen-flow layers written on the SLM
-  wind_directions_deg: [0, 90] # one direction per layer
+  wind_directions_deg: [0, 90] # where each layer blows toward: 0 = +x (columns), 90 = +y (rows)
   L0_m: 25m                    # outer scale of the von Karman turbulence
   divergence_residual_ratio: 1.5 # sim: open the loop, SLM flat, when the residual passes 1.5x the turbulence of that frame
   divergence_command_rad: 50   # command norm past which the same happens

@@ -4,6 +4,7 @@ loop's rate and per-stage latency with and without recording.
     python benchmarks/closed_loop.py                 # paper table (1000 frames) + timings
     python benchmarks/closed_loop.py --frames 300    # shorter sequences
     python benchmarks/closed_loop.py --timings-only  # loop rate and latency only
+    python benchmarks/closed_loop.py --error-budget  # the error budget (parts: --budget-parts)
 
 Paper comparison (Weinberger et al. 2024, sec. 4): two frozen-flow layers at 5 and 10 m/s
 sampled at 250 Hz, D/r0 = 15 and 150 (r0 = 10 cm and 1 cm at 550 nm, D = 1.5 m), PyWFS
@@ -22,6 +23,21 @@ rate (frames / wall time, past the first 50), the recording cost of each pair (1
 rate off; the median pair is reported, so a neighbour's load on this shared VM hits both
 runs of a pair alike), p50/p99 of each stage's time per frame from the loop's own telemetry,
 and the writer process's CPU time per frame. JSON: benchmarks/results/closed_loop.json.
+
+Error budget (--error-budget; JSON: benchmarks/results/error_budget.json): at D/r0 = 7.5, 15,
+25 and 150, runs of --budget-frames frames (default 400, closed at frame 100; means over the
+closed frames), the sim config's leak, each term the quadrature difference of two runs' mean
+residuals (σ_term² = σ_run² − σ_reference²):
+  fitting     the truth reconstructor (the 209-mode projection of the true residual at the WFS
+              frame's time, through the same delay, controller and SLM) on frozen turbulence;
+  servo-lag   truth with the paper's wind (5 and 10 m/s, one 250 Hz step per loop frame), gain
+              0.5 and 0.3, sim latency 0 and 1 frame, against the frozen run;
+  noise       linear at 5 λ/D (the best linear baseline) at SNR 9.04 / 1.41 / 0.57 against the
+              same noiseless (the truth reconstructor reads no frame: noise cannot reach it);
+  estimation  linear at 0 / 3 / 5 / 12 λ/D, noiseless, against truth at the same wind and gain;
+  bench       truth at gain 0.3 at r0 = 6 / 10 / 20 cm, SR of the PSF integrated over frames
+              100-300, beside the paper's bench figures (GCViT: 0.28 / 0.56 / 0.77), with the
+              wind advanced by 1, 0.5, 0.25 and 0.1 of a 250 Hz step per loop frame.
 """
 
 from __future__ import annotations
@@ -45,14 +61,15 @@ SNRS = (9.04, 1.41, 0.57)
 STAGES = ("grab", "preprocess", "estimate", "control", "slm_write", "science", "record")
 
 
-def _config(folder: Path, preset: str = "compact", modulation: float = 0.0) -> Path:
+def _config(folder: Path, preset: str = "compact", modulation: float = 0.0, latency_frames: int = 0) -> Path:
     import yaml
     from importlib.resources import files
 
     config = yaml.safe_load((files("benchctl") / "configs" / "sim.yaml").read_text())
     config["preset"] = preset
     config["simulation"]["modulation_lambda_over_d"] = modulation
-    path = folder / f"sim-{preset}-mod{modulation:g}.yaml"
+    config["simulation"]["latency_frames"] = latency_frames
+    path = folder / f"sim-{preset}-mod{modulation:g}-lat{latency_frames}.yaml"
     path.write_text(yaml.safe_dump(config))
     return path
 
@@ -110,6 +127,148 @@ def timing_case(folder: Path, preset: str, record: bool, frames: int) -> dict:
     return row
 
 
+# -- error budget -----------------------------------------------------------------------------
+
+BUDGET_D_OVER_R0 = (7.5, 15, 25, 150)
+BUDGET_PARTS = ("fitting", "servo", "noise", "estimation", "bench")
+# The paper's bench (sec. 5): GCViT, gain 0.3, SR of the PSF integrated over frames 100-300.
+PAPER_BENCH_SR = {0.20: 0.77, 0.10: 0.56, 0.06: 0.28}
+NOISE_MODULATION = 5.0  # the best linear baseline: the loop closes where noise is added to it
+WIND_SCALES = (1.0, 0.5, 0.25, 0.1)  # bench part: the paper's wind advanced by this many 250 Hz steps a frame
+BUDGET_CLOSE_AT = 100
+
+
+def budget_case(folder: Path, d_over_r0: float, reconstructor: str, frames: int, *, gain: float = 0.5,
+                latency_frames: int = 0, modulation: float = 0.0, snr: float | None = None,
+                wind_scale: float = 1.0) -> dict:
+    """One closed-loop run for the error budget; wind_scale 0 is frozen turbulence."""
+    import numpy as np
+
+    from benchctl.closed_loop_session import LoopRequest, run_session
+
+    wind = [5.0 * wind_scale, 10.0 * wind_scale] if wind_scale else [0.0]
+    request = LoopRequest(r0_550_m=D_M / d_over_r0, config=_config(folder, modulation=modulation,
+                                                                   latency_frames=latency_frames),
+                          reconstructor=reconstructor, frames=frames, close_at=BUDGET_CLOSE_AT, gain=gain, snr=snr,
+                          wind_m_s=wind, record=False)
+    outcome = run_session(request, log=lambda *a: None)
+    r = outcome.result
+    closed = slice(BUDGET_CLOSE_AT, r.frames_run)
+    ran = r.frames_run > BUDGET_CLOSE_AT
+    return {"d_over_r0": d_over_r0, "reconstructor": reconstructor, "gain": gain, "latency_frames": latency_frames,
+            "modulation": modulation, "snr": snr, "wind_scale": wind_scale, "frames_run": r.frames_run,
+            "state": r.state, "strehl_mean": float(np.mean(r.strehl[closed])) if ran else None,
+            "residual_nm_mean": float(np.mean(r.residual_nm[closed])) if ran else None,
+            "strehl_integrated": outcome.summary.get("strehl_integrated"),
+            "fitting_nm": r.fitting_residual_nm, "open_loop_nm": r.open_loop_residual_nm}
+
+
+def budget_cases(parts: tuple[str, ...], d_values: tuple[float, ...]) -> list[dict]:
+    """The runs each part needs, as keyword sets for ``budget_case`` (shared runs listed once)."""
+    cases = []
+    for d in d_values:
+        if {"fitting", "servo"} & set(parts):
+            cases.append(dict(d_over_r0=d, reconstructor="truth", wind_scale=0.0))
+        if {"servo", "estimation"} & set(parts):
+            cases += [dict(d_over_r0=d, reconstructor="truth", gain=g, latency_frames=lat)
+                      for g in (0.5, 0.3) for lat in (0, 1)]
+        if {"noise", "estimation"} & set(parts):
+            cases += [dict(d_over_r0=d, reconstructor="linear", modulation=m) for m in MODULATIONS]
+        if "noise" in parts:
+            cases += [dict(d_over_r0=d, reconstructor="linear", modulation=NOISE_MODULATION, snr=s) for s in SNRS]
+    if "bench" in parts:
+        cases += [dict(d_over_r0=D_M / r0, reconstructor="truth", gain=0.3, wind_scale=w)
+                  for r0 in PAPER_BENCH_SR for w in WIND_SCALES]
+    unique = []
+    for case in cases:
+        if case not in unique:
+            unique.append(case)
+    return unique
+
+
+def _find(rows: list[dict], **keys) -> dict | None:
+    defaults = {"gain": 0.5, "latency_frames": 0, "modulation": 0.0, "snr": None, "wind_scale": 1.0}
+    want = {**defaults, **keys}
+    for row in rows:
+        if all(row[k] == v for k, v in want.items()):
+            return row
+    return None
+
+
+def _quadrature(total: dict | None, reference: dict | None) -> float | None:
+    """sqrt(σ_total² − σ_reference²) of two runs' mean residuals: the term the first adds."""
+    if total is None or reference is None or total["residual_nm_mean"] is None or reference["residual_nm_mean"] is None:
+        return None
+    return max(total["residual_nm_mean"] ** 2 - reference["residual_nm_mean"] ** 2, 0.0) ** 0.5
+
+
+def budget_terms(rows: list[dict], d_values: tuple[float, ...]) -> list[dict]:
+    """Per D/r0: each term in nm (added in quadrature to the run it is measured against) and the
+    mean SR of the run that carries it; '(d)' marks a run the divergence safety opened."""
+    out = []
+    for d in d_values:
+        frozen = _find(rows, d_over_r0=d, reconstructor="truth", wind_scale=0.0)
+        truth = _find(rows, d_over_r0=d, reconstructor="truth")
+        noiseless = _find(rows, d_over_r0=d, reconstructor="linear", modulation=NOISE_MODULATION)
+        terms = []
+        if frozen:
+            terms.append(("fitting (truth, frozen)", frozen["residual_nm_mean"], frozen))
+        for g in (0.5, 0.3):
+            for lat in (0, 1):
+                run = _find(rows, d_over_r0=d, reconstructor="truth", gain=g, latency_frames=lat)
+                if run:
+                    terms.append((f"servo-lag (truth, gain {g}, latency {lat})", _quadrature(run, frozen), run))
+        for snr in SNRS:
+            run = _find(rows, d_over_r0=d, reconstructor="linear", modulation=NOISE_MODULATION, snr=snr)
+            if run:
+                terms.append((f"noise (linear {NOISE_MODULATION:g} λ/D, SNR {snr})", _quadrature(run, noiseless), run))
+        for m in MODULATIONS:
+            run = _find(rows, d_over_r0=d, reconstructor="linear", modulation=m)
+            if run and truth:
+                terms.append((f"estimation (linear {m:g} λ/D vs truth)", _quadrature(run, truth), run))
+        for name, nm, run in terms:
+            out.append({"d_over_r0": d, "term": name, "term_nm": nm, "run_residual_nm": run["residual_nm_mean"],
+                        "run_strehl": run["strehl_mean"], "state": run["state"]})
+    return out
+
+
+def bench_comparison(rows: list[dict]) -> list[dict]:
+    out = []
+    for r0, paper in PAPER_BENCH_SR.items():
+        row = {"r0_cm": r0 * 100, "d_over_r0": D_M / r0, "paper_gcvit_sr": paper}
+        for w in WIND_SCALES:
+            run = _find(rows, d_over_r0=D_M / r0, reconstructor="truth", gain=0.3, wind_scale=w)
+            row[f"truth_sr_x{w:g}"] = run["strehl_integrated"] if run else None
+        out.append(row)
+    return out
+
+
+def run_error_budget(work: Path, parts: tuple[str, ...], d_values: tuple[float, ...], frames: int, machine: dict,
+                     args) -> None:
+    cases = budget_cases(parts, d_values)
+    rows = []
+    start = time.perf_counter()
+    for n, case in enumerate(cases, 1):
+        rows.append(budget_case(work, frames=frames, **case))
+        r = rows[-1]
+        print(f"  [{n}/{len(cases)}] {case}: residual {r['residual_nm_mean']} nm, SR {r['strehl_mean']}, {r['state']} "
+              f"({time.perf_counter() - start:.0f} s)", flush=True)
+    terms = budget_terms(rows, d_values)
+    print(f"\nError budget ({frames} frames, closed at {BUDGET_CLOSE_AT}, means over the closed frames; "
+          "each term added in quadrature to the run it is compared with)\n")
+    print(format_table(terms, [("d_over_r0", "D/r0"), ("term", "term"), ("term_nm", "term nm"),
+                               ("run_residual_nm", "run residual nm"), ("run_strehl", "run SR"), ("state", "state")]))
+    bench = bench_comparison(rows) if "bench" in parts else []
+    if bench:
+        print("\nThe paper's bench (GCViT, gain 0.3, PSF integrated over frames 100-300) beside the truth "
+              "reconstructor's ceiling (gain 0.3, same integration), the wind advanced by × 250 Hz steps a frame\n")
+        print(format_table(bench, [("r0_cm", "r0 cm"), ("d_over_r0", "D/r0"), ("paper_gcvit_sr", "paper GCViT SR")]
+                           + [(f"truth_sr_x{w:g}", f"truth ×{w:g}") for w in WIND_SCALES]))
+    path = write_json(RESULTS_DIR / "error_budget.json", "error_budget", {"runs": rows, "terms": terms, "bench": bench},
+                      vars(args), machine=machine)
+    print(f"wrote {path}")
+
+
 def plot(rows: list[dict], path: Path) -> None:
     import matplotlib
 
@@ -143,12 +302,29 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=1000, help="frames per paper-comparison run (default 1000)")
     parser.add_argument("--timing-frames", type=int, default=800, help="frames per timing run (default 800)")
     parser.add_argument("--timings-only", action="store_true", help="skip the paper comparison")
+    parser.add_argument("--error-budget", action="store_true",
+                        help="run the error budget only (fitting, servo-lag, noise, estimation, the paper's bench)")
+    parser.add_argument("--budget-parts", default=",".join(BUDGET_PARTS),
+                        help=f"comma-separated parts of the error budget (default: all: {','.join(BUDGET_PARTS)})")
+    parser.add_argument("--budget-d-over-r0", default=",".join(f"{d:g}" for d in BUDGET_D_OVER_R0),
+                        help="comma-separated D/r0 of the error budget (default 7.5,15,25,150)")
+    parser.add_argument("--budget-frames", type=int, default=400,
+                        help="frames per error-budget run, closed at 100 (default 400: frames 100-300 hold the "
+                             "paper's integration window)")
     parser.add_argument("--timing-repeats", type=int, default=5,
                         help="recording off/on pairs per preset; the median run and pair are kept (default 5)")
     args = parser.parse_args()
     machine = machine_description()
     work = Path(tempfile.mkdtemp(prefix="benchctl-bench-"))
     os.chdir(work)  # calibrations and recordings go under this run's own benchctl-data/
+    if args.error_budget:
+        parts = tuple(p.strip() for p in args.budget_parts.split(",") if p.strip())
+        unknown = set(parts) - set(BUDGET_PARTS)
+        if unknown:
+            parser.error(f"unknown --budget-parts {', '.join(sorted(unknown))}; choose from {', '.join(BUDGET_PARTS)}")
+        d_values = tuple(float(d) for d in args.budget_d_over_r0.split(","))
+        run_error_budget(work, parts, d_values, args.budget_frames, machine, args)
+        return
     paper_rows: list[dict] = []
     if not args.timings_only:
         cases = [(d, m, s) for d in D_OVER_R0 for m in MODULATIONS for s in SNRS]

@@ -307,17 +307,18 @@ T0_S = 0.013  # a generic start: the window sits at a fractional position of the
 def test_frozen_flow_integer_shift_reproduces_the_window():
     # The pattern moves by v·Δt toward the wind direction: 0° toward +x (increasing column),
     # 90° toward +y (increasing row), 180° toward −x (docs/conventions.md). An integer shift
-    # keeps the interpolation phase, so the overlap is identical.
+    # keeps the interpolation phase, so the overlap is identical up to float32 rounding of
+    # phases near 50 rad (one ulp = 4e-6 rad): asserted to 1e-4 rad.
     flow = _flow(0.0)
     a, b = flow.phase(T0_S, FLOW_PX), flow.phase(T0_S + _dt(3), FLOW_PX)
-    assert np.abs(b[:, 3:] - a[:, :-3]).max() < 1e-5
+    assert np.abs(b[:, 3:] - a[:, :-3]).max() < 1e-4
     assert np.abs(b[:, :-3] - a[:, 3:]).max() > 1.0  # and not the other way round
     flow = _flow(90.0)
     a, b = flow.phase(T0_S, FLOW_PX), flow.phase(T0_S + _dt(2), FLOW_PX)
-    assert np.abs(b[2:] - a[:-2]).max() < 1e-5
+    assert np.abs(b[2:] - a[:-2]).max() < 1e-4
     flow = _flow(180.0)
     a, b = flow.phase(T0_S, FLOW_PX), flow.phase(T0_S + _dt(2), FLOW_PX)
-    assert np.abs(b[:, :-2] - a[:, 2:]).max() < 1e-5
+    assert np.abs(b[:, :-2] - a[:, 2:]).max() < 1e-4
 
 
 def test_frozen_flow_diagonal_wind_moves_along_its_direction():

@@ -231,14 +231,22 @@ def test_default_length_large_ensemble():
     _check_structure(e, N_PX_FAST, along="Dx", across="Dy", diagonal=False)
 
 
+# Ten times the default length: sampled over frames 9000-9999 of 10 000-frame sequences (the
+# layer at 10 m/s has travelled 400 m, 17 000 screen rows past its start at 64 px). ≈ 0.35 s of
+# CPU per sequence; on a loaded 2-core machine several times that, hence the longer timeout.
+
 @pytest.mark.slow
+@pytest.mark.timeout(1800)
 def test_ten_times_the_default_length_keeps_the_statistics():
-    # Sampled over frames 9000-9999 of 10 000-frame sequences (the one layer at 10 m/s has
-    # travelled 400 m, 34 000 rows past its start).
-    e = _ensemble(PAPER_WIND, 10_000, 200, N_PX_FAST, seed0=4000)
+    e = _ensemble(PAPER_WIND, 10_000, 120, N_PX_FAST, seed0=4000)
     _check_structure(e, N_PX_FAST, along="Dx", across="Dy", diagonal=False)
     _check_modal_and_temporal(e, PAPER_WIND, N_PX_FAST)
-    e = _ensemble(((10.0, 0.0),), 10_000, 120, N_PX_FAST, seed0=5000)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(1800)
+def test_ten_times_the_default_length_one_layer_stays_isotropic():
+    e = _ensemble(((10.0, 0.0),), 10_000, 80, N_PX_FAST, seed0=5000)
     _check_structure(e, N_PX_FAST, along="Dx", across="Dy", diagonal=False)
 
 

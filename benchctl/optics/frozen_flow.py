@@ -100,12 +100,14 @@ def _extrusion(width_px: int, pixel_m: float, L0_m: float, n_rows: int):
         w, v = np.linalg.eigh((conditional + conditional.T) / 2)
     b = v * np.sqrt(np.clip(w, 0.0, None))
     offsets = np.concatenate([-d * width_px + cols for d, cols in stencil]) if stencil else np.zeros(0, int)
-    return offsets.astype(np.intp), a, b
+    # float32 halves the per-row cost; the screen's ~40 rad of large-scale phase keeps 4 µrad
+    # resolution, and the extrusion is contracting, so rounding does not accumulate.
+    return offsets.astype(np.intp), a.astype(np.float32), b.astype(np.float32)
 
 
 class ExtrudedScreen:
     """One layer's infinite screen: ``rows(first, last)`` gives rows first … last (inclusive),
-    (n, width_px) rad float64, making new rows as needed. Row n is n pixels upwind of row 0.
+    (n, width_px) rad float32, making new rows as needed. Row n is n pixels upwind of row 0.
 
     Deterministic from ``seed``; rows older than the stencil depth are dropped, and asking for
     them starts the screen again from its seed (same rows, made again).
@@ -119,7 +121,7 @@ class ExtrudedScreen:
 
     def _restart(self) -> None:
         self._rng = np.random.default_rng(self._seed)
-        self._buffer = np.empty((2 * self._keep + 64 * BLOCK_ROWS, self.width_px))
+        self._buffer = np.empty((2 * self._keep + 64 * BLOCK_ROWS, self.width_px), np.float32)
         self._base, self._made = 0, 0  # buffer row 0 holds screen row _base; rows < _made exist
         self._matrices, self._n_rows = None, -1
 
@@ -147,7 +149,7 @@ class ExtrudedScreen:
             self._n_rows = n_rows
         offsets, a, b = self._matrices
         z = self._buffer.reshape(-1)[pos * self.width_px + offsets]
-        block = a @ z + self._scale * (b @ self._rng.standard_normal(b.shape[1]))
+        block = a @ z + self._scale * (b @ self._rng.standard_normal(b.shape[1], np.float32))
         self._buffer[pos:pos + BLOCK_ROWS] = block.reshape(BLOCK_ROWS, self.width_px)
         self._made += BLOCK_ROWS
 
@@ -160,7 +162,7 @@ class FrozenFlow:
     ``screen_pixel_m = diameter_m / screen_px_across`` and resampled to the requested output
     grid by ``phase(t_s, n_px)``. ``seed`` (int or SeedSequence) fixes every layer's screen.
     Cost per call: one warp per layer plus the rows the wind brought in; memory per layer
-    ≈ (2·STENCIL_DEPTH_PX) × width × 8 bytes, whatever the duration.
+    ≈ (2·STENCIL_DEPTH_PX) × width × 4 bytes, whatever the duration.
     """
 
     def __init__(self, r0_m: float, layers: list[Layer], diameter_m: float, seed: int | np.random.SeedSequence,
@@ -206,6 +208,6 @@ class FrozenFlow:
             a = k * np.array([[-s, c], [-c, -s]])  # (column, row) of ``rows`` per output (x, y)
             offset = np.array([(screen.width_px - 1) / 2, row0]) - a @ np.array([centre, centre])
             matrix = np.hstack([a, offset[:, None]])
-            out += cv2.warpAffine(rows.astype(np.float32), matrix, (n_px, n_px), flags=cv2.INTER_CUBIC | cv2.WARP_INVERSE_MAP,
+            out += cv2.warpAffine(rows, matrix, (n_px, n_px), flags=cv2.INTER_CUBIC | cv2.WARP_INVERSE_MAP,
                                   borderMode=cv2.BORDER_REFLECT)
         return out

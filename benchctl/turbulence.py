@@ -7,6 +7,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
+
 from benchctl.optics.frozen_flow import FrozenFlow, Layer
 from benchctl.optics.phasescreen import r0_at_wavelength
 
@@ -47,10 +49,16 @@ class TurbulenceSequence:
             raise ValueError(f"{len(spec.wind_speeds_m_s)} wind speeds but {len(spec.wind_directions_deg)} directions")
         dirs = spec.wind_directions_deg * (len(spec.wind_speeds_m_s) if len(spec.wind_directions_deg) == 1 else 1)
         weight = 1.0 / len(spec.wind_speeds_m_s)
-        layers = [Layer(weight, v, d) for v, d in zip(spec.wind_speeds_m_s, dirs)]
+        layers = [Layer(weight, v, d) for v, d in zip(spec.wind_speeds_m_s, dirs, strict=True)]
         self.spec = spec
-        self._flow = FrozenFlow(r0_at_wavelength(spec.r0_550_m, spec.wavelength_m), layers, spec.diameter_m,
-                                spec.seed, spec.L0_m, spec.screen_px_across)
+        self._flow = FrozenFlow(
+            r0_at_wavelength(spec.r0_550_m, spec.wavelength_m),
+            layers,
+            spec.diameter_m,
+            spec.seed,
+            spec.L0_m,
+            spec.screen_px_across,
+        )
 
     def phase(self, frame: int, n_px: int) -> np.ndarray:
         if frame < 0:

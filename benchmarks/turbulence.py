@@ -30,7 +30,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from _common import RESULTS_DIR, format_table, machine_description, write_json  # noqa: E402
+from _common import RESULTS_DIR, format_table, machine_description, write_json
 
 N_PX, R0_M, D_M = 128, 0.10, 1.5
 PAPER_WIND = ((5.0, 0.0), (10.0, 90.0))
@@ -40,8 +40,18 @@ OBLIQUE_WIND = ((10.0, 30.0),)
 def _sequence(wind, frames: int, seed: int = 0):
     from benchctl.turbulence import TurbulenceSequence, TurbulenceSpec
 
-    return TurbulenceSequence(TurbulenceSpec(R0_M, 550e-9, D_M, tuple(v for v, _ in wind), tuple(d for _, d in wind),
-                                             frames=frames, seed=seed, screen_px_across=N_PX))
+    return TurbulenceSequence(
+        TurbulenceSpec(
+            R0_M,
+            550e-9,
+            D_M,
+            tuple(v for v, _ in wind),
+            tuple(d for _, d in wind),
+            frames=frames,
+            seed=seed,
+            screen_px_across=N_PX,
+        )
+    )
 
 
 def time_ours(wind, frames: int) -> dict:
@@ -54,9 +64,13 @@ def time_ours(wind, frames: int) -> dict:
     c0, w0 = time.process_time(), time.perf_counter()
     for k in range(1100, 1100 + frames):
         seq.phase(k, N_PX)
-    return {"code": "benchctl", "wind": _label(wind), "first_frame_s": init_s,
-            "cpu_ms_per_frame": 1e3 * (time.process_time() - c0) / frames,
-            "wall_ms_per_frame": 1e3 * (time.perf_counter() - w0) / frames}
+    return {
+        "code": "benchctl",
+        "wind": _label(wind),
+        "first_frame_s": init_s,
+        "cpu_ms_per_frame": 1e3 * (time.process_time() - c0) / frames,
+        "wall_ms_per_frame": 1e3 * (time.perf_counter() - w0) / frames,
+    }
 
 
 def time_hcipy(wind, frames: int, interpolation: bool) -> dict | None:
@@ -71,8 +85,11 @@ def time_hcipy(wind, frames: int, interpolation: bool) -> dict | None:
     t0 = time.perf_counter()
     for v, direction in wind:
         velocity = v * np.array([np.cos(np.deg2rad(direction)), np.sin(np.deg2rad(direction))])
-        layers.append(hcipy.InfiniteAtmosphericLayer(grid, cn2 / len(wind), 25.0, velocity, use_interpolation=interpolation,
-                                                     seed=1))
+        layers.append(
+            hcipy.InfiniteAtmosphericLayer(
+                grid, cn2 / len(wind), 25.0, velocity, use_interpolation=interpolation, seed=1
+            )
+        )
     init_s = time.perf_counter() - t0
     for k in range(200):  # warm up
         for layer in layers:
@@ -84,10 +101,13 @@ def time_hcipy(wind, frames: int, interpolation: bool) -> dict | None:
         for layer in layers:
             layer.evolve_until(k / 250)
             total = total + layer.phase_for(550e-9)
-    return {"code": f"HCIPy {hcipy.__version__}" + (" (order-5 shift)" if interpolation else " (whole px)"),
-            "wind": _label(wind), "first_frame_s": init_s,
-            "cpu_ms_per_frame": 1e3 * (time.process_time() - c0) / frames,
-            "wall_ms_per_frame": 1e3 * (time.perf_counter() - w0) / frames}
+    return {
+        "code": f"HCIPy {hcipy.__version__}" + (" (order-5 shift)" if interpolation else " (whole px)"),
+        "wind": _label(wind),
+        "first_frame_s": init_s,
+        "cpu_ms_per_frame": 1e3 * (time.process_time() - c0) / frames,
+        "wall_ms_per_frame": 1e3 * (time.perf_counter() - w0) / frames,
+    }
 
 
 def memory(frames: int) -> dict:
@@ -100,8 +120,12 @@ def memory(frames: int) -> dict:
     _, peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
     buffers = sum(screen._buffer.nbytes for *_, screen in seq._flow._screens)
-    return {"frames": frames, "traced_peak_mib": peak / 2**20, "screen_buffers_mib": buffers / 2**20,
-            "cpu_s": time.process_time() - c0}
+    return {
+        "frames": frames,
+        "traced_peak_mib": peak / 2**20,
+        "screen_buffers_mib": buffers / 2**20,
+        "cpu_s": time.process_time() - c0,
+    }
 
 
 def _label(wind) -> str:
@@ -123,16 +147,46 @@ def main() -> None:
         row = time_hcipy(PAPER_WIND, max(100, args.frames // 5), interpolation)
         if row is not None:
             timings.append(row)
-    print(format_table(timings, [("code", "code"), ("wind", "wind"), ("first_frame_s", "first frame s"),
-                                 ("cpu_ms_per_frame", "CPU ms/frame"), ("wall_ms_per_frame", "wall ms/frame")]))
+    print(
+        format_table(
+            timings,
+            [
+                ("code", "code"),
+                ("wind", "wind"),
+                ("first_frame_s", "first frame s"),
+                ("cpu_ms_per_frame", "CPU ms/frame"),
+                ("wall_ms_per_frame", "wall ms/frame"),
+            ],
+        )
+    )
     lengths = (1000, 10_000) if args.quick else (1000, 10_000, 100_000)
     mem = [memory(n) for n in lengths]
     print()
-    print(format_table(mem, [("frames", "frames"), ("traced_peak_mib", "traced peak MiB"),
-                             ("screen_buffers_mib", "screen buffers MiB"), ("cpu_s", "CPU s")]))
-    path = write_json(RESULTS_DIR / "turbulence.json", "turbulence", {"timings": timings, "memory": mem},
-                      settings={"n_px": N_PX, "r0_m": R0_M, "diameter_m": D_M, "L0_m": 25.0, "rate_hz": 250.0,
-                                "timing_frames": args.frames}, machine=machine)
+    print(
+        format_table(
+            mem,
+            [
+                ("frames", "frames"),
+                ("traced_peak_mib", "traced peak MiB"),
+                ("screen_buffers_mib", "screen buffers MiB"),
+                ("cpu_s", "CPU s"),
+            ],
+        )
+    )
+    path = write_json(
+        RESULTS_DIR / "turbulence.json",
+        "turbulence",
+        {"timings": timings, "memory": mem},
+        settings={
+            "n_px": N_PX,
+            "r0_m": R0_M,
+            "diameter_m": D_M,
+            "L0_m": 25.0,
+            "rate_hz": 250.0,
+            "timing_frames": args.frames,
+        },
+        machine=machine,
+    )
     print(f"\nwrote {path}")
 
 

@@ -68,27 +68,40 @@ class IMCheck:
 
     def summary(self) -> list[str]:
         worst = np.argsort(self.correlation)[:3]
-        lines = [f"interaction matrix vs the twin's model: correlation median {self.median:.3f}, "
-                 f"lowest {', '.join(f'j={self.j[i]} {self.correlation[i]:.2f}' for i in worst)}"]
+        lines = [
+            f"interaction matrix vs the twin's model: correlation median {self.median:.3f}, "
+            f"lowest {', '.join(f'j={self.j[i]} {self.correlation[i]:.2f}' for i in worst)}"
+        ]
         low = self.j[self.correlation < MIN_MATCH]
         if len(low):
-            lines.append(f"  {len(low)} mode(s) correlate below {MIN_MATCH}: j = {', '.join(map(str, low[:12]))}"
-                         + (" …" if len(low) > 12 else ""))
+            lines.append(
+                f"  {len(low)} mode(s) correlate below {MIN_MATCH}: j = {', '.join(map(str, low[:12]))}"
+                + (" …" if len(low) > 12 else "")
+            )
         error = self.orientation_error
         if error is not None:
-            lines.append(f"  WARNING: the measurement matches the model {error} (mean correlation "
-                         f"{self.best_score:.3f} against {self.scores['as modelled']:.3f} as modelled): the SLM or the "
-                         "camera is mounted differently from the model; fix the bench config or the optics "
-                         "before training or using a network on this bench")
+            lines.append(
+                f"  WARNING: the measurement matches the model {error} (mean correlation "
+                f"{self.best_score:.3f} against {self.scores['as modelled']:.3f} as modelled): the SLM or the "
+                "camera is mounted differently from the model; fix the bench config or the optics "
+                "before training or using a network on this bench"
+            )
         elif self.best_score < MIN_MATCH:
-            lines.append(f"  WARNING: no orientation explains the measurement (best: {self.best}, mean "
-                         f"correlation {self.best_score:.3f}); check the registration and the SLM pupil")
+            lines.append(
+                f"  WARNING: no orientation explains the measurement (best: {self.best}, mean "
+                f"correlation {self.best_score:.3f}); check the registration and the SLM pupil"
+            )
         return lines
 
     def to_dict(self) -> dict:
-        return {"median_correlation": self.median, "correlation": [float(c) for c in self.correlation],
-                "best_orientation": self.best, "best_orientation_score": self.best_score,
-                "orientation_error": self.orientation_error, "orientation_scores": self.scores}
+        return {
+            "median_correlation": self.median,
+            "correlation": [float(c) for c in self.correlation],
+            "best_orientation": self.best,
+            "best_orientation_score": self.best_score,
+            "orientation_error": self.orientation_error,
+            "orientation_scores": self.scores,
+        }
 
 
 def model_interaction_matrix(sensor, modes, valid: np.ndarray, amplitude_rad: float) -> np.ndarray:

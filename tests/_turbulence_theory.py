@@ -19,7 +19,7 @@ def noll_residuals(j_max: int, L0_over_D: float) -> np.ndarray:
     x_min, x_max = 1e-8, 400.0
     x = np.concatenate([np.logspace(np.log10(x_min), 0, 4000, endpoint=False), np.arange(1.0, x_max, 0.005)])
     f = x / np.pi  # D = 1, r0 = 1
-    psd = 0.023 * (f**2 + L0_over_D ** -2.0) ** (-11 / 6)
+    psd = 0.023 * (f**2 + L0_over_D**-2.0) ** (-11 / 6)
     jacobian = 2 * f  # d²f = 2π f df with df = dx/π
     airy = 2 * special.j1(x) / x
     piston_removed = np.where(x < 1e-2, x**2 / 4 - 5 * x**4 / 192, 1 - airy**2)
@@ -29,7 +29,9 @@ def noll_residuals(j_max: int, L0_over_D: float) -> np.ndarray:
     deltas = [integrate.trapezoid(psd * piston_removed * jacobian, x) + below + above]
     for j in range(2, j_max + 1):
         n = noll_to_nm(j)[0]
-        deltas.append(deltas[-1] - integrate.trapezoid(psd * (n + 1) * (2 * special.jv(n + 1, x) / x) ** 2 * jacobian, x))
+        deltas.append(
+            deltas[-1] - integrate.trapezoid(psd * (n + 1) * (2 * special.jv(n + 1, x) / x) ** 2 * jacobian, x)
+        )
     return np.array(deltas)
 
 

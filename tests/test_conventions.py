@@ -63,8 +63,12 @@ def test_each_subpupil_shows_the_pupil_upright(wfs):
     frame = wfs.forward_field(amplitude.astype(np.complex64))
     for rows, cols in wfs.subpupil_slices():
         image = frame[rows, cols]
-        quadrants = {"-y+x": image[:N // 2, N // 2:], "-y-x": image[:N // 2, :N // 2],
-                     "+y+x": image[N // 2:, N // 2:], "+y-x": image[N // 2:, :N // 2]}
+        quadrants = {
+            "-y+x": image[: N // 2, N // 2 :],
+            "-y-x": image[: N // 2, : N // 2],
+            "+y+x": image[N // 2 :, N // 2 :],
+            "+y-x": image[N // 2 :, : N // 2],
+        }
         dark = min(quadrants, key=lambda q: quadrants[q].sum())
         assert dark == "-y+x"
         assert quadrants[dark].sum() < 0.8 * min(v.sum() for k, v in quadrants.items() if k != dark)

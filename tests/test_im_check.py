@@ -9,8 +9,8 @@ import dataclasses
 
 import numpy as np
 import pytest
-
 from _drivers_fixtures import sim_bench
+
 from benchctl.optics.presets import get_preset
 from calib.im_check import TRANSFORMS, check_interaction_matrix, model_interaction_matrix, orientation_matrices
 from calib.procedure import CalibrationPlan, calibrate, model_sensor

@@ -32,8 +32,8 @@ from dataclasses import dataclass
 
 import numpy as np
 import pytest
-
 from _turbulence_theory import noll_residuals, zernike_variances
+
 from benchctl.optics.phasescreen import von_karman_structure_function
 from benchctl.optics.zernike import zernike_basis
 from benchctl.turbulence import TurbulenceSequence, TurbulenceSpec
@@ -76,8 +76,18 @@ def _ensemble(wind: tuple[tuple[float, float], ...], frames: int, n_seq: int, n_
     seps = _separation_px(n_px)
     per_seq: dict[str, list] = {}
     for i in range(n_seq):
-        spec = TurbulenceSpec(R0_M, 550e-9, DIAMETER_M, tuple(v for v, _ in wind), tuple(d for _, d in wind),
-                              L0_M, RATE_HZ, frames, seed0 + i, screen_px_across=n_px)
+        spec = TurbulenceSpec(
+            R0_M,
+            550e-9,
+            DIAMETER_M,
+            tuple(v for v, _ in wind),
+            tuple(d for _, d in wind),
+            L0_M,
+            RATE_HZ,
+            frames,
+            seed0 + i,
+            screen_px_across=n_px,
+        )
         seq = TurbulenceSequence(spec)
         samples: dict[str, list] = {}
         for k in range(max(0, frames - 1000), frames - max(TAUS), SAMPLE_STEP):
@@ -92,8 +102,11 @@ def _ensemble(wind: tuple[tuple[float, float], ...], frames: int, n_seq: int, n_
         for key, value in samples.items():
             per_seq.setdefault(key, []).append(np.mean(value, axis=0))
     arrays = {key: np.array(value) for key, value in per_seq.items()}
-    return Ensemble({k: v.mean(axis=0) for k, v in arrays.items()},
-                    {k: v.std(axis=0, ddof=1) / np.sqrt(n_seq) for k, v in arrays.items()}, n_seq)
+    return Ensemble(
+        {k: v.mean(axis=0) for k, v in arrays.items()},
+        {k: v.std(axis=0, ddof=1) / np.sqrt(n_seq) for k, v in arrays.items()},
+        n_seq,
+    )
 
 
 def _within(name: str, measured: np.ndarray, err: np.ndarray, theory: np.ndarray, allowance: float) -> None:
@@ -128,15 +141,25 @@ def _check_modal_and_temporal(e: Ensemble, wind, n_px: int) -> None:
     assert (excess**2).sum() < 45.3, excess
     tip_tilt = zernike[0] + zernike[1]
     measured = e.mean["zernike"][0] + e.mean["zernike"][1]
-    _within("tip/tilt variance", np.array([measured]), np.array([np.hypot(*e.err["zernike"][:2])]),
-            np.array([tip_tilt]), Z_ALLOWANCE)
+    _within(
+        "tip/tilt variance",
+        np.array([measured]),
+        np.array([np.hypot(*e.err["zernike"][:2])]),
+        np.array([tip_tilt]),
+        Z_ALLOWANCE,
+    )
     total = noll_residuals(1, L0_over_d)[0] * d_over_r0 ** (5 / 3)  # piston removed
     _within("total variance (piston removed)", e.mean["total"], e.err["total"], np.array([total]), Z_ALLOWANCE)
     weight = 1.0 / len(wind)
-    temporal = np.array([sum(von_karman_structure_function(v * tau / RATE_HZ, R0_M * weight ** (-3 / 5), L0_M)
-                             for v, _ in wind) for tau in TAUS])
-    _within("temporal structure function at 1, 5, 15 frames", e.mean["temporal"], e.err["temporal"], temporal,
-            TAU_ALLOWANCE)
+    temporal = np.array(
+        [
+            sum(von_karman_structure_function(v * tau / RATE_HZ, R0_M * weight ** (-3 / 5), L0_M) for v, _ in wind)
+            for tau in TAUS
+        ]
+    )
+    _within(
+        "temporal structure function at 1, 5, 15 frames", e.mean["temporal"], e.err["temporal"], temporal, TAU_ALLOWANCE
+    )
 
 
 # -- the default suite: 64 px screens, the CLI's default length ------------------------------
@@ -178,8 +201,11 @@ def test_memory_does_not_grow_with_the_sequence_length():
     # depth of rows, so the peaks match (allowance 20 % for allocator noise); a screen that
     # kept its rows would hold 10× more in the long run.
     def peak(frames: int) -> int:
-        seq = TurbulenceSequence(TurbulenceSpec(R0_M, 550e-9, DIAMETER_M, (5.0, 10.0), (0.0, 90.0), frames=frames,
-                                                seed=5, screen_px_across=N_PX_FAST))
+        seq = TurbulenceSequence(
+            TurbulenceSpec(
+                R0_M, 550e-9, DIAMETER_M, (5.0, 10.0), (0.0, 90.0), frames=frames, seed=5, screen_px_across=N_PX_FAST
+            )
+        )
         seq.phase(0, N_PX_FAST)  # matrices made and cached before tracing
         tracemalloc.start()
         for k in range(0, frames, 10):
@@ -193,8 +219,9 @@ def test_memory_does_not_grow_with_the_sequence_length():
 
 
 def test_sequences_are_deterministic_and_random_access():
-    spec = TurbulenceSpec(R0_M, 550e-9, DIAMETER_M, (5.0, 10.0), (0.0, 90.0), frames=2000, seed=7,
-                          screen_px_across=N_PX_FAST)
+    spec = TurbulenceSpec(
+        R0_M, 550e-9, DIAMETER_M, (5.0, 10.0), (0.0, 90.0), frames=2000, seed=7, screen_px_across=N_PX_FAST
+    )
     forward = TurbulenceSequence(spec)
     frames = [0, 1, 700, 1500]
     seen = {k: forward.phase(k, N_PX_FAST) for k in frames}
@@ -204,14 +231,16 @@ def test_sequences_are_deterministic_and_random_access():
         assert np.array_equal(forward.phase(k, N_PX_FAST), seen[k]), k
     fresh = TurbulenceSequence(spec)
     assert np.array_equal(fresh.phase(1500, N_PX_FAST), seen[1500])  # random access from the start
-    other = TurbulenceSequence(TurbulenceSpec(R0_M, 550e-9, DIAMETER_M, (5.0, 10.0), (0.0, 90.0), seed=8,
-                                              screen_px_across=N_PX_FAST))
+    other = TurbulenceSequence(
+        TurbulenceSpec(R0_M, 550e-9, DIAMETER_M, (5.0, 10.0), (0.0, 90.0), seed=8, screen_px_across=N_PX_FAST)
+    )
     assert not np.allclose(other.phase(0, N_PX_FAST), seen[0])
     with pytest.raises(ValueError):
         forward.phase(-1, N_PX_FAST)
 
 
 # -- slow: an oblique wind, larger ensembles, ten times the default length, 128 px screens -----
+
 
 @pytest.mark.slow
 def test_an_oblique_wind_is_isotropic_too():
@@ -234,6 +263,7 @@ def test_default_length_large_ensemble():
 # Ten times the default length: sampled over frames 9000-9999 of 10 000-frame sequences (the
 # layer at 10 m/s has travelled 400 m, 17 000 screen rows past its start at 64 px). ≈ 0.35 s of
 # CPU per sequence; on a loaded 2-core machine several times that, hence the longer timeout.
+
 
 @pytest.mark.slow
 @pytest.mark.timeout(1800)

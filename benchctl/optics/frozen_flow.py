@@ -134,13 +134,13 @@ class ExtrudedScreen:
             self._restart()
         while self._made <= last:
             self._extrude()
-        return self._buffer[first - self._base:last - self._base + 1]
+        return self._buffer[first - self._base : last - self._base + 1]
 
     def _extrude(self) -> None:
         pos = self._made - self._base
         if pos + BLOCK_ROWS > len(self._buffer):
             # Keep only the stencil's depth: one block copy every ~STENCIL_DEPTH_PX rows.
-            self._buffer[:self._keep] = self._buffer[pos - self._keep:pos]
+            self._buffer[: self._keep] = self._buffer[pos - self._keep : pos]
             self._base += pos - self._keep
             pos = self._keep
         n_rows = bisect_right(_DISTANCES, self._made)
@@ -150,7 +150,7 @@ class ExtrudedScreen:
         offsets, a, b = self._matrices
         z = self._buffer.reshape(-1)[pos * self.width_px + offsets]
         block = a @ z + self._scale * (b @ self._rng.standard_normal(b.shape[1], np.float32))
-        self._buffer[pos:pos + BLOCK_ROWS] = block.reshape(BLOCK_ROWS, self.width_px)
+        self._buffer[pos : pos + BLOCK_ROWS] = block.reshape(BLOCK_ROWS, self.width_px)
         self._made += BLOCK_ROWS
 
 
@@ -165,8 +165,15 @@ class FrozenFlow:
     ≈ (2·STENCIL_DEPTH_PX) × width × 4 bytes, whatever the duration.
     """
 
-    def __init__(self, r0_m: float, layers: list[Layer], diameter_m: float, seed: int | np.random.SeedSequence,
-                 L0_m: float = 25.0, screen_px_across: int = 128):
+    def __init__(
+        self,
+        r0_m: float,
+        layers: list[Layer],
+        diameter_m: float,
+        seed: int | np.random.SeedSequence,
+        L0_m: float = 25.0,
+        screen_px_across: int = 128,
+    ):
         if not layers:
             raise ValueError("frozen flow needs at least one layer")
         total = sum(layer.weight for layer in layers)
@@ -178,7 +185,7 @@ class FrozenFlow:
         self.screen_pixel_m = diameter_m / screen_px_across
         seeds = (seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(seed)).spawn(len(layers))
         self._screens = []
-        for layer, layer_seed in zip(layers, seeds):
+        for layer, layer_seed in zip(layers, seeds, strict=True):
             c, s = np.cos(np.deg2rad(layer.direction_deg)), np.sin(np.deg2rad(layer.direction_deg))
             # The pupil's extent across and along the wind, in screen pixels.
             extent_px = screen_px_across * (abs(c) + abs(s))
@@ -208,6 +215,7 @@ class FrozenFlow:
             a = k * np.array([[-s, c], [-c, -s]])  # (column, row) of ``rows`` per output (x, y)
             offset = np.array([(screen.width_px - 1) / 2, row0]) - a @ np.array([centre, centre])
             matrix = np.hstack([a, offset[:, None]])
-            out += cv2.warpAffine(rows, matrix, (n_px, n_px), flags=cv2.INTER_CUBIC | cv2.WARP_INVERSE_MAP,
-                                  borderMode=cv2.BORDER_REFLECT)
+            out += cv2.warpAffine(
+                rows, matrix, (n_px, n_px), flags=cv2.INTER_CUBIC | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REFLECT
+            )
         return out

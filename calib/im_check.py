@@ -18,11 +18,23 @@ from +x toward +y; T acts on the phase: (Tφ)(p) = φ(T⁻¹p).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 
+from benchctl.optics.pywfs import PyramidWFS
 from benchctl.optics.resample import resize
 from benchctl.optics.signals import normalized_frame
+from benchctl.optics.zernike import ZernikeBasis
+
+
+class CommandModes(Protocol):
+    """What the model IM needs of a mode set (calib.slm_modes.SLMModes is one)."""
+
+    n_modes: int
+
+    def grid_phase(self, coeffs: np.ndarray) -> np.ndarray: ...
+
 
 # Transforms of a phase map a[y, x] on a centred square grid (see the module docstring).
 TRANSFORMS = {
@@ -104,7 +116,9 @@ class IMCheck:
         }
 
 
-def model_interaction_matrix(sensor, modes, valid: np.ndarray, amplitude_rad: float) -> np.ndarray:
+def model_interaction_matrix(
+    sensor: PyramidWFS, modes: CommandModes, valid: np.ndarray, amplitude_rad: float
+) -> np.ndarray:
     """(n_valid, n_modes) push-pull IM of ``sensor`` (PyramidWFS on the model grid) for the
     command-grid modes of ``modes`` (calib.slm_modes.SLMModes), signal units per rad rms."""
     n = sensor.n_pupil * sensor.binning
@@ -120,7 +134,7 @@ def model_interaction_matrix(sensor, modes, valid: np.ndarray, amplitude_rad: fl
     return np.stack(columns, axis=1)
 
 
-def orientation_matrices(basis, n_modes: int) -> dict[str, np.ndarray]:
+def orientation_matrices(basis: ZernikeBasis, n_modes: int) -> dict[str, np.ndarray]:
     """P_T (n_modes, n_modes) per transform for the first ``n_modes`` modes of ``basis``
     (a ZernikeBasis on a square grid): column j holds the modal coefficients of T(Z_j). The
     pupil is symmetric under every T, so T is a permutation of its pixels."""
@@ -141,7 +155,7 @@ def column_correlation(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return num / np.where(den > 0, den, 1.0)
 
 
-def check_interaction_matrix(measured: np.ndarray, model: np.ndarray, basis) -> IMCheck:
+def check_interaction_matrix(measured: np.ndarray, model: np.ndarray, basis: ZernikeBasis) -> IMCheck:
     """Compare ``measured`` with ``model`` (both (n_valid, n_modes), the modes those of ``basis``)
     mode by mode, and score every orientation candidate."""
     measured, model = np.asarray(measured, np.float64), np.asarray(model, np.float64)
@@ -151,5 +165,5 @@ def check_interaction_matrix(measured: np.ndarray, model: np.ndarray, basis) -> 
         c = column_correlation(measured[:, :k], model[:, :k] @ p)
         scores[name] = float(c.mean())
         scores["sign inverted" if name == "as modelled" else f"{name}, sign inverted"] = float(-c.mean())
-    best = max(scores, key=scores.get)
+    best = max(scores, key=scores.__getitem__)
     return IMCheck(basis.j.copy(), column_correlation(measured, model), best, scores[best], scores)

@@ -25,9 +25,10 @@ runs of a pair alike), p50/p99 of each stage's time per frame from the loop's ow
 and the writer process's CPU time per frame. JSON: benchmarks/results/closed_loop.json.
 
 Error budget (--error-budget; JSON: benchmarks/results/error_budget.json): at D/r0 = 7.5, 15,
-25 and 150, runs of --budget-frames frames (default 400, closed at frame 100; means over the
-closed frames), the sim config's leak, each term the quadrature difference of two runs' mean
-residuals (σ_term² = σ_run² − σ_reference²):
+25 and 150, runs of --budget-frames frames (default 300, closed at frame 100: the closed frames
+are the paper's integration window; means over them; fewer frames than the paper table's 1000
+so that the 57 runs fit in minutes on a 2-core machine), the sim config's leak, each term the
+quadrature difference of two runs' mean residuals (σ_term² = σ_run² − σ_reference²):
   fitting     the truth reconstructor (the 209-mode projection of the true residual at the WFS
               frame's time, through the same delay, controller and SLM) on frozen turbulence;
   servo-lag   truth with the paper's wind (5 and 10 m/s, one 250 Hz step per loop frame), gain
@@ -162,6 +163,7 @@ PAPER_BENCH_SR = {0.20: 0.77, 0.10: 0.56, 0.06: 0.28}
 NOISE_MODULATION = 5.0  # the best linear baseline: the loop closes where noise is added to it
 WIND_SCALES = (1.0, 0.5, 0.25, 0.1)  # bench part: the paper's wind advanced by this many 250 Hz steps a frame
 BUDGET_CLOSE_AT = 100
+BUDGET_DEFAULTS = {"gain": 0.5, "latency_frames": 0, "modulation": 0.0, "snr": None, "wind_scale": 1.0}
 
 
 def budget_case(
@@ -237,16 +239,16 @@ def budget_cases(parts: tuple[str, ...], d_values: tuple[float, ...]) -> list[di
             for r0 in PAPER_BENCH_SR
             for w in WIND_SCALES
         ]
-    unique = []
+    unique: list[dict] = []
     for case in cases:
-        if case not in unique:
-            unique.append(case)
+        full = {**BUDGET_DEFAULTS, **case}
+        if full not in unique:
+            unique.append(full)
     return unique
 
 
 def _find(rows: list[dict], **keys) -> dict | None:
-    defaults = {"gain": 0.5, "latency_frames": 0, "modulation": 0.0, "snr": None, "wind_scale": 1.0}
-    want = {**defaults, **keys}
+    want = {**BUDGET_DEFAULTS, **keys}
     for row in rows:
         if all(row[k] == v for k, v in want.items()):
             return row
@@ -416,9 +418,9 @@ def main() -> None:
     parser.add_argument(
         "--budget-frames",
         type=int,
-        default=400,
-        help="frames per error-budget run, closed at 100 (default 400: frames 100-300 hold the "
-        "paper's integration window)",
+        default=300,
+        help="frames per error-budget run, closed at 100 (default 300: the closed frames are the paper's "
+        "integration window, 100-300)",
     )
     parser.add_argument(
         "--timing-repeats",

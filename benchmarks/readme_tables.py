@@ -259,6 +259,28 @@ def pupil_rim_remedies(results: Results) -> str:
 
 
 # -- the README ---------------------------------------------------------------------------------
+@table("turbulence")
+def turbulence(results: Results) -> str:
+    r = results["turbulence"]["results"]
+    timing = markdown_table(
+        ["code", "wind", "CPU ms/frame", "wall ms/frame"],
+        [
+            [t["code"], t["wind"], fixed(t["cpu_ms_per_frame"], 2), fixed(t["wall_ms_per_frame"], 2)]
+            for t in r["timings"]
+        ],
+    )
+    memory = markdown_table(
+        ["frames", "traced peak MiB", "screen buffers MiB"],
+        [[f"{m['frames']:,}", fixed(m["traced_peak_mib"], 2), fixed(m["screen_buffers_mib"], 2)] for m in r["memory"]],
+    )
+    load = results["turbulence"]["machine"]["load_average_1_5_15_min"]
+    note = (
+        "128 px screens onto the 128 px command grid, frames in order past the first 1100; CPU time beside wall "
+        f"time, the machine shared (load average {load[0]:g} on 2 cores during the run)."
+    )
+    return timing + "\n\n" + memory + "\n\n" + note + " " + source(results, "turbulence")
+
+
 def load_results(directory: Path = RESULTS_DIR) -> dict[str, dict[str, Any]]:
     return {path.stem: json.loads(path.read_text()) for path in sorted(directory.glob("*.json"))}
 

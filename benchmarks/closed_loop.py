@@ -27,7 +27,7 @@ and the writer process's CPU time per frame. JSON: benchmarks/results/closed_loo
 Error budget (--error-budget; JSON: benchmarks/results/error_budget.json): at D/r0 = 7.5, 15,
 25 and 150, runs of --budget-frames frames (default 300, closed at frame 100: the closed frames
 are the paper's integration window; means over them; fewer frames than the paper table's 1000
-so that the 57 runs fit in minutes on a 2-core machine), the sim config's leak, each term the
+so that the 54 runs fit in minutes on a 2-core machine), the sim config's leak, each term the
 quadrature difference of two runs' mean residuals (σ_term² = σ_run² − σ_reference²):
   fitting     the truth reconstructor (the 209-mode projection of the true residual at the WFS
               frame's time, through the same delay, controller and SLM) on frozen turbulence;
@@ -38,7 +38,7 @@ quadrature difference of two runs' mean residuals (σ_term² = σ_run² − σ_r
   estimation  linear at 0 / 3 / 5 / 12 λ/D, noiseless, against truth at the same wind and gain;
   bench       truth at gain 0.3 at r0 = 6 / 10 / 20 cm, SR of the PSF integrated over frames
               100-300, beside the paper's bench figures (GCViT: 0.28 / 0.56 / 0.77), with the
-              wind advanced by 1, 0.5, 0.25 and 0.1 of a 250 Hz step per loop frame.
+              wind advanced by 1, 0.25 and 0.1 of a 250 Hz step per loop frame.
 """
 
 from __future__ import annotations
@@ -161,7 +161,7 @@ BUDGET_PARTS = ("fitting", "servo", "noise", "estimation", "bench")
 # The paper's bench (sec. 5): GCViT, gain 0.3, SR of the PSF integrated over frames 100-300.
 PAPER_BENCH_SR = {0.20: 0.77, 0.10: 0.56, 0.06: 0.28}
 NOISE_MODULATION = 5.0  # the best linear baseline: the loop closes where noise is added to it
-WIND_SCALES = (1.0, 0.5, 0.25, 0.1)  # bench part: the paper's wind advanced by this many 250 Hz steps a frame
+WIND_SCALES = (1.0, 0.25, 0.1)  # bench part: the paper's wind advanced by this many 250 Hz steps a frame
 BUDGET_CLOSE_AT = 100
 BUDGET_DEFAULTS = {"gain": 0.5, "latency_frames": 0, "modulation": 0.0, "snr": None, "wind_scale": 1.0}
 
@@ -223,7 +223,9 @@ def budget_cases(parts: tuple[str, ...], d_values: tuple[float, ...]) -> list[di
     for d in d_values:
         if {"fitting", "servo"} & set(parts):
             cases.append(dict(d_over_r0=d, reconstructor="truth", wind_scale=0.0))
-        if {"servo", "estimation"} & set(parts):
+        if "estimation" in parts:
+            cases.append(dict(d_over_r0=d, reconstructor="truth"))
+        if "servo" in parts:
             cases += [
                 dict(d_over_r0=d, reconstructor="truth", gain=g, latency_frames=lat)
                 for g in (0.5, 0.3)
@@ -325,7 +327,17 @@ def run_error_budget(
             f"({time.perf_counter() - start:.0f} s)",
             flush=True,
         )
-    terms = budget_terms(rows, d_values)
+    # Parts run separately add up: the runs of earlier invocations (other parts, other D/r0) are
+    # kept unless this one ran the same case again.
+    previous_path = RESULTS_DIR / "error_budget.json"
+    if previous_path.exists():
+        import json
+
+        keys = ("d_over_r0", "reconstructor", *BUDGET_DEFAULTS)
+        fresh = {tuple(r[k] for k in keys) for r in rows}
+        previous = json.loads(previous_path.read_text())["results"]["runs"]
+        rows = [r for r in previous if tuple(r[k] for k in keys) not in fresh] + rows
+    terms = budget_terms(rows, tuple(d for d in BUDGET_D_OVER_R0 if any(r["d_over_r0"] == d for r in rows)))
     print(
         f"\nError budget ({frames} frames, closed at {BUDGET_CLOSE_AT}, means over the closed frames; "
         "each term added in quadrature to the run it is compared with)\n"
@@ -343,19 +355,18 @@ def run_error_budget(
             ],
         )
     )
-    bench = bench_comparison(rows) if "bench" in parts else []
-    if bench:
-        print(
-            "\nThe paper's bench (GCViT, gain 0.3, PSF integrated over frames 100-300) beside the truth "
-            "reconstructor's ceiling (gain 0.3, same integration), the wind advanced by × 250 Hz steps a frame\n"
+    bench = bench_comparison(rows)
+    print(
+        "\nThe paper's bench (GCViT, gain 0.3, PSF integrated over frames 100-300) beside the truth "
+        "reconstructor's ceiling (gain 0.3, same integration), the wind advanced by × 250 Hz steps a frame\n"
+    )
+    print(
+        format_table(
+            bench,
+            [("r0_cm", "r0 cm"), ("d_over_r0", "D/r0"), ("paper_gcvit_sr", "paper GCViT SR")]
+            + [(f"truth_sr_x{w:g}", f"truth ×{w:g}") for w in WIND_SCALES],
         )
-        print(
-            format_table(
-                bench,
-                [("r0_cm", "r0 cm"), ("d_over_r0", "D/r0"), ("paper_gcvit_sr", "paper GCViT SR")]
-                + [(f"truth_sr_x{w:g}", f"truth ×{w:g}") for w in WIND_SCALES],
-            )
-        )
+    )
     path = write_json(
         RESULTS_DIR / "error_budget.json",
         "error_budget",
@@ -416,6 +427,12 @@ def main() -> None:
         help="comma-separated D/r0 of the error budget (default 7.5,15,25,150)",
     )
     parser.add_argument(
+        "--work-dir",
+        type=Path,
+        help="folder for the runs' configs and calibrations (default: a new temporary one); parts run at "
+        "the same time with one --work-dir share their calibrations",
+    )
+    parser.add_argument(
         "--budget-frames",
         type=int,
         default=300,
@@ -430,7 +447,8 @@ def main() -> None:
     )
     args = parser.parse_args()
     machine = machine_description()
-    work = Path(tempfile.mkdtemp(prefix="benchctl-bench-"))
+    work = args.work_dir.resolve() if args.work_dir else Path(tempfile.mkdtemp(prefix="benchctl-bench-"))
+    work.mkdir(parents=True, exist_ok=True)
     os.chdir(work)  # calibrations and recordings go under this run's own benchctl-data/
     if args.error_budget:
         parts = tuple(p.strip() for p in args.budget_parts.split(",") if p.strip())

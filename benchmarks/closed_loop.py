@@ -313,11 +313,35 @@ def bench_comparison(rows: list[dict]) -> list[dict]:
     return out
 
 
+def _merge_budget(rows: list[dict], machine: dict, args) -> tuple[list[dict], list[dict], list[dict]]:
+    """Merge ``rows`` into benchmarks/results/error_budget.json (runs of other parts or other
+    invocations are kept unless ``rows`` has the same case again) and rewrite it atomically, so
+    parts run one after the other or side by side add up; returns (runs, terms, bench)."""
+    import json
+
+    path = RESULTS_DIR / "error_budget.json"
+    keys = ("d_over_r0", "reconstructor", *BUDGET_DEFAULTS)
+    fresh = {tuple(r[k] for k in keys) for r in rows}
+    previous = json.loads(path.read_text())["results"]["runs"] if path.exists() else []
+    runs = [r for r in previous if tuple(r[k] for k in keys) not in fresh] + rows
+    terms = budget_terms(runs, tuple(d for d in BUDGET_D_OVER_R0 if any(r["d_over_r0"] == d for r in runs)))
+    bench = bench_comparison(runs)
+    tmp = write_json(
+        path.with_suffix(f".{os.getpid()}.tmp"),
+        "error_budget",
+        {"runs": runs, "terms": terms, "bench": bench},
+        vars(args),
+        machine=machine,
+    )
+    os.replace(tmp, path)
+    return runs, terms, bench
+
+
 def run_error_budget(
     work: Path, parts: tuple[str, ...], d_values: tuple[float, ...], frames: int, machine: dict, args
 ) -> None:
     cases = budget_cases(parts, d_values)
-    rows = []
+    rows: list[dict] = []
     start = time.perf_counter()
     for n, case in enumerate(cases, 1):
         rows.append(budget_case(work, frames=frames, **case))
@@ -327,54 +351,28 @@ def run_error_budget(
             f"({time.perf_counter() - start:.0f} s)",
             flush=True,
         )
-    # Parts run separately add up: the runs of earlier invocations (other parts, other D/r0) are
-    # kept unless this one ran the same case again.
-    previous_path = RESULTS_DIR / "error_budget.json"
-    if previous_path.exists():
-        import json
-
-        keys = ("d_over_r0", "reconstructor", *BUDGET_DEFAULTS)
-        fresh = {tuple(r[k] for k in keys) for r in rows}
-        previous = json.loads(previous_path.read_text())["results"]["runs"]
-        rows = [r for r in previous if tuple(r[k] for k in keys) not in fresh] + rows
-    terms = budget_terms(rows, tuple(d for d in BUDGET_D_OVER_R0 if any(r["d_over_r0"] == d for r in rows)))
+        # Written after every run: an interrupted budget keeps what it measured.
+        runs, terms, bench = _merge_budget(rows, machine, args)
     print(
         f"\nError budget ({frames} frames, closed at {BUDGET_CLOSE_AT}, means over the closed frames; "
         "each term added in quadrature to the run it is compared with)\n"
     )
-    print(
-        format_table(
-            terms,
-            [
-                ("d_over_r0", "D/r0"),
-                ("term", "term"),
-                ("term_nm", "term nm"),
-                ("run_residual_nm", "run residual nm"),
-                ("run_strehl", "run SR"),
-                ("state", "state"),
-            ],
-        )
-    )
-    bench = bench_comparison(rows)
+    columns = [
+        ("d_over_r0", "D/r0"),
+        ("term", "term"),
+        ("term_nm", "term nm"),
+        ("run_residual_nm", "run residual nm"),
+        ("run_strehl", "run SR"),
+        ("state", "state"),
+    ]
+    print(format_table(terms, columns))
     print(
         "\nThe paper's bench (GCViT, gain 0.3, PSF integrated over frames 100-300) beside the truth "
         "reconstructor's ceiling (gain 0.3, same integration), the wind advanced by × 250 Hz steps a frame\n"
     )
-    print(
-        format_table(
-            bench,
-            [("r0_cm", "r0 cm"), ("d_over_r0", "D/r0"), ("paper_gcvit_sr", "paper GCViT SR")]
-            + [(f"truth_sr_x{w:g}", f"truth ×{w:g}") for w in WIND_SCALES],
-        )
-    )
-    path = write_json(
-        RESULTS_DIR / "error_budget.json",
-        "error_budget",
-        {"runs": rows, "terms": terms, "bench": bench},
-        vars(args),
-        machine=machine,
-    )
-    print(f"wrote {path}")
+    headers = [("r0_cm", "r0 cm"), ("d_over_r0", "D/r0"), ("paper_gcvit_sr", "paper GCViT SR")]
+    print(format_table(bench, headers + [(f"truth_sr_x{w:g}", f"truth ×{w:g}") for w in WIND_SCALES]))
+    print(f"wrote {RESULTS_DIR / 'error_budget.json'} ({len(runs)} runs in all)")
 
 
 def plot(rows: list[dict], path: Path) -> None:

@@ -31,7 +31,13 @@ def test_the_recording_format_names_every_topic_field_and_attachment():
     for schema in schemas.JSON_SCHEMAS.values():
         missing += [f"{schema['title']}.{field}" for field in schema["properties"] if field not in spans]
         missing += [schema["title"]] if schema["title"] not in spans else []
-    for name in (schemas.SESSION_METADATA, schemas.PSF_REFERENCE, schemas.IMAGE_SCHEMA_NAME, "calibration.npz"):
+    for name in (
+        schemas.SESSION_METADATA,
+        schemas.END_STATE,
+        schemas.PSF_REFERENCE,
+        schemas.IMAGE_SCHEMA_NAME,
+        "calibration.npz",
+    ):
         missing += [name] if name not in spans else []
     missing += [e for e in schemas.ENCODING_DTYPES if e not in spans]
     assert not missing, f"docs/recording-format.md does not describe: {', '.join(missing)}"

@@ -31,7 +31,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", metavar="FILE", help="bench config (default: the packaged sim.yaml)")
     parser.add_argument(
         "--r0",
-        type=argparse_type(parse_length_m, positive=True),
+        type=argparse_type(parse_length_m, positive=True, bare_max=1.0),
         default=DEFAULT_R0_M,
         metavar="LENGTH",
         help="Fried parameter at 550 nm: 6cm, 0.06, 60mm (default 6cm)",
@@ -47,6 +47,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--seed", type=whole_number(0), help="seed of the phase screen (default: the config's simulation seed)"
     )
     parser.add_argument("--out", metavar="DIR", type=Path, help="output folder (default: <data_dir>/simulate)")
+    parser.add_argument("--force", action="store_true", help="replace the PNGs of an earlier run in that folder")
 
 
 @dataclass(frozen=True)
@@ -140,6 +141,9 @@ def snapshot(config, simulation: dict, r0_550_m: float, modulation_lambda_over_d
     )
 
 
+FIGURES = ("phase.png", "pywfs-unmodulated.png", "pywfs-modulated.png", "psf.png")
+
+
 def write_figures(shot: Snapshot, out_dir: Path) -> list[Path]:
     """The phase, the two PyWFS frames and the PSF as PNGs in ``out_dir``."""
     from benchctl.plots import save_image
@@ -185,6 +189,22 @@ def write_figures(shot: Snapshot, out_dir: Path) -> list[Path]:
     return paths
 
 
+def check_outputs(out_dir: Path, force: bool) -> None:
+    """Refuse, before any work, a folder that holds this command's PNGs already (unless ``force``)."""
+    from benchctl.files import OutputExistsError, check_new
+
+    if out_dir.exists() and not out_dir.is_dir():
+        raise NotADirectoryError(f"--out {out_dir}: is a file; give a folder for the PNGs")
+    existing = [name for name in FIGURES if (out_dir / name).exists()]
+    if existing and not force:
+        raise OutputExistsError(
+            f"{out_dir}: holds {', '.join(existing)} of an earlier run; choose another --out, "
+            "or pass --force to replace them"
+        )
+    for name in FIGURES:
+        check_new(out_dir / name, force=True, what="PNG")
+
+
 def run(args: argparse.Namespace) -> int:
     from benchctl.config import load_config
 
@@ -197,8 +217,9 @@ def run(args: argparse.Namespace) -> int:
         simulation = SimulationSettings(preset=config.preset).model_dump(mode="json")
     modulation = args.modulation or simulation["modulation_lambda_over_d"] or DEFAULT_MODULATION_LAMBDA_OVER_D
     seed = simulation["seed"] if args.seed is None else args.seed
-    shot = snapshot(config, simulation, args.r0, modulation, seed)
     out_dir = args.out if args.out is not None else Path(config.data_dir) / "simulate"
+    check_outputs(out_dir, args.force)
+    shot = snapshot(config, simulation, args.r0, modulation, seed)
     for path in write_figures(shot, out_dir):
         print(path)
     print(

@@ -281,6 +281,53 @@ def turbulence(results: Results) -> str:
     return timing + "\n\n" + memory + "\n\n" + note + " " + source(results, "turbulence")
 
 
+@table("error_budget")
+def error_budget(results: Results) -> str:
+    terms = [t for t in results["error_budget"]["results"]["terms"] if t["term_nm"] is not None]
+    d_values = sorted({t["d_over_r0"] for t in terms})
+    # Rows in the benchmark's own order (fitting, servo-lag, noise, estimation), taken from the
+    # D/r0 that has the most terms.
+    fullest = max(d_values, key=lambda d: sum(t["d_over_r0"] == d for t in terms))
+    names = [t["term"] for t in terms if t["d_over_r0"] == fullest]
+    names += [n for n in dict.fromkeys(t["term"] for t in terms) if n not in names]
+    cell = {(t["term"], t["d_over_r0"]): t for t in terms}
+
+    def text(t: dict[str, Any] | None) -> str:
+        if t is None:
+            return ""
+        diverged = ", diverged" if t["state"] == "diverged" else ""
+        sr = "" if t["run_strehl"] is None else f" ({strehl(t['run_strehl'])}{diverged})"
+        return f"{t['term_nm']:.0f}{sr}"
+
+    rows = [[name] + [text(cell.get((name, d))) for d in d_values] for name in names]
+    frames = results["error_budget"]["settings"]["budget_frames"]
+    note = (
+        f"Each cell: the term in nm of wavefront (σ_term² = σ_run² − σ_reference², means over frames "
+        f"100-{frames}) and, in brackets, the mean SR of the run that carries it. The runs come from "
+        "several invocations (parts); each run's settings are in the JSON (`runs`)."
+    )
+    return (
+        markdown_table(["term"] + [f"D/r0 = {d:g}" for d in d_values], rows)
+        + "\n\n"
+        + note
+        + " "
+        + source(results, "error_budget")
+    )
+
+
+@table("bench_ceiling")
+def bench_ceiling(results: Results) -> str:
+    bench = results["error_budget"]["results"]["bench"]
+    scales = [k for k in bench[0] if k.startswith("truth_sr_x")]
+    rows = [
+        [f"{b['r0_cm']:g}", f"{b['d_over_r0']:g}", strehl(b["paper_gcvit_sr"])]
+        + [strehl(b[k]) if b[k] is not None else "" for k in scales]
+        for b in bench
+    ]
+    headers = ["r0 cm", "D/r0", "paper's bench, GCViT"] + [f"truth, wind × {k[len('truth_sr_x') :]}" for k in scales]
+    return markdown_table(headers, rows) + "\n\n" + source(results, "error_budget")
+
+
 def load_results(directory: Path = RESULTS_DIR) -> dict[str, dict[str, Any]]:
     return {path.stem: json.loads(path.read_text()) for path in sorted(directory.glob("*.json"))}
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 from benchctl.optics.units import (argparse_type, number_in, parse_frequency_hz, parse_length_m, parse_list,
@@ -47,7 +48,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--calibration", type=Path, metavar="FILE", help="calibration file (default: newest matching one)")
     parser.add_argument("--out", type=Path, metavar="FILE", help="recording (default: <data_dir>/recordings/<stamp>.mcap)")
     parser.add_argument("--seed", type=whole_number(0), help="turbulence seed (default: the config's simulation seed or 0)")
-    parser.add_argument("--no-record", action="store_true", help="run without recording")
+    parser.add_argument("--no-record", action="store_true", help="run without recording (and so without plots)")
+    parser.add_argument("--no-plots", action="store_true",
+                        help="draw no plots beside the recording (default: <recording>.plots/*.png)")
     parser.add_argument("--json", action="store_true", help="print the summary as one JSON object")
 
 
@@ -58,18 +61,49 @@ def run(args: argparse.Namespace) -> int:
                           leak=args.leak, frames=args.frames, close_at=args.close_at, snr=args.snr, magnitude=args.mag,
                           wind_m_s=args.wind, rate_hz=args.rate, calibration=args.calibration, out=args.out,
                           seed=args.seed, record=not args.no_record)
-    outcome = run_session(request, log=print, progress=True)
+    # With --json stdout is the summary alone: everything else goes to stderr.
+    info = (lambda text: print(text, file=sys.stderr)) if args.json else print
+    outcome = run_session(request, log=info, progress=True)
     summary = outcome.summary
     if args.json:
         print(json.dumps(summary))
     else:
         print(format_summary(summary))
     if outcome.path is not None:
-        print(f"recording: {outcome.path}")
+        info(f"recording: {outcome.path}")
+        if not args.no_plots:
+            _draw_plots(outcome.path, info)
     if outcome.result.state != "completed":
         print(f"benchctl: error: loop {outcome.result.state}: {outcome.result.reason}; the SLM was left flat"
               + (f" and the recording {outcome.path} is complete up to that frame" if outcome.path else ""))
     return EXIT[outcome.result.state]
+
+
+def _draw_plots(recording: Path, info) -> None:
+    """The session's figures beside its recording, drawn from the file as ``replay --plots``
+    draws them; a recording that cannot be plotted costs a warning, not the run's status."""
+    from sessions.plots import plots_dir_for, write_session_plots
+    from sessions.reader import SessionReader, SessionReadError
+    from sessions.series import read_series
+
+    try:
+        with SessionReader(recording) as reader:
+            series = read_series(reader)
+        directory = plots_dir_for(recording)
+        written = write_session_plots(series, directory, title_of(reader.metadata, recording))
+    except (SessionReadError, OSError) as exc:
+        print(f"benchctl: warning: {recording}: no plots drawn ({exc}); try 'benchctl replay {recording} "
+              "--plots DIR'", file=sys.stderr)
+        return
+    info(f"plots: {directory}/ ({', '.join(p.name for p in written if p.suffix == '.png')})")
+
+
+def title_of(metadata: dict, recording: Path) -> str:
+    """A one-line figure title: the recording's name and what the run was."""
+    r0 = metadata.get("r0_m")
+    what = [f"r0 = {r0 * 100:g} cm" if isinstance(r0, (int, float)) else None, metadata.get("reconstructor"),
+            f"gain {metadata['gain']:g}" if isinstance(metadata.get("gain"), (int, float)) else None]
+    return f"{recording.name}: " + ", ".join(w for w in what if w)
 
 
 def format_summary(summary: dict) -> str:

@@ -18,6 +18,7 @@ from benchctl.loop.executor import LoopExecutor, LoopResult, LoopSettings
 from benchctl.loop.truth import ModelGridTruth
 from benchctl.optics.noise import flux_scale_for_snr
 from benchctl.optics.psf import peak_strehl
+from benchctl.progress import Progress
 from benchctl.reconstructors import make_reconstructor
 from benchctl.turbulence import TurbulenceSequence, TurbulenceSpec
 from calib.calibration_file import CalibrationError, check_compatible, check_registration, load_calibration
@@ -169,15 +170,13 @@ def run_session(request: LoopRequest, log=print, progress: bool = False, on_fram
             path.parent.mkdir(parents=True, exist_ok=True)
             metadata = _metadata(loaded, cal, request, settings, spec, plan)
             recorder = SessionWriter(path, metadata, compression=request.compression)
-        bar = _progress(frames) if progress else None
+        bar = Progress(frames, "close-loop") if progress else None
 
         def each_frame(k, telemetry):
             if on_frame is not None:
                 on_frame(k, telemetry)
             if bar is not None:
-                bar.update(1)
-                if k % 25 == 0:
-                    bar.set_postfix(state=telemetry["state"], SR=f"{telemetry['strehl']:.3f}", refresh=False)
+                bar.update(k + 1, **({"state": telemetry["state"], "SR": telemetry["strehl"]} if k % 25 == 0 else {}))
 
         executor = LoopExecutor(bench, preprocessor_for(cal), make_reconstructor(request.reconstructor, cal), modes,
                                 settings, psf_reference, turbulence=turbulence, truth=truth, recorder=recorder,
@@ -226,12 +225,6 @@ def _psf_reference(bench) -> np.ndarray:
         raise ValueError(f"science camera {bench.science_camera.serial} gives no diffraction-limited reference PSF; "
                          "a real science camera needs one measured or modelled on its pixel grid")
     return np.asarray(bench.science_camera.psf_reference(), np.float64)
-
-
-def _progress(total: int):
-    from tqdm import tqdm
-
-    return tqdm(total=total, desc="close-loop", unit="frame", dynamic_ncols=True, file=sys.stderr, mininterval=0.5)
 
 
 def _metadata(loaded, cal, request, settings, spec, plan) -> dict:

@@ -1,25 +1,37 @@
-"""``benchctl replay FILE``: the summary of a recorded session, recomputed from its images."""
+"""``benchctl replay FILE``: the summary of a recorded session, recomputed from its images,
+and with ``--plots DIR`` the figures ``close-loop`` draws, from the same series."""
 
 from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("file", type=Path, help="an .mcap session written by 'benchctl close-loop'")
     parser.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    parser.add_argument("--plots", type=Path, metavar="DIR",
+                        help="draw the session's figures (PNG) and save their series (series.npz) into DIR")
 
 
 def run(args: argparse.Namespace) -> int:
-    from benchctl.close_loop import format_summary
+    from benchctl.close_loop import format_summary, title_of
     from sessions.reader import SessionReader
-    from sessions.summary import summarize
+    from sessions.series import read_series
+    from sessions.summary import summary_of
 
     if not args.file.is_file():
         raise FileNotFoundError(f"{args.file}: no such session file")
     with SessionReader(args.file) as reader:
-        summary = summarize(reader)
+        series = read_series(reader)
+        summary = summary_of(series, reader)
     print(json.dumps(summary) if args.json else format_summary(summary))
+    if args.plots is not None:
+        from sessions.plots import write_session_plots
+
+        written = write_session_plots(series, args.plots, title_of(reader.metadata, args.file))
+        print(f"plots: {args.plots}/ ({', '.join(p.name for p in written if p.suffix == '.png')})",
+              file=sys.stderr if args.json else sys.stdout)
     return 0

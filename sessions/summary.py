@@ -1,94 +1,57 @@
-"""Replay summary of a session, recomputed from what was recorded (DESIGN.md "MCAP sessions").
-
-Strehl ratios are recomputed from ``/science/image`` against the ``psf_reference.npy``
-attachment, residuals from ``/sim/truth/residual``; telemetry supplies only what has no raw
-record (loop rate from host log times, latency, dropped frames). One streaming pass.
+"""Replay summary of a session, reduced from its recorded series (``sessions.series``;
+DESIGN.md "MCAP sessions"): the numbers the plots draw are the numbers the summary averages.
 """
 
 from __future__ import annotations
 
-import io
-import math
 from typing import Any
 
 import numpy as np
 
-from benchctl.optics.psf import peak_strehl
-from benchctl.optics.pupil import weighted_rms
-from sessions import schemas
-from sessions.reader import ImageMessage, SessionReader, SessionReadError
-
-INTEGRATION_FRAMES = 200  # frames summed for strehl_integrated (the paper's integrated PSF)
+from sessions.reader import SessionReader, SessionReadError
+from sessions.series import SessionSeries, read_series, strehl_integrated
 
 
 def summarize(reader: SessionReader) -> dict[str, Any]:
-    """The replay summary as a JSON-ready dict.
+    """The replay summary as a JSON-ready dict, reduced from ``read_series(reader)``.
 
     Keys: ``frames`` (telemetry messages), ``closed_at`` (frame the loop closed, or None),
-    ``r0_m``, ``reconstructor``, ``gain`` (from metadata), ``strehl_mean_closed`` (mean
+    ``r0_m``, ``reconstructor``, ``gain`` (from metadata), ``strehl_mean_open`` (mean per-frame
+    SR before closed_at; all frames of a run that never closed), ``strehl_mean_closed`` (mean
     per-frame SR over frames closed_at...last), ``strehl_integrated`` (SR of the science
     images summed over frames [closed_at, closed_at + 200)), ``residual_rms_nm_mean_closed``
-    (mean over closed frames of the residual rms in nm; None without truth, i.e. on the real
-    bench), ``loop_rate_hz``, ``latency_ms_p50``, ``latency_ms_p99``, ``dropped_frames``
-    (last telemetry value), ``truncated``. Values with nothing to compute them from are None.
-    An image's frame is its ``frame_id``.
+    and ``residual_inner_rms_nm_mean_closed`` (mean over closed frames of the residual rms in
+    nm over the full and the inner pupil; None without truth, i.e. on the real bench),
+    ``open_loop_residual_nm`` (the same, full pupil, before closed_at), ``loop_rate_hz``
+    (from host log times), ``latency_ms_p50``, ``latency_ms_p99``, ``dropped_frames`` (last
+    telemetry value), ``truncated``. Values with nothing to compute them from are None.
     """
-    closed_at = _metadata(reader, "close_frame")
-    frames, first_ns, last_ns = 0, 0, 0
-    latencies_ms: list[float] = []
-    dropped_frames = None
-    reference = None
-    strehls: list[float] = []
-    integrated, n_integrated = None, 0
-    nm_per_rad = None
-    residuals_nm: list[float] = []
+    return summary_of(read_series(reader), reader)
 
-    pending_residual: dict[int, np.ndarray] = {}
-    topics = [schemas.LOOP_TELEMETRY, schemas.SCIENCE_IMAGE, schemas.TRUTH_RESIDUAL, schemas.TRUTH_WEIGHT]
-    for message in reader.messages(topics):
-        if not isinstance(message, ImageMessage):
-            if frames == 0:
-                first_ns = message.log_time_ns
-            last_ns = message.log_time_ns
-            frames += 1
-            latencies_ms.append(message.data["latency_ms"])
-            dropped_frames = message.data["dropped_frames"]
-            continue
-        frame = int(message.frame_id)
-        if closed_at is None or frame < closed_at:
-            continue
-        if message.topic == schemas.SCIENCE_IMAGE:
-            if reference is None:
-                reference = _psf_reference(reader, message.array.shape)
-            strehls.append(peak_strehl(message.array, reference))
-            if frame < closed_at + INTEGRATION_FRAMES:
-                if integrated is None:
-                    integrated = np.zeros(message.array.shape, np.float64)
-                integrated += message.array
-                n_integrated += 1
-        elif message.topic == schemas.TRUTH_RESIDUAL:
-            pending_residual[frame] = message.array
-        else:  # the weights follow the residual of their frame
-            if nm_per_rad is None:
-                nm_per_rad = _metadata(reader, "wavelength_m") / (2 * math.pi) * 1e9
-            residual = pending_residual.pop(frame, None)
-            if residual is not None:
-                residuals_nm.append(weighted_rms(residual, message.array) * nm_per_rad)
 
-    p50, p99 = np.percentile(latencies_ms, [50, 99]) if latencies_ms else (None, None)
+def summary_of(series: SessionSeries, reader: SessionReader) -> dict[str, Any]:
+    """``summarize``'s dict from a session's already-read series."""
+    closed_sr = series.in_closed_loop(series.strehl_frames)
+    closed_res = series.in_closed_loop(series.residual_frames)
+    frames = series.frames.size
+    duration_s = float(series.log_time_s[-1]) if frames > 1 else 0.0
+    p50, p99 = np.percentile(series.latency_ms, [50, 99]) if frames else (None, None)
     return {
         "frames": frames,
-        "closed_at": closed_at,
+        "closed_at": series.closed_at,
         "r0_m": _metadata(reader, "r0_m"),
         "reconstructor": _metadata(reader, "reconstructor"),
         "gain": _metadata(reader, "gain"),
-        "strehl_mean_closed": _mean(strehls),
-        "strehl_integrated": peak_strehl(integrated, reference, n_integrated) if integrated is not None else None,
-        "residual_rms_nm_mean_closed": _mean(residuals_nm),
-        "loop_rate_hz": (frames - 1) / ((last_ns - first_ns) * 1e-9) if last_ns > first_ns else None,
+        "strehl_mean_open": _mean(series.strehl[~closed_sr]),
+        "strehl_mean_closed": _mean(series.strehl[closed_sr]),
+        "strehl_integrated": strehl_integrated(series),
+        "residual_rms_nm_mean_closed": _mean(series.residual_full_nm[closed_res]),
+        "residual_inner_rms_nm_mean_closed": _mean(series.residual_inner_nm[closed_res]),
+        "open_loop_residual_nm": _mean(series.residual_full_nm[~closed_res]),
+        "loop_rate_hz": (frames - 1) / duration_s if duration_s > 0 else None,
         "latency_ms_p50": _float(p50),
         "latency_ms_p99": _float(p99),
-        "dropped_frames": dropped_frames,
+        "dropped_frames": series.dropped_frames,
         "truncated": reader.truncated,
     }
 
@@ -99,19 +62,8 @@ def _metadata(reader: SessionReader, key: str) -> Any:
     return reader.metadata[key]
 
 
-def _psf_reference(reader: SessionReader, shape: tuple[int, ...]) -> np.ndarray:
-    data = reader.attachments.get(schemas.PSF_REFERENCE)
-    if data is None:
-        raise SessionReadError(f"{reader.path}: no {schemas.PSF_REFERENCE} attachment; Strehl cannot be recomputed")
-    reference = np.load(io.BytesIO(data), allow_pickle=False)
-    if reference.shape != shape:
-        raise SessionReadError(f"{reader.path}: {schemas.PSF_REFERENCE} is {reference.shape} but "
-                               f"{schemas.SCIENCE_IMAGE} frames are {shape}; they must share one pixel grid")
-    return reference
-
-
-def _mean(values: list[float]) -> float | None:
-    return float(np.mean(values)) if values else None
+def _mean(values: np.ndarray) -> float | None:
+    return float(np.mean(values)) if len(values) else None
 
 
 def _float(value: Any) -> float | None:

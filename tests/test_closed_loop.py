@@ -95,8 +95,8 @@ def test_replay_recomputes_the_summary_the_loop_printed(workdir):
     live = outcome.summary
     for key in ("frames", "closed_at", "r0_m", "reconstructor", "gain", "dropped_frames"):
         assert replayed[key] == live[key], key
-    for key in ("strehl_mean_closed", "strehl_integrated", "residual_rms_nm_mean_closed", "latency_ms_p50",
-                "latency_ms_p99"):
+    for key in ("strehl_mean_closed", "strehl_integrated", "residual_rms_nm_mean_closed", "open_loop_residual_nm",
+                "latency_ms_p50", "latency_ms_p99"):
         assert replayed[key] == pytest.approx(live[key], rel=1e-4), key
     # Host-clock rate of the recorded telemetry vs the loop's own clock: same run, same frames.
     assert replayed["loop_rate_hz"] == pytest.approx(live["loop_rate_hz"], rel=0.2)
@@ -107,9 +107,8 @@ def test_cli_close_loop_then_replay_json(workdir):
     done = subprocess.run([sys.executable, "-m", "benchctl", "close-loop", "--r0", "10cm", "--frames", "30",
                            "--close-at", "10", "--json"], capture_output=True, text=True, env=env, timeout=300)
     assert done.returncode == 0, done.stderr
-    lines = done.stdout.strip().splitlines()
-    live = json.loads(next(line for line in lines if line.startswith("{")))
-    path = next(line.split(": ", 1)[1] for line in lines if line.startswith("recording: "))
+    live = json.loads(done.stdout)  # with --json, stdout is the summary alone
+    path = next(line.split(": ", 1)[1] for line in done.stderr.splitlines() if line.startswith("recording: "))
     replay = subprocess.run([sys.executable, "-m", "benchctl", "replay", path, "--json"], capture_output=True,
                             text=True, env=env, timeout=120)
     assert replay.returncode == 0, replay.stderr

@@ -20,7 +20,8 @@ from benchctl.optics.psf import ImagingModel
 from benchctl.optics.pupil import circular_pupil, pixel_coordinates
 from sessions import schemas
 from sessions.reader import SessionReader, SessionReadError
-from sessions.summary import INTEGRATION_FRAMES, summarize
+from sessions.series import INTEGRATION_FRAMES
+from sessions.summary import summarize
 from sessions.writer import SessionWriter
 
 N_PUPIL = 32

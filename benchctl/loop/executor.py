@@ -25,7 +25,7 @@ from benchctl.loop.truth import ModelGridTruth
 from benchctl.optics.psf import peak_strehl
 from benchctl.optics.pupil import weighted_rms
 from drivers.protocols import DeviceError, DeviceTimeout
-from sessions.summary import INTEGRATION_FRAMES
+from sessions.series import INTEGRATION_FRAMES
 
 STAGES = ("grab", "preprocess", "estimate", "control", "slm_write", "science", "record")
 

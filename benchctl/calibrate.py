@@ -21,9 +21,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def progress_bar(total: int, desc: str):
-    from tqdm import tqdm
+    from benchctl.progress import Progress
 
-    return tqdm(total=total, desc=desc, unit="mode", dynamic_ncols=True, leave=True)
+    return Progress(total, desc, unit="mode")
 
 
 def calibrate_bench(loaded, out: Path | None = None, plots: bool = True, log=print, **overrides) -> Path:

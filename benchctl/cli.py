@@ -46,7 +46,8 @@ COMMANDS: list[Command] = [
     Command("simulate", "benchctl.simulate", "one turbulent frame through the model PyWFS and science camera, as PNGs"),
     Command("calibrate", "benchctl.calibrate", "dark, reference, pupil registration and push-pull interaction matrix"),
     Command("close-loop", "benchctl.close_loop", "closed loop on the bench, recorded as an MCAP session"),
-    Command("replay", "benchctl.replay", "summary of a recorded session"),
+    Command("replay", "benchctl.replay", "summary of a recorded session, and its figures with --plots"),
+    Command("sessions", "benchctl.sessions_cmd", "list recorded sessions or compare several in one table"),
 ]
 
 

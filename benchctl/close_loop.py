@@ -30,6 +30,24 @@ def _wind(text: str) -> list[float]:
     return speeds
 
 
+def _every(text: str) -> tuple[str, int]:
+    from sessions.decimation import parse_every
+
+    try:
+        return parse_every(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def _address(text: str) -> tuple[str, int]:
+    from sessions.live import parse_address
+
+    try:
+        return parse_address(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--r0", type=argparse_type(parse_length_m, positive=True), required=True, metavar="LENGTH",
                         help="Fried parameter at 550 nm: 6cm, 0.06, 60mm")
@@ -51,6 +69,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-record", action="store_true", help="run without recording (and so without plots)")
     parser.add_argument("--no-plots", action="store_true",
                         help="draw no plots beside the recording (default: <recording>.plots/*.png)")
+    parser.add_argument("--no-images", action="store_true",
+                        help="record no images (WFS, science, SLM, truth): telemetry, estimate and command only")
+    parser.add_argument("--record-every", type=_every, action="append", metavar="TOPIC=N",
+                        help="record TOPIC every N frames, e.g. /wfs/image=10 (repeatable; over the config's "
+                             "recording.every_frames)")
+    parser.add_argument("--live", nargs="?", const="", type=_address, metavar="HOST:PORT",
+                        help="serve the recorded topics to Foxglove while recording (default 127.0.0.1:8765; "
+                             "needs pip install 'benchctl[live]')")
     parser.add_argument("--json", action="store_true", help="print the summary as one JSON object")
 
 
@@ -60,7 +86,10 @@ def run(args: argparse.Namespace) -> int:
     request = LoopRequest(r0_550_m=args.r0, config=args.config, reconstructor=args.reconstructor, gain=args.gain,
                           leak=args.leak, frames=args.frames, close_at=args.close_at, snr=args.snr, magnitude=args.mag,
                           wind_m_s=args.wind, rate_hz=args.rate, calibration=args.calibration, out=args.out,
-                          seed=args.seed, record=not args.no_record)
+                          seed=args.seed, record=not args.no_record, record_images=False if args.no_images else None,
+                          record_every=dict(args.record_every) if args.record_every else None, live=args.live)
+    if args.live is not None and args.no_record:
+        raise ValueError("--live serves what is recorded; drop --no-record")
     # With --json stdout is the summary alone: everything else goes to stderr.
     info = (lambda text: print(text, file=sys.stderr)) if args.json else print
     outcome = run_session(request, log=info, progress=True)

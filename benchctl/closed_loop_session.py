@@ -46,7 +46,10 @@ class LoopRequest:
     out: Path | None = None
     seed: int | None = None
     record: bool = True
-    compression: str = "zstd"
+    compression: str | None = None  # None: the config's recording.compression
+    record_images: bool | None = None  # None: the config's recording.images
+    record_every: dict[str, int] | None = None  # topic -> every N frames, over the config's recording.every_frames
+    live: tuple[str, int] | None = None  # (host, port): serve the recorded topics to Foxglove (sessions.live)
 
 
 @dataclass
@@ -169,21 +172,26 @@ def run_session(request: LoopRequest, log=print, progress: bool = False, on_fram
                 f"{datetime.now(timezone.utc):%Y%m%dT%H%M%SZ}-r0-{request.r0_550_m * 100:g}cm-{request.reconstructor}.mcap")
             path.parent.mkdir(parents=True, exist_ok=True)
             metadata = _metadata(loaded, cal, request, settings, spec, plan)
-            recorder = SessionWriter(path, metadata, compression=request.compression)
+            recorder = SessionWriter(path, metadata, compression=request.compression or cfg.recording.compression,
+                                     live=request.live)
         bar = Progress(frames, "close-loop") if progress else None
 
         def each_frame(k, telemetry):
             if on_frame is not None:
                 on_frame(k, telemetry)
             if bar is not None:
-                bar.update(k + 1, **({"state": telemetry["state"], "SR": telemetry["strehl"]} if k % 25 == 0 else {}))
+                bar.update(1, **({"state": telemetry["state"], "SR": telemetry["strehl"]} if k % 25 == 0 else {}))
 
         executor = LoopExecutor(bench, preprocessor_for(cal), make_reconstructor(request.reconstructor, cal), modes,
                                 settings, psf_reference, turbulence=turbulence, truth=truth, recorder=recorder,
-                                wavelength_m=cfg.telescope.wavelength_m, on_frame=each_frame)
+                                wavelength_m=cfg.telescope.wavelength_m, on_frame=each_frame,
+                                record_plan=cfg.recording.plan(request.record_images, request.record_every))
         try:
             if recorder is not None:
                 recorder.open()
+                if request.live is not None:
+                    log(f"live view: ws://{request.live[0]}:{recorder.live_port} (Foxglove: Open connection → "
+                        "Foxglove WebSocket; layout: sessions/foxglove_layout.json)")
                 recorder.attach("calibration.npz", Path(cal_path).read_bytes(), "application/octet-stream", 0)
                 buffer = io.BytesIO()
                 np.save(buffer, psf_reference)

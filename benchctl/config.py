@@ -115,6 +115,31 @@ class LoopConfig(_Strict):
         return self
 
 
+class RecordingConfig(_Strict):
+    images: bool = Field(True, description="false: record no image topic (WFS, science, SLM, truth), only the "
+                                           "loop's telemetry, estimate and command (a few kB a frame)")
+    every_frames: dict[str, int] = Field(
+        default_factory=lambda: {"/slm/phase": 10},
+        description="topic -> record it every N frames (1: every frame); decimable: the image topics, "
+                    "/loop/estimate and /loop/command; /loop/telemetry is recorded every frame")
+    compression: Literal["zstd", "lz4", "none"] = Field("zstd", description="chunk compression of the recording")
+
+    @model_validator(mode="after")
+    def _decimable(self) -> "RecordingConfig":
+        from sessions.decimation import check_every
+
+        problems = check_every(self.every_frames)
+        if problems:
+            raise ValueError("; ".join(problems))
+        return self
+
+    def plan(self, images: bool | None = None, every: dict[str, int] | None = None):
+        """The ``sessions.decimation.RecordPlan`` of this section, with command-line overrides."""
+        from sessions.decimation import RecordPlan
+
+        return RecordPlan({**self.every_frames, **(every or {})}, self.images if images is None else images)
+
+
 class BenchConfig(_Strict):
     name: str = Field(min_length=1, max_length=100, description="bench name, written into calibrations and recordings")
     preset: Literal["compact", "paper"] = Field(
@@ -127,6 +152,7 @@ class BenchConfig(_Strict):
         None, description="the simulated twin's settings (drivers.sim.light_path); absent for a real bench")
     calibration: CalibrationConfig = Field(default_factory=CalibrationConfig)
     loop: LoopConfig = Field(default_factory=LoopConfig)
+    recording: RecordingConfig = Field(default_factory=RecordingConfig)
     data_dir: str = Field("benchctl-data", min_length=1, description="folder for calibrations, recordings and "
                                                                      "plots, relative to the working directory")
 

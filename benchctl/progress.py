@@ -14,7 +14,8 @@ from typing import TextIO
 
 
 class Progress:
-    """``update(done, **fields)`` after each step; ``close()`` at the end (or use ``with``).
+    """``update(n=1, **fields)`` after each step (tqdm's call, so code written for a tqdm bar
+    takes one); ``close()`` at the end (or use ``with``).
 
     ``fields`` (e.g. state, SR) are shown beside the count. ``stream`` defaults to stderr;
     ``tty`` overrides the stream's own ``isatty()``; ``clock`` returns seconds (monotonic).
@@ -31,12 +32,12 @@ class Progress:
         self._fields: dict[str, object] = {}
         self._start = self._last = None
 
-    def update(self, done: int, **fields: object) -> None:
-        """``done`` steps finished so far (not an increment)."""
+    def update(self, step: int = 1, **fields: object) -> None:
+        """``step`` more steps done."""
         now = self._clock()
         if self._start is None:
             self._start = self._last = now
-        step, self._done = done - self._done, done
+        self._done += step
         self._fields.update(fields)
         if self._tty:
             if self._bar is None:

@@ -62,7 +62,8 @@ def plot_strehl_residual(series: SessionSeries, path: Path, title: str = "") -> 
     fig = _figure(figsize=(7.5, 5.6))
     top, bottom = fig.subplots(2, 1, sharex=True)
     if series.strehl.size:
-        top.plot(series.strehl_frames, series.strehl, ".-", ms=2, lw=0.8, color="C0", label="per frame")
+        top.plot(series.strehl_frames, series.strehl, ".-", ms=2, lw=0.8, color="C0",
+                 label=f"per frame (from {series.source})")
     _mark_close(top, series.closed_at)
     top.set_ylabel("Strehl ratio")
     top.set_ylim(bottom=0)
@@ -70,8 +71,9 @@ def plot_strehl_residual(series: SessionSeries, path: Path, title: str = "") -> 
     top.legend(loc="upper left", fontsize=8)
     if series.residual_frames.size:
         bottom.plot(series.residual_frames, series.residual_full_nm, lw=0.9, color="C3", label="full pupil")
-        bottom.plot(series.residual_frames, series.residual_inner_nm, lw=0.9, color="C2",
-                    label=f"inner pupil (r < {INNER_RADIUS:g} R)")
+        if series.residual_inner_nm.size == series.residual_frames.size:
+            bottom.plot(series.residual_frames, series.residual_inner_nm, lw=0.9, color="C2",
+                        label=f"inner pupil (r < {INNER_RADIUS:g} R)")
         bottom.set_yscale("log")
     else:
         bottom.text(0.5, 0.5, "no residual recorded (real bench: the true wavefront is unknown)",

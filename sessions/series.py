@@ -38,7 +38,9 @@ class SessionSeries:
     ``loop_closed``, ``latency_ms`` and ``timings_ms`` (stage -> ms) come from telemetry.
     ``strehl`` at ``strehl_frames`` (one per recorded science image). ``residual_full_nm`` and
     ``residual_inner_nm`` at ``residual_frames`` (piston-removed, light-weighted rms in nm of
-    wavefront; empty on a real bench). ``integrated_psf``: the science images of frames
+    wavefront; empty on a real bench). ``source``: "science images", or "telemetry" for a
+    session recorded without images, whose Strehl and full-pupil residual are then the values
+    the loop computed as it ran (and the inner-pupil residual is empty). ``integrated_psf``: the science images of frames
     [closed_at, closed_at + 200) summed and divided by (their number × the reference peak), so
     its peak is the integrated Strehl; ``reference_psf``: the diffraction-limited PSF divided
     by its peak. ``px_per_lambda_over_d``: science sampling where the recording says it
@@ -65,6 +67,7 @@ class SessionSeries:
     integrated_frames: int
     reference_psf: np.ndarray | None
     px_per_lambda_over_d: float | None
+    source: str = "science images"
     noll_j: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
     modal_variance_true_nm2: np.ndarray | None = None
     modal_variance_estimate_nm2: np.ndarray | None = None
@@ -112,7 +115,8 @@ def read_series(reader: SessionReader) -> SessionSeries:
             data = message.data
             if message.topic == schemas.LOOP_TELEMETRY:
                 telemetry.append((data["frame"], message.log_time_ns, bool(data["loop_closed"]),
-                                  data["latency_ms"], data.get("timings_ms") or {}))
+                                  data["latency_ms"], data.get("timings_ms") or {}, data.get("strehl"),
+                                  data.get("residual_rms_nm")))
                 dropped_frames = data["dropped_frames"]
             elif closed_at is not None and data["frame"] >= closed_at:
                 estimates.append(data["modes_rad"])
@@ -145,6 +149,15 @@ def read_series(reader: SessionReader) -> SessionSeries:
                 projector.add(residual, weight)
 
     frames = np.array([t[0] for t in telemetry], int)
+    source = "science images"
+    if not strehls and any(t[5] is not None for t in telemetry):
+        # Recorded without science images: the values the loop computed from them as it ran.
+        source = "telemetry"
+        strehl_frames, strehls = zip(*[(t[0], t[5]) for t in telemetry if t[5] is not None])
+        if not full_nm:
+            pairs = [(t[0], t[6]) for t in telemetry if t[6] is not None]
+            if pairs:
+                residual_frames, full_nm = (list(v) for v in zip(*pairs))
     log_ns = np.array([t[1] for t in telemetry], np.int64)
     stages = list(dict.fromkeys(stage for t in telemetry for stage in t[4]))  # in the loop's order
     reference_peak = float(np.max(reference)) if reference is not None else None
@@ -162,6 +175,7 @@ def read_series(reader: SessionReader) -> SessionSeries:
         integrated_frames=n_integrated,
         reference_psf=reference / reference_peak if reference is not None else None,
         px_per_lambda_over_d=_science_sampling(metadata),
+        source=source,
     )
     if nm_per_rad is not None:
         true_var = projector.variance_rad2()

@@ -46,7 +46,8 @@ def summary_of(series: SessionSeries, reader: SessionReader) -> dict[str, Any]:
         "strehl_mean_closed": _mean(series.strehl[closed_sr]),
         "strehl_integrated": strehl_integrated(series),
         "residual_rms_nm_mean_closed": _mean(series.residual_full_nm[closed_res]),
-        "residual_inner_rms_nm_mean_closed": _mean(series.residual_inner_nm[closed_res]),
+        "residual_inner_rms_nm_mean_closed": (_mean(series.residual_inner_nm[closed_res])
+                                              if series.residual_inner_nm.size else None),
         "open_loop_residual_nm": _mean(series.residual_full_nm[~closed_res]),
         "loop_rate_hz": (frames - 1) / duration_s if duration_s > 0 else None,
         "latency_ms_p50": _float(p50),

@@ -85,7 +85,10 @@ class SessionWriter:
     processes loses; ``queue_size``: records (producer calls) the ring holds at most;
     ``buffer_bytes``: size of the shared-memory ring (a 620 x 620 mono16 frame takes 0.77 MB);
     ``droppable_topics``: topics dropped first under back-pressure, once the ring holds
-    ``soft_limit`` x queue_size records or ``soft_limit`` x buffer_bytes bytes.
+    ``soft_limit`` x queue_size records or ``soft_limit`` x buffer_bytes bytes. ``live``:
+    (host, port) to serve every recorded message on over Foxglove's WebSocket protocol from
+    the writer process as well (``sessions.live``; images at most ``live_image_interval_s``
+    apart per topic); port 0 takes a free one, ``live_port`` says which after ``open()``.
 
     The constructor does no I/O and starts nothing: ``open()`` / ``with`` does. The producer
     methods are meant for the loop thread (a lock makes them safe from several); each returns
@@ -103,6 +106,8 @@ class SessionWriter:
         droppable_topics: Iterable[str] = schemas.DEFAULT_DROPPABLE,
         soft_limit: float = 0.5,
         buffer_bytes: int = 64 * 1024 * 1024,
+        live: tuple[str, int] | None = None,
+        live_image_interval_s: float = 0.05,
     ):
         self.path = os.fspath(path)
         if compression not in COMPRESSION:
@@ -115,7 +120,11 @@ class SessionWriter:
             raise ValueError(f"soft_limit must be in (0, 1], got {soft_limit}")
         if buffer_bytes < 64 * 1024:
             raise ValueError(f"buffer_bytes must be at least 64 KiB, got {buffer_bytes}")
-        self._session = (_encode_metadata(metadata), compression, chunk_size_bytes)
+        if live_image_interval_s < 0:
+            raise ValueError(f"live_image_interval_s must be 0 or more, got {live_image_interval_s}")
+        self._session = (_encode_metadata(metadata), compression, chunk_size_bytes,
+                         (*live, live_image_interval_s) if live is not None else None)
+        self.live_port: int | None = None  # the port the live view serves on, once open()
         self._droppable = frozenset(droppable_topics)
         self._queue_size = queue_size
         self._soft_count = max(1, int(queue_size * soft_limit))
@@ -185,10 +194,14 @@ class SessionWriter:
             if isinstance(exc, OSError):
                 raise SessionWriteError(f"{self.path}: cannot start the session writer process ({exc})") from exc
             raise
-        if message[0] != "ready":
+        if message[0] == "ready":
+            self.live_port = message[1]
+        else:
             self._shutdown()
             self._process = None
             _, name, text, cause = message
+            if name == "LiveServerError":
+                raise SessionWriteError(text) from _cause(cause)
             raise SessionWriteError(f"{self.path}: cannot write the session header ({name}: {text})") from _cause(cause)
 
     def _queue_session(self) -> None:

@@ -5,7 +5,8 @@ descriptors: the shared memory (``STATS_BYTES`` of counters, then a ``sessions.r
 ring), the read end of the wake-up pipe (one ``RECORD`` byte per record committed to the
 ring, then one ``FINISH`` byte from ``close()``), the write end of the result pipe and the new
 session file. A record is its head's length (``_HEAD_LENGTH``), the head pickled, padding to
-8 bytes and the payload. Heads: ``(metadata, compression, chunk_size)`` for the first record,
+8 bytes and the payload. Heads: ``(metadata, compression, chunk_size, live)`` for the first record (``live``: None or
+(host, port, image interval s) of the live view, ``sessions.live``, served from here),
 then ``("messages", log_time_ns, items)``, items being ``("image", topic, frame_id, encoding,
 height, width)`` (its pixels in the payload, each image 8-aligned after the one before) and
 ``("json", topic, value)``, or ``("attachment", name, media_type, log_time_ns)`` (payload:
@@ -137,6 +138,7 @@ class _Session:
     def __init__(self, file: IO[bytes], ring: RingReader, stats: memoryview, results: Connection):
         self._file, self._ring, self._stats, self._results = file, ring, stats, results
         self._mcap: Writer | None = None
+        self._live = None  # sessions.live.LivePublisher when the session is served live
         self._channels: dict[str, int] = {}
         self._schema_ids: dict[str, int] = {}
         self._chunk_size = 0
@@ -144,6 +146,13 @@ class _Session:
         self._failed = False
 
     def run(self, wake_fd: int) -> None:
+        try:
+            self._run(wake_fd)
+        finally:
+            if self._live is not None:
+                self._live.stop()
+
+    def _run(self, wake_fd: int) -> None:
         finish = False
         for wakes in _batches(wake_fd):
             for wake in wakes:
@@ -197,7 +206,19 @@ class _Session:
             self._mcap.add_attachment(log_time_ns, log_time_ns, name, media_type, bytes(payload))
             self._file.flush()
 
-    def _start(self, metadata: dict[str, str], compression: str, chunk_size: int) -> None:
+    def _start(self, metadata: dict[str, str], compression: str, chunk_size: int,
+               live: tuple[str, int, float] | None = None) -> None:
+        port = None
+        if live is not None:
+            from sessions.live import LivePublisher
+
+            self._live = LivePublisher(*live)
+            try:
+                port = self._live.start()
+            except Exception as exc:
+                self._live = None
+                self._send(("header_error", type(exc).__name__, str(exc), _pickled(exc)))
+                return
         try:
             # Chunks are finished by _write_message (and flushed), never by mcap itself.
             writer = Writer(self._file, chunk_size=sys.maxsize, compression=COMPRESSION[compression])
@@ -208,13 +229,15 @@ class _Session:
             self._send(("header_error", type(exc).__name__, str(exc), _pickled(exc)))
             return
         self._mcap, self._chunk_size = writer, chunk_size
-        self._send(("ready",))
+        self._send(("ready", port))
 
     def _write_message(self, topic: str, log_time_ns: int, data: bytes) -> None:
         channel_id = self._channels.get(topic)
         if channel_id is None:
             channel_id = self._register(topic)
         self._mcap.add_message(channel_id, log_time_ns, data, log_time_ns)
+        if self._live is not None:
+            self._live.publish(topic, log_time_ns, data)
         self._stats[WRITTEN] += 1
         self._stats[PAYLOAD_BYTES] += len(data)
         self._chunk_bytes += len(data) + _MESSAGE_RECORD_OVERHEAD

@@ -20,7 +20,7 @@ def test_a_pipe_gets_one_plain_line_every_interval_and_one_at_the_end():
     with Progress(1000, "close-loop", stream=stream, tty=False, interval_s=5.0, clock=clock) as progress:
         for k in range(1000):  # 100 frames/s of the fake clock: 10 s
             clock.t += 0.01
-            progress.update(k + 1, state="closed" if k >= 100 else "open", SR=0.25)
+            progress.update(state="closed" if k >= 100 else "open", SR=0.25)
     lines = stream.getvalue().splitlines()
     assert "\r" not in stream.getvalue()
     # The first update is at 0.01 s, the last at 10.00 s: one line 5 s in, none at 10.01 s, and the final one.
@@ -33,14 +33,21 @@ def test_a_terminal_gets_a_bar_redrawn_in_place():
     stream = io.StringIO()
     with Progress(50, "close-loop", stream=stream, tty=True) as progress:
         for k in range(50):
-            progress.update(k + 1, SR=0.5)
+            progress.update(SR=0.5)
     text = stream.getvalue()
     assert "\r" in text and "50/50" in text and "SR=0.500" in text
+
+
+def test_calibration_gets_the_same_progress():
+    # calib.procedure.calibrate takes progress(total) -> a tqdm-like bar: benchctl.calibrate gives it one.
+    from benchctl.calibrate import progress_bar
+
+    assert isinstance(progress_bar(209, "push-pull"), Progress)
 
 
 def test_a_stream_that_is_not_a_terminal_is_detected():
     # StringIO.isatty() is False: the default for a captured or redirected stream.
     stream = io.StringIO()
     with Progress(3, "x", stream=stream, interval_s=0.0) as progress:
-        progress.update(1)
+        progress.update()
     assert "\r" not in stream.getvalue() and stream.getvalue().startswith("x: frame 1/3")

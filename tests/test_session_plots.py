@@ -77,8 +77,52 @@ def test_close_loop_plots_and_replay_plots_come_from_the_same_numbers(workdir, c
 
     quiet = workdir / "quiet.mcap"  # the same bench, calibrated above
     assert main(["close-loop", "--r0", "10cm", "--frames", "12", "--close-at", "4", "--out", str(quiet),
-                 "--no-plots"]) == 0
+                 "--no-plots", "--record-every", "/wfs/image=4", "--record-every", "/loop/estimate=3"]) == 0
     assert quiet.is_file() and not plots_dir_for(quiet).exists()
+    counts = _topic_counts(quiet)
+    assert counts["/wfs/image"] == 3 and counts["/loop/estimate"] == 4  # frames 0, 4, 8 and 0, 3, 6, 9
+    assert counts["/science/image"] == counts["/loop/telemetry"] == counts["/loop/command"] == 12
+    assert counts["/slm/phase"] == 2  # the config's every 10: frames 0 and 10
+
+    blind = workdir / "blind.mcap"
+    assert main(["close-loop", "--r0", "10cm", "--frames", "12", "--close-at", "4", "--out", str(blind),
+                 "--no-images"]) == 0
+    counts = _topic_counts(blind)
+    assert set(counts) == {"/loop/estimate", "/loop/command", "/loop/telemetry"}
+    blind_series = np.load(plots_dir_for(blind) / SERIES)  # Strehl and residual from the loop's telemetry
+    with SessionReader(blind) as reader:
+        telemetry = [m.data for m in reader.messages([schemas.LOOP_TELEMETRY])]
+    np.testing.assert_array_equal(blind_series["strehl"], [t["strehl"] for t in telemetry])
+    np.testing.assert_array_equal(blind_series["residual_full_nm"], [t["residual_rms_nm"] for t in telemetry])
+
+
+def _topic_counts(path: Path) -> dict[str, int]:
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    return {summary.channels[cid].topic: n for cid, n in summary.statistics.channel_message_counts.items()}
+
+
+def test_recording_decimation_is_checked_in_the_config(tmp_path):
+    import yaml
+
+    from benchctl.config import ConfigError, load_config
+
+    config = yaml.safe_load((Path(__file__).resolve().parents[1] / "benchctl/configs/sim.yaml").read_text())
+    config["recording"] = {"every_frames": {"/loop/telemetry": 2}}
+    path = tmp_path / "bad.yaml"
+    path.write_text(yaml.safe_dump(config))
+    with pytest.raises(ConfigError, match="/loop/telemetry' cannot be decimated"):
+        load_config(path)
+    config["recording"] = {"every_frames": {"/sim/truth/residual": 2}, "images": False}
+    path.write_text(yaml.safe_dump(config))
+    with pytest.raises(ConfigError, match="must be decimated alike"):
+        load_config(path)
+    config["recording"] = {"every_frames": {"/sim/truth/residual": 2, "/sim/truth/weight": 2}, "images": False}
+    path.write_text(yaml.safe_dump(config))
+    plan = load_config(path).config.recording.plan()
+    assert not plan.wants("/wfs/image", 0) and plan.wants("/loop/command", 1) and plan.wants("/slm/phase", 0) is False
 
 
 # -- synthetic sessions: series against values known without the recording ------------------------

@@ -77,4 +77,10 @@ loop:
   divergence_residual_ratio: 1.5 # sim: open the loop, SLM flat, when the residual passes 1.5x the turbulence of that frame
   divergence_command_rad: 50   # command norm past which the same happens
 
+recording:                     # what `close-loop` records (benchctl-data/recordings/*.mcap)
+  images: true                 # false: telemetry, estimate and command only (README: sizes per 1000 frames)
+  every_frames:                # topic: record every N frames; telemetry is always every frame
+    /slm/phase: 10
+  compression: zstd            # zstd, lz4 or none
+
 data_dir: benchctl-data        # calibrations, recordings, plots; relative to the working directory

@@ -25,6 +25,7 @@ from benchctl.loop.truth import ModelGridTruth
 from benchctl.optics.psf import peak_strehl
 from benchctl.optics.pupil import weighted_rms
 from drivers.protocols import DeviceError, DeviceTimeout
+from sessions.decimation import RecordPlan
 from sessions.series import INTEGRATION_FRAMES
 
 STAGES = ("grab", "preprocess", "estimate", "control", "slm_write", "science", "record")
@@ -44,7 +45,6 @@ class LoopSettings:
     camera_timeout_s: float = 1.0
     on_camera_timeout: str = "skip"  # "skip": hold the command and go on; "abort": end the run
     max_consecutive_timeouts: int = 5
-    slm_phase_every: int = 10  # decimation of /slm/phase
 
 
 @dataclass
@@ -73,14 +73,16 @@ class LoopExecutor:
     ``slm_modes``: calib.slm_modes.SLMModes; ``turbulence``: ``phase(frame, n_px)`` on the
     command grid or None (static bench aberrations only); ``psf_reference``: the
     diffraction-limited science image; ``truth``: ModelGridTruth where the bench is simulated;
-    ``recorder``: sessions.writer.SessionWriter or None; ``on_frame(k, telemetry)`` for progress.
+    ``recorder``: sessions.writer.SessionWriter or None; ``record_plan``: which topics it gets
+    on which frames (default: all, /slm/phase every 10th); ``on_frame(k, telemetry)`` for progress.
     """
 
     def __init__(self, bench, preprocessor, reconstructor, slm_modes, settings: LoopSettings, psf_reference: np.ndarray,
                  turbulence=None, truth: ModelGridTruth | None = None, recorder=None, wavelength_m: float = 550e-9,
-                 on_frame=None):
+                 on_frame=None, record_plan: RecordPlan | None = None):
         self.bench, self.pre, self.rec, self.modes, self.s = bench, preprocessor, reconstructor, slm_modes, settings
         self.turbulence, self.truth, self.recorder, self.on_frame = turbulence, truth, recorder, on_frame
+        self.record_plan = record_plan or RecordPlan()
         self.psf_reference = psf_reference.astype(np.float64)
         self.nm_per_rad = wavelength_m / (2 * math.pi) * 1e9
         self.controller = Integrator(slm_modes.n_modes, settings.gain, settings.leak, settings.clip_rad)
@@ -218,19 +220,16 @@ class LoopExecutor:
 
     def _record(self, k, wfs_frame, science, estimate, command, turb_model, residual_model, weight, telemetry, t):
         # One record for the frame's essential topics; the decimated SLM levels on their own,
-        # so that back-pressure can drop them alone.
-        rec, now, frame_id = self.recorder, time.time_ns(), str(k)
-        images = [("/science/image", science.data, frame_id)]
-        if wfs_frame is not None:
-            images.insert(0, ("/wfs/image", wfs_frame.data, frame_id))
-        if turb_model is not None:
-            images += [("/sim/truth/turbulence", turb_model, frame_id), ("/sim/truth/residual", residual_model, frame_id),
-                       ("/sim/truth/weight", weight, frame_id)]
-        messages = [("/loop/command", {"frame": k, "modes_rad": command}),
-                    ("/loop/telemetry", {**telemetry, "timings_ms": {name: v * 1e3 for name, v in t.items()}})]
-        if estimate is not None:
-            messages.insert(0, ("/loop/estimate", {"frame": k, "modes_rad": estimate}))
+        # so that back-pressure can drop them alone. What the plan skips is never copied.
+        rec, now, frame_id, wants = self.recorder, time.time_ns(), str(k), self.record_plan.wants
+        images = [(topic, data, frame_id) for topic, data in (
+            ("/wfs/image", wfs_frame.data if wfs_frame is not None else None), ("/science/image", science.data),
+            ("/sim/truth/turbulence", turb_model), ("/sim/truth/residual", residual_model),
+            ("/sim/truth/weight", weight)) if data is not None and wants(topic, k)]
+        messages = [(topic, {"frame": k, "modes_rad": modes}) for topic, modes in (
+            ("/loop/estimate", estimate), ("/loop/command", command)) if modes is not None and wants(topic, k)]
+        messages.append(("/loop/telemetry", {**telemetry, "timings_ms": {name: v * 1e3 for name, v in t.items()}}))
         rec.write_messages(now, images, messages)
-        if k % self.s.slm_phase_every == 0:
+        if wants("/slm/phase", k):
             levels = self.bench.slm.levels[self.bench.slm.pupil_slices]
             rec.write_image("/slm/phase", levels, now, frame_id)

@@ -4,6 +4,7 @@ loop's rate and per-stage latency with and without recording.
     python benchmarks/closed_loop.py                 # paper table (1000 frames) + timings
     python benchmarks/closed_loop.py --frames 300    # shorter sequences
     python benchmarks/closed_loop.py --timings-only  # loop rate and latency only
+    python benchmarks/closed_loop.py --live-only     # the live view's cost to the loop
 
 Paper comparison (Weinberger et al. 2024, sec. 4): two frozen-flow layers at 5 and 10 m/s
 sampled at 250 Hz, D/r0 = 15 and 150 (r0 = 10 cm and 1 cm at 550 nm, D = 1.5 m), PyWFS
@@ -22,6 +23,11 @@ rate (frames / wall time, past the first 50), the recording cost of each pair (1
 rate off; the median pair is reported, so a neighbour's load on this shared VM hits both
 runs of a pair alike), p50/p99 of each stage's time per frame from the loop's own telemetry,
 and the writer process's CPU time per frame. JSON: benchmarks/results/closed_loop.json.
+
+Live view (--live-only, results["live_view"] of the same JSON): compact preset, recording on,
+``--live`` off and on with a Foxglove client (``sessions.live_client``) on loopback
+subscribed to every channel, as adjacent pairs in alternating order; the live cost is
+1 - rate on / rate off of the median pair.
 """
 
 from __future__ import annotations
@@ -77,7 +83,7 @@ def paper_case(folder: Path, d_over_r0: float, modulation: float, snr: float, fr
 TIMING_R0_M = 0.5  # D/r0 = 3
 
 
-def timing_case(folder: Path, preset: str, record: bool, frames: int) -> dict:
+def timing_case(folder: Path, preset: str, record: bool, frames: int, live: bool = False) -> dict:
     import resource
 
     import numpy as np
@@ -92,16 +98,34 @@ def timing_case(folder: Path, preset: str, record: bool, frames: int) -> dict:
                 stages[name].append(telemetry["timings_ms"].get(name, 0.0))
             stages["latency"].append(telemetry["latency_ms"])
 
+    clients = []
+
+    def log(line: str) -> None:
+        # The live view with a Foxglove client subscribed to every channel, as the app would be.
+        if line.startswith("live view: ws://127.0.0.1:"):
+            from sessions.live_client import LiveClient
+
+            clients.append(LiveClient("127.0.0.1", int(line.split(":")[2].split()[0]), timeout_s=600,
+                                      keep_payloads=False))
+            clients[0].start()
+
     request = LoopRequest(r0_550_m=TIMING_R0_M, config=_config(folder, preset=preset), frames=frames, close_at=100,
-                          record=record, out=folder / f"{preset}-{time.time_ns()}.mcap" if record else None)
+                          record=record, out=folder / f"{preset}-{time.time_ns()}.mcap" if record else None,
+                          live=("127.0.0.1", 0) if live else None)
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
-    outcome = run_session(request, log=lambda *a: None, on_frame=on_frame)
+    outcome = run_session(request, log=log, on_frame=on_frame)
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    received = None
+    if clients:
+        clients[0].stop()
+        clients[0].join(10)
+        received = {topic: clients[0].counts.get(topic, 0) for topic in sorted(clients[0].advertised)}
     times = np.asarray(outcome.result.frame_times_s)
     frames_run = outcome.result.frames_run
     # The whole writer process, its start-up included, over the frames it recorded.
     writer_s = after.ru_utime + after.ru_stime - before.ru_utime - before.ru_stime
-    row = {"preset": preset, "recording": record, "frames": frames_run, "state": outcome.result.state,
+    row = {"preset": preset, "recording": record, "live": live, "live_messages_received": received,
+           "frames": frames_run, "state": outcome.result.state,
            "rate_hz": float((len(times) - 51) / (times[-1] - times[50])),
            "writer_cpu_ms_per_frame": 1e3 * writer_s / frames_run if record else None}
     for name, values in stages.items():
@@ -143,12 +167,18 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=1000, help="frames per paper-comparison run (default 1000)")
     parser.add_argument("--timing-frames", type=int, default=800, help="frames per timing run (default 800)")
     parser.add_argument("--timings-only", action="store_true", help="skip the paper comparison")
+    parser.add_argument("--live-only", action="store_true",
+                        help="only the live view's cost (recording with and without --live, a client "
+                             "subscribed to every channel); the JSON's other results are kept")
     parser.add_argument("--timing-repeats", type=int, default=5,
                         help="recording off/on pairs per preset; the median run and pair are kept (default 5)")
     args = parser.parse_args()
     machine = machine_description()
     work = Path(tempfile.mkdtemp(prefix="benchctl-bench-"))
     os.chdir(work)  # calibrations and recordings go under this run's own benchctl-data/
+    if args.live_only:
+        live_cost(work, args, machine)
+        return
     paper_rows: list[dict] = []
     if not args.timings_only:
         cases = [(d, m, s) for d in D_OVER_R0 for m in MODULATIONS for s in SNRS]
@@ -199,6 +229,36 @@ def main() -> None:
                "strehl_curves": {f"{r['d_over_r0']}/{r['modulation']:g}/{r['snr']}": r["strehl"] for r in paper_rows},
                "timings": timing_rows}
     path = write_json(RESULTS_DIR / "closed_loop.json", "closed_loop", results, vars(args), machine=machine)
+    print(f"wrote {path}")
+
+
+def live_cost(work: Path, args, machine: dict) -> None:
+    """Recording with the live view off and on (a client subscribed to every channel), compact
+    preset, as adjacent pairs in alternating order; the median pair's rate ratio is the cost."""
+    import json
+
+    runs: dict[bool, list[dict]] = {False: [], True: []}
+    costs = []
+    for repeat in range(args.timing_repeats):
+        pair = {}
+        for live in ((False, True) if repeat % 2 == 0 else (True, False)):
+            pair[live] = timing_case(work, "compact", True, args.timing_frames, live=live)
+            runs[live].append(pair[live])
+        costs.append(1 - pair[True]["rate_hz"] / pair[False]["rate_hz"])
+    rows = []
+    for live, case_rows in runs.items():
+        median = sorted(case_rows, key=lambda r: r["rate_hz"])[len(case_rows) // 2]
+        rows.append({**median, "rate_hz_runs": [r["rate_hz"] for r in case_rows],
+                     **({"live_cost": statistics.median(costs), "live_cost_runs": costs} if live else {})})
+    print(f"\nLive view cost, compact preset, recording on ({machine['cpu_model']}, {machine['usable_cores']} cores)\n")
+    print(format_table(rows, [("live", "live"), ("rate_hz", "rate Hz"), ("live_cost", "live cost"),
+                              ("writer_cpu_ms_per_frame", "writer CPU ms"), ("record_p50_ms", "record p50"),
+                              ("latency_p50_ms", "latency p50"), ("latency_p99_ms", "latency p99")]))
+    path = RESULTS_DIR / "closed_loop.json"
+    previous = json.loads(path.read_text()) if path.exists() else {"results": {}}
+    results = {**previous["results"], "live_view": {"rows": rows, "frames": args.timing_frames,
+                                                     "pairs": args.timing_repeats, "machine": machine}}
+    write_json(path, "closed_loop", results, previous.get("settings", vars(args)), machine=previous.get("machine"))
     print(f"wrote {path}")
 
 

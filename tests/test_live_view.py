@@ -6,11 +6,8 @@ recorded topics."""
 
 from __future__ import annotations
 
-import asyncio
 import base64
 import json
-import struct
-import threading
 import time
 
 import pytest
@@ -24,6 +21,7 @@ from benchctl.closed_loop_session import LoopRequest, run_session  # noqa: E402
 from sessions import schemas  # noqa: E402
 from sessions.foxglove_layout import LAYOUT_FILE, layout_json  # noqa: E402
 from sessions.live import parse_address  # noqa: E402
+from sessions.live_client import LiveClient  # noqa: E402
 from sessions.reader import SessionReader  # noqa: E402
 
 SIM_TOPICS = {schemas.WFS_IMAGE, schemas.SCIENCE_IMAGE, schemas.SLM_PHASE, schemas.LOOP_ESTIMATE,
@@ -32,59 +30,14 @@ SIM_TOPICS = {schemas.WFS_IMAGE, schemas.SCIENCE_IMAGE, schemas.SLM_PHASE, schem
 CLIENT_TIMEOUT_S = 120.0
 
 
-class Client(threading.Thread):
-    """Subscribes to every advertised channel; keeps each channel's advertisement and the
-    payloads received per topic. Stops when every topic of ``wanted`` has a message or at
-    the timeout."""
-
-    def __init__(self, port: int, wanted: set[str]):
-        super().__init__(daemon=True)
-        self.port, self.wanted = port, wanted
-        self.advertised: dict[str, dict] = {}
-        self.payloads: dict[str, list[bytes]] = {}
-        self.subscribed = threading.Event()
-        self.done = threading.Event()
-        self.error: BaseException | None = None
-
-    def run(self):
-        try:
-            asyncio.run(asyncio.wait_for(self._listen(), CLIENT_TIMEOUT_S))
-        except BaseException as exc:  # reported by the test
-            self.error = exc
-        finally:
-            self.done.set()
-
-    async def _listen(self):
-        async with websockets.connect(f"ws://127.0.0.1:{self.port}", open_timeout=30,
-                                      subprotocols=["foxglove.sdk.v1", "foxglove.websocket.v1"]) as ws:
-            by_subscription: dict[int, str] = {}
-            while not self.wanted <= {t for t, p in self.payloads.items() if p}:
-                message = await ws.recv()
-                if isinstance(message, str):
-                    decoded = json.loads(message)
-                    if decoded["op"] != "advertise":
-                        continue
-                    for channel in decoded["channels"]:
-                        self.advertised[channel["topic"]] = channel
-                        subscription = len(by_subscription) + 1
-                        by_subscription[subscription] = channel["topic"]
-                        await ws.send(json.dumps({"op": "subscribe",
-                                                  "subscriptions": [{"id": subscription, "channelId": channel["id"]}]}))
-                    if self.wanted <= set(self.advertised):
-                        self.subscribed.set()
-                elif message[0] == 0x01:  # message data: opcode, subscription id, log time, payload
-                    subscription, _ = struct.unpack_from("<IQ", message, 1)
-                    self.payloads.setdefault(by_subscription[subscription], []).append(bytes(message[13:]))
-
-
 def test_every_recorded_channel_is_served_live_with_its_schema(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    clients: list[Client] = []
+    clients: list[LiveClient] = []
 
     def log(line: str):
         if line.startswith("live view: ws://127.0.0.1:"):
             port = int(line.split("ws://127.0.0.1:", 1)[1].split()[0])
-            clients.append(Client(port, SIM_TOPICS))
+            clients.append(LiveClient("127.0.0.1", port, until_topics=SIM_TOPICS, timeout_s=CLIENT_TIMEOUT_S))
             clients[0].start()
 
     deadline = []
@@ -96,7 +49,7 @@ def test_every_recorded_channel_is_served_live_with_its_schema(tmp_path, monkeyp
             return
         if not deadline:
             deadline.append(time.monotonic() + 60)
-        while not clients[0].done.is_set() and time.monotonic() < deadline[0]:
+        while clients[0].is_alive() and time.monotonic() < deadline[0]:
             time.sleep(0.05)
 
     request = LoopRequest(r0_550_m=0.1, frames=60, close_at=10, live=("127.0.0.1", 0), out=tmp_path / "live.mcap")

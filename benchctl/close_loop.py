@@ -88,8 +88,13 @@ def run(args: argparse.Namespace) -> int:
                           wind_m_s=args.wind, rate_hz=args.rate, calibration=args.calibration, out=args.out,
                           seed=args.seed, record=not args.no_record, record_images=False if args.no_images else None,
                           record_every=dict(args.record_every) if args.record_every else None, live=args.live)
-    if args.live is not None and args.no_record:
-        raise ValueError("--live serves what is recorded; drop --no-record")
+    if args.live is not None:
+        import importlib.util
+
+        if args.no_record:
+            raise ValueError("--live serves what is recorded; drop --no-record")
+        if importlib.util.find_spec("foxglove") is None:
+            raise ValueError("--live needs the foxglove-sdk package: pip install -c constraints.txt -e '.[live]'")
     # With --json stdout is the summary alone: everything else goes to stderr.
     info = (lambda text: print(text, file=sys.stderr)) if args.json else print
     outcome = run_session(request, log=info, progress=True)

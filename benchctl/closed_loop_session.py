@@ -257,11 +257,13 @@ def live_summary(result: LoopResult, request: LoopRequest, settings: LoopSetting
     """The replay summary's fields, from the values the loop computed as it ran."""
     closed = result.closed_at
     strehl = result.strehl[closed:] if closed is not None else []
+    opened = result.strehl[:closed] if closed is not None else result.strehl
     residual = [r for r in (result.residual_nm[closed:] if closed is not None else []) if r is not None]
     times = result.frame_times_s
     return {
         "frames": result.frames_run, "closed_at": closed, "r0_m": request.r0_550_m,
         "reconstructor": request.reconstructor, "gain": settings.gain,
+        "strehl_mean_open": float(np.mean(opened)) if opened else None,
         "strehl_mean_closed": float(np.mean(strehl)) if strehl else None,
         "residual_rms_nm_mean_closed": float(np.mean(residual)) if residual else None,
         "loop_rate_hz": (len(times) - 1) / (times[-1] - times[0]) if len(times) > 1 and times[-1] > times[0] else None,

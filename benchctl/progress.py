@@ -31,6 +31,7 @@ class Progress:
         self._done = 0
         self._fields: dict[str, object] = {}
         self._start = self._last = None
+        self._printed = 0
 
     def update(self, step: int = 1, **fields: object) -> None:
         """``step`` more steps done."""
@@ -57,7 +58,8 @@ class Progress:
             self._bar.close()
             self._bar = None
         elif not self._tty and self._start is not None:
-            self._line(self._clock())
+            if self._printed != self._done:  # the count the last line showed
+                self._line(self._clock())
             self._start = None
 
     def __enter__(self) -> Progress:
@@ -67,8 +69,9 @@ class Progress:
         self.close()
 
     def _line(self, now: float) -> None:
+        self._printed = self._done
         elapsed = now - self._start
-        rate = f", {self._done / elapsed:.0f} {self.unit}s/s" if elapsed > 0 else ""
+        rate = f", {self._done / elapsed:.3g} {self.unit}s/s" if elapsed > 0 else ""
         extra = "".join(f", {k} {_text(v)}" for k, v in self._fields.items())
         percent = f" ({100 * self._done / self.total:.0f} %)" if self.total else ""
         print(f"{self.desc}: {self.unit} {self._done}/{self.total}{percent}{rate}{extra}", file=self._stream,

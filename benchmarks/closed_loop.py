@@ -105,7 +105,7 @@ def timing_case(folder: Path, preset: str, record: bool, frames: int, live: bool
         if line.startswith("live view: ws://127.0.0.1:"):
             from sessions.live_client import LiveClient
 
-            clients.append(LiveClient("127.0.0.1", int(line.split(":")[2].split()[0]), timeout_s=600,
+            clients.append(LiveClient("127.0.0.1", int(line.split("ws://127.0.0.1:", 1)[1].split()[0]), timeout_s=600,
                                       keep_payloads=False))
             clients[0].start()
 

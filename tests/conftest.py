@@ -7,6 +7,8 @@ fast and a reader sees what was left out. The marker itself is declared in pypro
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 
 
@@ -29,3 +31,32 @@ def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
     # broken checkout (wrong directory, an import error hidden by a filter). Make it a failure.
     if exitstatus == pytest.ExitCode.NO_TESTS_COLLECTED:
         session.exitstatus = pytest.ExitCode.TESTS_FAILED
+
+
+@pytest.fixture(scope="session")
+def _sim_calibrations(tmp_path_factory) -> Path:
+    """benchctl-data/calibrations of the default sim bench, calibrated once per test session."""
+    import os
+
+    from benchctl.calibrate import calibrate_bench
+    from benchctl.config import load_config
+
+    folder = tmp_path_factory.mktemp("sim-calibrated")
+    previous = os.getcwd()
+    os.chdir(folder)
+    try:
+        calibrate_bench(load_config(None), plots=False, log=lambda *a: None)
+    finally:
+        os.chdir(previous)
+    return folder / "benchctl-data" / "calibrations"
+
+
+@pytest.fixture
+def calibrated_workdir(tmp_path, monkeypatch, _sim_calibrations):
+    """The working directory of a test that runs the default sim bench: its calibration is
+    there already (a copy of the session's one), so the run skips the push-pull."""
+    import shutil
+
+    shutil.copytree(_sim_calibrations, tmp_path / "benchctl-data" / "calibrations")
+    monkeypatch.chdir(tmp_path)
+    return tmp_path

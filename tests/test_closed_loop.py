@@ -95,7 +95,8 @@ def test_replay_recomputes_the_summary_the_loop_printed(workdir):
     live = outcome.summary
     for key in ("frames", "closed_at", "r0_m", "reconstructor", "gain", "dropped_frames"):
         assert replayed[key] == live[key], key
-    for key in ("strehl_mean_closed", "strehl_integrated", "residual_rms_nm_mean_closed", "open_loop_residual_nm",
+    for key in ("strehl_mean_open", "strehl_mean_closed", "strehl_integrated", "residual_rms_nm_mean_closed",
+                "open_loop_residual_nm",
                 "latency_ms_p50", "latency_ms_p99"):
         assert replayed[key] == pytest.approx(live[key], rel=1e-4), key
     # Host-clock rate of the recorded telemetry vs the loop's own clock: same run, same frames.

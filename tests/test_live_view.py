@@ -11,18 +11,18 @@ import json
 import time
 
 import pytest
+from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 
-pytest.importorskip("foxglove")
-websockets = pytest.importorskip("websockets")
+from benchctl.closed_loop_session import LoopRequest, run_session
+from sessions import schemas
+from sessions.foxglove_layout import LAYOUT_FILE, layout_json
+from sessions.live import parse_address
+from sessions.live_client import LiveClient
+from sessions.reader import SessionReader
 
-from foxglove_schemas_protobuf.RawImage_pb2 import RawImage  # noqa: E402
-
-from benchctl.closed_loop_session import LoopRequest, run_session  # noqa: E402
-from sessions import schemas  # noqa: E402
-from sessions.foxglove_layout import LAYOUT_FILE, layout_json  # noqa: E402
-from sessions.live import parse_address  # noqa: E402
-from sessions.live_client import LiveClient  # noqa: E402
-from sessions.reader import SessionReader  # noqa: E402
+# The [test] extra installs both; without them (a bare install) this file says why it is skipped.
+pytest.importorskip("foxglove", reason="the live view needs foxglove-sdk: pip install -e '.[test]'")
+pytest.importorskip("websockets", reason="the live-view client needs websockets: pip install -e '.[test]'")
 
 SIM_TOPICS = {schemas.WFS_IMAGE, schemas.SCIENCE_IMAGE, schemas.SLM_PHASE, schemas.LOOP_ESTIMATE,
               schemas.LOOP_COMMAND, schemas.LOOP_TELEMETRY, schemas.TRUTH_TURBULENCE, schemas.TRUTH_RESIDUAL,
@@ -30,8 +30,8 @@ SIM_TOPICS = {schemas.WFS_IMAGE, schemas.SCIENCE_IMAGE, schemas.SLM_PHASE, schem
 CLIENT_TIMEOUT_S = 120.0
 
 
-def test_every_recorded_channel_is_served_live_with_its_schema(tmp_path, monkeypatch):
-    monkeypatch.chdir(tmp_path)
+def test_every_recorded_channel_is_served_live_with_its_schema(calibrated_workdir):
+    tmp_path = calibrated_workdir
     clients: list[LiveClient] = []
 
     def log(line: str):
@@ -40,19 +40,14 @@ def test_every_recorded_channel_is_served_live_with_its_schema(tmp_path, monkeyp
             clients.append(LiveClient("127.0.0.1", port, until_topics=SIM_TOPICS, timeout_s=CLIENT_TIMEOUT_S))
             clients[0].start()
 
-    deadline = []
-
     def each_frame(k, telemetry):
-        # From frame 30 (every channel advertised: each is with its first message), hold the
-        # loop until the client has a message of each, for 60 s at most in all.
-        if k < 30 or not clients:
-            return
-        if not deadline:
-            deadline.append(time.monotonic() + 60)
-        while clients[0].is_alive() and time.monotonic() < deadline[0]:
+        # Pace the loop (0.05 s a frame, 200 frames at most) while the client subscribes to each
+        # channel as it is advertised (with its first message) and waits for the next message.
+        if clients and clients[0].is_alive():
             time.sleep(0.05)
 
-    request = LoopRequest(r0_550_m=0.1, frames=60, close_at=10, live=("127.0.0.1", 0), out=tmp_path / "live.mcap")
+    # D/r0 = 3: weak enough that the non-modulated loop stays closed over the 200 frames.
+    request = LoopRequest(r0_550_m=0.5, frames=200, close_at=10, live=("127.0.0.1", 0), out=tmp_path / "live.mcap")
     outcome = run_session(request, log=log, on_frame=each_frame)
     assert outcome.result.state == "completed"
     client = clients[0]

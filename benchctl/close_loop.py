@@ -10,12 +10,18 @@ first; on a real bench it must exist. The run ends with a summary (the same fiel
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
-from benchctl.optics.units import (argparse_type, number_in, parse_frequency_hz, parse_length_m, parse_list,
-                                   parse_speed_m_s, whole_number)
+from benchctl.optics.units import (
+    argparse_type,
+    number_in,
+    parse_frequency_hz,
+    parse_length_m,
+    parse_list,
+    parse_speed_m_s,
+    whole_number,
+)
 
 EXIT = {"completed": 0, "diverged": 3, "interrupted": 130, "fault": 1}
 
@@ -49,45 +55,106 @@ def _address(text: str) -> tuple[str, int]:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--r0", type=argparse_type(parse_length_m, positive=True), required=True, metavar="LENGTH",
-                        help="Fried parameter at 550 nm: 6cm, 0.06, 60mm")
+    parser.add_argument(
+        "--r0",
+        type=argparse_type(parse_length_m, positive=True),
+        required=True,
+        metavar="LENGTH",
+        help="Fried parameter at 550 nm: 6cm, 0.06, 60mm",
+    )
     parser.add_argument("--config", metavar="FILE", help="bench config (default: the packaged sim.yaml)")
-    parser.add_argument("--reconstructor", default="linear", help="estimator: linear (default)")
+    parser.add_argument(
+        "--reconstructor",
+        metavar="NAME",
+        help="estimator, an installed reconstructor: linear, truth (simulated bench only) or a "
+        "plugin's (default: the config's loop.reconstructor.name)",
+    )
+    parser.add_argument(
+        "--checkpoint",
+        type=Path,
+        metavar="FILE",
+        help="the estimator's model file (default: the config's loop.reconstructor.checkpoint)",
+    )
     parser.add_argument("--gain", type=number_in(1e-6, 1.0), help="integrator gain (default: the config's)")
     parser.add_argument("--leak", type=number_in(0.0, 0.999), help="integrator leak per frame")
     parser.add_argument("--frames", type=whole_number(1), help="frames to run")
     parser.add_argument("--close-at", type=whole_number(0), help="frame at which the loop closes")
     noise = parser.add_mutually_exclusive_group()
-    noise.add_argument("--snr", type=number_in(1e-3, 1e6), help="WFS signal-to-noise ratio (paper's definition; simulated bench)")
+    noise.add_argument(
+        "--snr", type=number_in(1e-3, 1e6), help="WFS signal-to-noise ratio (paper's definition; simulated bench)"
+    )
     noise.add_argument("--mag", type=number_in(-30, 40), help="source magnitude (simulated bench)")
-    parser.add_argument("--wind", type=_wind, metavar="SPEEDS", help="layer speeds, e.g. 5,10m/s; 0 = frozen turbulence")
-    parser.add_argument("--rate", type=argparse_type(parse_frequency_hz, positive=True), metavar="FREQ",
-                        help="loop rate of the turbulence sequence, e.g. 250Hz")
-    parser.add_argument("--calibration", type=Path, metavar="FILE", help="calibration file (default: newest matching one)")
-    parser.add_argument("--out", type=Path, metavar="FILE", help="recording (default: <data_dir>/recordings/<stamp>.mcap)")
-    parser.add_argument("--seed", type=whole_number(0), help="turbulence seed (default: the config's simulation seed or 0)")
+    parser.add_argument(
+        "--wind", type=_wind, metavar="SPEEDS", help="layer speeds, e.g. 5,10m/s; 0 = frozen turbulence"
+    )
+    parser.add_argument(
+        "--rate",
+        type=argparse_type(parse_frequency_hz, positive=True),
+        metavar="FREQ",
+        help="loop rate of the turbulence sequence, e.g. 250Hz",
+    )
+    parser.add_argument(
+        "--calibration", type=Path, metavar="FILE", help="calibration file (default: newest matching one)"
+    )
+    parser.add_argument(
+        "--out", type=Path, metavar="FILE", help="recording (default: <data_dir>/recordings/<stamp>.mcap)"
+    )
+    parser.add_argument(
+        "--seed", type=whole_number(0), help="turbulence seed (default: the config's simulation seed or 0)"
+    )
     parser.add_argument("--no-record", action="store_true", help="run without recording (and so without plots)")
-    parser.add_argument("--no-plots", action="store_true",
-                        help="draw no plots beside the recording (default: <recording>.plots/*.png)")
-    parser.add_argument("--no-images", action="store_true",
-                        help="record no images (WFS, science, SLM, truth): telemetry, estimate and command only")
-    parser.add_argument("--record-every", type=_every, action="append", metavar="TOPIC=N",
-                        help="record TOPIC every N frames, e.g. /wfs/image=10 (repeatable; over the config's "
-                             "recording.every_frames)")
-    parser.add_argument("--live", nargs="?", const="", type=_address, metavar="HOST:PORT",
-                        help="serve the recorded topics to Foxglove while recording (default 127.0.0.1:8765; "
-                             "needs pip install 'benchctl[live]')")
+    parser.add_argument(
+        "--no-plots", action="store_true", help="draw no plots beside the recording (default: <recording>.plots/*.png)"
+    )
+    parser.add_argument(
+        "--no-images",
+        action="store_true",
+        help="record no images (WFS, science, SLM, truth): telemetry, estimate and command only",
+    )
+    parser.add_argument(
+        "--record-every",
+        type=_every,
+        action="append",
+        metavar="TOPIC=N",
+        help="record TOPIC every N frames, e.g. /wfs/image=10 (repeatable; over the config's recording.every_frames)",
+    )
+    parser.add_argument(
+        "--live",
+        nargs="?",
+        const="",
+        type=_address,
+        metavar="HOST:PORT",
+        help="serve the recorded topics to Foxglove while recording (default 127.0.0.1:8765; "
+        "needs pip install 'benchctl[live]')",
+    )
     parser.add_argument("--json", action="store_true", help="print the summary as one JSON object")
 
 
 def run(args: argparse.Namespace) -> int:
     from benchctl.closed_loop_session import LoopRequest, run_session
+    from benchctl.report import format_summary, strict_json
 
-    request = LoopRequest(r0_550_m=args.r0, config=args.config, reconstructor=args.reconstructor, gain=args.gain,
-                          leak=args.leak, frames=args.frames, close_at=args.close_at, snr=args.snr, magnitude=args.mag,
-                          wind_m_s=args.wind, rate_hz=args.rate, calibration=args.calibration, out=args.out,
-                          seed=args.seed, record=not args.no_record, record_images=False if args.no_images else None,
-                          record_every=dict(args.record_every) if args.record_every else None, live=args.live)
+    request = LoopRequest(
+        r0_550_m=args.r0,
+        config=args.config,
+        reconstructor=args.reconstructor,
+        checkpoint=args.checkpoint,
+        gain=args.gain,
+        leak=args.leak,
+        frames=args.frames,
+        close_at=args.close_at,
+        snr=args.snr,
+        magnitude=args.mag,
+        wind_m_s=args.wind,
+        rate_hz=args.rate,
+        calibration=args.calibration,
+        out=args.out,
+        seed=args.seed,
+        record=not args.no_record,
+        record_images=False if args.no_images else None,
+        record_every=dict(args.record_every) if args.record_every else None,
+        live=args.live,
+    )
     if args.live is not None:
         import importlib.util
 
@@ -95,58 +162,40 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError("--live serves what is recorded; drop --no-record")
         if importlib.util.find_spec("foxglove") is None:
             raise ValueError("--live needs the foxglove-sdk package: pip install -c constraints.txt -e '.[live]'")
-    # With --json stdout is the summary alone: everything else goes to stderr.
-    info = (lambda text: print(text, file=sys.stderr)) if args.json else print
-    outcome = run_session(request, log=info, progress=True)
-    summary = outcome.summary
+    # With --json stdout is the summary object alone; every other line goes to stderr.
+    log = (lambda *parts: print(*parts, file=sys.stderr)) if args.json else print
+    outcome = run_session(request, log=log, progress=True)
+    summary = {**outcome.summary, "recording": str(outcome.path) if outcome.path is not None else None}
+    plots = _draw_plots(outcome.path) if outcome.path is not None and not args.no_plots else None
+    summary["plots"] = str(plots) if plots is not None else None
     if args.json:
-        print(json.dumps(summary))
+        print(strict_json(summary))
     else:
         print(format_summary(summary))
-    if outcome.path is not None:
-        info(f"recording: {outcome.path}")
-        if not args.no_plots:
-            _draw_plots(outcome.path, info)
     if outcome.result.state != "completed":
-        print(f"benchctl: error: loop {outcome.result.state}: {outcome.result.reason}; the SLM was left flat"
-              + (f" and the recording {outcome.path} is complete up to that frame" if outcome.path else ""))
+        print(
+            f"benchctl: error: loop {outcome.result.state}: {outcome.result.reason}; the SLM was left flat"
+            + (f" and the recording {outcome.path} is complete up to that frame" if outcome.path else ""),
+            file=sys.stderr,
+        )
     return EXIT[outcome.result.state]
 
 
-def _draw_plots(recording: Path, info) -> None:
+def _draw_plots(recording: Path) -> Path | None:
     """The session's figures beside its recording, drawn from the file as ``replay --plots``
-    draws them; a recording that cannot be plotted costs a warning, not the run's status."""
-    from sessions.plots import plots_dir_for, write_session_plots
+    draws them; their folder, or None (and a warning: the run's status is unchanged) where
+    the recording cannot be plotted."""
+    from sessions.plots import plots_dir_for, title_of, write_session_plots
     from sessions.reader import SessionReader, SessionReadError
     from sessions.series import read_series
 
     try:
         with SessionReader(recording) as reader:
             series = read_series(reader)
-        directory = plots_dir_for(recording)
-        written = write_session_plots(series, directory, title_of(reader.metadata, recording))
+        return write_session_plots(series, plots_dir_for(recording), title_of(reader.metadata, recording))[0].parent
     except (SessionReadError, OSError) as exc:
-        print(f"benchctl: warning: {recording}: no plots drawn ({exc}); try 'benchctl replay {recording} "
-              "--plots DIR'", file=sys.stderr)
-        return
-    info(f"plots: {directory}/ ({', '.join(p.name for p in written if p.suffix == '.png')})")
-
-
-def title_of(metadata: dict, recording: Path) -> str:
-    """A one-line figure title: the recording's name and what the run was."""
-    r0 = metadata.get("r0_m")
-    what = [f"r0 = {r0 * 100:g} cm" if isinstance(r0, (int, float)) else None, metadata.get("reconstructor"),
-            f"gain {metadata['gain']:g}" if isinstance(metadata.get("gain"), (int, float)) else None]
-    return f"{recording.name}: " + ", ".join(w for w in what if w)
-
-
-def format_summary(summary: dict) -> str:
-    def fmt(v):
-        if v is None:
-            return "n/a"
-        if isinstance(v, float):
-            return f"{v:.4g}"
-        return str(v)
-
-    width = max(len(k) for k in summary)
-    return "\n".join(f"{k:<{width}}  {fmt(v)}" for k, v in summary.items())
+        print(
+            f"benchctl: warning: {recording}: no plots drawn ({exc}); try 'benchctl replay {recording} --plots DIR'",
+            file=sys.stderr,
+        )
+        return None

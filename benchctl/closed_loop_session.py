@@ -15,11 +15,11 @@ from threadpoolctl import threadpool_limits
 from benchctl.calibration_store import data_dir, find_calibration, plan_from_config
 from benchctl.config import LoadedConfig, load_config, open_bench
 from benchctl.loop.executor import LoopExecutor, LoopResult, LoopSettings
-from benchctl.loop.truth import ModelGridTruth
+from benchctl.loop.truth import ModelGridTruth, WavefrontTruth
 from benchctl.optics.noise import flux_scale_for_snr
 from benchctl.optics.psf import peak_strehl
 from benchctl.progress import Progress
-from benchctl.reconstructors import make_reconstructor
+from benchctl.reconstructors import ReconstructorContext, make_reconstructor
 from benchctl.turbulence import TurbulenceSequence, TurbulenceSpec
 from calib.calibration_file import CalibrationError, check_compatible, check_registration, load_calibration
 from calib.procedure import bench_geometry, current_registration, preprocessor_for
@@ -33,7 +33,8 @@ class LoopRequest:
 
     r0_550_m: float
     config: str | Path | None = None
-    reconstructor: str = "linear"
+    reconstructor: str | None = None  # None: the config's loop.reconstructor.name
+    checkpoint: Path | None = None
     gain: float | None = None
     leak: float | None = None
     frames: int | None = None
@@ -98,8 +99,10 @@ def _resolve_calibration(loaded, request, bench, plan, log) -> Path | None:
     if found is not None:
         return found
     if loaded.config.simulation is None:
-        raise CalibrationError("no calibration for this bench under "
-                               f"{data_dir(loaded) / 'calibrations'}; run 'benchctl calibrate --config ...' first")
+        raise CalibrationError(
+            "no calibration for this bench under "
+            f"{data_dir(loaded) / 'calibrations'}; run 'benchctl calibrate --config ...' first"
+        )
     return None
 
 
@@ -114,15 +117,31 @@ def run_session(request: LoopRequest, log=print, progress: bool = False, on_fram
     if (request.snr is not None or request.magnitude is not None) and not simulated:
         raise ValueError("--snr and --mag set the simulated source; on a real bench the source is what it is")
     lc = cfg.loop
+    rec_name = request.reconstructor or lc.reconstructor.name
+    checkpoint = (
+        request.checkpoint
+        if request.checkpoint is not None
+        else (Path(lc.reconstructor.checkpoint) if lc.reconstructor.checkpoint else None)
+    )
+    if checkpoint is not None and not checkpoint.is_file():
+        raise FileNotFoundError(f"{checkpoint}: no such checkpoint file; give --checkpoint an existing model file")
     frames = request.frames or lc.frames
     close_at = lc.close_at_frame if request.close_at is None else request.close_at
     wind = request.wind_m_s if request.wind_m_s is not None else lc.wind_speeds_m_s
     directions = lc.wind_directions_deg if len(lc.wind_directions_deg) == len(wind) else [0.0] * len(wind)
     rate = request.rate_hz or lc.rate_hz
     seed = request.seed if request.seed is not None else int((cfg.simulation or {}).get("seed", 0))
-    spec = TurbulenceSpec(r0_550_m=request.r0_550_m, wavelength_m=cfg.telescope.wavelength_m,
-                          diameter_m=cfg.telescope.diameter_m, wind_speeds_m_s=tuple(wind),
-                          wind_directions_deg=tuple(directions), L0_m=lc.L0_m, rate_hz=rate, frames=frames, seed=seed)
+    spec = TurbulenceSpec(
+        r0_550_m=request.r0_550_m,
+        wavelength_m=cfg.telescope.wavelength_m,
+        diameter_m=cfg.telescope.diameter_m,
+        wind_speeds_m_s=tuple(wind),
+        wind_directions_deg=tuple(directions),
+        L0_m=lc.L0_m,
+        rate_hz=rate,
+        frames=frames,
+        seed=seed,
+    )
     plan = plan_from_config(loaded)
     turbulence = TurbulenceSequence(spec)
 
@@ -144,36 +163,60 @@ def run_session(request: LoopRequest, log=print, progress: bool = False, on_fram
     elif request.snr is not None:
         rows, _ = open_bench(loaded).slm.pupil_slices
         modes_probe = SLMModes(rows.stop - rows.start, cal.metadata["n_modes"], cal.metadata["mode_grid_px"])
-        magnitude = magnitude_for_snr(loaded, cal, modes_probe.to_slm(turbulence.phase(0, modes_probe.grid_px)), request.snr)
+        magnitude = magnitude_for_snr(
+            loaded, cal, modes_probe.to_slm(turbulence.phase(0, modes_probe.grid_px)), request.snr
+        )
         log(f"source magnitude {magnitude:.2f} gives WFS SNR {request.snr:g}")
         loaded = with_simulation(loaded, magnitude=magnitude)
 
-    settings = LoopSettings(frames=frames, rate_hz=rate, close_at_frame=close_at,
-                            gain=request.gain if request.gain is not None else lc.gain,
-                            leak=request.leak if request.leak is not None else lc.leak,
-                            clip_rad=lc.clip_rad, divergence_residual_ratio=lc.divergence_residual_ratio,
-                            divergence_command_rad=lc.divergence_command_rad)
+    settings = LoopSettings(
+        frames=frames,
+        rate_hz=rate,
+        close_at_frame=close_at,
+        gain=request.gain if request.gain is not None else lc.gain,
+        leak=request.leak if request.leak is not None else lc.leak,
+        clip_rad=lc.clip_rad,
+        divergence_residual_ratio=lc.divergence_residual_ratio,
+        divergence_command_rad=lc.divergence_command_rad,
+    )
     with open_bench(loaded) as bench:
         problems = check_compatible(cal, bench_geometry(bench, plan))
         if problems:
-            raise CalibrationError(f"{cal_path}: calibration does not match this bench: {'; '.join(problems)}; "
-                                   "recalibrate with 'benchctl calibrate'")
+            raise CalibrationError(
+                f"{cal_path}: calibration does not match this bench: {'; '.join(problems)}; "
+                "recalibrate with 'benchctl calibrate'"
+            )
         if request.magnitude is None and request.snr is None:
             _check_registration(bench, cal, cal_path, plan, log)
         rows, _ = bench.slm.pupil_slices
         modes = SLMModes(rows.stop - rows.start, cal.metadata["n_modes"], cal.metadata["mode_grid_px"])
         psf_reference = _psf_reference(bench)
-        truth = ModelGridTruth(modes.basis.pupil, plan.preset.subpupil_px, modes) if simulated else None
+        truth = (
+            WavefrontTruth(
+                ModelGridTruth(modes.basis.pupil, plan.preset.subpupil_px, modes),
+                int(cfg.simulation.get("latency_frames", 0)),
+            )
+            if simulated
+            else None
+        )
+        reconstructor = make_reconstructor(
+            rec_name,
+            ReconstructorContext(
+                calibration=cal, checkpoint=checkpoint, preset=plan.preset, simulated=simulated, truth=truth, config=cfg
+            ),
+        )
         recorder, path = None, None
         if request.record:
             from sessions.writer import SessionWriter
 
             path = request.out or data_dir(loaded) / "recordings" / (
-                f"{datetime.now(timezone.utc):%Y%m%dT%H%M%SZ}-r0-{request.r0_550_m * 100:g}cm-{request.reconstructor}.mcap")
+                f"{datetime.now(timezone.utc):%Y%m%dT%H%M%SZ}-r0-{request.r0_550_m * 100:g}cm-{rec_name}.mcap"
+            )
             path.parent.mkdir(parents=True, exist_ok=True)
-            metadata = _metadata(loaded, cal, request, settings, spec, plan)
-            recorder = SessionWriter(path, metadata, compression=request.compression or cfg.recording.compression,
-                                     live=request.live)
+            metadata = _metadata(loaded, cal, request, settings, spec, plan, rec_name)
+            recorder = SessionWriter(
+                path, metadata, compression=request.compression or cfg.recording.compression, live=request.live
+            )
         bar = Progress(frames, "close-loop") if progress else None
 
         def each_frame(k, telemetry):
@@ -182,23 +225,36 @@ def run_session(request: LoopRequest, log=print, progress: bool = False, on_fram
             if bar is not None:
                 bar.update(1, **({"state": telemetry["state"], "SR": telemetry["strehl"]} if k % 25 == 0 else {}))
 
-        executor = LoopExecutor(bench, preprocessor_for(cal), make_reconstructor(request.reconstructor, cal), modes,
-                                settings, psf_reference, turbulence=turbulence, truth=truth, recorder=recorder,
-                                wavelength_m=cfg.telescope.wavelength_m, on_frame=each_frame,
-                                record_plan=cfg.recording.plan(request.record_images, request.record_every))
+        executor = LoopExecutor(
+            bench,
+            preprocessor_for(cal),
+            reconstructor,
+            modes,
+            settings,
+            psf_reference,
+            turbulence=turbulence,
+            truth=truth,
+            recorder=recorder,
+            wavelength_m=cfg.telescope.wavelength_m,
+            on_frame=each_frame,
+            record_plan=cfg.recording.plan(request.record_images, request.record_every),
+        )
         try:
             if recorder is not None:
                 recorder.open()
                 if request.live is not None:
-                    log(f"live view: ws://{request.live[0]}:{recorder.live_port} (Foxglove: Open connection → "
-                        "Foxglove WebSocket; layout: sessions/foxglove_layout.json)")
+                    log(
+                        f"live view: ws://{request.live[0]}:{recorder.live_port} (Foxglove: Open connection → "
+                        "Foxglove WebSocket; layout: sessions/foxglove_layout.json)"
+                    )
                 recorder.attach("calibration.npz", Path(cal_path).read_bytes(), "application/octet-stream", 0)
                 buffer = io.BytesIO()
                 np.save(buffer, psf_reference)
                 recorder.attach("psf_reference.npy", buffer.getvalue(), "application/x-npy", 0)
             # One BLAS thread for the loop: its matrices are small, and on a 2-core machine an
-            # idle OpenBLAS worker spins on the core the recording process needs (measured:
-            # recording cost 35 % with the default threads, 8 % with one).
+            # idle OpenBLAS worker spins on the core the recording process needs, which multiplies
+            # the recording cost several times (``recording_cost`` in benchmarks/results/closed_loop.json
+            # is measured with one).
             with threadpool_limits(limits=1, user_api="blas"):
                 result = executor.run()
         finally:
@@ -207,22 +263,28 @@ def run_session(request: LoopRequest, log=print, progress: bool = False, on_fram
             if recorder is not None:
                 recorder.close()
                 _report_drops(recorder.stats, path, log)
-    return SessionOutcome(result, live_summary(result, request, settings, psf_reference), path, Path(cal_path))
+    return SessionOutcome(
+        result, live_summary(result, request, settings, psf_reference, rec_name), path, Path(cal_path)
+    )
 
 
 def _report_drops(stats, path: Path, log) -> None:
     """Say what the recording lost to back-pressure (the writer process fell behind the loop)."""
     if stats.dropped_essential or stats.dropped_droppable:
-        log(f"benchctl: warning: {path}: the recording dropped {stats.dropped_essential + stats.dropped_droppable} "
+        log(
+            f"benchctl: warning: {path}: the recording dropped {stats.dropped_essential + stats.dropped_droppable} "
             f"messages ({stats.dropped_droppable} of them the decimated /slm/phase): the writer fell behind the loop "
-            "or a message did not fit its buffer; record at a lower frame rate or to a faster disk")
+            "or a message did not fit its buffer; record at a lower frame rate or to a faster disk"
+        )
 
 
 def _check_registration(bench, cal, cal_path, plan, log) -> None:
     drift, problems = check_registration(cal, current_registration(bench, plan, cal.dark))
     if problems:
-        raise CalibrationError(f"{cal_path}: the pupils moved since calibration: {'; '.join(problems)}; "
-                               "recalibrate with 'benchctl calibrate'")
+        raise CalibrationError(
+            f"{cal_path}: the pupils moved since calibration: {'; '.join(problems)}; "
+            "recalibrate with 'benchctl calibrate'"
+        )
     log(f"calibration {cal.id}: registration drift {drift['shift_px']:.3f} px, {drift['rotation_deg']:+.3f} deg")
 
 
@@ -230,30 +292,49 @@ def _psf_reference(bench) -> np.ndarray:
     from drivers.protocols import PSFReference
 
     if not isinstance(bench.science_camera, PSFReference):
-        raise ValueError(f"science camera {bench.science_camera.serial} gives no diffraction-limited reference PSF; "
-                         "a real science camera needs one measured or modelled on its pixel grid")
+        raise ValueError(
+            f"science camera {bench.science_camera.serial} gives no diffraction-limited reference PSF; "
+            "a real science camera needs one measured or modelled on its pixel grid"
+        )
     return np.asarray(bench.science_camera.psf_reference(), np.float64)
 
 
-def _metadata(loaded, cal, request, settings, spec, plan) -> dict:
+def _metadata(loaded, cal, request, settings, spec, plan, rec_name) -> dict:
     import mcap
 
     import benchctl
 
-    return {"config": loaded.config.model_dump(mode="json"), "config_source": loaded.source,
-            "calibration_id": cal.id, "reconstructor": request.reconstructor, "gain": settings.gain,
-            "leak": settings.leak, "r0_m": request.r0_550_m, "close_frame": settings.close_at_frame,
-            "frames": settings.frames, "rate_hz": settings.rate_hz, "wind_speeds_m_s": list(spec.wind_speeds_m_s),
-            "wind_directions_deg": list(spec.wind_directions_deg), "seed": spec.seed, "snr": request.snr,
-            "magnitude": (loaded.config.simulation or {}).get("source", {}).get("magnitude"),
-            "wavelength_m": loaded.config.telescope.wavelength_m,
-            "pupil_pixel_scale_m": loaded.config.telescope.diameter_m / plan.preset.subpupil_px,
-            "simulated": loaded.config.simulation is not None,
-            "versions": {"benchctl": benchctl.__version__, "numpy": np.__version__, "mcap": getattr(mcap, "__version__", "?"),
-                         "python": sys.version.split()[0]}}
+    return {
+        "config": loaded.config.model_dump(mode="json"),
+        "config_source": loaded.source,
+        "calibration_id": cal.id,
+        "reconstructor": rec_name,
+        "gain": settings.gain,
+        "leak": settings.leak,
+        "r0_m": request.r0_550_m,
+        "close_frame": settings.close_at_frame,
+        "frames": settings.frames,
+        "rate_hz": settings.rate_hz,
+        "wind_speeds_m_s": list(spec.wind_speeds_m_s),
+        "wind_directions_deg": list(spec.wind_directions_deg),
+        "seed": spec.seed,
+        "snr": request.snr,
+        "magnitude": (loaded.config.simulation or {}).get("source", {}).get("magnitude"),
+        "wavelength_m": loaded.config.telescope.wavelength_m,
+        "pupil_pixel_scale_m": loaded.config.telescope.diameter_m / plan.preset.subpupil_px,
+        "simulated": loaded.config.simulation is not None,
+        "versions": {
+            "benchctl": benchctl.__version__,
+            "numpy": np.__version__,
+            "mcap": getattr(mcap, "__version__", "?"),
+            "python": sys.version.split()[0],
+        },
+    }
 
 
-def live_summary(result: LoopResult, request: LoopRequest, settings: LoopSettings, psf_reference: np.ndarray) -> dict:
+def live_summary(
+    result: LoopResult, request: LoopRequest, settings: LoopSettings, psf_reference: np.ndarray, reconstructor: str
+) -> dict:
     """The replay summary's fields, from the values the loop computed as it ran."""
     closed = result.closed_at
     strehl = result.strehl[closed:] if closed is not None else []
@@ -261,8 +342,11 @@ def live_summary(result: LoopResult, request: LoopRequest, settings: LoopSetting
     residual = [r for r in (result.residual_nm[closed:] if closed is not None else []) if r is not None]
     times = result.frame_times_s
     return {
-        "frames": result.frames_run, "closed_at": closed, "r0_m": request.r0_550_m,
-        "reconstructor": request.reconstructor, "gain": settings.gain,
+        "frames": result.frames_run,
+        "closed_at": closed,
+        "r0_m": request.r0_550_m,
+        "reconstructor": reconstructor,
+        "gain": settings.gain,
         "strehl_mean_open": float(np.mean(opened)) if opened else None,
         "strehl_mean_closed": float(np.mean(strehl)) if strehl else None,
         "residual_rms_nm_mean_closed": float(np.mean(residual)) if residual else None,
@@ -270,8 +354,13 @@ def live_summary(result: LoopResult, request: LoopRequest, settings: LoopSetting
         "latency_ms_p50": float(np.percentile(result.latency_ms, 50)) if result.latency_ms else None,
         "latency_ms_p99": float(np.percentile(result.latency_ms, 99)) if result.latency_ms else None,
         "dropped_frames": result.dropped_frames,
-        "strehl_integrated": (peak_strehl(result.integrated_science, psf_reference, frames=result.integrated_frames)
-                              if result.integrated_science is not None else None),
-        "fitting_residual_nm": result.fitting_residual_nm, "open_loop_residual_nm": result.open_loop_residual_nm,
-        "state": result.state, "reason": result.reason,
+        "strehl_integrated": (
+            peak_strehl(result.integrated_science, psf_reference, frames=result.integrated_frames)
+            if result.integrated_science is not None
+            else None
+        ),
+        "fitting_residual_nm": result.fitting_residual_nm,
+        "open_loop_residual_nm": result.open_loop_residual_nm,
+        "state": result.state,
+        "reason": result.reason,
     }

@@ -21,8 +21,16 @@ class Progress:
     ``tty`` overrides the stream's own ``isatty()``; ``clock`` returns seconds (monotonic).
     """
 
-    def __init__(self, total: int, desc: str, unit: str = "frame", stream: TextIO | None = None,
-                 tty: bool | None = None, interval_s: float = 5.0, clock: Callable[[], float] = time.monotonic):
+    def __init__(
+        self,
+        total: int,
+        desc: str,
+        unit: str = "frame",
+        stream: TextIO | None = None,
+        tty: bool | None = None,
+        interval_s: float = 5.0,
+        clock: Callable[[], float] = time.monotonic,
+    ):
         self.total, self.desc, self.unit = total, desc, unit
         self._stream = stream if stream is not None else sys.stderr
         self._tty = tty if tty is not None else _isatty(self._stream)
@@ -44,8 +52,14 @@ class Progress:
             if self._bar is None:
                 from tqdm import tqdm
 
-                self._bar = tqdm(total=self.total, desc=self.desc, unit=self.unit, dynamic_ncols=True,
-                                 file=self._stream, mininterval=0.5)
+                self._bar = tqdm(
+                    total=self.total,
+                    desc=self.desc,
+                    unit=self.unit,
+                    dynamic_ncols=True,
+                    file=self._stream,
+                    mininterval=0.5,
+                )
             self._bar.update(step)
             if fields:
                 self._bar.set_postfix({k: _text(v) for k, v in self._fields.items()}, refresh=False)
@@ -74,8 +88,9 @@ class Progress:
         rate = f", {self._done / elapsed:.3g} {self.unit}s/s" if elapsed > 0 else ""
         extra = "".join(f", {k} {_text(v)}" for k, v in self._fields.items())
         percent = f" ({100 * self._done / self.total:.0f} %)" if self.total else ""
-        print(f"{self.desc}: {self.unit} {self._done}/{self.total}{percent}{rate}{extra}", file=self._stream,
-              flush=True)
+        print(
+            f"{self.desc}: {self.unit} {self._done}/{self.total}{percent}{rate}{extra}", file=self._stream, flush=True
+        )
 
 
 def _isatty(stream: TextIO) -> bool:

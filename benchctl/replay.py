@@ -1,37 +1,55 @@
-"""``benchctl replay FILE``: the summary of a recorded session, recomputed from its images,
-and with ``--plots DIR`` the figures ``close-loop`` draws, from the same series."""
+"""``benchctl replay FILE``: the summary of a recorded session, recomputed from its images;
+with ``--reconstructor`` its WFS frames are estimated again by that reconstructor; with
+``--plots DIR`` the figures ``close-loop`` draws, from the same series."""
 
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("file", type=Path, help="an .mcap session written by 'benchctl close-loop'")
+    parser.add_argument(
+        "--reconstructor",
+        metavar="NAME",
+        help="estimate the recorded WFS frames again with this installed reconstructor",
+    )
+    parser.add_argument("--checkpoint", type=Path, metavar="FILE", help="model file of that reconstructor")
     parser.add_argument("--json", action="store_true", help="print the summary as one JSON object")
-    parser.add_argument("--plots", type=Path, metavar="DIR",
-                        help="draw the session's figures (PNG) and save their series (series.npz) into DIR")
+    parser.add_argument(
+        "--plots",
+        type=Path,
+        metavar="DIR",
+        help="draw the session's figures (PNG) and save their series (series.npz) into DIR",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
-    from benchctl.close_loop import format_summary, title_of
+    from benchctl.report import format_summary, strict_json
     from sessions.reader import SessionReader
     from sessions.series import read_series
     from sessions.summary import summary_of
 
     if not args.file.is_file():
         raise FileNotFoundError(f"{args.file}: no such session file")
+    if args.checkpoint is not None and args.reconstructor is None:
+        raise ValueError("--checkpoint needs --reconstructor NAME (the reconstructor that reads it)")
     with SessionReader(args.file) as reader:
         series = read_series(reader)
         summary = summary_of(series, reader)
-    print(json.dumps(summary) if args.json else format_summary(summary))
+        if args.reconstructor is not None:
+            from benchctl.reestimation import reestimation_summary
+
+            summary["reestimation"] = reestimation_summary(reader, args.reconstructor, args.checkpoint)
+    print(strict_json(summary) if args.json else format_summary(summary))
     if args.plots is not None:
-        from sessions.plots import write_session_plots
+        from sessions.plots import title_of, write_session_plots
 
         written = write_session_plots(series, args.plots, title_of(reader.metadata, args.file))
-        print(f"plots: {args.plots}/ ({', '.join(p.name for p in written if p.suffix == '.png')})",
-              file=sys.stderr if args.json else sys.stdout)
+        print(
+            f"plots: {args.plots}/ ({', '.join(p.name for p in written if p.suffix == '.png')})",
+            file=sys.stderr if args.json else sys.stdout,
+        )
     return 0

@@ -18,17 +18,31 @@ from pathlib import Path
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     actions = parser.add_subparsers(dest="action", metavar="ACTION", required=True)
-    listing = actions.add_parser("list", help="the sessions recorded in a folder, one summary row each",
-                                 description="Summaries of every .mcap session in DIR, oldest first.")
-    listing.add_argument("dir", metavar="DIR", type=Path, nargs="?",
-                         help="folder of recordings (default: <data_dir>/recordings of --config)")
+    listing = actions.add_parser(
+        "list",
+        help="the sessions recorded in a folder, one summary row each",
+        description="Summaries of every .mcap session in DIR, oldest first.",
+    )
+    listing.add_argument(
+        "dir",
+        metavar="DIR",
+        type=Path,
+        nargs="?",
+        help="folder of recordings (default: <data_dir>/recordings of --config)",
+    )
     listing.add_argument("--config", metavar="FILE", help="bench config whose data_dir holds the recordings")
-    compare = actions.add_parser("compare", help="several sessions side by side, with their Strehl curves",
-                                 description="Summaries of the given sessions in one table and their Strehl "
-                                             "curves on one figure.")
+    compare = actions.add_parser(
+        "compare",
+        help="several sessions side by side, with their Strehl curves",
+        description="Summaries of the given sessions in one table and their Strehl curves on one figure.",
+    )
     compare.add_argument("files", metavar="FILE", type=Path, nargs="+", help=".mcap sessions")
-    compare.add_argument("--plot", metavar="PNG", type=Path,
-                         help="overlay figure (default: benchctl-data/comparisons/<UTC time>-strehl.png)")
+    compare.add_argument(
+        "--plot",
+        metavar="PNG",
+        type=Path,
+        help="overlay figure (default: benchctl-data/comparisons/<UTC time>-strehl.png)",
+    )
     for sub in (listing, compare):
         sub.add_argument("--json", action="store_true", help="print the rows as one JSON list")
 
@@ -53,7 +67,10 @@ def run(args: argparse.Namespace) -> int:
     if args.action == "compare" and curves:
         from sessions.plots import plot_strehl_overlay
 
-        path = args.plot or Path("benchctl-data") / "comparisons" / f"{datetime.now(timezone.utc):%Y%m%dT%H%M%SZ}-strehl.png"
+        path = (
+            args.plot
+            or Path("benchctl-data") / "comparisons" / f"{datetime.now(timezone.utc):%Y%m%dT%H%M%SZ}-strehl.png"
+        )
         plot_strehl_overlay(curves, path)
         print(f"plot: {path}", file=sys.stderr if args.json else sys.stdout)
     return 0

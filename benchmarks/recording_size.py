@@ -24,16 +24,24 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from _common import RESULTS_DIR, format_table, machine_description, write_json  # noqa: E402
+from _common import RESULTS_DIR, format_table, machine_description, write_json
 
-DECIMATED = {"/wfs/image": 10, "/science/image": 10, "/sim/truth/turbulence": 10, "/sim/truth/residual": 10,
-             "/sim/truth/weight": 10, "/loop/estimate": 10, "/slm/phase": 10}
+DECIMATED = {
+    "/wfs/image": 10,
+    "/science/image": 10,
+    "/sim/truth/turbulence": 10,
+    "/sim/truth/residual": 10,
+    "/sim/truth/weight": 10,
+    "/loop/estimate": 10,
+    "/slm/phase": 10,
+}
 MODES = {"full": {}, "decimated": {"record_every": DECIMATED}, "no-images": {"record_images": False}}
 
 
 def _config(folder: Path, preset: str) -> Path:
-    import yaml
     from importlib.resources import files
+
+    import yaml
 
     config = yaml.safe_load((files("benchctl") / "configs" / "sim.yaml").read_text())
     config["preset"] = preset
@@ -59,19 +67,28 @@ def case(folder: Path, preset: str, mode: str, frames: int) -> dict:
     from benchctl.closed_loop_session import LoopRequest, run_session
 
     out = folder / f"{preset}-{mode}.mcap"
-    request = LoopRequest(r0_550_m=0.10, config=_config(folder, preset), frames=frames, close_at=50, out=out,
-                          **MODES[mode])
+    request = LoopRequest(
+        r0_550_m=0.10, config=_config(folder, preset), frames=frames, close_at=50, out=out, **MODES[mode]
+    )
     outcome = run_session(request, log=lambda *a: None)
     size = out.stat().st_size
     attachments = sum(len(v) for v in _attachments(out).values())
     per_frame = (size - attachments) / outcome.result.frames_run
     topics = _topic_bytes(out)
     total = sum(topics.values())
-    return {"preset": preset, "mode": mode, "frames": outcome.result.frames_run, "state": outcome.result.state,
-            "file_mb": size / 1e6, "fixed_mb": attachments / 1e6, "mb_per_1000_frames": per_frame * 1000 / 1e6,
-            "compression_ratio": total / (size - attachments),
-            "uncompressed_mb_per_1000_frames_by_topic": {
-                t: b / outcome.result.frames_run * 1000 / 1e6 for t, b in sorted(topics.items())}}
+    return {
+        "preset": preset,
+        "mode": mode,
+        "frames": outcome.result.frames_run,
+        "state": outcome.result.state,
+        "file_mb": size / 1e6,
+        "fixed_mb": attachments / 1e6,
+        "mb_per_1000_frames": per_frame * 1000 / 1e6,
+        "compression_ratio": total / (size - attachments),
+        "uncompressed_mb_per_1000_frames_by_topic": {
+            t: b / outcome.result.frames_run * 1000 / 1e6 for t, b in sorted(topics.items())
+        },
+    }
 
 
 def _attachments(path: Path) -> dict[str, bytes]:
@@ -94,14 +111,35 @@ def main() -> None:
         for mode in MODES:
             rows.append(case(work, preset, mode, args.frames))
             print(f"{preset} {mode}: {rows[-1]['mb_per_1000_frames']:.1f} MB per 1000 frames", file=sys.stderr)
-    print(format_table(rows, [("preset", "preset"), ("mode", "mode"), ("frames", "frames"),
-                              ("mb_per_1000_frames", "MB / 1000 frames"), ("compression_ratio", "zstd ratio"),
-                              ("fixed_mb", "fixed MB")]))
-    path = write_json(RESULTS_DIR / "recording_size.json", "recording_size", rows,
-                      settings={"frames": args.frames, "r0_m": 0.10, "wind_m_s": [5, 10], "rate_hz": 250,
-                                "close_at": 50, "modes": {k: {kk: (dict(vv) if isinstance(vv, dict) else vv)
-                                                              for kk, vv in v.items()} for k, v in MODES.items()}},
-                      machine=machine)
+    print(
+        format_table(
+            rows,
+            [
+                ("preset", "preset"),
+                ("mode", "mode"),
+                ("frames", "frames"),
+                ("mb_per_1000_frames", "MB / 1000 frames"),
+                ("compression_ratio", "zstd ratio"),
+                ("fixed_mb", "fixed MB"),
+            ],
+        )
+    )
+    path = write_json(
+        RESULTS_DIR / "recording_size.json",
+        "recording_size",
+        rows,
+        settings={
+            "frames": args.frames,
+            "r0_m": 0.10,
+            "wind_m_s": [5, 10],
+            "rate_hz": 250,
+            "close_at": 50,
+            "modes": {
+                k: {kk: (dict(vv) if isinstance(vv, dict) else vv) for kk, vv in v.items()} for k, v in MODES.items()
+            },
+        },
+        machine=machine,
+    )
     print(f"wrote {path}", file=sys.stderr)
 
 

@@ -21,7 +21,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from _common import RESULTS_DIR, machine_description, write_json  # noqa: E402
+from _common import RESULTS_DIR, machine_description, write_json
 
 OUT = RESULTS_DIR / "session_plots"
 
@@ -44,18 +44,35 @@ def main() -> None:
     runs = {}
     for gain in ("0.5", "0.3"):
         recording = work / f"r0-6cm-gain{gain}.mcap"
-        _benchctl("close-loop", "--r0", "6cm", "--config", "sim-modulated", "--wind", "0", "--gain", gain,
-                  "--out", str(recording), "--no-plots")
+        _benchctl(
+            "close-loop",
+            "--r0",
+            "6cm",
+            "--config",
+            "sim-modulated",
+            "--wind",
+            "0",
+            "--gain",
+            gain,
+            "--out",
+            str(recording),
+            "--no-plots",
+        )
         runs[gain] = recording
     _benchctl("replay", str(runs["0.5"]), "--plots", str(OUT))
     (OUT / "series.npz").unlink()  # the figures' numbers: the recording's, not kept in the repository
-    rows = json.loads(_benchctl("sessions", "compare", *map(str, runs.values()), "--json", "--plot",
-                                str(OUT / "compare_strehl.png")))
+    rows = json.loads(
+        _benchctl("sessions", "compare", *map(str, runs.values()), "--json", "--plot", str(OUT / "compare_strehl.png"))
+    )
     for row in rows:
         print(row, file=sys.stderr)
-    path = write_json(RESULTS_DIR / "session_plots.json", "session_plots", rows,
-                      settings={"command": "close-loop --r0 6cm --config sim-modulated --wind 0 --gain G",
-                                "gains": list(runs)}, machine=machine)
+    path = write_json(
+        RESULTS_DIR / "session_plots.json",
+        "session_plots",
+        rows,
+        settings={"command": "close-loop --r0 6cm --config sim-modulated --wind 0 --gain G", "gains": list(runs)},
+        machine=machine,
+    )
     print(f"wrote {OUT}/ and {path}", file=sys.stderr)
 
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from benchctl.optics.signals import normalized_frame
+from benchctl.optics.signals import network_frame, normalized_frame
 from calib.registration import CameraToModel
 
 
@@ -15,7 +15,9 @@ class Preprocessor:
     ``dark`` (H, W) camera ADU or None; ``reference`` (F, F) model-grid I0; ``valid`` (F, F) bool.
     """
 
-    def __init__(self, resampler: CameraToModel, reference: np.ndarray, valid: np.ndarray, dark: np.ndarray | None = None):
+    def __init__(
+        self, resampler: CameraToModel, reference: np.ndarray, valid: np.ndarray, dark: np.ndarray | None = None
+    ):
         self.resampler, self.reference, self.valid, self.dark = resampler, reference, valid, dark
         # Only valid pixels enter the signal: resample just those rows of the sparse matrix.
         self._valid_rows = resampler.matrix[np.flatnonzero(valid.ravel())]
@@ -25,6 +27,11 @@ class Preprocessor:
     def model_frame(self, camera_frame: np.ndarray) -> np.ndarray:
         """(F, F) float32 model-grid frame."""
         return self.resampler.apply(camera_frame, self.dark)
+
+    def network_input(self, camera_frame: np.ndarray) -> np.ndarray:
+        """(F, F) float32 network input of one camera frame: ``network_frame`` of its model-grid
+        frame against the calibration's reference (the input of a ``model_frame`` reconstructor)."""
+        return network_frame(self.model_frame(camera_frame), self.reference)
 
     def signal(self, camera_frame: np.ndarray) -> np.ndarray:
         """(n_valid,) float32 signal of one camera frame."""

@@ -53,8 +53,7 @@ def row_of(name: str, summary: dict[str, Any], metadata: dict[str, Any]) -> dict
 
 def markdown_table(rows: Sequence[dict[str, Any]]) -> str:
     """The rows as a GitHub-flavoured Markdown table; missing values as "–"."""
-    lines = ["| " + " | ".join(header for _, header, _ in COLUMNS) + " |",
-             "|" + "|".join("---" for _ in COLUMNS) + "|"]
+    lines = ["| " + " | ".join(header for _, header, _ in COLUMNS) + " |", "|" + "|".join("---" for _ in COLUMNS) + "|"]
     for row in rows:
         lines.append("| " + " | ".join(_cell(row.get(key), fmt) for key, _, fmt in COLUMNS) + " |")
     return "\n".join(lines)

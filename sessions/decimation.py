@@ -41,8 +41,10 @@ class RecordPlan:
 def check_topic(topic: str, n: object) -> str:
     """What is wrong with recording ``topic`` every ``n`` frames ("" when nothing)."""
     if topic not in DECIMABLE:
-        return (f"{topic!r} cannot be decimated; decimable topics: {', '.join(sorted(DECIMABLE))} "
-                f"({schemas.LOOP_TELEMETRY} is recorded every frame)")
+        return (
+            f"{topic!r} cannot be decimated; decimable topics: {', '.join(sorted(DECIMABLE))} "
+            f"({schemas.LOOP_TELEMETRY} is recorded every frame)"
+        )
     if not isinstance(n, int) or isinstance(n, bool) or n < 1:
         return f"{topic}: record every N frames needs a whole N >= 1, got {n!r}"
     return ""
@@ -53,8 +55,10 @@ def check_every(every: Mapping[str, int]) -> list[str]:
     problems = [problem for problem in (check_topic(topic, n) for topic, n in every.items()) if problem]
     residual, weight = every.get(schemas.TRUTH_RESIDUAL, 1), every.get(schemas.TRUTH_WEIGHT, 1)
     if residual != weight:
-        problems.append(f"{schemas.TRUTH_RESIDUAL} (every {residual}) and {schemas.TRUTH_WEIGHT} (every {weight}) "
-                        "must be decimated alike: a residual is read with the weights of its frame")
+        problems.append(
+            f"{schemas.TRUTH_RESIDUAL} (every {residual}) and {schemas.TRUTH_WEIGHT} (every {weight}) "
+            "must be decimated alike: a residual is read with the weights of its frame"
+        )
     return problems
 
 

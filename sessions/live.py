@@ -49,13 +49,17 @@ class LivePublisher:
         try:
             import foxglove
         except ImportError:
-            raise LiveServerError("the live view needs the foxglove-sdk package: pip install 'benchctl[live]'") from None
+            raise LiveServerError(
+                "the live view needs the foxglove-sdk package: pip install 'benchctl[live]'"
+            ) from None
         try:
-            self._server = foxglove.start_server(name="benchctl", host=self.host, port=self.port,
-                                                 message_backlog_size=BACKLOG_MESSAGES)
+            self._server = foxglove.start_server(
+                name="benchctl", host=self.host, port=self.port, message_backlog_size=BACKLOG_MESSAGES
+            )
         except Exception as exc:  # the SDK raises its own error type for a bind failure
-            raise LiveServerError(f"cannot serve the live view on {self.host}:{self.port} ({exc}); "
-                                  "give another --live HOST:PORT") from exc
+            raise LiveServerError(
+                f"cannot serve the live view on {self.host}:{self.port} ({exc}); give another --live HOST:PORT"
+            ) from exc
         self.port = self._server.port
         return self.port
 
@@ -82,5 +86,8 @@ class LivePublisher:
         import foxglove
 
         spec = schemas.channel_schema(topic)
-        return foxglove.Channel(topic, schema=foxglove.Schema(name=spec.name, encoding=spec.encoding, data=spec.data),
-                                message_encoding=spec.message_encoding)
+        return foxglove.Channel(
+            topic,
+            schema=foxglove.Schema(name=spec.name, encoding=spec.encoding, data=spec.data),
+            message_encoding=spec.message_encoding,
+        )

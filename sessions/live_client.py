@@ -26,8 +26,14 @@ class LiveClient(threading.Thread):
     after ``timeout_s``; ``error`` holds what ended it abnormally.
     """
 
-    def __init__(self, host: str, port: int, until_topics: set[str] | None = None, timeout_s: float = 60.0,
-                 keep_payloads: bool = True):
+    def __init__(
+        self,
+        host: str,
+        port: int,
+        until_topics: set[str] | None = None,
+        timeout_s: float = 60.0,
+        keep_payloads: bool = True,
+    ):
         super().__init__(daemon=True, name="foxglove-live-client")
         self.url = f"ws://{host}:{port}"
         self.until_topics, self.timeout_s, self.keep_payloads = until_topics, timeout_s, keep_payloads
@@ -59,8 +65,7 @@ class LiveClient(threading.Thread):
     async def _listen(self) -> None:
         import websockets
 
-        async with websockets.connect(self.url, open_timeout=30, subprotocols=SUBPROTOCOLS,
-                                      max_size=None) as ws:
+        async with websockets.connect(self.url, open_timeout=30, subprotocols=SUBPROTOCOLS, max_size=None) as ws:
             topics: dict[int, str] = {}
             while not self._done():
                 try:
@@ -77,8 +82,11 @@ class LiveClient(threading.Thread):
                         self.advertised[channel["topic"]] = channel
                         subscription = len(topics) + 1
                         topics[subscription] = channel["topic"]
-                        await ws.send(json.dumps({"op": "subscribe",
-                                                  "subscriptions": [{"id": subscription, "channelId": channel["id"]}]}))
+                        await ws.send(
+                            json.dumps(
+                                {"op": "subscribe", "subscriptions": [{"id": subscription, "channelId": channel["id"]}]}
+                            )
+                        )
                 elif message[0] == _MESSAGE_DATA:
                     (subscription,) = struct.unpack_from("<I", message, 1)
                     topic = topics[subscription]

@@ -30,15 +30,28 @@ def plots_dir_for(recording: Path) -> Path:
     return recording.with_name(recording.stem + ".plots")
 
 
+def title_of(metadata: dict, recording: Path) -> str:
+    """A one-line figure title: the recording's name and what the run was."""
+    r0, gain = metadata.get("r0_m"), metadata.get("gain")
+    what = [
+        f"r0 = {r0 * 100:g} cm" if isinstance(r0, (int, float)) else None,
+        metadata.get("reconstructor"),
+        f"gain {gain:g}" if isinstance(gain, (int, float)) else None,
+    ]
+    return f"{recording.name}: " + ", ".join(w for w in what if w)
+
+
 def write_session_plots(series: SessionSeries, directory: Path, title: str = "") -> list[Path]:
     """Draw the session's figures into ``directory`` (created); the paths written, the saved
     series last. A figure with nothing to draw (no science images, no closed loop, no truth)
     is left out."""
     directory.mkdir(parents=True, exist_ok=True)
     written = [plot_strehl_residual(series, directory / STREHL_RESIDUAL, title)]
-    for path in (plot_integrated_psf(series, directory / INTEGRATED_PSF, title),
-                 plot_modal_variance(series, directory / MODAL_VARIANCE, title),
-                 plot_timings(series, directory / TIMINGS, title)):
+    for path in (
+        plot_integrated_psf(series, directory / INTEGRATED_PSF, title),
+        plot_modal_variance(series, directory / MODAL_VARIANCE, title),
+        plot_timings(series, directory / TIMINGS, title),
+    ):
         if path is not None:
             written.append(path)
     np.savez_compressed(directory / SERIES, **series.arrays())
@@ -62,8 +75,15 @@ def plot_strehl_residual(series: SessionSeries, path: Path, title: str = "") -> 
     fig = _figure(figsize=(7.5, 5.6))
     top, bottom = fig.subplots(2, 1, sharex=True)
     if series.strehl.size:
-        top.plot(series.strehl_frames, series.strehl, ".-", ms=2, lw=0.8, color="C0",
-                 label=f"per frame (from {series.source})")
+        top.plot(
+            series.strehl_frames,
+            series.strehl,
+            ".-",
+            ms=2,
+            lw=0.8,
+            color="C0",
+            label=f"per frame (from {series.source})",
+        )
     _mark_close(top, series.closed_at)
     top.set_ylabel("Strehl ratio")
     top.set_ylim(bottom=0)
@@ -72,12 +92,25 @@ def plot_strehl_residual(series: SessionSeries, path: Path, title: str = "") -> 
     if series.residual_frames.size:
         bottom.plot(series.residual_frames, series.residual_full_nm, lw=0.9, color="C3", label="full pupil")
         if series.residual_inner_nm.size == series.residual_frames.size:
-            bottom.plot(series.residual_frames, series.residual_inner_nm, lw=0.9, color="C2",
-                        label=f"inner pupil (r < {INNER_RADIUS:g} R)")
+            bottom.plot(
+                series.residual_frames,
+                series.residual_inner_nm,
+                lw=0.9,
+                color="C2",
+                label=f"inner pupil (r < {INNER_RADIUS:g} R)",
+            )
         bottom.set_yscale("log")
     else:
-        bottom.text(0.5, 0.5, "no residual recorded (real bench: the true wavefront is unknown)",
-                    transform=bottom.transAxes, ha="center", va="center", fontsize=9, color="0.4")
+        bottom.text(
+            0.5,
+            0.5,
+            "no residual recorded (real bench: the true wavefront is unknown)",
+            transform=bottom.transAxes,
+            ha="center",
+            va="center",
+            fontsize=9,
+            color="0.4",
+        )
     _mark_close(bottom, series.closed_at)
     bottom.set_ylabel("residual wavefront rms (nm)")
     bottom.set_xlabel("frame")
@@ -99,22 +132,33 @@ def plot_integrated_psf(series: SessionSeries, path: Path, title: str = "") -> P
     unit = "λ/D" if series.px_per_lambda_over_d else "px"
     ref_row_i, ref_col_i = np.unravel_index(np.argmax(series.reference_psf), psf.shape)
     scale = series.px_per_lambda_over_d or 1.0
-    extent = ((-0.5 - ref_col_i) / scale, (psf.shape[1] - 0.5 - ref_col_i) / scale,
-              (-0.5 - ref_row_i) / scale, (psf.shape[0] - 0.5 - ref_row_i) / scale)
+    extent = (
+        (-0.5 - ref_col_i) / scale,
+        (psf.shape[1] - 0.5 - ref_col_i) / scale,
+        (-0.5 - ref_row_i) / scale,
+        (psf.shape[0] - 0.5 - ref_row_i) / scale,
+    )
     floor = 1e-4
     fig = _figure(figsize=(10.5, 4.4))
     left, right = fig.subplots(1, 2, width_ratios=[1, 1.25])
-    image = left.imshow(np.log10(np.maximum(psf, floor)), origin="lower", extent=extent, cmap="inferno",
-                        vmin=np.log10(floor), vmax=0, interpolation="nearest")
+    image = left.imshow(
+        np.log10(np.maximum(psf, floor)),
+        origin="lower",
+        extent=extent,
+        cmap="inferno",
+        vmin=np.log10(floor),
+        vmax=0,
+        interpolation="nearest",
+    )
     fig.colorbar(image, ax=left, label="log10 intensity / diffraction-limited peak")
     left.set_xlabel(f"x ({unit})")
     left.set_ylabel(f"y ({unit})")
     last = series.closed_at + series.integrated_frames - 1
-    left.set_title(f"integrated PSF, frames {series.closed_at}-{last} ({series.integrated_frames} frames)",
-                   fontsize=9)
+    left.set_title(f"integrated PSF, frames {series.closed_at}-{last} ({series.integrated_frames} frames)", fontsize=9)
     right.semilogy(x, np.maximum(ref_row, floor / 10), color="0.4", lw=1, label="diffraction-limited")
-    right.semilogy(x, np.maximum(row, floor / 10), color="C1", lw=1.2,
-                   label=f"closed loop, SR = {float(psf.max()):.3f}")
+    right.semilogy(
+        x, np.maximum(row, floor / 10), color="C1", lw=1.2, label=f"closed loop, SR = {float(psf.max()):.3f}"
+    )
     right.set_ylim(floor / 10, 1.5)
     right.set_xlabel(f"x ({unit}), row through the peak")
     right.set_ylabel("intensity / diffraction-limited peak")
@@ -134,17 +178,32 @@ def plot_modal_variance(series: SessionSeries, path: Path, title: str = "") -> P
     fig = _figure(figsize=(7.5, 4.4))
     ax = fig.add_subplot()
     if true_var is not None:
-        ax.loglog(series.noll_j[:true_var.size], np.maximum(true_var, 1e-6), ".-", ms=3, lw=0.8, color="C3",
-                  label="true residual (simulation)")
+        ax.loglog(
+            series.noll_j[: true_var.size],
+            np.maximum(true_var, 1e-6),
+            ".-",
+            ms=3,
+            lw=0.8,
+            color="C3",
+            label="true residual (simulation)",
+        )
     if estimate_var is not None:
-        ax.loglog(series.noll_j[:estimate_var.size], np.maximum(estimate_var, 1e-6), ".-", ms=3, lw=0.8,
-                  color="C0", label="reconstructor estimate (as the sensor sees it)")
+        ax.loglog(
+            series.noll_j[: estimate_var.size],
+            np.maximum(estimate_var, 1e-6),
+            ".-",
+            ms=3,
+            lw=0.8,
+            color="C0",
+            label="reconstructor estimate (as the sensor sees it)",
+        )
     ax.set_xlabel("Noll mode index j")
     ax.set_ylabel("closed-loop variance (nm² of wavefront)")
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=8)
-    ax.set_title(title or f"modal residual variance over the closed-loop frames (from frame {series.closed_at})",
-                 fontsize=10)
+    ax.set_title(
+        title or f"modal residual variance over the closed-loop frames (from frame {series.closed_at})", fontsize=10
+    )
     fig.savefig(path)
     return path
 
@@ -161,11 +220,23 @@ def plot_timings(series: SessionSeries, path: Path, title: str = "") -> Path | N
     fig = _figure(figsize=(9.5, 4.4))
     ax = fig.add_subplot()
     for i, (name, values) in enumerate(stages.items()):
-        ax.hist(values, bins=bins, histtype="step", lw=1.1, color=f"C{i % 10}",
-                label=f"{name} (p50 {np.median(values):.3g} ms)")
+        ax.hist(
+            values,
+            bins=bins,
+            histtype="step",
+            lw=1.1,
+            color=f"C{i % 10}",
+            label=f"{name} (p50 {np.median(values):.3g} ms)",
+        )
     if latency.size:
-        ax.hist(latency, bins=bins, histtype="stepfilled", alpha=0.2, color="k",
-                label=f"latency, WFS grab to SLM write (p50 {np.median(latency):.3g} ms)")
+        ax.hist(
+            latency,
+            bins=bins,
+            histtype="stepfilled",
+            alpha=0.2,
+            color="k",
+            label=f"latency, WFS grab to SLM write (p50 {np.median(latency):.3g} ms)",
+        )
     ax.set_xscale("log")
     ax.set_xlabel("time per frame (ms)")
     ax.set_ylabel("frames")

@@ -40,9 +40,9 @@ class SessionSeries:
     ``residual_inner_nm`` at ``residual_frames`` (piston-removed, light-weighted rms in nm of
     wavefront; empty on a real bench). ``source``: "science images", or "telemetry" for a
     session recorded without images, whose Strehl and full-pupil residual are then the values
-    the loop computed as it ran (and the inner-pupil residual is empty). ``integrated_psf``: the science images of frames
-    [closed_at, closed_at + 200) summed and divided by (their number × the reference peak), so
-    its peak is the integrated Strehl; ``reference_psf``: the diffraction-limited PSF divided
+    the loop computed as it ran (and the inner-pupil residual is empty). ``integrated_psf``:
+    the science images of frames [closed_at, closed_at + 200) summed and divided by (their
+    number × the reference peak), so its peak is the integrated Strehl; ``reference_psf``: the diffraction-limited PSF divided
     by its peak. ``px_per_lambda_over_d``: science sampling where the recording says it
     (simulated bench), else None (pixels). ``modal_variance_true_nm2``: variance over the
     closed-loop frames of each Noll mode j = 2… of the true residual (nm² of wavefront);
@@ -108,15 +108,28 @@ def read_series(reader: SessionReader) -> SessionSeries:
     projector = _ModalProjector()
     estimates: list[list[float]] = []
 
-    topics = [schemas.LOOP_TELEMETRY, schemas.LOOP_ESTIMATE, schemas.SCIENCE_IMAGE, schemas.TRUTH_RESIDUAL,
-              schemas.TRUTH_WEIGHT]
+    topics = [
+        schemas.LOOP_TELEMETRY,
+        schemas.LOOP_ESTIMATE,
+        schemas.SCIENCE_IMAGE,
+        schemas.TRUTH_RESIDUAL,
+        schemas.TRUTH_WEIGHT,
+    ]
     for message in reader.messages(topics):
         if not isinstance(message, ImageMessage):
             data = message.data
             if message.topic == schemas.LOOP_TELEMETRY:
-                telemetry.append((data["frame"], message.log_time_ns, bool(data["loop_closed"]),
-                                  data["latency_ms"], data.get("timings_ms") or {}, data.get("strehl"),
-                                  data.get("residual_rms_nm")))
+                telemetry.append(
+                    (
+                        data["frame"],
+                        message.log_time_ns,
+                        bool(data["loop_closed"]),
+                        data["latency_ms"],
+                        data.get("timings_ms") or {},
+                        data.get("strehl"),
+                        data.get("residual_rms_nm"),
+                    )
+                )
                 dropped_frames = data["dropped_frames"]
             elif closed_at is not None and data["frame"] >= closed_at:
                 estimates.append(data["modes_rad"])
@@ -139,8 +152,9 @@ def read_series(reader: SessionReader) -> SessionSeries:
             if residual is None:
                 continue
             if nm_per_rad is None:
-                raise SessionReadError(f"{reader.path}: session metadata has no 'wavelength_m'; residuals in nm "
-                                       "cannot be computed")
+                raise SessionReadError(
+                    f"{reader.path}: session metadata has no 'wavelength_m'; residuals in nm cannot be computed"
+                )
             weight = message.array
             residual_frames.append(frame)
             full_nm.append(weighted_rms(residual, weight) * nm_per_rad)
@@ -153,23 +167,27 @@ def read_series(reader: SessionReader) -> SessionSeries:
     if not strehls and any(t[5] is not None for t in telemetry):
         # Recorded without science images: the values the loop computed from them as it ran.
         source = "telemetry"
-        strehl_frames, strehls = zip(*[(t[0], t[5]) for t in telemetry if t[5] is not None])
+        strehl_frames, strehls = zip(*[(t[0], t[5]) for t in telemetry if t[5] is not None], strict=True)
         if not full_nm:
             pairs = [(t[0], t[6]) for t in telemetry if t[6] is not None]
             if pairs:
-                residual_frames, full_nm = (list(v) for v in zip(*pairs))
+                residual_frames, full_nm = (list(v) for v in zip(*pairs, strict=True))
     log_ns = np.array([t[1] for t in telemetry], np.int64)
     stages = list(dict.fromkeys(stage for t in telemetry for stage in t[4]))  # in the loop's order
     reference_peak = float(np.max(reference)) if reference is not None else None
     series = SessionSeries(
-        closed_at=closed_at, nm_per_rad=nm_per_rad, frames=frames,
+        closed_at=closed_at,
+        nm_per_rad=nm_per_rad,
+        frames=frames,
         log_time_s=(log_ns - log_ns[0]) * 1e-9 if log_ns.size else np.zeros(0),
         loop_closed=np.array([t[2] for t in telemetry], bool),
         latency_ms=np.array([t[3] for t in telemetry], np.float64),
         timings_ms={stage: np.array([t[4].get(stage, np.nan) for t in telemetry], np.float64) for stage in stages},
         dropped_frames=dropped_frames,
-        strehl_frames=np.array(strehl_frames, int), strehl=np.array(strehls, np.float64),
-        residual_frames=np.array(residual_frames, int), residual_full_nm=np.array(full_nm, np.float64),
+        strehl_frames=np.array(strehl_frames, int),
+        strehl=np.array(strehls, np.float64),
+        residual_frames=np.array(residual_frames, int),
+        residual_full_nm=np.array(full_nm, np.float64),
         residual_inner_nm=np.array(inner_nm, np.float64),
         integrated_psf=integrated / (n_integrated * reference_peak) if integrated is not None else None,
         integrated_frames=n_integrated,
@@ -183,8 +201,9 @@ def read_series(reader: SessionReader) -> SessionSeries:
             series.modal_variance_true_nm2 = true_var * nm_per_rad**2
         if len(estimates) > 1:
             series.modal_variance_estimate_nm2 = np.var(np.asarray(estimates, np.float64), axis=0) * nm_per_rad**2
-        n_modes = max(len(v) for v in (series.modal_variance_true_nm2, series.modal_variance_estimate_nm2, [])
-                      if v is not None)
+        n_modes = max(
+            len(v) for v in (series.modal_variance_true_nm2, series.modal_variance_estimate_nm2, []) if v is not None
+        )
         series.noll_j = np.arange(2, 2 + n_modes)
     return series
 
@@ -258,6 +277,8 @@ def _psf_reference(reader: SessionReader, shape: tuple[int, ...]) -> np.ndarray:
         raise SessionReadError(f"{reader.path}: no {schemas.PSF_REFERENCE} attachment; Strehl cannot be recomputed")
     reference = np.load(io.BytesIO(data), allow_pickle=False).astype(np.float64)
     if reference.shape != shape:
-        raise SessionReadError(f"{reader.path}: {schemas.PSF_REFERENCE} is {reference.shape} but "
-                               f"{schemas.SCIENCE_IMAGE} frames are {shape}; they must share one pixel grid")
+        raise SessionReadError(
+            f"{reader.path}: {schemas.PSF_REFERENCE} is {reference.shape} but "
+            f"{schemas.SCIENCE_IMAGE} frames are {shape}; they must share one pixel grid"
+        )
     return reference

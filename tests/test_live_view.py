@@ -24,9 +24,17 @@ from sessions.reader import SessionReader
 pytest.importorskip("foxglove", reason="the live view needs foxglove-sdk: pip install -e '.[test]'")
 pytest.importorskip("websockets", reason="the live-view client needs websockets: pip install -e '.[test]'")
 
-SIM_TOPICS = {schemas.WFS_IMAGE, schemas.SCIENCE_IMAGE, schemas.SLM_PHASE, schemas.LOOP_ESTIMATE,
-              schemas.LOOP_COMMAND, schemas.LOOP_TELEMETRY, schemas.TRUTH_TURBULENCE, schemas.TRUTH_RESIDUAL,
-              schemas.TRUTH_WEIGHT}
+SIM_TOPICS = {
+    schemas.WFS_IMAGE,
+    schemas.SCIENCE_IMAGE,
+    schemas.SLM_PHASE,
+    schemas.LOOP_ESTIMATE,
+    schemas.LOOP_COMMAND,
+    schemas.LOOP_TELEMETRY,
+    schemas.TRUTH_TURBULENCE,
+    schemas.TRUTH_RESIDUAL,
+    schemas.TRUTH_WEIGHT,
+}
 CLIENT_TIMEOUT_S = 120.0
 
 
@@ -87,8 +95,13 @@ def test_live_addresses_parse():
 def test_the_shipped_layout_is_current_and_names_recorded_topics():
     assert LAYOUT_FILE.read_text() == layout_json(), "run python -m sessions.foxglove_layout"
     text = LAYOUT_FILE.read_text()
-    topics = {schemas.WFS_IMAGE, schemas.SCIENCE_IMAGE, f"{schemas.LOOP_TELEMETRY}.strehl",
-              f"{schemas.LOOP_TELEMETRY}.residual_rms_nm", f"{schemas.LOOP_COMMAND}.modes_rad[:]"}
+    topics = {
+        schemas.WFS_IMAGE,
+        schemas.SCIENCE_IMAGE,
+        f"{schemas.LOOP_TELEMETRY}.strehl",
+        f"{schemas.LOOP_TELEMETRY}.residual_rms_nm",
+        f"{schemas.LOOP_COMMAND}.modes_rad[:]",
+    }
     for topic in topics:
         assert f'"{topic}"' in text, topic
     assert {"strehl", "residual_rms_nm"} <= set(schemas.TELEMETRY_SCHEMA["properties"])

@@ -32,7 +32,7 @@ def test_a_pipe_gets_one_plain_line_every_interval_and_one_at_the_end():
 def test_a_terminal_gets_a_bar_redrawn_in_place():
     stream = io.StringIO()
     with Progress(50, "close-loop", stream=stream, tty=True) as progress:
-        for k in range(50):
+        for _ in range(50):
             progress.update(SR=0.5)
     text = stream.getvalue()
     assert "\r" in text and "50/50" in text and "SR=0.500" in text

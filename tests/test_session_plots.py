@@ -71,8 +71,27 @@ def test_close_loop_plots_and_replay_plots_come_from_the_same_numbers(calibrated
         np.testing.assert_allclose(ran[f"timings_ms.{stage}"], [t["timings_ms"][stage] for t in telemetry])
 
     quiet = workdir / "quiet.mcap"  # the same bench, calibrated above
-    assert main(["close-loop", "--r0", "10cm", "--frames", "12", "--close-at", "4", "--out", str(quiet),
-                 "--no-plots", "--record-every", "/wfs/image=4", "--record-every", "/loop/estimate=3"]) == 0
+    assert (
+        main(
+            [
+                "close-loop",
+                "--r0",
+                "10cm",
+                "--frames",
+                "12",
+                "--close-at",
+                "4",
+                "--out",
+                str(quiet),
+                "--no-plots",
+                "--record-every",
+                "/wfs/image=4",
+                "--record-every",
+                "/loop/estimate=3",
+            ]
+        )
+        == 0
+    )
     assert quiet.is_file() and not plots_dir_for(quiet).exists()
     counts = _topic_counts(quiet)
     assert counts["/wfs/image"] == 3 and counts["/loop/estimate"] == 4  # frames 0, 4, 8 and 0, 3, 6, 9
@@ -80,8 +99,10 @@ def test_close_loop_plots_and_replay_plots_come_from_the_same_numbers(calibrated
     assert counts["/slm/phase"] == 2  # the config's every 10: frames 0 and 10
 
     blind = workdir / "blind.mcap"
-    assert main(["close-loop", "--r0", "10cm", "--frames", "12", "--close-at", "4", "--out", str(blind),
-                 "--no-images"]) == 0
+    assert (
+        main(["close-loop", "--r0", "10cm", "--frames", "12", "--close-at", "4", "--out", str(blind), "--no-images"])
+        == 0
+    )
     counts = _topic_counts(blind)
     assert set(counts) == {"/loop/estimate", "/loop/command", "/loop/telemetry"}
     blind_series = np.load(plots_dir_for(blind) / SERIES)  # Strehl and residual from the loop's telemetry
@@ -144,8 +165,7 @@ def _write_modal_session(path: Path) -> np.ndarray:
     drawn = np.zeros((FRAMES - CLOSE, basis.n_modes))
     for j, sigma in SIGMA_RAD.items():
         drawn[:, j - 2] = rng.normal(0.0, sigma, FRAMES - CLOSE)
-    metadata = {"close_frame": CLOSE, "wavelength_m": WAVELENGTH_M, "r0_m": 0.1, "reconstructor": "linear",
-                "gain": 0.5}
+    metadata = {"close_frame": CLOSE, "wavelength_m": WAVELENGTH_M, "r0_m": 0.1, "reconstructor": "linear", "gain": 0.5}
     reference = np.zeros((16, 16), np.uint16)
     reference[8, 8], reference[8, 7], reference[8, 9] = 1000, 400, 300
     with SessionWriter(path, metadata, queue_size=4 * FRAMES) as writer:
@@ -157,9 +177,19 @@ def _write_modal_session(path: Path) -> np.ndarray:
             writer.write_image(schemas.TRUTH_WEIGHT, pupil.astype(np.float32), k, k)
             writer.write_image(schemas.SCIENCE_IMAGE, (reference // 2).astype(np.uint16), k, k)
             writer.write_json(schemas.LOOP_ESTIMATE, {"frame": k, "modes_rad": coefficients * 0.5}, k)
-            writer.write_json(schemas.LOOP_TELEMETRY, {"frame": k, "t_s": 0.0, "loop_closed": k >= CLOSE,
-                                                       "state": "closed", "latency_ms": 1.0, "dropped_frames": 0,
-                                                       "timings_ms": {"grab": 0.5}}, k)
+            writer.write_json(
+                schemas.LOOP_TELEMETRY,
+                {
+                    "frame": k,
+                    "t_s": 0.0,
+                    "loop_closed": k >= CLOSE,
+                    "state": "closed",
+                    "latency_ms": 1.0,
+                    "dropped_frames": 0,
+                    "timings_ms": {"grab": 0.5},
+                },
+                k,
+            )
     return drawn
 
 

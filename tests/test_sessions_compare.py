@@ -32,9 +32,16 @@ def _npy(array):
 def _write(path, r0_m, gain, strehl_open, strehl_closed, residual_rad, modulation):
     pupil = circular_pupil(N_PUPIL)
     inside = np.flatnonzero(pupil)
-    metadata = {"close_frame": CLOSE, "wavelength_m": WAVELENGTH_M, "r0_m": r0_m, "reconstructor": "linear",
-                "gain": gain, "snr": 9.04, "simulated": True,
-                "config": {"simulation": {"modulation_lambda_over_d": modulation}}}
+    metadata = {
+        "close_frame": CLOSE,
+        "wavelength_m": WAVELENGTH_M,
+        "r0_m": r0_m,
+        "reconstructor": "linear",
+        "gain": gain,
+        "snr": 9.04,
+        "simulated": True,
+        "config": {"simulation": {"modulation_lambda_over_d": modulation}},
+    }
     with SessionWriter(path, metadata, queue_size=8 * FRAMES) as writer:
         writer.attach(schemas.PSF_REFERENCE, _npy(REFERENCE), "application/x-npy", 0)
         for k in range(FRAMES):
@@ -43,13 +50,22 @@ def _write(path, r0_m, gain, strehl_open, strehl_closed, residual_rad, modulatio
             science[4, 4] = round(4000 * (strehl_closed if k >= CLOSE else strehl_open))
             residual = np.full(pupil.shape, np.nan, np.float32)
             a = residual_rad if k >= CLOSE else 10 * residual_rad
-            residual.flat[inside[: inside.size // 2]], residual.flat[inside[inside.size // 2:]] = a, -a
+            residual.flat[inside[: inside.size // 2]], residual.flat[inside[inside.size // 2 :]] = a, -a
             writer.write_image(schemas.SCIENCE_IMAGE, science, t_ns, k)
             writer.write_image(schemas.TRUTH_RESIDUAL, residual, t_ns, k)
             writer.write_image(schemas.TRUTH_WEIGHT, pupil.astype(np.float32), t_ns, k)
-            writer.write_json(schemas.LOOP_TELEMETRY, {"frame": k, "t_s": 0.0, "loop_closed": k >= CLOSE,
-                                                       "state": "closed", "latency_ms": 1.0, "dropped_frames": 0},
-                              t_ns)
+            writer.write_json(
+                schemas.LOOP_TELEMETRY,
+                {
+                    "frame": k,
+                    "t_s": 0.0,
+                    "loop_closed": k >= CLOSE,
+                    "state": "closed",
+                    "latency_ms": 1.0,
+                    "dropped_frames": 0,
+                },
+                t_ns,
+            )
 
 
 @pytest.fixture
@@ -87,8 +103,21 @@ def test_compare_draws_the_strehl_overlay_and_lists_a_damaged_file_as_unreadable
     damaged = sessions / "c.mcap"
     damaged.write_bytes(b"not an mcap file")
     png = sessions.parent / "overlay.png"
-    assert main(["sessions", "compare", str(sessions / "a.mcap"), str(sessions / "b.mcap"), str(damaged),
-                 "--plot", str(png), "--json"]) == 0
+    assert (
+        main(
+            [
+                "sessions",
+                "compare",
+                str(sessions / "a.mcap"),
+                str(sessions / "b.mcap"),
+                str(damaged),
+                "--plot",
+                str(png),
+                "--json",
+            ]
+        )
+        == 0
+    )
     captured = capsys.readouterr()
     rows = json.loads(captured.out)
     assert [r["session"] for r in rows] == ["a", "b", "c"] and rows[2]["state"] == "unreadable"

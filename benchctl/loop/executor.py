@@ -21,9 +21,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from benchctl.loop.controller import Integrator
-from benchctl.loop.truth import ModelGridTruth
+from benchctl.loop.truth import WavefrontTruth
 from benchctl.optics.psf import peak_strehl
 from benchctl.optics.pupil import weighted_rms
+from benchctl.reconstructors import EstimateError
 from drivers.protocols import DeviceError, DeviceTimeout
 from sessions.decimation import RecordPlan
 from sessions.series import INTEGRATION_FRAMES
@@ -69,23 +70,38 @@ class LoopResult:
 class LoopExecutor:
     """Runs one loop on an opened bench.
 
-    ``preprocessor``: calib.preprocess.Preprocessor; ``reconstructor``: has ``estimate``;
+    ``preprocessor``: calib.preprocess.Preprocessor; ``reconstructor``: a
+    benchctl.reconstructors.Reconstructor, fed ``preprocessor.signal`` or
+    ``preprocessor.network_input`` of each WFS frame as its ``input_kind`` says;
     ``slm_modes``: calib.slm_modes.SLMModes; ``turbulence``: ``phase(frame, n_px)`` on the
     command grid or None (static bench aberrations only); ``psf_reference``: the
-    diffraction-limited science image; ``truth``: ModelGridTruth where the bench is simulated;
+    diffraction-limited science image; ``truth``: WavefrontTruth where the bench is simulated;
     ``recorder``: sessions.writer.SessionWriter or None; ``record_plan``: which topics it gets
     on which frames (default: all, /slm/phase every 10th); ``on_frame(k, telemetry)`` for progress.
     """
 
-    def __init__(self, bench, preprocessor, reconstructor, slm_modes, settings: LoopSettings, psf_reference: np.ndarray,
-                 turbulence=None, truth: ModelGridTruth | None = None, recorder=None, wavelength_m: float = 550e-9,
-                 on_frame=None, record_plan: RecordPlan | None = None):
+    def __init__(
+        self,
+        bench,
+        preprocessor,
+        reconstructor,
+        slm_modes,
+        settings: LoopSettings,
+        psf_reference: np.ndarray,
+        turbulence=None,
+        truth: WavefrontTruth | None = None,
+        recorder=None,
+        wavelength_m: float = 550e-9,
+        on_frame=None,
+        record_plan: RecordPlan | None = None,
+    ):
         self.bench, self.pre, self.rec, self.modes, self.s = bench, preprocessor, reconstructor, slm_modes, settings
         self.turbulence, self.truth, self.recorder, self.on_frame = turbulence, truth, recorder, on_frame
         self.record_plan = record_plan or RecordPlan()
         self.psf_reference = psf_reference.astype(np.float64)
         self.nm_per_rad = wavelength_m / (2 * math.pi) * 1e9
         self.controller = Integrator(slm_modes.n_modes, settings.gain, settings.leak, settings.clip_rad)
+        self._input = preprocessor.signal if reconstructor.input_kind == "signal" else preprocessor.network_input
 
     def _turbulence_grid(self, k: int) -> np.ndarray:
         g = self.modes.grid_px
@@ -97,8 +113,10 @@ class LoopExecutor:
         s, bench, result = self.s, self.bench, LoopResult()
         closed, open_loop_rms, consecutive_timeouts = False, [], 0
         turb = self._turbulence_grid(0)
-        applied_grid = np.zeros_like(turb)  # correction phase now on the SLM (command grid)
+        self.rec.warm_up()
         bench.slm.write(self.modes.to_slm(turb))
+        if self.truth is not None:
+            self.truth.slm_written(turb, np.zeros_like(turb))
         wfs_frame = None
         try:
             for k in range(s.frames):
@@ -118,20 +136,20 @@ class LoopExecutor:
                     wfs_frame = None
                 t1 = time.perf_counter()
                 t["grab"] = t1 - t0
+                if self.truth is not None:
+                    self.truth.wfs_grabbed(delivered=wfs_frame is not None)
                 estimate = None
                 if wfs_frame is not None:
-                    signal = self.pre.signal(wfs_frame.data)
+                    x = self._input(wfs_frame.data)
                     t2 = time.perf_counter()
                     t["preprocess"] = t2 - t1
-                    estimate = self.rec.estimate(signal)
+                    estimate = self._checked(self.rec.estimate(x))
                     t3 = time.perf_counter()
                     t["estimate"] = t3 - t2
                     if closed:
                         self.controller.update(estimate)
                     t["control"] = time.perf_counter() - t3
                 command = self.controller.command
-                # What the cameras see now: turbulence k + correction written last frame.
-                seen_grid = turb + applied_grid
                 t4 = time.perf_counter()
                 science = bench.science_camera.grab(s.camera_timeout_s)
                 t5 = time.perf_counter()
@@ -139,17 +157,22 @@ class LoopExecutor:
                 strehl = peak_strehl(science.data, self.psf_reference)
                 if closed and k - result.closed_at < INTEGRATION_FRAMES:
                     data = science.data.astype(np.float64)
-                    result.integrated_science = data if result.integrated_science is None else result.integrated_science + data
+                    result.integrated_science = (
+                        data if result.integrated_science is None else result.integrated_science + data
+                    )
                     result.integrated_frames += 1
 
                 residual_nm = turbulence_nm = turb_model = residual_model = weight = None
                 if self.truth is not None:
-                    turb_model, turb_weight = self.truth.to_model(turb)
+                    # What the cameras saw: the SLM state this frame's WFS exposure showed.
+                    turb_model, turb_weight = self.truth.model.to_model(self.truth.turbulence)
                     turbulence_nm = weighted_rms(turb_model, turb_weight) * self.nm_per_rad
-                    residual_model, weight = self.truth.to_model(seen_grid)
+                    residual_model, weight = self.truth.residual_model()
                     residual_nm = weighted_rms(residual_model, weight) * self.nm_per_rad
                     if k == 0:
-                        result.fitting_residual_nm = self.truth.fitting_residual_rad(turb) * self.nm_per_rad
+                        result.fitting_residual_nm = (
+                            self.truth.model.fitting_residual_rad(self.truth.turbulence) * self.nm_per_rad
+                        )
                     if not closed:
                         open_loop_rms.append(residual_nm)
                 command_norm = float(np.linalg.norm(command))
@@ -159,17 +182,28 @@ class LoopExecutor:
                 applied_grid = self.modes.grid_phase(command)
                 turb = self._turbulence_grid(k + 1)
                 bench.slm.write(self.modes.to_slm(turb + applied_grid))
+                if self.truth is not None:
+                    self.truth.slm_written(turb, applied_grid)
                 t7 = time.perf_counter()
                 t["slm_write"] = t7 - t6
                 latency_ms = (t7 - t0) * 1e3
 
-                telemetry = {"frame": k, "t_s": k / s.rate_hz, "loop_closed": closed, "state": "closed" if closed else "open",
-                             "strehl": strehl, "residual_rms_nm": residual_nm,
-                             "timings_ms": {}, "latency_ms": latency_ms,
-                             "dropped_frames": result.dropped_frames + bench.wfs_camera.stats.drops,
-                             "command_norm_rad": command_norm}
+                telemetry = {
+                    "frame": k,
+                    "t_s": k / s.rate_hz,
+                    "loop_closed": closed,
+                    "state": "closed" if closed else "open",
+                    "strehl": strehl,
+                    "residual_rms_nm": residual_nm,
+                    "timings_ms": {},
+                    "latency_ms": latency_ms,
+                    "dropped_frames": result.dropped_frames + bench.wfs_camera.stats.drops,
+                    "command_norm_rad": command_norm,
+                }
                 if self.recorder is not None:
-                    self._record(k, wfs_frame, science, estimate, command, turb_model, residual_model, weight, telemetry, t)
+                    self._record(
+                        k, wfs_frame, science, estimate, command, turb_model, residual_model, weight, telemetry, t
+                    )
                 t["record"] = time.perf_counter() - t7
                 telemetry["timings_ms"] = {name: v * 1e3 for name, v in t.items()}
 
@@ -191,6 +225,8 @@ class LoopExecutor:
             result.state, result.reason = "interrupted", f"interrupted by the user at frame {result.frames_run}"
         except DeviceError as exc:
             result.state, result.reason = "fault", f"device fault at frame {result.frames_run}: {exc}"
+        except EstimateError as exc:
+            result.state, result.reason = "fault", f"estimator fault at frame {result.frames_run}: {exc}"
         finally:
             try:
                 bench.slm.safe_state()
@@ -200,6 +236,16 @@ class LoopExecutor:
         if open_loop_rms:
             result.open_loop_residual_nm = float(np.mean(open_loop_rms))
         return result
+
+    def _checked(self, estimate) -> np.ndarray:
+        estimate = np.asarray(estimate)
+        if estimate.shape != (self.modes.n_modes,) or not np.all(np.isfinite(estimate)):
+            what = f"shape {estimate.shape}" if estimate.shape != (self.modes.n_modes,) else "non-finite values"
+            raise EstimateError(
+                f"reconstructor {self.rec.name!r} returned {what}; expected "
+                f"({self.modes.n_modes},) finite modes in rad rms"
+            )
+        return estimate.astype(np.float32, copy=False)
 
     def _diverged(self, k, closed, residual_nm, turbulence_nm, command_norm, result) -> str:
         # The residual is compared with this frame's turbulence, not with the open-loop mean:
@@ -214,20 +260,26 @@ class LoopExecutor:
         if residual_nm is not None and turbulence_nm:
             bound = s.divergence_residual_ratio * turbulence_nm
             if residual_nm > bound:
-                return (f"residual {residual_nm:.0f} nm exceeds {s.divergence_residual_ratio}x the uncorrected "
-                        f"turbulence ({turbulence_nm:.0f} nm) at frame {k}")
+                return (
+                    f"residual {residual_nm:.0f} nm exceeds {s.divergence_residual_ratio}x the uncorrected "
+                    f"turbulence ({turbulence_nm:.0f} nm) at frame {k}"
+                )
         return ""
 
     def _record(self, k, wfs_frame, science, estimate, command, turb_model, residual_model, weight, telemetry, t):
         # One record for the frame's essential topics; the decimated SLM levels on their own,
         # so that back-pressure can drop them alone. What the plan skips is never copied.
         rec, now, frame_id, wants = self.recorder, time.time_ns(), str(k), self.record_plan.wants
-        images = [(topic, data, frame_id) for topic, data in (
-            ("/wfs/image", wfs_frame.data if wfs_frame is not None else None), ("/science/image", science.data),
-            ("/sim/truth/turbulence", turb_model), ("/sim/truth/residual", residual_model),
-            ("/sim/truth/weight", weight)) if data is not None and wants(topic, k)]
-        messages = [(topic, {"frame": k, "modes_rad": modes}) for topic, modes in (
-            ("/loop/estimate", estimate), ("/loop/command", command)) if modes is not None and wants(topic, k)]
+        candidates = (
+            ("/wfs/image", wfs_frame.data if wfs_frame is not None else None),
+            ("/science/image", science.data),
+            ("/sim/truth/turbulence", turb_model),
+            ("/sim/truth/residual", residual_model),
+            ("/sim/truth/weight", weight),
+        )
+        images = [(topic, data, frame_id) for topic, data in candidates if data is not None and wants(topic, k)]
+        modal = (("/loop/estimate", estimate), ("/loop/command", command))
+        messages = [(topic, {"frame": k, "modes_rad": m}) for topic, m in modal if m is not None and wants(topic, k)]
         messages.append(("/loop/telemetry", {**telemetry, "timings_ms": {name: v * 1e3 for name, v in t.items()}}))
         rec.write_messages(now, images, messages)
         if wants("/slm/phase", k):

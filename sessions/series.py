@@ -40,12 +40,14 @@ class SessionSeries:
     ``residual_inner_nm`` at ``residual_frames`` (piston-removed, light-weighted rms in nm of
     wavefront; empty on a real bench). ``source``: "science images", or "telemetry" for a
     session recorded without images, whose Strehl and full-pupil residual are then the values
-    the loop computed as it ran (and the inner-pupil residual is empty). ``integrated_psf``:
-    the science images of frames [closed_at, closed_at + 200) summed and divided by (their
-    number × the reference peak), so its peak is the integrated Strehl; ``reference_psf``: the diffraction-limited PSF divided
-    by its peak. ``px_per_lambda_over_d``: science sampling where the recording says it
-    (simulated bench), else None (pixels). ``modal_variance_true_nm2``: variance over the
-    closed-loop frames of each Noll mode j = 2… of the true residual (nm² of wavefront);
+    the loop computed as it ran (and the inner-pupil residual is empty).
+
+    ``integrated_psf``: the science images of frames [closed_at, closed_at + 200) summed and
+    divided by (their number × the reference peak), so its peak is the integrated Strehl;
+    ``reference_psf``: the diffraction-limited PSF divided by its peak.
+    ``px_per_lambda_over_d``: science sampling where the recording says it (simulated bench),
+    else None (pixels). ``modal_variance_true_nm2``: variance over the closed-loop frames of
+    each Noll mode j = 2… of the true residual (nm² of wavefront);
     ``modal_variance_estimate_nm2``: the same of the reconstructor's estimate, the residual as
     the sensor sees it.
     """

@@ -11,6 +11,7 @@ and the reference PSF's own peak.
 from __future__ import annotations
 
 import io
+import json
 import math
 from pathlib import Path
 
@@ -39,11 +40,12 @@ def _png_size(path: Path) -> tuple[int, int]:
 def test_close_loop_plots_and_replay_plots_come_from_the_same_numbers(calibrated_workdir, capsys):
     workdir = calibrated_workdir
     recording = workdir / "run.mcap"
-    status = main(["close-loop", "--r0", "10cm", "--frames", "40", "--close-at", "10", "--out", str(recording)])
+    status = main(
+        ["close-loop", "--r0", "10cm", "--frames", "40", "--close-at", "10", "--out", str(recording), "--json"]
+    )
     assert status == 0
-    out = capsys.readouterr().out
     run_dir = plots_dir_for(recording)
-    assert f"plots: {run_dir}/" in out
+    assert json.loads(capsys.readouterr().out)["plots"] == str(run_dir)
     for name in FIGURES:
         width, height = _png_size(run_dir / name)
         assert width > 400 and height > 300, name

@@ -42,10 +42,10 @@ class LiveClient(threading.Thread):
         self.counts: dict[str, int] = {}
         self.bytes: dict[str, int] = {}
         self.error: BaseException | None = None
-        self._stop = threading.Event()
+        self._stopping = threading.Event()
 
     def stop(self) -> None:
-        self._stop.set()
+        self._stopping.set()
 
     def run(self) -> None:
         try:
@@ -54,11 +54,11 @@ class LiveClient(threading.Thread):
             if self.until_topics is not None:
                 self.error = exc
         except Exception as exc:  # reported to whoever reads ``error``
-            if not self._stop.is_set():
+            if not self._stopping.is_set():
                 self.error = exc
 
     def _done(self) -> bool:
-        if self._stop.is_set():
+        if self._stopping.is_set():
             return True
         return self.until_topics is not None and self.until_topics <= {t for t, n in self.counts.items() if n}
 

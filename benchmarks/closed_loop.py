@@ -210,12 +210,6 @@ def main() -> None:
         default=5,
         help="recording off/on pairs per preset; the median run and pair are kept (default 5)",
     )
-    parser.add_argument(
-        "--timing-repeats",
-        type=int,
-        default=5,
-        help="recording off/on pairs per preset; the median run and pair are kept (default 5)",
-    )
     args = parser.parse_args()
     machine = machine_description()
     work = Path(tempfile.mkdtemp(prefix="benchctl-bench-"))

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sessions.series import INNER_RADIUS, INTEGRATION_FRAMES, SessionSeries, horizontal_profiles
+from sessions.series import INNER_RADIUS, INTEGRATION_FRAMES, SETTLE_FRAMES, SessionSeries, horizontal_profiles
 
 STREHL_RESIDUAL = "strehl_residual.png"
 INTEGRATED_PSF = "integrated_psf.png"
@@ -198,12 +198,11 @@ def plot_modal_variance(series: SessionSeries, path: Path, title: str = "") -> P
             label="reconstructor estimate (as the sensor sees it)",
         )
     ax.set_xlabel("Noll mode index j")
-    ax.set_ylabel("closed-loop variance (nm² of wavefront)")
+    first = series.closed_at + SETTLE_FRAMES if series.closed_at is not None else None
+    ax.set_ylabel(f"mean square coefficient, frames {first}+ (nm²)")
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=8)
-    ax.set_title(
-        title or f"modal residual variance over the closed-loop frames (from frame {series.closed_at})", fontsize=10
-    )
+    ax.set_title(title or "modal residual variance over the settled closed-loop frames", fontsize=10)
     fig.savefig(path)
     return path
 

@@ -28,6 +28,9 @@ from sessions.reader import ImageMessage, SessionReader, SessionReadError
 
 INTEGRATION_FRAMES = 200  # frames summed for the integrated PSF (the paper's frames 100-300)
 INNER_RADIUS = 0.9  # inner pupil: r < 0.9 R, clear of the partly lit rim ring
+# Closed-loop frames the modal residual leaves out: the convergence (gain 0.3-0.5 settles
+# within ~20 frames), whose large low-order residual would otherwise dominate it.
+SETTLE_FRAMES = 50
 
 
 @dataclass
@@ -46,8 +49,10 @@ class SessionSeries:
     divided by (their number × the reference peak), so its peak is the integrated Strehl;
     ``reference_psf``: the diffraction-limited PSF divided by its peak.
     ``px_per_lambda_over_d``: science sampling where the recording says it (simulated bench),
-    else None (pixels). ``modal_variance_true_nm2``: variance over the closed-loop frames of
-    each Noll mode j = 2… of the true residual (nm² of wavefront);
+    else None (pixels). ``modal_variance_true_nm2``: each Noll mode's (j = 2…) share of the
+    residual variance, the mean of its squared coefficient in the true residual (nm² of
+    wavefront) over the closed-loop frames from closed_at + ``SETTLE_FRAMES`` (all closed
+    frames of a shorter run); their sum is the residual's variance less what no mode holds.
     ``modal_variance_estimate_nm2``: the same of the reconstructor's estimate, the residual as
     the sensor sees it.
     """
@@ -134,7 +139,7 @@ def read_series(reader: SessionReader) -> SessionSeries:
                 )
                 dropped_frames = data["dropped_frames"]
             elif closed_at is not None and data["frame"] >= closed_at:
-                estimates.append(data["modes_rad"])
+                estimates.append((data["frame"], data["modes_rad"]))
             continue
         frame = int(message.frame_id)
         if message.topic == schemas.SCIENCE_IMAGE:
@@ -162,7 +167,7 @@ def read_series(reader: SessionReader) -> SessionSeries:
             full_nm.append(weighted_rms(residual, weight) * nm_per_rad)
             inner_nm.append(weighted_rms(residual, inner_weight(weight)) * nm_per_rad)
             if closed_at is not None and frame >= closed_at:
-                projector.add(residual, weight)
+                projector.add(frame, residual, weight)
 
     frames = np.array([t[0] for t in telemetry], int)
     source = "science images"
@@ -198,11 +203,14 @@ def read_series(reader: SessionReader) -> SessionSeries:
         source=source,
     )
     if nm_per_rad is not None:
-        true_var = projector.variance_rad2()
-        if true_var is not None:
-            series.modal_variance_true_nm2 = true_var * nm_per_rad**2
-        if len(estimates) > 1:
-            series.modal_variance_estimate_nm2 = np.var(np.asarray(estimates, np.float64), axis=0) * nm_per_rad**2
+        if projector.frames:
+            series.modal_variance_true_nm2 = (
+                _settled_mean_square(closed_at, projector.frames, projector.coefficients) * nm_per_rad**2
+            )
+        if estimates:
+            series.modal_variance_estimate_nm2 = (
+                _settled_mean_square(closed_at, [f for f, _ in estimates], [m for _, m in estimates]) * nm_per_rad**2
+            )
         n_modes = max(
             len(v) for v in (series.modal_variance_true_nm2, series.modal_variance_estimate_nm2, []) if v is not None
         )
@@ -246,9 +254,10 @@ class _ModalProjector:
 
     def __init__(self):
         self._basis: ZernikeBasis | None = None
-        self._coefficients: list[np.ndarray] = []
+        self.frames: list[int] = []
+        self.coefficients: list[np.ndarray] = []
 
-    def add(self, residual: np.ndarray, weight: np.ndarray) -> None:
+    def add(self, frame: int, residual: np.ndarray, weight: np.ndarray) -> None:
         if self._basis is None:
             from benchctl.optics.zernike import zernike_basis
 
@@ -257,12 +266,16 @@ class _ModalProjector:
         w = np.where(lit, weight, 0.0).astype(np.float64)
         values = np.where(lit, residual, 0.0).astype(np.float64)
         piston = (w * values).sum() / w.sum()
-        self._coefficients.append(self._basis.project(np.where(lit, values - piston, 0.0)))
+        self.frames.append(frame)
+        self.coefficients.append(self._basis.project(np.where(lit, values - piston, 0.0)))
 
-    def variance_rad2(self) -> np.ndarray | None:
-        if len(self._coefficients) < 2:
-            return None
-        return np.var(np.asarray(self._coefficients), axis=0)
+
+def _settled_mean_square(closed_at: int, frames: list[int], coefficients: list) -> np.ndarray:
+    """Mean over the frames from closed_at + SETTLE_FRAMES (all given, if none is that late)
+    of each mode's squared coefficient."""
+    values = np.asarray(coefficients, np.float64)
+    settled = np.asarray(frames) >= closed_at + SETTLE_FRAMES
+    return np.mean(values[settled] ** 2 if settled.any() else values**2, axis=0)
 
 
 def _science_sampling(metadata: dict[str, Any]) -> float | None:

@@ -24,7 +24,7 @@ from benchctl.optics.zernike import zernike_basis
 from sessions import schemas
 from sessions.plots import SERIES, plots_dir_for
 from sessions.reader import SessionReader
-from sessions.series import horizontal_profiles, inner_weight, read_series
+from sessions.series import SETTLE_FRAMES, horizontal_profiles, inner_weight, read_series
 from sessions.writer import SessionWriter
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -195,17 +195,22 @@ def _write_modal_session(path: Path) -> np.ndarray:
     return drawn
 
 
-def test_modal_variance_is_the_variance_of_the_drawn_coefficients(tmp_path):
+def test_modal_variance_is_the_mean_square_of_the_drawn_coefficients(tmp_path):
     path = tmp_path / "modal.mcap"
     drawn = _write_modal_session(path)
     with SessionReader(path) as reader:
         series = read_series(reader)
-    expected_nm2 = np.var(drawn, axis=0) * NM_PER_RAD**2
+    settled = drawn[SETTLE_FRAMES:]  # closed-loop frames from CLOSE + SETTLE_FRAMES
+    expected_nm2 = np.mean(settled**2, axis=0) * NM_PER_RAD**2
     # float32 phases: the projection recovers each coefficient to ~1e-7 rad.
     np.testing.assert_allclose(series.modal_variance_true_nm2, expected_nm2, rtol=1e-4, atol=1e-6)
     for j, sigma in SIGMA_RAD.items():  # and the drawn variances are the ones asked for
         assert series.modal_variance_true_nm2[j - 2] == pytest.approx((sigma * NM_PER_RAD) ** 2, rel=0.15)
     np.testing.assert_allclose(series.modal_variance_estimate_nm2, expected_nm2 / 4, rtol=1e-9, atol=1e-9)
+    # Unit-rms orthonormal modes: their shares add up to the residual's variance, computed
+    # pixel by pixel without any projection.
+    late = series.residual_frames >= CLOSE + SETTLE_FRAMES
+    assert series.modal_variance_true_nm2.sum() == pytest.approx(np.mean(series.residual_full_nm[late] ** 2), rel=1e-3)
     np.testing.assert_array_equal(series.noll_j, np.arange(2, 211))
     # Strehl: every science image is half the reference, so SR 0.5 (integer halving: 1000 -> 500).
     np.testing.assert_allclose(series.strehl, 0.5)

@@ -52,7 +52,7 @@ class SessionSeries:
     else None (pixels). ``modal_variance_true_nm2``: each Noll mode's (j = 2…) share of the
     residual variance, the mean of its squared coefficient in the true residual (nm² of
     wavefront) over the closed-loop frames from closed_at + ``SETTLE_FRAMES`` (all closed
-    frames of a shorter run); their sum is the residual's variance less what no mode holds.
+    frames of a shorter run); their sum is about the residual's variance less what no mode holds.
     ``modal_variance_estimate_nm2``: the same of the reconstructor's estimate, the residual as
     the sensor sees it.
     """
@@ -247,9 +247,10 @@ def horizontal_profiles(series: SessionSeries) -> tuple[np.ndarray, np.ndarray, 
 class _ModalProjector:
     """Accumulates the Noll-mode coefficients of residual phases on the model pupil grid.
 
-    Each residual, piston removed with its light weights, is projected on the Zernike basis
-    j = 2…210 of the circular pupil of its grid, orthonormal there (ZᵀZ/n = I); pixels that
-    carry no light count as zero residual, as the science camera sees them.
+    Each residual, piston removed with its light weights w, is projected on the Zernike basis
+    j = 2…210 of the circular pupil of its grid, orthonormal there (ZᵀZ/n = I), in the
+    light-weighted inner product: a_j = Σ w Z_j φ / Σ w. Pixels that carry no light count
+    as zero residual, as the science camera sees them.
     """
 
     def __init__(self):
@@ -266,8 +267,12 @@ class _ModalProjector:
         w = np.where(lit, weight, 0.0).astype(np.float64)
         values = np.where(lit, residual, 0.0).astype(np.float64)
         piston = (w * values).sum() / w.sum()
+        weighted = w * np.where(lit, values - piston, 0.0)
         self.frames.append(frame)
-        self.coefficients.append(self._basis.project(np.where(lit, values - piston, 0.0)))
+        # ⟨Z_j, φ⟩ in the light-weighted inner product: the plain projection where every pixel
+        # is lit, and where the rim is partly lit (or its light incoherent) its phase counts
+        # for the light it carries, as in the residual rms.
+        self.coefficients.append(self._basis.project(weighted) * (self._basis.n_valid / w[self._basis.pupil].sum()))
 
 
 def _settled_mean_square(closed_at: int, frames: list[int], coefficients: list) -> np.ndarray:

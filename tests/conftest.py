@@ -64,3 +64,22 @@ def calibrated_workdir(tmp_path, monkeypatch, _sim_calibrations):
     shutil.copytree(_sim_calibrations, tmp_path / "benchctl-data" / "calibrations")
     monkeypatch.chdir(tmp_path)
     return tmp_path
+
+
+@pytest.fixture(scope="session")
+def blink_libraries(tmp_path_factory) -> dict:
+    """The fake Blink C wrapper of every SDK variant, compiled once per session (variant → library)."""
+    from fakes import blink
+
+    if blink.compiler() is None:
+        pytest.skip("no C compiler (cc/gcc/clang) on PATH: the fake Blink SDK libraries cannot be built")
+    root = tmp_path_factory.mktemp("blink")
+    return {variant: blink.build(variant, root / variant) for variant in blink.FORMS}
+
+
+@pytest.fixture
+def fake_blink(blink_libraries):
+    """``fake_blink(variant)``: that variant's fake library, reset (no calls logged, no failures)."""
+    from fakes.blink import FakeBlink
+
+    return lambda variant="pcie-legacy-8-8": FakeBlink(blink_libraries[variant]).reset()

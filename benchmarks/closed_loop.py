@@ -24,7 +24,7 @@ rate off; the median pair is reported, so a neighbour's load on this shared VM h
 runs of a pair alike), p50/p99 of each stage's time per frame from the loop's own telemetry,
 and the writer process's CPU time per frame. JSON: benchmarks/results/closed_loop.json.
 
-Live view (--live-only, results["live_view"] of the same JSON): compact preset, recording on,
+Live view (--live-only; JSON: benchmarks/results/closed_loop_live.json): compact preset, recording on,
 ``--live`` off and on with a Foxglove client (``sessions.live_client``) on loopback
 subscribed to every channel, as adjacent pairs in alternating order; the live cost is
 1 - rate on / rate off of the median pair.
@@ -202,7 +202,7 @@ def main() -> None:
         "--live-only",
         action="store_true",
         help="only the live view's cost (recording with and without --live, a client "
-        "subscribed to every channel); the JSON's other results are kept",
+        "subscribed to every channel), into closed_loop_live.json",
     )
     parser.add_argument(
         "--timing-repeats",
@@ -297,7 +297,6 @@ def main() -> None:
 def live_cost(work: Path, args, machine: dict) -> None:
     """Recording with the live view off and on (a client subscribed to every channel), compact
     preset, as adjacent pairs in alternating order; the median pair's rate ratio is the cost."""
-    import json
 
     runs: dict[bool, list[dict]] = {False: [], True: []}
     costs = []
@@ -332,13 +331,7 @@ def live_cost(work: Path, args, machine: dict) -> None:
             ],
         )
     )
-    path = RESULTS_DIR / "closed_loop.json"
-    previous = json.loads(path.read_text()) if path.exists() else {"results": {}}
-    results = {
-        **previous["results"],
-        "live_view": {"rows": rows, "frames": args.timing_frames, "pairs": args.timing_repeats, "machine": machine},
-    }
-    write_json(path, "closed_loop", results, previous.get("settings", vars(args)), machine=previous.get("machine"))
+    path = write_json(RESULTS_DIR / "closed_loop_live.json", "closed_loop_live", rows, vars(args), machine=machine)
     print(f"wrote {path}")
 
 

@@ -4,15 +4,19 @@ Turbulence (frozen-flow layers, r0 at 550 nm) and the wrapped correction are wri
 SLM together, as on the PULPOS bench. On the simulated bench a missing calibration is made
 first; on a real bench it must exist. The run ends with a summary (the same fields as
 ``benchctl replay``) and exit status 0 (completed), 3 (diverged: loop opened, SLM flat),
-130 (interrupted) or 1 (device fault); the recording is finalised in every case.
+1 (device fault), or 128 + the signal's number when a signal stopped it: 130 (SIGINT,
+Ctrl-C), 143 (SIGTERM), 129 (SIGHUP); the SLM is left flat and the recording finalised with
+its end state in every case.
 """
 
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 from pathlib import Path
 
+from benchctl.loop.stop import exit_status
 from benchctl.optics.units import (
     argparse_type,
     number_in,
@@ -23,7 +27,7 @@ from benchctl.optics.units import (
     whole_number,
 )
 
-EXIT = {"completed": 0, "diverged": 3, "interrupted": 130, "fault": 1}
+EXIT = {"completed": 0, "diverged": 3, "interrupted": 130, "fault": 1}  # interrupted: 128 + signal number
 
 
 def _wind(text: str) -> list[float]:
@@ -57,10 +61,11 @@ def _address(text: str) -> tuple[str, int]:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--r0",
-        type=argparse_type(parse_length_m, positive=True),
+        type=argparse_type(parse_length_m, positive=True, bare_max=1.0),
         required=True,
         metavar="LENGTH",
-        help="Fried parameter at 550 nm: 6cm, 0.06, 60mm",
+        help="Fried parameter at 550 nm: 6cm, 0.06, 60mm (a bare number is metres, "
+        "at most 1; above that write the unit)",
     )
     parser.add_argument("--config", metavar="FILE", help="bench config (default: the packaged sim.yaml)")
     parser.add_argument(
@@ -99,6 +104,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--out", type=Path, metavar="FILE", help="recording (default: <data_dir>/recordings/<stamp>.mcap)"
     )
+    parser.add_argument("--force", action="store_true", help="replace --out if it exists (once the run is recorded)")
     parser.add_argument(
         "--seed", type=whole_number(0), help="turbulence seed (default: the config's simulation seed or 0)"
     )
@@ -154,6 +160,7 @@ def run(args: argparse.Namespace) -> int:
         record_images=False if args.no_images else None,
         record_every=dict(args.record_every) if args.record_every else None,
         live=args.live,
+        force=args.force,
     )
     if args.live is not None:
         import importlib.util
@@ -165,20 +172,31 @@ def run(args: argparse.Namespace) -> int:
     # With --json stdout is the summary object alone; every other line goes to stderr.
     log = (lambda *parts: print(*parts, file=sys.stderr)) if args.json else print
     outcome = run_session(request, log=log, progress=True)
+    result = outcome.result
     summary = {**outcome.summary, "recording": str(outcome.path) if outcome.path is not None else None}
     plots = _draw_plots(outcome.path) if outcome.path is not None and not args.no_plots else None
     summary["plots"] = str(plots) if plots is not None else None
-    if args.json:
-        print(strict_json(summary))
-    else:
-        print(format_summary(summary))
-    if outcome.result.state != "completed":
-        print(
-            f"benchctl: error: loop {outcome.result.state}: {outcome.result.reason}; the SLM was left flat"
-            + (f" and the recording {outcome.path} is complete up to that frame" if outcome.path else ""),
-            file=sys.stderr,
-        )
-    return EXIT[outcome.result.state]
+    try:
+        if args.json:
+            print(strict_json(summary))
+        else:
+            print(format_summary(summary))
+        if result.state != "completed":
+            slm = (
+                f"the SLM could not be flattened ({summary['close_error']}): check it"
+                if "close_error" in summary
+                else "the SLM was left flat"
+            )
+            print(
+                f"benchctl: error: loop {result.state}: {result.reason}; {slm}"
+                + (f"; the recording {outcome.path} is complete up to that frame" if outcome.path else ""),
+                file=sys.stderr,
+            )
+    except OSError:
+        pass  # the terminal went away (SIGHUP): the recording holds the summary's data and the end state
+    if result.state == "interrupted" and result.signal:
+        return exit_status(signal.Signals[result.signal])
+    return EXIT[result.state]
 
 
 def _draw_plots(recording: Path) -> Path | None:

@@ -27,13 +27,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from benchctl.files import not_a_file
     from benchctl.report import format_summary, strict_json
     from sessions.reader import SessionReader
     from sessions.series import read_series
     from sessions.summary import summary_of
 
-    if not args.file.is_file():
-        raise FileNotFoundError(f"{args.file}: no such session file")
+    problem = not_a_file(args.file, "session file")
+    if problem is not None:
+        raise (FileNotFoundError if not args.file.exists() else ValueError)(problem)
     if args.checkpoint is not None and args.reconstructor is None:
         raise ValueError("--checkpoint needs --reconstructor NAME (the reconstructor that reads it)")
     with SessionReader(args.file) as reader:
@@ -43,6 +45,9 @@ def run(args: argparse.Namespace) -> int:
             from benchctl.reestimation import reestimation_summary
 
             summary["reestimation"] = reestimation_summary(reader, args.reconstructor, args.checkpoint)
+    recovered = recovery_warning(args.file, summary, reader)
+    if recovered:
+        print(f"benchctl: warning: {recovered}", file=sys.stderr)
     print(strict_json(summary) if args.json else format_summary(summary))
     if args.plots is not None:
         from sessions.plots import title_of, write_session_plots
@@ -53,3 +58,13 @@ def run(args: argparse.Namespace) -> int:
             file=sys.stderr if args.json else sys.stdout,
         )
     return 0
+
+
+def recovery_warning(path: Path, summary: dict, reader) -> str | None:
+    """One line saying what of a damaged or cut-short recording was recovered, or None."""
+    if summary["damage"] is None and not reader.truncated:
+        return None
+    run = (reader.end_state or {}).get("frames_run")
+    of = f" of the {run} the loop ran" if run is not None else ""
+    why = summary["damage"] or "it was cut short (no footer); read up to its last complete chunk"
+    return f"{path}: {why}; {summary['frames']} frames recovered{of}"

@@ -4,6 +4,7 @@ loop's rate and per-stage latency with and without recording.
     python benchmarks/closed_loop.py                 # paper table (1000 frames) + timings
     python benchmarks/closed_loop.py --frames 300    # shorter sequences
     python benchmarks/closed_loop.py --timings-only  # loop rate and latency only
+    python benchmarks/closed_loop.py --error-budget  # the error budget (parts: --budget-parts)
     python benchmarks/closed_loop.py --live-only     # the live view's cost to the loop
 
 Paper comparison (Weinberger et al. 2024, sec. 4): two frozen-flow layers at 5 and 10 m/s
@@ -23,6 +24,22 @@ rate (frames / wall time, past the first 50), the recording cost of each pair (1
 rate off; the median pair is reported, so a neighbour's load on this shared VM hits both
 runs of a pair alike), p50/p99 of each stage's time per frame from the loop's own telemetry,
 and the writer process's CPU time per frame. JSON: benchmarks/results/closed_loop.json.
+
+Error budget (--error-budget; JSON: benchmarks/results/error_budget.json): at D/r0 = 7.5, 15,
+25 and 150, runs of --budget-frames frames (default 300, closed at frame 100: the closed frames
+are the paper's integration window; means over them; fewer frames than the paper table's 1000
+so that the 54 runs fit in minutes on a 2-core machine), the sim config's leak, each term the
+quadrature difference of two runs' mean residuals (σ_term² = σ_run² − σ_reference²):
+  fitting     the truth reconstructor (the 209-mode projection of the true residual at the WFS
+              frame's time, through the same delay, controller and SLM) on frozen turbulence;
+  servo-lag   truth with the paper's wind (5 and 10 m/s, one 250 Hz step per loop frame), gain
+              0.5 and 0.3, sim latency 0 and 1 frame, against the frozen run;
+  noise       linear at 5 λ/D (the best linear baseline) at SNR 9.04 / 1.41 / 0.57 against the
+              same noiseless (the truth reconstructor reads no frame: noise cannot reach it);
+  estimation  linear at 0 / 3 / 5 / 12 λ/D, noiseless, against truth at the same wind and gain;
+  bench       truth at gain 0.3 at r0 = 6 / 10 / 20 cm, SR of the PSF integrated over frames
+              100-300, beside the paper's bench figures (GCViT: 0.28 / 0.56 / 0.77), with the
+              wind advanced by 1, 0.25 and 0.1 of a 250 Hz step per loop frame.
 
 Live view (--live-only; JSON: benchmarks/results/closed_loop_live.json): compact preset, recording on,
 ``--live`` off and on with a Foxglove client (``sessions.live_client``) on loopback
@@ -51,7 +68,7 @@ SNRS = (9.04, 1.41, 0.57)
 STAGES = ("grab", "preprocess", "estimate", "control", "slm_write", "science", "record")
 
 
-def _config(folder: Path, preset: str = "compact", modulation: float = 0.0) -> Path:
+def _config(folder: Path, preset: str = "compact", modulation: float = 0.0, latency_frames: int = 0) -> Path:
     from importlib.resources import files
 
     import yaml
@@ -59,7 +76,8 @@ def _config(folder: Path, preset: str = "compact", modulation: float = 0.0) -> P
     config = yaml.safe_load((files("benchctl") / "configs" / "sim.yaml").read_text())
     config["preset"] = preset
     config["simulation"]["modulation_lambda_over_d"] = modulation
-    path = folder / f"sim-{preset}-mod{modulation:g}.yaml"
+    config["simulation"]["latency_frames"] = latency_frames
+    path = folder / f"sim-{preset}-mod{modulation:g}-lat{latency_frames}.yaml"
     path.write_text(yaml.safe_dump(config))
     return path
 
@@ -164,6 +182,227 @@ def timing_case(folder: Path, preset: str, record: bool, frames: int, live: bool
     return row
 
 
+# -- error budget -----------------------------------------------------------------------------
+
+BUDGET_D_OVER_R0 = (7.5, 15, 25, 150)
+BUDGET_PARTS = ("fitting", "servo", "noise", "estimation", "bench")
+# The paper's bench (sec. 5): GCViT, gain 0.3, SR of the PSF integrated over frames 100-300.
+PAPER_BENCH_SR = {0.20: 0.77, 0.10: 0.56, 0.06: 0.28}
+NOISE_MODULATION = 5.0  # the best linear baseline: the loop closes where noise is added to it
+WIND_SCALES = (1.0, 0.25, 0.1)  # bench part: the paper's wind advanced by this many 250 Hz steps a frame
+BUDGET_CLOSE_AT = 100
+BUDGET_DEFAULTS = {"gain": 0.5, "latency_frames": 0, "modulation": 0.0, "snr": None, "wind_scale": 1.0}
+
+
+def budget_case(
+    folder: Path,
+    d_over_r0: float,
+    reconstructor: str,
+    frames: int,
+    *,
+    gain: float = 0.5,
+    latency_frames: int = 0,
+    modulation: float = 0.0,
+    snr: float | None = None,
+    wind_scale: float = 1.0,
+) -> dict:
+    """One closed-loop run for the error budget; wind_scale 0 is frozen turbulence."""
+    import numpy as np
+
+    from benchctl.closed_loop_session import LoopRequest, run_session
+
+    wind = [5.0 * wind_scale, 10.0 * wind_scale] if wind_scale else [0.0]
+    request = LoopRequest(
+        r0_550_m=D_M / d_over_r0,
+        config=_config(folder, modulation=modulation, latency_frames=latency_frames),
+        reconstructor=reconstructor,
+        frames=frames,
+        close_at=BUDGET_CLOSE_AT,
+        gain=gain,
+        snr=snr,
+        wind_m_s=wind,
+        record=False,
+    )
+    outcome = run_session(request, log=lambda *a: None)
+    r = outcome.result
+    closed = slice(BUDGET_CLOSE_AT, r.frames_run)
+    ran = r.frames_run > BUDGET_CLOSE_AT
+    return {
+        "d_over_r0": d_over_r0,
+        "reconstructor": reconstructor,
+        "gain": gain,
+        "latency_frames": latency_frames,
+        "modulation": modulation,
+        "snr": snr,
+        "wind_scale": wind_scale,
+        "frames_run": r.frames_run,
+        "state": r.state,
+        "strehl_mean": float(np.mean(r.strehl[closed])) if ran else None,
+        "residual_nm_mean": float(np.mean(r.residual_nm[closed])) if ran else None,
+        "strehl_integrated": outcome.summary.get("strehl_integrated"),
+        "fitting_nm": r.fitting_residual_nm,
+        "open_loop_nm": r.open_loop_residual_nm,
+    }
+
+
+def budget_cases(parts: tuple[str, ...], d_values: tuple[float, ...]) -> list[dict]:
+    """The runs each part needs, as keyword sets for ``budget_case`` (shared runs listed once)."""
+    cases = []
+    for d in d_values:
+        if {"fitting", "servo"} & set(parts):
+            cases.append(dict(d_over_r0=d, reconstructor="truth", wind_scale=0.0))
+        if "estimation" in parts:
+            cases.append(dict(d_over_r0=d, reconstructor="truth"))
+        if "servo" in parts:
+            cases += [
+                dict(d_over_r0=d, reconstructor="truth", gain=g, latency_frames=lat)
+                for g in (0.5, 0.3)
+                for lat in (0, 1)
+            ]
+        if {"noise", "estimation"} & set(parts):
+            cases += [dict(d_over_r0=d, reconstructor="linear", modulation=m) for m in MODULATIONS]
+        if "noise" in parts:
+            cases += [dict(d_over_r0=d, reconstructor="linear", modulation=NOISE_MODULATION, snr=s) for s in SNRS]
+    if "bench" in parts:
+        cases += [
+            dict(d_over_r0=D_M / r0, reconstructor="truth", gain=0.3, wind_scale=w)
+            for r0 in PAPER_BENCH_SR
+            for w in WIND_SCALES
+        ]
+    unique: list[dict] = []
+    for case in cases:
+        full = {**BUDGET_DEFAULTS, **case}
+        if full not in unique:
+            unique.append(full)
+    return unique
+
+
+def _find(rows: list[dict], **keys) -> dict | None:
+    want = {**BUDGET_DEFAULTS, **keys}
+    for row in rows:
+        if all(row[k] == v for k, v in want.items()):
+            return row
+    return None
+
+
+def _quadrature(total: dict | None, reference: dict | None) -> float | None:
+    """sqrt(σ_total² − σ_reference²) of two runs' mean residuals: the term the first adds."""
+    if total is None or reference is None or total["residual_nm_mean"] is None or reference["residual_nm_mean"] is None:
+        return None
+    return max(total["residual_nm_mean"] ** 2 - reference["residual_nm_mean"] ** 2, 0.0) ** 0.5
+
+
+def budget_terms(rows: list[dict], d_values: tuple[float, ...]) -> list[dict]:
+    """Per D/r0: each term in nm (added in quadrature to the run it is measured against) and the
+    mean SR of the run that carries it; '(d)' marks a run the divergence safety opened."""
+    out = []
+    for d in d_values:
+        frozen = _find(rows, d_over_r0=d, reconstructor="truth", wind_scale=0.0)
+        truth = _find(rows, d_over_r0=d, reconstructor="truth")
+        noiseless = _find(rows, d_over_r0=d, reconstructor="linear", modulation=NOISE_MODULATION)
+        terms = []
+        if frozen:
+            terms.append(("fitting (truth, frozen)", frozen["residual_nm_mean"], frozen))
+        for g in (0.5, 0.3):
+            for lat in (0, 1):
+                run = _find(rows, d_over_r0=d, reconstructor="truth", gain=g, latency_frames=lat)
+                if run:
+                    terms.append((f"servo-lag (truth, gain {g}, latency {lat})", _quadrature(run, frozen), run))
+        for snr in SNRS:
+            run = _find(rows, d_over_r0=d, reconstructor="linear", modulation=NOISE_MODULATION, snr=snr)
+            if run:
+                terms.append((f"noise (linear {NOISE_MODULATION:g} λ/D, SNR {snr})", _quadrature(run, noiseless), run))
+        for m in MODULATIONS:
+            run = _find(rows, d_over_r0=d, reconstructor="linear", modulation=m)
+            if run and truth:
+                terms.append((f"estimation (linear {m:g} λ/D vs truth)", _quadrature(run, truth), run))
+        for name, nm, run in terms:
+            out.append(
+                {
+                    "d_over_r0": d,
+                    "term": name,
+                    "term_nm": nm,
+                    "run_residual_nm": run["residual_nm_mean"],
+                    "run_strehl": run["strehl_mean"],
+                    "state": run["state"],
+                }
+            )
+    return out
+
+
+def bench_comparison(rows: list[dict]) -> list[dict]:
+    out = []
+    for r0, paper in PAPER_BENCH_SR.items():
+        row = {"r0_cm": r0 * 100, "d_over_r0": D_M / r0, "paper_gcvit_sr": paper}
+        for w in WIND_SCALES:
+            run = _find(rows, d_over_r0=D_M / r0, reconstructor="truth", gain=0.3, wind_scale=w)
+            row[f"truth_sr_x{w:g}"] = run["strehl_integrated"] if run else None
+        out.append(row)
+    return out
+
+
+def _merge_budget(rows: list[dict], machine: dict, args) -> tuple[list[dict], list[dict], list[dict]]:
+    """Merge ``rows`` into benchmarks/results/error_budget.json (runs of other parts or other
+    invocations are kept unless ``rows`` has the same case again) and rewrite it atomically, so
+    parts run one after the other or side by side add up; returns (runs, terms, bench)."""
+    import json
+
+    path = RESULTS_DIR / "error_budget.json"
+    keys = ("d_over_r0", "reconstructor", *BUDGET_DEFAULTS)
+    fresh = {tuple(r[k] for k in keys) for r in rows}
+    previous = json.loads(path.read_text())["results"]["runs"] if path.exists() else []
+    runs = [r for r in previous if tuple(r[k] for k in keys) not in fresh] + rows
+    terms = budget_terms(runs, tuple(d for d in BUDGET_D_OVER_R0 if any(r["d_over_r0"] == d for r in runs)))
+    bench = bench_comparison(runs)
+    tmp = write_json(
+        path.with_suffix(f".{os.getpid()}.tmp"),
+        "error_budget",
+        {"runs": runs, "terms": terms, "bench": bench},
+        vars(args),
+        machine=machine,
+    )
+    os.replace(tmp, path)
+    return runs, terms, bench
+
+
+def run_error_budget(
+    work: Path, parts: tuple[str, ...], d_values: tuple[float, ...], frames: int, machine: dict, args
+) -> None:
+    cases = budget_cases(parts, d_values)
+    rows: list[dict] = []
+    start = time.perf_counter()
+    for n, case in enumerate(cases, 1):
+        rows.append(budget_case(work, frames=frames, **case))
+        r = rows[-1]
+        print(
+            f"  [{n}/{len(cases)}] {case}: residual {r['residual_nm_mean']} nm, SR {r['strehl_mean']}, {r['state']} "
+            f"({time.perf_counter() - start:.0f} s)",
+            flush=True,
+        )
+        # Written after every run: an interrupted budget keeps what it measured.
+        runs, terms, bench = _merge_budget(rows, machine, args)
+    print(
+        f"\nError budget ({frames} frames, closed at {BUDGET_CLOSE_AT}, means over the closed frames; "
+        "each term added in quadrature to the run it is compared with)\n"
+    )
+    columns = [
+        ("d_over_r0", "D/r0"),
+        ("term", "term"),
+        ("term_nm", "term nm"),
+        ("run_residual_nm", "run residual nm"),
+        ("run_strehl", "run SR"),
+        ("state", "state"),
+    ]
+    print(format_table(terms, columns))
+    print(
+        "\nThe paper's bench (GCViT, gain 0.3, PSF integrated over frames 100-300) beside the truth "
+        "reconstructor's ceiling (gain 0.3, same integration), the wind advanced by × 250 Hz steps a frame\n"
+    )
+    headers = [("r0_cm", "r0 cm"), ("d_over_r0", "D/r0"), ("paper_gcvit_sr", "paper GCViT SR")]
+    print(format_table(bench, headers + [(f"truth_sr_x{w:g}", f"truth ×{w:g}") for w in WIND_SCALES]))
+    print(f"wrote {RESULTS_DIR / 'error_budget.json'} ({len(runs)} runs in all)")
+
+
 def plot(rows: list[dict], path: Path) -> None:
     import matplotlib
 
@@ -205,6 +444,34 @@ def main() -> None:
         "subscribed to every channel), into closed_loop_live.json",
     )
     parser.add_argument(
+        "--error-budget",
+        action="store_true",
+        help="run the error budget only (fitting, servo-lag, noise, estimation, the paper's bench)",
+    )
+    parser.add_argument(
+        "--budget-parts",
+        default=",".join(BUDGET_PARTS),
+        help=f"comma-separated parts of the error budget (default: all: {','.join(BUDGET_PARTS)})",
+    )
+    parser.add_argument(
+        "--budget-d-over-r0",
+        default=",".join(f"{d:g}" for d in BUDGET_D_OVER_R0),
+        help="comma-separated D/r0 of the error budget (default 7.5,15,25,150)",
+    )
+    parser.add_argument(
+        "--work-dir",
+        type=Path,
+        help="folder for the runs' configs and calibrations (default: a new temporary one); parts run at "
+        "the same time with one --work-dir share their calibrations",
+    )
+    parser.add_argument(
+        "--budget-frames",
+        type=int,
+        default=300,
+        help="frames per error-budget run, closed at 100 (default 300: the closed frames are the paper's "
+        "integration window, 100-300)",
+    )
+    parser.add_argument(
         "--timing-repeats",
         type=int,
         default=5,
@@ -212,8 +479,17 @@ def main() -> None:
     )
     args = parser.parse_args()
     machine = machine_description()
-    work = Path(tempfile.mkdtemp(prefix="benchctl-bench-"))
+    work = args.work_dir.resolve() if args.work_dir else Path(tempfile.mkdtemp(prefix="benchctl-bench-"))
+    work.mkdir(parents=True, exist_ok=True)
     os.chdir(work)  # calibrations and recordings go under this run's own benchctl-data/
+    if args.error_budget:
+        parts = tuple(p.strip() for p in args.budget_parts.split(",") if p.strip())
+        unknown = set(parts) - set(BUDGET_PARTS)
+        if unknown:
+            parser.error(f"unknown --budget-parts {', '.join(sorted(unknown))}; choose from {', '.join(BUDGET_PARTS)}")
+        d_values = tuple(float(d) for d in args.budget_d_over_r0.split(","))
+        run_error_budget(work, parts, d_values, args.budget_frames, machine, args)
+        return
     if args.live_only:
         live_cost(work, args, machine)
         return

@@ -99,7 +99,7 @@ class SessionSeries:
 def read_series(reader: SessionReader) -> SessionSeries:
     """The session's series from an open ``reader`` (one pass over its messages)."""
     metadata = reader.metadata
-    closed_at = metadata.get("close_frame")
+    closed_at = _closed_at(reader)
     wavelength_m = metadata.get("wavelength_m")
     nm_per_rad = wavelength_m / (2 * math.pi) * 1e9 if wavelength_m else None
     telemetry: list[tuple[int, int, bool, float, dict]] = []
@@ -216,6 +216,20 @@ def read_series(reader: SessionReader) -> SessionSeries:
         )
         series.noll_j = np.arange(2, 2 + n_modes)
     return series
+
+
+def _closed_at(reader: SessionReader) -> int | None:
+    """The frame the loop really closed at: the end-state record's, else the first telemetry
+    frame with the loop closed (a file cut short), else None (it never closed)."""
+    end = reader.end_state or {}
+    if "closed_at" in end:
+        return end["closed_at"]
+    if reader.metadata.get("close_frame") is None:
+        return None
+    for message in reader.messages([schemas.LOOP_TELEMETRY]):
+        if message.data.get("loop_closed"):
+            return int(message.data["frame"])
+    return None
 
 
 def inner_weight(weight: np.ndarray, radius: float = INNER_RADIUS) -> np.ndarray:

@@ -23,8 +23,14 @@ def summarize(reader: SessionReader) -> dict[str, Any]:
     and ``residual_inner_rms_nm_mean_closed`` (mean over closed frames of the residual rms in
     nm over the full and the inner pupil; None without truth, i.e. on the real bench),
     ``open_loop_residual_nm`` (the same, full pupil, before closed_at), ``loop_rate_hz``
-    (from host log times), ``latency_ms_p50``, ``latency_ms_p99``, ``dropped_frames`` (last
-    telemetry value), ``truncated``. Values with nothing to compute them from are None.
+    (from host log times), ``latency_ms_p50``, ``latency_ms_p99``, ``dropped_frames`` (the
+    end state's, else the last telemetry value), ``truncated``, ``state``, ``reason`` and
+    ``faults`` (device and kind -> count) from the end-state record (state "unknown" when the
+    file has none: cut short), ``fitting_residual_nm`` (the end state's: the 209-mode fitting
+    residual of the first frame's turbulence), ``damage`` (the reader's report of damaged parts
+    skipped, or None). ``closed_at`` is the frame the loop really closed at (the end state's,
+    else the first telemetry frame with the loop closed). Values with nothing to compute them
+    from are None.
     """
     return summary_of(read_series(reader), reader)
 
@@ -36,6 +42,7 @@ def summary_of(series: SessionSeries, reader: SessionReader) -> dict[str, Any]:
     frames = series.frames.size
     duration_s = float(series.log_time_s[-1]) if frames > 1 else 0.0
     p50, p99 = np.percentile(series.latency_ms, [50, 99]) if frames else (None, None)
+    end = reader.end_state or {}
     return {
         "frames": frames,
         "closed_at": series.closed_at,
@@ -53,8 +60,13 @@ def summary_of(series: SessionSeries, reader: SessionReader) -> dict[str, Any]:
         "loop_rate_hz": (frames - 1) / duration_s if duration_s > 0 else None,
         "latency_ms_p50": _float(p50),
         "latency_ms_p99": _float(p99),
-        "dropped_frames": series.dropped_frames,
+        "dropped_frames": end.get("dropped_frames", series.dropped_frames),
         "truncated": reader.truncated,
+        "fitting_residual_nm": end.get("fitting_residual_nm"),
+        "state": end.get("state", "unknown"),
+        "reason": end.get("reason", "the recording has no end state: it was cut short (crash, kill, power loss)"),
+        "faults": end.get("fault_counts", {}),
+        "damage": reader.damage_report(),
     }
 
 

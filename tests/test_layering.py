@@ -65,7 +65,8 @@ def test_every_module_is_in_a_layer():
 def test_the_layers_contract_covers_all_four_packages_top_to_bottom():
     layers = _layers()
     assert layers[0] == ["benchctl.__main__"] and layers[1] == ["benchctl.cli"]
-    assert layers[-1] == ["benchctl.optics"] and layers[-2] == ["drivers"]
+    # The bottom layer: the physics, beside the import-free file helpers every layer writes with.
+    assert layers[-1] in (["benchctl.optics"], ["benchctl.optics", "benchctl.files"]) and layers[-2] == ["drivers"]
     flat = [name for layer in layers for name in layer]
     assert {"calib", "sessions"} <= set(flat)
 

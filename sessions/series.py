@@ -219,17 +219,16 @@ def read_series(reader: SessionReader) -> SessionSeries:
 
 
 def _closed_at(reader: SessionReader) -> int | None:
-    """The frame the loop really closed at: the end-state record's, else the first telemetry
-    frame with the loop closed (a file cut short), else None (it never closed)."""
+    """The frame the loop really closed at: the end-state record's; in a file cut short (no
+    end state), the planned one if the telemetry shows the loop closed; else None."""
     end = reader.end_state or {}
     if "closed_at" in end:
         return end["closed_at"]
-    if reader.metadata.get("close_frame") is None:
+    planned = reader.metadata.get("close_frame")
+    if planned is None:
         return None
-    for message in reader.messages([schemas.LOOP_TELEMETRY]):
-        if message.data.get("loop_closed"):
-            return int(message.data["frame"])
-    return None
+    closed = any(message.data.get("loop_closed") for message in reader.messages([schemas.LOOP_TELEMETRY]))
+    return planned if closed else None
 
 
 def inner_weight(weight: np.ndarray, radius: float = INNER_RADIUS) -> np.ndarray:

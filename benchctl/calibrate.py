@@ -30,9 +30,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def progress_bar(total: int, desc: str):
-    from tqdm import tqdm
+    from benchctl.progress import Progress
 
-    return tqdm(total=total, desc=desc, unit="mode", dynamic_ncols=True, leave=True)
+    return Progress(total, desc, unit="mode")
 
 
 def plots_folder(path: Path) -> Path:

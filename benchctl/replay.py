@@ -1,5 +1,6 @@
 """``benchctl replay FILE``: the summary of a recorded session, recomputed from its images;
-with ``--reconstructor`` its WFS frames are estimated again by that reconstructor."""
+with ``--reconstructor`` its WFS frames are estimated again by that reconstructor; with
+``--plots DIR`` the figures ``close-loop`` draws, from the same series."""
 
 from __future__ import annotations
 
@@ -17,13 +18,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--checkpoint", type=Path, metavar="FILE", help="model file of that reconstructor")
     parser.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    parser.add_argument(
+        "--plots",
+        type=Path,
+        metavar="DIR",
+        help="draw the session's figures (PNG) and save their series (series.npz) into DIR",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
     from benchctl.files import not_a_file
     from benchctl.report import format_summary, strict_json
     from sessions.reader import SessionReader
-    from sessions.summary import summarize
+    from sessions.series import read_series
+    from sessions.summary import summary_of
 
     problem = not_a_file(args.file, "session file")
     if problem is not None:
@@ -31,7 +39,8 @@ def run(args: argparse.Namespace) -> int:
     if args.checkpoint is not None and args.reconstructor is None:
         raise ValueError("--checkpoint needs --reconstructor NAME (the reconstructor that reads it)")
     with SessionReader(args.file) as reader:
-        summary = summarize(reader)
+        series = read_series(reader)
+        summary = summary_of(series, reader)
         if args.reconstructor is not None:
             from benchctl.reestimation import reestimation_summary
 
@@ -40,6 +49,14 @@ def run(args: argparse.Namespace) -> int:
     if recovered:
         print(f"benchctl: warning: {recovered}", file=sys.stderr)
     print(strict_json(summary) if args.json else format_summary(summary))
+    if args.plots is not None:
+        from sessions.plots import title_of, write_session_plots
+
+        written = write_session_plots(series, args.plots, title_of(reader.metadata, args.file))
+        print(
+            f"plots: {args.plots}/ ({', '.join(p.name for p in written if p.suffix == '.png')})",
+            file=sys.stderr if args.json else sys.stdout,
+        )
     return 0
 
 

@@ -122,9 +122,9 @@ def check_made_for(cal, loaded, plan: CalibrationPlan) -> tuple[list[str], list[
 
 
 def _progress_bar(total: int, desc: str):
-    from tqdm import tqdm
+    from benchctl.progress import Progress
 
-    return tqdm(total=total, desc=desc, unit="mode", dynamic_ncols=True, leave=True)
+    return Progress(total, desc, unit="mode")
 
 
 def plots_folder(path: Path) -> Path:

@@ -114,12 +114,12 @@ def test_replay_recomputes_the_summary_the_loop_printed(workdir):
     for key in ("frames", "closed_at", "r0_m", "reconstructor", "gain", "dropped_frames"):
         assert replayed[key] == live[key], key
     for key in (
+        "strehl_mean_open",
         "strehl_mean_closed",
         "strehl_integrated",
         "residual_rms_nm_mean_closed",
         "residual_inner_rms_nm_mean_closed",
-        "fitting_residual_nm",
-        "open_loop_strehl",
+        "open_loop_residual_nm",
         "latency_ms_p50",
         "latency_ms_p99",
     ):

@@ -63,7 +63,11 @@ class LoopSettings(_Strict):
         description="frozen-flow layer speeds, m/s (one per layer, 0 to 100 m/s)",
     )
     wind_directions_deg: Angles_deg = Field(
-        [0.0, 90.0], min_length=1, max_length=10, description="frozen-flow layer directions, deg (one per layer)"
+        [0.0, 90.0],
+        min_length=1,
+        max_length=10,
+        description="direction each frozen-flow layer's wind blows toward, deg counter-clockwise "
+        "from +x (columns) toward +y (rows), one per layer",
     )
     L0_m: Length_m = Field(25.0, gt=0, le=1e4, description="turbulence outer scale, m (0 < L0 <= 10 km)")
     divergence_residual_ratio: float = Field(
@@ -98,7 +102,6 @@ class LoopSettings(_Strict):
     max_consecutive_timeouts: int = Field(
         5, ge=0, le=10**4, description="consecutive WFS timeouts after which the run ends as a fault"
     )
-    slm_phase_every: int = Field(10, ge=1, le=10**6, description="record /slm/phase every this many frames")
 
     @model_validator(mode="after")
     def _one_direction_per_layer(self) -> LoopSettings:

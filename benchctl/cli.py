@@ -47,6 +47,7 @@ COMMANDS: list[Command] = [
     Command("calibrate", "benchctl.calibrate", "dark, reference, pupil registration and push-pull interaction matrix"),
     Command("close-loop", "benchctl.close_loop", "closed loop on the bench, recorded as an MCAP session"),
     Command("replay", "benchctl.replay", "summary of a recorded session"),
+    Command("train", "benchctl.train", "train the network estimator (GCViT) on the simulated optics, resumable"),
 ]
 
 

@@ -30,7 +30,7 @@ class Preset:
 
 
 PRESETS: dict[str, Preset] = {
-    "compact": Preset("compact", subpupil_px=40, fft_px=160, n_modes=209, network_input_px=128),
+    "compact": Preset("compact", subpupil_px=40, fft_px=160, n_modes=209, network_input_px=96),
     "paper": Preset("paper", subpupil_px=68, fft_px=268, n_modes=209, network_input_px=224),
 }
 

@@ -1,0 +1,89 @@
+"""A trained network at batch 1 for the loop: preallocated input, no autograd, a chosen backend.
+
+``NetworkEstimator.estimate(frame)``: frame (F, F) float32, the network input of one WFS frame
+(``optics.signals.network_frame``) → (n_modes,) float32 rad rms. Backends: ``eager``,
+``channels-last``, ``compile`` (torch.compile) — each checked against eager at load to 1e-4 of
+the output rms, so a backend that computes something else is never used.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from benchctl.networks.checkpoint import CheckpointError, load_checkpoint
+
+BACKENDS = ("eager", "channels-last", "compile")
+AGREEMENT = 1e-4  # of the output rms
+
+
+def load_network(path: Path, device="cpu"):
+    """(EstimatorNet in eval mode, float32, on ``device``; metadata) from a model checkpoint."""
+    import torch
+
+    from benchctl.networks.estimator_net import EstimatorNet
+
+    tensors, meta = load_checkpoint(path, device)
+    try:
+        net = EstimatorNet(meta["architecture"], meta["config"])
+        net.load_state_dict({k: v.float() for k, v in tensors.items() if not k.startswith("optim.")}
+                            if meta.get("kind") == "model" else
+                            {k[6:]: v.float() for k, v in tensors.items() if k.startswith("model.")})
+    except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+        raise CheckpointError(f"{path}: weights do not fit the architecture its metadata names "
+                              f"({str(exc).splitlines()[0][:160]}); the file is damaged or mislabelled") from None
+    return net.to(device).eval().to(torch.float32), meta
+
+
+class NetworkEstimator:
+    """Batch-1 estimation with a network; ``backend`` one of ``BACKENDS``."""
+
+    def __init__(self, net, metadata: dict, backend: str = "eager", device="cpu"):
+        import torch
+
+        if backend not in BACKENDS:
+            raise ValueError(f"unknown inference backend {backend!r}; choose one of {', '.join(BACKENDS)}")
+        self.metadata, self.backend, self.device = metadata, backend, torch.device(device)
+        self.n_modes = int(metadata["config"]["n_outputs"])
+        p, f = metadata["input"]["input_px"], metadata["input"]["frame_px"]
+        self._pad = (p - f) // 2
+        self._frame_px = f
+        self._input = torch.zeros((1, 1, p, p), device=self.device)
+        self._eager = net
+        self._net = self._prepare(net, backend)
+
+    def _prepare(self, net, backend: str):
+        import torch
+
+        if backend == "channels-last":
+            self._input = self._input.contiguous(memory_format=torch.channels_last)
+            return net.to(memory_format=torch.channels_last)
+        if backend == "compile":
+            return torch.compile(net, dynamic=False)
+        return net
+
+    def estimate(self, frame: np.ndarray) -> np.ndarray:
+        import torch
+
+        f, pad = self._frame_px, self._pad
+        with torch.inference_mode():
+            self._input[0, 0, pad:pad + f, pad:pad + f].copy_(torch.from_numpy(np.asarray(frame, np.float32)))
+            return self._net(self._input)[0].float().cpu().numpy()
+
+    def warm_up(self) -> None:
+        """Run once (torch.compile compiles here, not at frame 0) and check the backend against eager."""
+        import torch
+
+        rng = np.random.default_rng(0)
+        frame = (rng.standard_normal((self._frame_px,) * 2) * 1e-4).astype(np.float32)
+        got = self.estimate(frame)
+        if self.backend != "eager":
+            with torch.inference_mode():
+                x = torch.zeros_like(self._input).contiguous()
+                x[0, 0, self._pad:self._pad + self._frame_px, self._pad:self._pad + self._frame_px] = torch.from_numpy(frame)
+                want = self._eager(x)[0].float().cpu().numpy()
+            err = float(np.sqrt(np.mean((got - want) ** 2)) / max(np.sqrt(np.mean(want**2)), 1e-30))
+            if err > AGREEMENT:
+                raise RuntimeError(f"inference backend {self.backend!r} disagrees with eager by {err:.1e} of the "
+                                   f"output rms (limit {AGREEMENT:g}); use --inference-backend eager")

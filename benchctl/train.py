@@ -1,0 +1,85 @@
+"""``benchctl train``: the network estimator's training (the paper's curriculum), resumable.
+
+Rerunning the same command on the same ``--out`` folder resumes from its saved state; a
+folder copied to another machine resumes there. ``torchrun --nproc-per-node N -m benchctl
+train ...`` trains on N processes (NCCL on GPUs, gloo on CPU).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+DEFAULT_ARCHITECTURE = {"compact": "gcvit-narrow", "paper": "gcvit-xxtiny"}
+
+
+def _pairs(kind):
+    def parse(text: str):
+        key, sep, value = text.partition("=")
+        if not sep:
+            raise argparse.ArgumentTypeError(f"expected STAGE=VALUE, got {text!r}")
+        try:
+            return key, kind(float(value)) if kind is int else kind(value)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{value!r} is not a number in {text!r}") from None
+    return parse
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from benchctl.networks.estimator_net import ARCHITECTURES
+
+    parser.add_argument("--preset", choices=("compact", "paper"), default="compact", help="model optics (default compact)")
+    parser.add_argument("--model", choices=ARCHITECTURES, help="architecture (default: gcvit-narrow on compact, "
+                                                               "gcvit-xxtiny on paper)")
+    parser.add_argument("--modulation", type=float, default=0.0, metavar="LAMBDA/D",
+                        help="PyWFS modulation radius the network is for, λ/D (default 0: the bench's sensor)")
+    parser.add_argument("--out", type=Path, help="run folder (default benchctl-data/models/<preset>-<model>); "
+                                                 "an existing run there is resumed")
+    parser.add_argument("--samples", type=int, default=200_000, help="samples per stage (default 200000)")
+    parser.add_argument("--stage-samples", type=_pairs(int), action="append", default=[], metavar="STAGE=N",
+                        help="samples of one stage (name or 1-4), e.g. 1=400000")
+    parser.add_argument("--lr", type=_pairs(float), action="append", default=[], metavar="STAGE=LR",
+                        help="peak learning rate of one stage (defaults: the paper's 1e-5, 1e-6, 1e-6, 1e-6)")
+    parser.add_argument("--stages", nargs="+", metavar="STAGE", help="run only these stages (names or 1-4)")
+    parser.add_argument("--batch-size", type=int, default=32)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--device", default="auto", help="auto (a GPU where there is one), cpu, cuda, cuda:1 ...")
+    parser.add_argument("--threads", type=int, help="CPU threads for torch (default: torch's choice)")
+    parser.add_argument("--max-minutes", type=float, help="stop (saving the state) after this much wall time")
+    parser.add_argument("--checkpoint-minutes", type=float, default=10.0, help="save the state this often (default 10)")
+    parser.add_argument("--full-precision", action="store_true", help="export float32 weights (default float16)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def recipe_from_args(args: argparse.Namespace):
+    from benchctl.training.recipe import paper_recipe, with_overrides
+
+    if args.samples < 1 or args.batch_size < 1:
+        raise ValueError("--samples and --batch-size must be positive")
+    recipe = paper_recipe(args.samples, args.batch_size, args.seed)
+    return with_overrides(recipe, lr=dict(args.lr), samples=dict(args.stage_samples),
+                          only=tuple(args.stages) if args.stages else None)
+
+
+def run(args: argparse.Namespace) -> int:
+    import torch
+
+    from benchctl.optics.presets import get_preset
+    from benchctl.training.generator import OpticsSpec
+    from benchctl.training.trainer import Trainer
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    architecture = args.model or DEFAULT_ARCHITECTURE[args.preset]
+    recipe = recipe_from_args(args)
+    out = args.out or Path.cwd() / "benchctl-data" / "models" / f"{args.preset}-{architecture}"
+    spec = OpticsSpec(preset=args.preset, modulation_lambda_over_d=args.modulation)
+    trainer = Trainer(out, spec, recipe, architecture, get_preset(args.preset).network_input_px, device=args.device,
+                      log=lambda line: print(line, file=sys.stderr), checkpoint_every_s=args.checkpoint_minutes * 60,
+                      half_export=not args.full_precision)
+    validation = trainer.run(progress=not args.no_progress and sys.stderr.isatty(),
+                             max_wall_s=args.max_minutes * 60 if args.max_minutes else None)
+    if validation:
+        print(f"validation per-mode error {validation['val_error_nm']:.1f} nm; model: {out / 'model.safetensors'}")
+    return 0

@@ -1,0 +1,97 @@
+"""The training curriculum: the paper's stages as the default recipe, every number overridable.
+
+Weinberger et al. (2024, sec. 2-3): stage 1 MAE at lr 1e-5 on D/r0 25–150 (r0 1–6 cm at
+D = 1.5 m); stage 2 MSE at lr 1e-6 on the full range (r0 1–20 cm); closed-loop retraining on
+residual phases passed through the PyWFS again, MAE at lr 1e-6; noise retraining over SNR
+0.7–7. The paper does not give its noise stage's loss and rate: MAE at 1e-6 here, like its
+other retraining stage.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, replace
+
+from benchctl.training.generator import SampleRange
+
+STAGE_NAMES = ("open-loop-strong", "open-loop-full", "closed-loop", "noise")
+
+
+@dataclass(frozen=True)
+class Stage:
+    """One stage: ``loss`` mae | mse, peak learning rate, samples to draw, draw ranges;
+    ``closed_loop``: train on residuals after the current network's own correction."""
+
+    name: str
+    loss: str
+    lr: float
+    samples: int
+    ranges: SampleRange
+    closed_loop: bool = False
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class Recipe:
+    """Stages run in order with AdamW (``weight_decay``), per stage a linear warm-up over
+    ``warmup_fraction`` of its steps then a cosine decay to ``final_lr_fraction`` of its peak."""
+
+    stages: tuple[Stage, ...]
+    batch_size: int = 32
+    weight_decay: float = 0.05
+    warmup_fraction: float = 0.03
+    final_lr_fraction: float = 0.05
+    seed: int = 0
+    extra: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        return {**asdict(self), "stages": [s.to_dict() for s in self.stages]}
+
+    def steps(self, stage: int) -> int:
+        return max(1, self.stages[stage].samples // self.batch_size)
+
+    def lr(self, stage: int, step: int) -> float:
+        import math
+
+        s, total = self.stages[stage], self.steps(stage)
+        warm = max(1, int(self.warmup_fraction * total))
+        if step < warm:
+            return s.lr * (step + 1) / warm
+        t = (step - warm) / max(1, total - warm)
+        return s.lr * (self.final_lr_fraction + (1 - self.final_lr_fraction) * 0.5 * (1 + math.cos(math.pi * t)))
+
+
+def paper_recipe(samples_per_stage: int = 200_000, batch_size: int = 32, seed: int = 0) -> Recipe:
+    """The paper's curriculum with its learning rates."""
+    strong = SampleRange(r0_min_m=0.01, r0_max_m=0.06)
+    full = SampleRange(r0_min_m=0.01, r0_max_m=0.20)
+    noisy = SampleRange(r0_min_m=0.01, r0_max_m=0.20, snr_min=0.7, snr_max=7.0)
+    stages = (Stage(STAGE_NAMES[0], "mae", 1e-5, samples_per_stage, strong),
+              Stage(STAGE_NAMES[1], "mse", 1e-6, samples_per_stage, full),
+              Stage(STAGE_NAMES[2], "mae", 1e-6, samples_per_stage, full, closed_loop=True),
+              Stage(STAGE_NAMES[3], "mae", 1e-6, samples_per_stage, noisy))
+    return Recipe(stages=stages, batch_size=batch_size, seed=seed)
+
+
+def with_overrides(recipe: Recipe, lr: dict[str, float] | None = None, samples: dict[str, int] | None = None,
+                   only: tuple[str, ...] | None = None) -> Recipe:
+    """``lr`` / ``samples``: stage name (or 1-based number) → value; ``only``: keep these stages."""
+    stages = list(recipe.stages)
+    for overrides, attr in ((lr or {}, "lr"), (samples or {}, "samples")):
+        for key, value in overrides.items():
+            i = _stage_index(stages, key)
+            stages[i] = replace(stages[i], **{attr: value})
+    if only:
+        keep = {_stage_index(stages, key) for key in only}
+        stages = [s for i, s in enumerate(stages) if i in keep]
+    return replace(recipe, stages=tuple(stages))
+
+
+def _stage_index(stages: list[Stage], key: str) -> int:
+    names = [s.name for s in stages]
+    if key in names:
+        return names.index(key)
+    if str(key).isdigit() and 1 <= int(key) <= len(stages):
+        return int(key) - 1
+    raise ValueError(f"unknown training stage {key!r}; stages are {', '.join(names)} (or 1-{len(stages)})")

@@ -1,0 +1,327 @@
+"""Training loop: resumable, logged, single process or torch.distributed (``torchrun``).
+
+State lives in ``<run>/state.safetensors`` (weights, standardisation, AdamW moments, the
+stage and step reached, samples seen, the recipe): batches are pure functions of (seed,
+stage, step, rank) and the learning rate a pure function of (stage, step), so a resumed run
+continues exactly where the saved one stopped, on this machine or another. Logs: ``log.csv``,
+TensorBoard events where the ``tensorboard`` package is installed, ``loss.png``; the model
+for use is exported to ``<run>/model.safetensors`` (half precision optional).
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from benchctl.networks.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from benchctl.networks.estimator_net import EstimatorNet, architecture_config
+from benchctl.training.generator import OpticsSpec, SampleRange, WFSDataGenerator
+from benchctl.training.recipe import Recipe, Stage
+
+NM_PER_RAD_550 = 550.0 / (2 * math.pi)
+VALIDATION_SEED = 2**31 - 1  # a stream the training batches never use
+
+
+def per_mode_error_nm(estimate: torch.Tensor, truth: torch.Tensor, wavelength_m: float) -> torch.Tensor:
+    """(B,) per-mode residual error: rms over modes of estimate − truth, nm of wavefront."""
+    return (estimate - truth).pow(2).mean(dim=-1).sqrt() * wavelength_m * 1e9 / (2 * math.pi)
+
+
+def train_step(model: nn.Module, optimizer: torch.optim.Optimizer, inputs: torch.Tensor, labels: torch.Tensor,
+               loss_name: str, lr: float, autocast_dtype=None) -> float:
+    """One optimiser step on a batch; returns the loss (rad or rad²)."""
+    for group in optimizer.param_groups:
+        group["lr"] = lr
+    model.train()
+    with torch.autocast(inputs.device.type, dtype=autocast_dtype, enabled=autocast_dtype is not None):
+        out = model(inputs)
+    err = out.float() - labels
+    loss = err.abs().mean() if loss_name == "mae" else err.pow(2).mean()
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    optimizer.step()
+    return float(loss.detach())
+
+
+class Trainer:
+    """Trains ``architecture`` on ``spec``'s optics with ``recipe`` into the folder ``run_dir``."""
+
+    def __init__(self, run_dir: Path, spec: OpticsSpec, recipe: Recipe, architecture: str, input_px: int,
+                 device: str = "auto", log=print, checkpoint_every_s: float = 600.0, half_export: bool = True):
+        self.run_dir, self.spec, self.recipe, self.architecture = Path(run_dir), spec, recipe, architecture
+        self.log, self.checkpoint_every_s, self.half_export = log, checkpoint_every_s, half_export
+        self.distributed = int(os.environ.get("WORLD_SIZE", "1")) > 1
+        if self.distributed and not torch.distributed.is_initialized():
+            backend = "nccl" if torch.cuda.is_available() and device != "cpu" else "gloo"
+            torch.distributed.init_process_group(backend)
+        self.rank = torch.distributed.get_rank() if self.distributed else 0
+        self.world = torch.distributed.get_world_size() if self.distributed else 1
+        if device == "auto":
+            device = f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}" if torch.cuda.is_available() else "cpu"
+        self.device = torch.device(device)
+        self.generator = WFSDataGenerator(spec, input_px, self.device)
+        self.model = EstimatorNet(architecture, architecture_config(architecture, input_px, self.generator.n_modes))
+        self.model.to(self.device)
+        if self.device.type == "cuda":
+            self.model = self.model.to(memory_format=torch.channels_last)
+        self.optimizer = torch.optim.AdamW(self.model.parameters(), lr=recipe.stages[0].lr,
+                                           weight_decay=recipe.weight_decay)
+        self.stage, self.step, self.samples_seen, self.elapsed_s = 0, 0, 0, 0.0
+        self.history: list[dict] = []
+        self._ddp = None
+
+    # -- state -------------------------------------------------------------------------------
+    @property
+    def state_path(self) -> Path:
+        return self.run_dir / "state.safetensors"
+
+    def metadata(self) -> dict:
+        import benchctl
+
+        return {"kind": "training-state", "architecture": self.architecture, "config": self.model.config,
+                "optics": self.spec.to_dict(), "optics_hash": self.spec.optics_hash(), "preset": self.spec.preset,
+                "input": {"function": "benchctl.optics.signals.network_frame", "frame_px": self.generator.frame_px,
+                          "input_px": self.generator.input_px, "padding": "zeros, centred"},
+                "modal_basis": {"kind": "noll-zernike, orthonormal on the pixel pupil", "grid_px": self.spec.grid_px,
+                                "j_min": 2, "j_max": self.generator.n_modes + 1, "units": "rad rms at the WFS wavelength"},
+                "recipe": self.recipe.to_dict(), "stage": self.stage, "step": self.step,
+                "samples_seen": self.samples_seen, "elapsed_s": self.elapsed_s, "world_size": self.world,
+                "stages_run": [s.name for s in self.recipe.stages[:self.stage]], "history": self.history[-200:],
+                "versions": {"benchctl": benchctl.__version__, "torch": torch.__version__}}
+
+    def save_state(self) -> None:
+        if self.rank:
+            return
+        tensors = {f"model.{k}": v for k, v in self.model.state_dict().items()}
+        opt = self.optimizer.state_dict()
+        for pid, state in opt["state"].items():
+            for key, value in state.items():
+                tensors[f"optim.{pid}.{key}"] = value if torch.is_tensor(value) else torch.tensor(value)
+        save_checkpoint(self.state_path, tensors, self.metadata())
+
+    def resume(self) -> bool:
+        """Load ``state.safetensors`` if the run folder has one; False when starting fresh."""
+        if not self.state_path.exists():
+            return False
+        tensors, meta = load_checkpoint(self.state_path, self.device)
+        if meta.get("optics_hash") != self.spec.optics_hash() or meta.get("architecture") != self.architecture:
+            raise CheckpointError(f"{self.state_path}: the run was started for {meta.get('architecture')} on optics "
+                                  f"{meta.get('optics_hash')}, not {self.architecture} on {self.spec.optics_hash()}; "
+                                  "use a new --out folder")
+        if meta.get("recipe", {}).get("stages") != self.recipe.to_dict()["stages"]:
+            raise CheckpointError(f"{self.state_path}: the run was started with another recipe; resume it with the "
+                                  "same options (see its metadata) or use a new --out folder")
+        self.model.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})
+        opt = self.optimizer.state_dict()
+        for pid in range(len(opt["param_groups"][0]["params"])):
+            keys = [k for k in tensors if k.startswith(f"optim.{pid}.")]
+            if keys:
+                opt["state"][pid] = {k.split(".", 2)[2]: tensors[k] for k in keys}
+        self.optimizer.load_state_dict(opt)
+        self.stage, self.step = meta["stage"], meta["step"]
+        self.samples_seen, self.elapsed_s, self.history = meta["samples_seen"], meta["elapsed_s"], meta.get("history", [])
+        return True
+
+    def export(self, path: Path | None = None, metrics: dict | None = None) -> Path:
+        """The model for use: weights (float16 where ``half_export``) and metadata, no optimiser."""
+        path = path or self.run_dir / "model.safetensors"
+        dtype = torch.float16 if self.half_export else torch.float32
+        tensors = {k: (v.to(dtype) if v.is_floating_point() and k.startswith("backbone.") else v)
+                   for k, v in self.model.state_dict().items()}
+        meta = {**self.metadata(), "kind": "model", "metrics": metrics or {}, "weights_dtype": str(dtype)[6:]}
+        return save_checkpoint(path, tensors, meta)
+
+    # -- training ------------------------------------------------------------------------------
+    def _model_for_step(self) -> nn.Module:
+        if not self.distributed:
+            return self.model
+        if self._ddp is None:
+            self._ddp = nn.parallel.DistributedDataParallel(self.model)
+        return self._ddp
+
+    def batch(self, stage: int, step: int):
+        s: Stage = self.recipe.stages[stage]
+        inputs, labels, r0 = self.generator.batch(self.recipe.batch_size, s.ranges, self.recipe.seed, stage, step,
+                                                  self.rank)
+        if s.closed_loop:
+            inputs, labels = self._closed_loop(s, stage, step)
+        if self.device.type == "cuda":
+            inputs = inputs.contiguous(memory_format=torch.channels_last)
+        return inputs, labels
+
+    def _closed_loop(self, s: Stage, stage: int, step: int):
+        from benchctl.training.generator import batch_seed
+
+        gen = torch.Generator(device=self.device).manual_seed(batch_seed(self.recipe.seed, stage, step, self.rank) ^ 1)
+        r0 = s.ranges.r0_min_m + (s.ranges.r0_max_m - s.ranges.r0_min_m) * torch.rand(
+            self.recipe.batch_size, generator=gen, device=self.device)
+        phase, labels = self.generator.phases(r0, gen)
+        first = self.generator.network_input(self.generator.frames_of_phase(phase, gen))
+        self.model.eval()
+        with torch.no_grad():
+            estimate = self.model(first).float()
+        return self.generator.residual_batch(phase, labels, estimate, gen, s.ranges)
+
+    def initialise_standardisation(self, samples: int = 2048) -> None:
+        """Input mean/std and output scale from the full-range distribution (fixed for the whole run)."""
+        chunks = [self.generator.batch(256, SampleRange(), self.recipe.seed, stage=10_000, step=i)
+                  for i in range(max(1, samples // 256))]
+        self.model.set_standardisation(torch.cat([c[0] for c in chunks]), torch.cat([c[1] for c in chunks]))
+
+    @torch.no_grad()
+    def validate(self, samples: int = 256) -> dict:
+        """Per-mode error (nm) on a fixed noiseless full-range batch, overall and in D/r0 bins."""
+        self.model.eval()
+        inputs, labels, r0 = self.generator.batch(samples, SampleRange(), VALIDATION_SEED)
+        err = per_mode_error_nm(self.model(inputs).float(), labels, self.spec.wavelength_m)
+        open_loop = per_mode_error_nm(torch.zeros_like(labels), labels, self.spec.wavelength_m)
+        d_r0 = self.spec.diameter_m / r0
+        out = {"val_error_nm": float(err.mean()), "val_open_loop_nm": float(open_loop.mean())}
+        for lo, hi in ((7.5, 15), (15, 30), (30, 75), (75, 150.1)):
+            sel = (d_r0 >= lo) & (d_r0 < hi)
+            if sel.any():
+                out[f"val_error_nm_dr0_{lo:g}_{hi:g}"] = float(err[sel].mean())
+        return out
+
+    def run(self, progress: bool = True, max_wall_s: float | None = None, max_steps: int | None = None) -> dict:
+        """Train to the end of the recipe (or for ``max_wall_s`` / ``max_steps`` more steps),
+        saving the state every ``checkpoint_every_s`` and at every stage end; returns the last
+        validation."""
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        resumed = self.resume()
+        if not resumed:
+            self.initialise_standardisation()
+        total = sum(self.recipe.steps(i) for i in range(len(self.recipe.stages)))
+        done = sum(self.recipe.steps(i) for i in range(self.stage)) + self.step
+        self.log(f"{'resuming' if resumed else 'starting'} {self.architecture} on {self.device} x{self.world}: "
+                 f"stage {self.stage + 1}/{len(self.recipe.stages)}, step {done}/{total}, "
+                 f"{self.samples_seen} samples seen")
+        bar = _progress_bar(total, done) if progress and not self.rank else None
+        writer = _tensorboard(self.run_dir) if not self.rank else None
+        started, last_save, running, steps_run = time.perf_counter(), time.perf_counter(), [], 0
+        autocast = torch.bfloat16 if self.device.type == "cuda" else None
+        validation = {}
+        try:
+            while self.stage < len(self.recipe.stages):
+                s = self.recipe.stages[self.stage]
+                steps = self.recipe.steps(self.stage)
+                while self.step < steps:
+                    if max_wall_s is not None and time.perf_counter() - started > max_wall_s:
+                        return self._stop(validation, bar, "wall-time budget reached")
+                    if max_steps is not None and steps_run >= max_steps:
+                        return self._stop(validation, bar, f"{max_steps} steps run")
+                    t0 = time.perf_counter()
+                    inputs, labels = self.batch(self.stage, self.step)
+                    lr = self.recipe.lr(self.stage, self.step)
+                    loss = train_step(self._model_for_step(), self.optimizer, inputs, labels, s.loss, lr, autocast)
+                    self.step += 1
+                    steps_run += 1
+                    self.samples_seen += self.recipe.batch_size * self.world
+                    self.elapsed_s += time.perf_counter() - t0
+                    running.append(loss)
+                    if bar is not None:
+                        bar.update(1)
+                        bar.set_postfix(stage=s.name, loss=f"{np.mean(running[-50:]):.4g}", lr=f"{lr:.2g}")
+                    if self.step % 50 == 0:
+                        self._record(s, float(np.mean(running)), lr, writer, {})
+                        running = []
+                    if time.perf_counter() - last_save > self.checkpoint_every_s:
+                        validation = self.validate()
+                        self._record(s, float(np.mean(running or [loss])), lr, writer, validation)
+                        self.save_state()
+                        last_save = time.perf_counter()
+                validation = self.validate()
+                self._record(s, float(np.mean(running or [float("nan")])) if running else loss, lr, writer, validation)
+                self.log(f"stage {s.name} done: validation per-mode error {validation['val_error_nm']:.1f} nm "
+                         f"(open loop {validation['val_open_loop_nm']:.1f} nm)")
+                self.stage, self.step, running = self.stage + 1, 0, []
+                self.save_state()
+            return self._stop(validation, bar, "recipe complete")
+        except KeyboardInterrupt:
+            self._stop(validation, bar, "interrupted")
+            raise
+
+    def _stop(self, validation: dict, bar, why: str) -> dict:
+        if bar is not None:
+            bar.close()
+        self.save_state()
+        if not self.rank:
+            self.export(metrics=validation)
+            plot_losses(self.run_dir / "log.csv", self.run_dir / "loss.png")
+        self.log(f"{why}: state saved to {self.state_path} ({self.samples_seen} samples seen)")
+        return validation
+
+    def _record(self, s: Stage, loss: float, lr: float, writer, validation: dict) -> None:
+        if self.rank:
+            return
+        row = {"stage": s.name, "stage_index": self.stage, "step": self.step, "samples_seen": self.samples_seen,
+               "elapsed_s": round(self.elapsed_s, 2), "loss": loss, "lr": lr, **validation}
+        if validation:
+            self.history.append(row)
+        path = self.run_dir / "log.csv"
+        fields = ["stage", "stage_index", "step", "samples_seen", "elapsed_s", "loss", "lr", "val_error_nm",
+                  "val_open_loop_nm"] + [f"val_error_nm_dr0_{a}_{b}" for a, b in (("7.5", "15"), ("15", "30"),
+                                                                                  ("30", "75"), ("75", "150.1"))]
+        new = not path.exists()
+        with open(path, "a", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")
+            if new:
+                w.writeheader()
+            w.writerow(row)
+        if writer is not None:
+            writer.add_scalar(f"loss/{s.loss}", loss, self.samples_seen)
+            writer.add_scalar("lr", lr, self.samples_seen)
+            for k, v in validation.items():
+                writer.add_scalar(f"validation/{k}", v, self.samples_seen)
+            writer.flush()
+
+
+def plot_losses(csv_path: Path, png_path: Path) -> None:
+    """Training loss and validation error against samples seen, one colour per stage."""
+    if not csv_path.exists():
+        return
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    with open(csv_path) as f:
+        rows = list(csv.DictReader(f))
+    fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4))
+    for stage in dict.fromkeys(r["stage"] for r in rows):
+        sel = [r for r in rows if r["stage"] == stage]
+        a.plot([int(r["samples_seen"]) for r in sel], [float(r["loss"]) for r in sel], label=stage)
+        val = [r for r in sel if r.get("val_error_nm")]
+        if val:
+            b.plot([int(r["samples_seen"]) for r in val], [float(r["val_error_nm"]) for r in val], "o-", label=stage)
+    a.set(xlabel="samples seen", ylabel="training loss (MAE: rad, MSE: rad²)", yscale="log", title="training loss")
+    b.set(xlabel="samples seen", ylabel="per-mode error (nm, validation, noiseless)", yscale="log",
+          title="validation: D/r0 7.5–150")
+    for ax in (a, b):
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend()
+    fig.tight_layout()
+    fig.savefig(png_path, dpi=100)
+    plt.close(fig)
+
+
+def _progress_bar(total: int, done: int):
+    from tqdm import tqdm
+
+    return tqdm(total=total, initial=done, unit="step", desc="train", mininterval=2.0, dynamic_ncols=True)
+
+
+def _tensorboard(run_dir: Path):
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:  # tensorboard is an optional extra; the CSV and PNG carry the same numbers
+        return None
+    return SummaryWriter(str(run_dir / "tensorboard"))
+

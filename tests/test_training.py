@@ -1,0 +1,202 @@
+"""Training data and training: screen statistics, labels, noise, learning, exact resumption, gloo."""
+
+from __future__ import annotations
+
+import math
+import os
+import socket
+
+import numpy as np
+import pytest
+import torch
+
+from benchctl.optics.noise import snr
+from benchctl.optics.phasescreen import von_karman_structure_function
+from benchctl.optics.screen_batch import ScreenBatch
+from benchctl.training.generator import OpticsSpec, SampleRange, WFSDataGenerator
+from benchctl.training.recipe import Recipe, Stage
+from benchctl.training.trainer import Trainer, train_step
+
+
+@pytest.fixture(scope="module")
+def generator():
+    return WFSDataGenerator(OpticsSpec(), 96)
+
+
+def test_screen_batch_structure_function_is_von_karman():
+    # 1000 screens of 128 px over 1.5 m at r0 = 0.1 m, L0 = 25 m. The FFT+subharmonics method
+    # runs low at large separations (measured over 2000 screens: 0.98 of theory at 4.7 cm,
+    # 0.95-0.97 at 0.56 m; Johansson & Gavel 1994 report the same few %); the standard error of
+    # the mean of 1000 screens is 0.7 % at 4.7 cm and 2.3 % at 0.56 m. Tolerances: that bias
+    # plus 2 standard errors.
+    screens = ScreenBatch(128, 1.5 / 128, 25.0)
+    phase = screens.draw(torch.full((1000,), 0.1), torch.Generator().manual_seed(3)).double()
+    for lag, tolerance in ((4, 0.04), (16, 0.05), (48, 0.10)):
+        r = lag * 1.5 / 128
+        along_x = (phase[:, :, lag:] - phase[:, :, :-lag]).pow(2).mean()
+        along_y = (phase[:, lag:, :] - phase[:, :-lag, :]).pow(2).mean()
+        theory = von_karman_structure_function(r, 0.1, 25.0)
+        assert float(along_x) == pytest.approx(theory, rel=tolerance), lag
+        assert float(along_y) == pytest.approx(theory, rel=tolerance), lag
+
+
+def test_real_and_imaginary_screens_are_independent():
+    screens = ScreenBatch(64, 0.02, 25.0)
+    phase = screens.draw(torch.full((400,), 0.1), torch.Generator().manual_seed(4))
+    a, b = phase[:200].reshape(200, -1), phase[200:].reshape(200, -1)
+    corr = float((a * b).sum() / (a.norm() * b.norm()))
+    # Two independent sets of 200 screens correlate by ~1/sqrt(200 · independent patches) < 0.05.
+    assert abs(corr) < 0.05
+
+
+def test_labels_are_the_projection_and_modal_phase_inverts_it(generator):
+    coeffs = torch.zeros(2, generator.n_modes)
+    coeffs[0, 0], coeffs[1, 5] = 1.0, -0.5  # tip, and Noll j = 7 (coma)
+    phase = generator.modal_phase(coeffs)
+    torch.testing.assert_close(generator.project(phase), coeffs, atol=1e-5, rtol=0)
+    # 1 rad rms each: the basis is orthonormal on the pupil pixels.
+    pupil = torch.as_tensor(generator.basis.pupil)
+    assert float(phase[0][pupil].pow(2).mean().sqrt()) == pytest.approx(1.0, rel=1e-4)
+
+
+def test_flat_phase_gives_the_reference_and_zero_input(generator):
+    frames = generator.frames_of_phase(torch.zeros(1, 128, 128), misregister=False)
+    torch.testing.assert_close(frames[0], generator.reference)
+    assert float(generator.network_input(frames).abs().max()) < 1e-9
+    # Equal flux in the four sub-pupils for a flat wavefront (the pyramid's symmetry).
+    f = generator.reference.numpy()
+    quadrants = [f[r, c].sum() for r in (slice(0, 40), slice(40, 80)) for c in (slice(0, 40), slice(40, 80))]
+    assert np.ptp(quadrants) / np.mean(quadrants) < 1e-4
+
+
+def test_photon_noise_reaches_the_requested_snr(generator):
+    g = torch.Generator().manual_seed(5)
+    phase, _ = generator.phases(torch.full((8,), 0.06), g)
+    frames = generator.frames_of_phase(phase, misregister=False)
+    for target in (0.7, 1.41, 7.0):
+        noisy = generator.add_photon_noise(frames, torch.full((8,), target), g)
+        measured = [snr(f.numpy(), n.numpy()) for f, n in zip(frames, noisy)]
+        # 6400 pixels per frame: the sample std of the noise is good to ~1 %.
+        assert np.mean(measured) == pytest.approx(target, rel=0.03)
+
+
+def test_batches_are_reproducible_and_ranks_differ(generator):
+    a = generator.batch(4, SampleRange(), seed=1, stage=0, step=7, rank=0)
+    b = generator.batch(4, SampleRange(), seed=1, stage=0, step=7, rank=0)
+    c = generator.batch(4, SampleRange(), seed=1, stage=0, step=7, rank=1)
+    torch.testing.assert_close(a[0], b[0])
+    assert not torch.allclose(a[1], c[1])
+    d_r0 = 1.5 / a[2]
+    assert float(d_r0.min()) >= 7.5 and float(d_r0.max()) <= 150.0 + 1e-3
+
+
+def test_generated_frames_match_the_twins_frames_for_the_same_phase(generator):
+    # The twin's chain (8-bit SLM at 560 px, camera at 110 px sub-pupils, the loop's
+    # resampling back to the model grid) and the generator's model of it (SLM pixels at 8 per
+    # model px, the camera round trip as one sparse operator) must give the network the same
+    # input. 6 % of the input's rms is the tolerance: the twin's 560 px field and the
+    # generator's 320 px field differ at the rim; at D/r0 = 150 that is ~4 %.
+    from benchctl.calibration_store import plan_from_config
+    from benchctl.config import load_config, open_bench
+    from benchctl.optics.signals import network_frame
+    from calib.procedure import calibrate, preprocessor_for
+    from calib.slm_modes import SLMModes
+
+    loaded = load_config(None)
+    g = torch.Generator().manual_seed(6)
+    with open_bench(loaded) as bench:
+        cal = calibrate(bench, plan_from_config(loaded), log=lambda *a: None)
+        pre = preprocessor_for(cal)
+        rows, _ = bench.slm.pupil_slices
+        modes = SLMModes(rows.stop - rows.start, 209, 128)
+        for d_r0 in (7.5, 150.0):
+            phase, _ = generator.phases(torch.tensor([1.5 / d_r0]), g)
+            bench.slm.write(modes.to_slm(phase[0].numpy()))
+            frame = bench.wfs_camera.grab(1.0)
+            twin = network_frame(pre.model_frame(frame.data), cal.reference_model)
+            ours = generator.network_input(generator.frames_of_phase(phase, misregister=False))[0, 0, 8:-8, 8:-8]
+            assert np.std(twin - ours.numpy()) / np.std(twin) < 0.06, d_r0
+
+
+def _tiny_recipe(steps: int, batch: int = 8, closed_loop: bool = False) -> Recipe:
+    stage = Stage("s", "mae", 2e-3, steps * batch, SampleRange(0.02, 0.2), closed_loop=closed_loop)
+    return Recipe(stages=(stage,), batch_size=batch, warmup_fraction=0.0)
+
+
+def test_a_tiny_model_learns(tmp_path):
+    torch.manual_seed(0)
+    trainer = Trainer(tmp_path, OpticsSpec(), _tiny_recipe(40), "gcvit-narrow", 96, log=lambda *a: None)
+    trainer.initialise_standardisation(256)
+    inputs, labels = trainer.batch(0, 0)
+    losses = [train_step(trainer.model, trainer.optimizer, inputs, labels, "mae", 2e-3) for _ in range(40)]
+    # On one fixed batch the loss must fall (fitting it): the gradient reaches every layer.
+    assert np.mean(losses[-5:]) < 0.6 * np.mean(losses[:5])
+
+
+def test_resume_continues_exactly(tmp_path):
+    # A closed-loop stage: its batches also depend on the network itself, so a resumed run
+    # matches only if weights, moments, step and data stream are all restored.
+    def trainer(folder):
+        torch.manual_seed(0)
+        return Trainer(folder, OpticsSpec(), _tiny_recipe(6, batch=4, closed_loop=True), "gcvit-narrow", 96,
+                       log=lambda *a: None, half_export=False)
+
+    straight = trainer(tmp_path / "a")
+    straight.run(progress=False)
+    first = trainer(tmp_path / "b")
+    first.run(progress=False, max_steps=3)
+    assert first.step == 3
+    resumed = trainer(tmp_path / "b")
+    resumed.run(progress=False)
+    assert resumed.samples_seen == straight.samples_seen == 24
+    for (name, p), q in zip(straight.model.state_dict().items(), resumed.model.state_dict().values()):
+        torch.testing.assert_close(p, q, msg=name)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _ddp_worker(rank: int, world: int, port: int, folder: str, queue) -> None:
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), WORLD_SIZE=str(world), RANK=str(rank))
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    t = Trainer(folder, OpticsSpec(), _tiny_recipe(3, batch=4), "gcvit-narrow", 96, device="cpu",
+                log=lambda *a: None, half_export=False)
+    t.run(progress=False)
+    if rank == 0:
+        queue.put({k: v.clone() for k, v in t.model.state_dict().items()})
+    torch.distributed.destroy_process_group()
+
+
+@pytest.mark.timeout(300)
+def test_two_gloo_processes_agree_with_one(tmp_path):
+    # Two ranks of batch 4 average their gradients: the same update as one process on the
+    # concatenation of both ranks' batches (batch 8) with the same learning rates.
+    import torch.multiprocessing as mp
+
+    ctx = mp.get_context("spawn")
+    queue = ctx.Queue()
+    port = _free_port()
+    procs = [ctx.Process(target=_ddp_worker, args=(r, 2, port, str(tmp_path / "ddp"), queue)) for r in range(2)]
+    for p in procs:
+        p.start()
+    distributed = queue.get(timeout=280)
+    for p in procs:
+        p.join(timeout=60)
+        assert p.exitcode == 0
+
+    torch.manual_seed(0)
+    single = Trainer(tmp_path / "one", OpticsSpec(), _tiny_recipe(3, batch=4), "gcvit-narrow", 96, log=lambda *a: None)
+    single.initialise_standardisation()
+    s = single.recipe.stages[0]
+    for step in range(single.recipe.steps(0)):
+        halves = [single.generator.batch(4, s.ranges, single.recipe.seed, 0, step, rank) for rank in (0, 1)]
+        inputs = torch.cat([h[0] for h in halves])
+        labels = torch.cat([h[1] for h in halves])
+        train_step(single.model, single.optimizer, inputs, labels, s.loss, single.recipe.lr(0, step))
+    for (name, p), q in zip(single.model.state_dict().items(), distributed.values()):
+        torch.testing.assert_close(p, q, rtol=1e-4, atol=1e-6, msg=name)
+    assert math.isfinite(float(next(iter(distributed.values())).float().sum()))

@@ -169,14 +169,7 @@ class WFSDataGenerator:
         return F.grid_sample(frames[:, None], grid, mode="bilinear", padding_mode="zeros", align_corners=False)[:, 0]
 
     def add_photon_noise(self, frames, snr, generator):
-        """Poisson noise at the paper's SNR per frame, σ(I)/σ(I − I_noisy) = ``snr`` (B,), over the
-        whole frame (optics.noise.flux_scale_for_snr without read noise: k = SNR²·μ/σ²)."""
-        import torch
-
-        mean = frames.mean(dim=(-2, -1), keepdim=True)
-        var = frames.var(dim=(-2, -1), keepdim=True, unbiased=False)
-        k = torch.as_tensor(snr, dtype=torch.float32, device=self.device).reshape(-1, 1, 1) ** 2 * mean / var
-        return torch.poisson(frames * k, generator=generator) / k
+        return add_photon_noise(frames, snr, generator)
 
     def network_input(self, frames):
         """(B, 1, P, P) network input of model frames (B, F, F): ``network_frame`` zero-padded."""
@@ -206,6 +199,18 @@ class WFSDataGenerator:
         residual = phase - self.modal_phase(estimate)
         frames = self.frames_of_phase(residual, generator if ranges.misregistration else None)
         return self.network_input(frames), labels - estimate
+
+
+def add_photon_noise(frames, snr, generator):
+    """Frames (B, F, F) with Poisson noise at the paper's SNR per frame, σ(I)/σ(I − I_noisy) =
+    ``snr`` (B,), over the whole frame (``optics.noise.flux_scale_for_snr`` without read noise:
+    k = SNR²·μ/σ² photons per unit of the frame); the result is in the frame's units."""
+    import torch
+
+    mean = frames.mean(dim=(-2, -1), keepdim=True)
+    var = frames.var(dim=(-2, -1), keepdim=True, unbiased=False)
+    k = torch.as_tensor(snr, dtype=torch.float32, device=frames.device).reshape(-1, 1, 1) ** 2 * mean / var
+    return torch.poisson(frames * k, generator=generator) / k
 
 
 def camera_roundtrip_matrix(frame_px: int, subpupil_px: int, camera_subpupil_px: float, roi_px: int):

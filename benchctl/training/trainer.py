@@ -23,15 +23,10 @@ from torch import nn
 from benchctl.networks.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from benchctl.networks.estimator_net import EstimatorNet, architecture_config
 from benchctl.training.generator import OpticsSpec, SampleRange, WFSDataGenerator
+from benchctl.training.heldout import per_mode_error_nm
 from benchctl.training.recipe import Recipe, Stage
 
-NM_PER_RAD_550 = 550.0 / (2 * math.pi)
 VALIDATION_SEED = 2**31 - 1  # a stream the training batches never use
-
-
-def per_mode_error_nm(estimate: torch.Tensor, truth: torch.Tensor, wavelength_m: float) -> torch.Tensor:
-    """(B,) per-mode residual error: rms over modes of estimate − truth, nm of wavefront."""
-    return (estimate - truth).pow(2).mean(dim=-1).sqrt() * wavelength_m * 1e9 / (2 * math.pi)
 
 
 def train_step(model: nn.Module, optimizer: torch.optim.Optimizer, inputs: torch.Tensor, labels: torch.Tensor,

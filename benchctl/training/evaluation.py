@@ -1,0 +1,164 @@
+"""The paper's Table 1 on our held-out set: networks and the linear reconstructor at 0/3/5/12 λ/D.
+
+For each estimator: parameters, batch-1 latency on this machine (median of repeated calls),
+and the per-mode residual error (nm, mean ± std) overall and per D/r0 bin, noiseless and at
+each requested SNR. Noise is drawn once per SNR with a fixed seed, so every estimator sees
+the same noisy frames (the linear reconstructors at other modulations see the same phases
+through their own optics, with noise drawn at the same SNR).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from benchctl.training.generator import OpticsSpec
+from benchctl.training.heldout import (
+    D_OVER_R0_BINS,
+    binned,
+    linear_model_reconstructor,
+    noisy,
+    per_mode_error_nm,
+    phases_of_dataset,
+    with_modulation,
+)
+
+NOISE_SEED = 7
+
+
+def evaluate(meta: dict, frames: np.ndarray, labels: np.ndarray, r0_m: np.ndarray, models: dict[str, Path],
+             modulations=(0.0, 3.0, 5.0, 12.0), snrs=(None, 7.0, 1.41, 0.7), batch: int = 64, log=print) -> dict:
+    """Table 1 as a dict: ``rows`` (one per estimator) with errors per SNR label and D/r0 bin."""
+    from benchctl.networks.gcvit import parameter_count
+    from benchctl.networks.inference import NetworkEstimator, load_network
+    from benchctl.optics.signals import network_frame, normalized_frame
+
+    spec = OpticsSpec(**meta["optics"])
+    wavelength = spec.wavelength_m
+    d_r0 = spec.diameter_m / r0_m
+    rows = []
+    open_loop = per_mode_error_nm(np.zeros_like(labels), labels, wavelength)
+    rows.append({"estimator": "zero (open loop)", "parameters": 0, "latency_ms": 0.0,
+                 "errors": {_label(s): binned(open_loop, d_r0) for s in snrs}})
+    reference = frames_reference(spec) if models else None
+    for name, path in models.items():
+        net, net_meta = load_network(path)
+        if net_meta.get("optics_hash") != spec.optics_hash():
+            raise ValueError(f"{path}: trained for optics {net_meta.get('optics_hash')}, the dataset is "
+                             f"{spec.optics_hash()}; evaluate it on a dataset of its own optics")
+        errors = {}
+        for snr in snrs:
+            x = network_frame(noisy(frames, snr, NOISE_SEED), reference)
+            est = _batched(net, x, net_meta["input"], batch)
+            errors[_label(snr)] = binned(per_mode_error_nm(est, labels, wavelength), d_r0)
+        estimator = NetworkEstimator(net, net_meta)
+        rows.append({"estimator": name, "parameters": parameter_count(net.backbone),
+                     "latency_ms": _latency_ms(lambda: estimator.estimate(x[0])), "errors": errors,
+                     "samples_seen": net_meta.get("samples_seen"), "stages_run": net_meta.get("stages_run")})
+        log(f"{name}: {errors[_label(None)]['all'][0]:.1f} nm noiseless")
+    for m in modulations:
+        mspec = with_modulation(spec, m)
+        matrix, valid, reference = linear_model_reconstructor(mspec)
+        mframes = frames if m == spec.modulation_lambda_over_d else phases_of_dataset(meta, mspec, len(labels))
+        errors = {}
+        for snr in snrs:
+            signals = normalized_frame(noisy(mframes, snr, NOISE_SEED), reference, valid)
+            errors[_label(snr)] = binned(per_mode_error_nm(signals @ matrix.T, labels, wavelength), d_r0)
+        sig0 = signals[0]
+        rows.append({"estimator": f"linear {m:g} λ/D", "parameters": int(matrix.size),
+                     "latency_ms": _latency_ms(lambda: matrix @ sig0), "errors": errors})
+        log(f"linear {m:g} λ/D: {errors[_label(None)]['all'][0]:.1f} nm noiseless")
+    return {"samples": int(len(labels)), "optics": meta["optics"], "optics_hash": spec.optics_hash(),
+            "bins": [f"{lo:g}-{hi:g}" for lo, hi in D_OVER_R0_BINS], "snrs": [_label(s) for s in snrs], "rows": rows}
+
+
+def frames_reference(spec: OpticsSpec) -> np.ndarray:
+    from benchctl.optics.presets import get_preset
+    from benchctl.training.generator import WFSDataGenerator
+
+    return WFSDataGenerator(spec, get_preset(spec.preset).network_input_px).reference.numpy()
+
+
+def _batched(net, x: np.ndarray, input_meta: dict, batch: int) -> np.ndarray:
+    import torch
+    from torch.nn import functional as F
+
+    pad = (input_meta["input_px"] - input_meta["frame_px"]) // 2
+    out = []
+    with torch.inference_mode():
+        for i in range(0, len(x), batch):
+            t = F.pad(torch.as_tensor(x[i:i + batch]), (pad,) * 4)[:, None]
+            out.append(net(t).float().numpy())
+    return np.concatenate(out)
+
+
+def _latency_ms(call, repeats: int = 30) -> float:
+    for _ in range(3):
+        call()
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        call()
+        times.append(time.perf_counter() - t)
+    return float(np.median(times) * 1e3)
+
+
+def _label(snr) -> str:
+    return "noiseless" if snr is None else f"SNR {snr:g}"
+
+
+def markdown(table: dict) -> str:
+    """Table 1 as Markdown: one row per estimator, errors mean ± std in nm."""
+    lines = []
+    for snr in table["snrs"]:
+        lines.append(f"\n**{snr}** — per-mode residual error, nm (mean ± std) over {table['samples']} held-out samples\n")
+        lines.append("| estimator | parameters | batch-1 latency | all D/r0 | " + " | ".join(
+            f"D/r0 {b}" for b in table["bins"]) + " |")
+        lines.append("|---|---|---|---|" + "---|" * len(table["bins"]))
+        for row in table["rows"]:
+            e = row["errors"][snr]
+            cells = [f"{e[k][0]:.1f} ± {e[k][1]:.1f}" if k in e else "–" for k in ["all", *table["bins"]]]
+            lines.append(f"| {row['estimator']} | {_count(row['parameters'])} | {row['latency_ms']:.2f} ms | "
+                         + " | ".join(cells) + " |")
+    return "\n".join(lines).lstrip() + "\n"
+
+
+def _count(n: int) -> str:
+    return f"{n / 1e6:.2f} M" if n >= 1e5 else str(n)
+
+
+def plot(table: dict, png: Path) -> None:
+    """Per-mode error against D/r0 (the paper's figure), one panel per SNR."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    centres = [np.sqrt(lo * hi) for lo, hi in D_OVER_R0_BINS]
+    fig, axes = plt.subplots(1, len(table["snrs"]), figsize=(4.2 * len(table["snrs"]), 4), sharey=True, squeeze=False)
+    for ax, snr in zip(axes[0], table["snrs"]):
+        for row in table["rows"]:
+            e = row["errors"][snr]
+            mean = [e.get(b, [np.nan])[0] for b in table["bins"]]
+            std = [e.get(b, [np.nan, np.nan])[1] for b in table["bins"]]
+            style = "k--" if row["parameters"] == 0 else "o-"
+            ax.errorbar(centres, mean, yerr=std, fmt=style, capsize=3, label=row["estimator"])
+        ax.set(xscale="log", yscale="log", xlabel="D/r0 (bin centre)", title=snr)
+        ax.grid(True, which="both", alpha=0.3)
+    axes[0][0].set_ylabel("per-mode residual error (nm)")
+    axes[0][-1].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(png, dpi=100)
+    plt.close(fig)
+
+
+def write(table: dict, out: Path) -> dict[str, Path]:
+    out.mkdir(parents=True, exist_ok=True)
+    paths = {"json": out / "evaluation.json", "markdown": out / "evaluation.md", "png": out / "evaluation.png"}
+    paths["json"].write_text(json.dumps(table, indent=1, allow_nan=False))
+    paths["markdown"].write_text(markdown(table))
+    plot(table, paths["png"])
+    return paths

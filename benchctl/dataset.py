@@ -18,14 +18,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from benchctl.training.generator import OpticsSpec
+    from benchctl.networks.optics_spec import OpticsSpec
     from benchctl.training.heldout import write_dataset
 
     if args.samples < 1 or args.shard_size < 1:
         raise ValueError("--samples and --shard-size must be positive")
     spec = OpticsSpec(preset=args.preset, modulation_lambda_over_d=args.modulation)
     out = args.out or Path.cwd() / "benchctl-data" / "datasets" / f"heldout-{args.preset}-mod{args.modulation:g}"
-    write_dataset(out, spec, args.samples, args.shard_size,
-                  progress=lambda n: tqdm(total=n, unit="shard", desc="dataset", disable=not sys.stderr.isatty()))
+    write_dataset(
+        out,
+        spec,
+        args.samples,
+        args.shard_size,
+        progress=lambda n: tqdm(total=n, unit="shard", desc="dataset", disable=not sys.stderr.isatty()),
+    )
     print(f"held-out set: {out} ({args.samples} samples, optics {spec.optics_hash()})")
     return 0

@@ -10,10 +10,20 @@ from pathlib import Path
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dataset", type=Path, required=True, help="held-out set folder ('benchctl dataset')")
-    parser.add_argument("--model", action="append", default=[], metavar="NAME=FILE",
-                        help="a network checkpoint to evaluate (repeatable); NAME defaults to the file's stem")
-    parser.add_argument("--modulations", type=float, nargs="*", default=[0.0, 3.0, 5.0, 12.0],
-                        help="modulations of the linear reconstructor (λ/D; default 0 3 5 12)")
+    parser.add_argument(
+        "--model",
+        action="append",
+        default=[],
+        metavar="NAME=FILE",
+        help="a network checkpoint to evaluate (repeatable); NAME defaults to the file's stem",
+    )
+    parser.add_argument(
+        "--modulations",
+        type=float,
+        nargs="*",
+        default=[0.0, 3.0, 5.0, 12.0],
+        help="modulations of the linear reconstructor (λ/D; default 0 3 5 12)",
+    )
     parser.add_argument("--samples", type=int, help="use only the first N samples")
     parser.add_argument("--out", type=Path, help="output folder (default benchctl-data/evaluation)")
     parser.add_argument("--json", action="store_true", help="print the table as one JSON object")
@@ -25,13 +35,14 @@ def run(args: argparse.Namespace) -> int:
 
     meta, frames, labels, r0 = read_dataset(args.dataset)
     if args.samples:
-        frames, labels, r0 = frames[:args.samples], labels[:args.samples], r0[:args.samples]
+        frames, labels, r0 = frames[: args.samples], labels[: args.samples], r0[: args.samples]
     models = {}
     for item in args.model:
         name, sep, path = item.rpartition("=")
         models[name if sep else Path(path).stem] = Path(path)
-    table = evaluate(meta, frames, labels, r0, models, tuple(args.modulations),
-                     log=lambda line: print(line, file=sys.stderr))
+    table = evaluate(
+        meta, frames, labels, r0, models, tuple(args.modulations), log=lambda line: print(line, file=sys.stderr)
+    )
     paths = write(table, args.out or Path.cwd() / "benchctl-data" / "evaluation")
     if args.json:
         print(json.dumps(table, allow_nan=False))

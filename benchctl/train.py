@@ -23,24 +23,48 @@ def _pairs(kind):
             return key, kind(float(value)) if kind is int else kind(value)
         except ValueError:
             raise argparse.ArgumentTypeError(f"{value!r} is not a number in {text!r}") from None
+
     return parse
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from benchctl.networks.estimator_net import ARCHITECTURES
 
-    parser.add_argument("--preset", choices=("compact", "paper"), default="compact", help="model optics (default compact)")
-    parser.add_argument("--model", choices=ARCHITECTURES, help="architecture (default: gcvit-narrow on compact, "
-                                                               "gcvit-xxtiny on paper)")
-    parser.add_argument("--modulation", type=float, default=0.0, metavar="LAMBDA/D",
-                        help="PyWFS modulation radius the network is for, λ/D (default 0: the bench's sensor)")
-    parser.add_argument("--out", type=Path, help="run folder (default benchctl-data/models/<preset>-<model>); "
-                                                 "an existing run there is resumed")
+    parser.add_argument(
+        "--preset", choices=("compact", "paper"), default="compact", help="model optics (default compact)"
+    )
+    parser.add_argument(
+        "--model", choices=ARCHITECTURES, help="architecture (default: gcvit-narrow on compact, gcvit-xxtiny on paper)"
+    )
+    parser.add_argument(
+        "--modulation",
+        type=float,
+        default=0.0,
+        metavar="LAMBDA/D",
+        help="PyWFS modulation radius the network is for, λ/D (default 0: the bench's sensor)",
+    )
+    parser.add_argument(
+        "--out",
+        type=Path,
+        help="run folder (default benchctl-data/models/<preset>-<model>); an existing run there is resumed",
+    )
     parser.add_argument("--samples", type=int, default=200_000, help="samples per stage (default 200000)")
-    parser.add_argument("--stage-samples", type=_pairs(int), action="append", default=[], metavar="STAGE=N",
-                        help="samples of one stage (name or 1-4), e.g. 1=400000")
-    parser.add_argument("--lr", type=_pairs(float), action="append", default=[], metavar="STAGE=LR",
-                        help="peak learning rate of one stage (defaults: the paper's 1e-5, 1e-6, 1e-6, 1e-6)")
+    parser.add_argument(
+        "--stage-samples",
+        type=_pairs(int),
+        action="append",
+        default=[],
+        metavar="STAGE=N",
+        help="samples of one stage (name or 1-4), e.g. 1=400000",
+    )
+    parser.add_argument(
+        "--lr",
+        type=_pairs(float),
+        action="append",
+        default=[],
+        metavar="STAGE=LR",
+        help="peak learning rate of one stage (defaults: the paper's 1e-5, 1e-6, 1e-6, 1e-6)",
+    )
     parser.add_argument("--stages", nargs="+", metavar="STAGE", help="run only these stages (names or 1-4)")
     parser.add_argument("--batch-size", type=int, default=32)
     parser.add_argument("--seed", type=int, default=0)
@@ -58,15 +82,16 @@ def recipe_from_args(args: argparse.Namespace):
     if args.samples < 1 or args.batch_size < 1:
         raise ValueError("--samples and --batch-size must be positive")
     recipe = paper_recipe(args.samples, args.batch_size, args.seed)
-    return with_overrides(recipe, lr=dict(args.lr), samples=dict(args.stage_samples),
-                          only=tuple(args.stages) if args.stages else None)
+    return with_overrides(
+        recipe, lr=dict(args.lr), samples=dict(args.stage_samples), only=tuple(args.stages) if args.stages else None
+    )
 
 
 def run(args: argparse.Namespace) -> int:
     import torch
 
+    from benchctl.networks.optics_spec import OpticsSpec
     from benchctl.optics.presets import get_preset
-    from benchctl.training.generator import OpticsSpec
     from benchctl.training.trainer import Trainer
 
     if args.threads:
@@ -75,11 +100,21 @@ def run(args: argparse.Namespace) -> int:
     recipe = recipe_from_args(args)
     out = args.out or Path.cwd() / "benchctl-data" / "models" / f"{args.preset}-{architecture}"
     spec = OpticsSpec(preset=args.preset, modulation_lambda_over_d=args.modulation)
-    trainer = Trainer(out, spec, recipe, architecture, get_preset(args.preset).network_input_px, device=args.device,
-                      log=lambda line: print(line, file=sys.stderr), checkpoint_every_s=args.checkpoint_minutes * 60,
-                      half_export=not args.full_precision)
-    validation = trainer.run(progress=not args.no_progress and sys.stderr.isatty(),
-                             max_wall_s=args.max_minutes * 60 if args.max_minutes else None)
+    trainer = Trainer(
+        out,
+        spec,
+        recipe,
+        architecture,
+        get_preset(args.preset).network_input_px,
+        device=args.device,
+        log=lambda line: print(line, file=sys.stderr),
+        checkpoint_every_s=args.checkpoint_minutes * 60,
+        half_export=not args.full_precision,
+    )
+    validation = trainer.run(
+        progress=not args.no_progress and sys.stderr.isatty(),
+        max_wall_s=args.max_minutes * 60 if args.max_minutes else None,
+    )
     if validation:
         print(f"validation per-mode error {validation['val_error_nm']:.1f} nm; model: {out / 'model.safetensors'}")
     return 0

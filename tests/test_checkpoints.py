@@ -12,15 +12,23 @@ import torch
 from benchctl.networks.checkpoint import CheckpointError, check_optics, load_checkpoint, read_metadata, save_checkpoint
 from benchctl.networks.estimator_net import EstimatorNet, architecture_config
 from benchctl.networks.inference import NetworkEstimator, load_network
-from benchctl.training.generator import OpticsSpec
+from benchctl.networks.optics_spec import OpticsSpec
 
 
-def _model_file(tmp_path, spec=OpticsSpec()):
+def _model_file(tmp_path, spec=None):
+    spec = spec or OpticsSpec()
     torch.manual_seed(0)
     net = EstimatorNet("gcvit-narrow", architecture_config("gcvit-narrow", 96, 209))
-    meta = {"kind": "model", "architecture": "gcvit-narrow", "config": net.config, "optics": spec.to_dict(),
-            "optics_hash": spec.optics_hash(), "input": {"frame_px": 80, "input_px": 96},
-            "samples_seen": 123, "metrics": {"val_error_nm": 12.5}}
+    meta = {
+        "kind": "model",
+        "architecture": "gcvit-narrow",
+        "config": net.config,
+        "optics": spec.to_dict(),
+        "optics_hash": spec.optics_hash(),
+        "input": {"frame_px": 80, "input_px": 96},
+        "samples_seen": 123,
+        "metrics": {"val_error_nm": 12.5},
+    }
     path = save_checkpoint(tmp_path / "m.safetensors", dict(net.state_dict()), meta)
     return net, path
 
@@ -41,9 +49,9 @@ def test_no_pickle_is_involved(tmp_path):
     _, path = _model_file(tmp_path)
     raw = path.read_bytes()
     n = struct.unpack("<Q", raw[:8])[0]
-    header = json.loads(raw[8:8 + n])
+    header = json.loads(raw[8 : 8 + n])
     assert all(set(v) == {"dtype", "shape", "data_offsets"} for k, v in header.items() if k != "__metadata__")
-    assert b"\x80\x04" not in raw[:8 + n]  # no pickle protocol marker in the header
+    assert b"\x80\x04" not in raw[: 8 + n]  # no pickle protocol marker in the header
 
 
 def test_truncated_file_is_refused(tmp_path):
@@ -94,7 +102,7 @@ def test_other_optics_are_refused_with_the_difference(tmp_path):
 
 def test_batch1_estimator_agrees_with_the_batched_network(tmp_path):
     net, path = _model_file(tmp_path)
-    loaded, meta = load_network(path)
+    _loaded, meta = load_network(path)
     frame = (np.random.default_rng(0).standard_normal((80, 80)) * 1e-4).astype(np.float32)
     x = torch.nn.functional.pad(torch.from_numpy(frame), (8, 8, 8, 8))[None, None]
     with torch.no_grad():

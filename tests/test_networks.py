@@ -32,12 +32,15 @@ def test_each_image_uses_its_own_global_query():
     # The global query generator summarises each image; a batch of several images must give
     # each the result it gets alone (tiling the queries over the batch would mix images).
     torch.manual_seed(0)
-    net = GCViT(GCViTConfig(input_px=64, embed_dim=16, depths=(1, 2, 2, 2), num_heads=(1, 2, 2, 4),
-                            window_px=(4, 4, 4, 2), n_outputs=5)).eval()
+    net = GCViT(
+        GCViTConfig(
+            input_px=64, embed_dim=16, depths=(1, 2, 2, 2), num_heads=(1, 2, 2, 4), window_px=(4, 4, 4, 2), n_outputs=5
+        )
+    ).eval()
     x = torch.randn(3, 1, 64, 64)
     with torch.no_grad():
         together = net(x)
-        alone = torch.cat([net(x[i:i + 1]) for i in range(3)])
+        alone = torch.cat([net(x[i : i + 1]) for i in range(3)])
     torch.testing.assert_close(together, alone, rtol=1e-5, atol=1e-5)
 
 
@@ -46,16 +49,21 @@ def test_global_attention_reads_the_whole_map():
     # corner in one stage only through the global query: the network's output depends on
     # every input pixel (checked on the gradient of one output).
     torch.manual_seed(1)
-    net = GCViT(GCViTConfig(input_px=64, embed_dim=16, depths=(2, 2, 2, 2), num_heads=(1, 2, 2, 4),
-                            window_px=(4, 4, 4, 2), n_outputs=3))
+    net = GCViT(
+        GCViTConfig(
+            input_px=64, embed_dim=16, depths=(2, 2, 2, 2), num_heads=(1, 2, 2, 4), window_px=(4, 4, 4, 2), n_outputs=3
+        )
+    )
     x = torch.randn(1, 1, 64, 64, requires_grad=True)
     net(x)[0, 0].backward()
     grad = x.grad[0, 0].abs()
     assert (grad > 0).float().mean() > 0.99
 
 
-@pytest.mark.parametrize("input_px, windows, message", [(80, None, "whole number"), (96, (5, 3, 6, 3), "whole number"),
-                                                       (96, (2, 3, 6, 3), "power of two")])
+@pytest.mark.parametrize(
+    "input_px, windows, message",
+    [(80, None, "whole number"), (96, (5, 3, 6, 3), "whole number"), (96, (2, 3, 6, 3), "power of two")],
+)
 def test_config_refuses_maps_that_do_not_tile(input_px, windows, message):
     config = GCViTConfig(input_px=input_px, window_px=windows or (7, 7, 14, 7))
     with pytest.raises(ValueError, match=message):
@@ -68,9 +76,11 @@ def test_resnet_baseline_is_of_the_narrow_gcvits_size():
     assert 0.7 < parameter_count(cnn) / parameter_count(gcvit) < 1.4
 
 
-@pytest.mark.skipif(importlib.util.find_spec("timm") is None,
-                    reason="timm is not installed (optional extra benchctl[timm]; on a CPU-only torch it cannot "
-                           "import: PyPI's torchvision wheels are CUDA builds)")
+@pytest.mark.skipif(
+    importlib.util.find_spec("timm") is None,
+    reason="timm is not installed (optional extra benchctl[timm]; on a CPU-only torch it cannot "
+    "import: PyPI's torchvision wheels are CUDA builds)",
+)
 def test_matches_timms_gcvit_xxtiny():
     try:
         import timm

@@ -10,10 +10,11 @@ import numpy as np
 import pytest
 import torch
 
+from benchctl.networks.optics_spec import OpticsSpec
 from benchctl.optics.noise import snr
 from benchctl.optics.phasescreen import von_karman_structure_function
 from benchctl.optics.screen_batch import ScreenBatch
-from benchctl.training.generator import OpticsSpec, SampleRange, WFSDataGenerator
+from benchctl.training.generator import SampleRange, WFSDataGenerator
 from benchctl.training.recipe import Recipe, Stage
 from benchctl.training.trainer import Trainer, train_step
 
@@ -75,7 +76,7 @@ def test_photon_noise_reaches_the_requested_snr(generator):
     frames = generator.frames_of_phase(phase, misregister=False)
     for target in (0.7, 1.41, 7.0):
         noisy = generator.add_photon_noise(frames, torch.full((8,), target), g)
-        measured = [snr(f.numpy(), n.numpy()) for f, n in zip(frames, noisy)]
+        measured = [snr(f.numpy(), n.numpy()) for f, n in zip(frames, noisy, strict=True)]
         # 6400 pixels per frame: the sample std of the noise is good to ~1 %.
         assert np.mean(measured) == pytest.approx(target, rel=0.03)
 
@@ -138,8 +139,15 @@ def test_resume_continues_exactly(tmp_path):
     # matches only if weights, moments, step and data stream are all restored.
     def trainer(folder):
         torch.manual_seed(0)
-        return Trainer(folder, OpticsSpec(), _tiny_recipe(6, batch=4, closed_loop=True), "gcvit-narrow", 96,
-                       log=lambda *a: None, half_export=False)
+        return Trainer(
+            folder,
+            OpticsSpec(),
+            _tiny_recipe(6, batch=4, closed_loop=True),
+            "gcvit-narrow",
+            96,
+            log=lambda *a: None,
+            half_export=False,
+        )
 
     straight = trainer(tmp_path / "a")
     straight.run(progress=False)
@@ -149,7 +157,7 @@ def test_resume_continues_exactly(tmp_path):
     resumed = trainer(tmp_path / "b")
     resumed.run(progress=False)
     assert resumed.samples_seen == straight.samples_seen == 24
-    for (name, p), q in zip(straight.model.state_dict().items(), resumed.model.state_dict().values()):
+    for (name, p), q in zip(straight.model.state_dict().items(), resumed.model.state_dict().values(), strict=True):
         torch.testing.assert_close(p, q, msg=name)
 
 
@@ -163,8 +171,16 @@ def _ddp_worker(rank: int, world: int, port: int, folder: str, queue) -> None:
     os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), WORLD_SIZE=str(world), RANK=str(rank))
     torch.set_num_threads(1)
     torch.manual_seed(0)
-    t = Trainer(folder, OpticsSpec(), _tiny_recipe(3, batch=4), "gcvit-narrow", 96, device="cpu",
-                log=lambda *a: None, half_export=False)
+    t = Trainer(
+        folder,
+        OpticsSpec(),
+        _tiny_recipe(3, batch=4),
+        "gcvit-narrow",
+        96,
+        device="cpu",
+        log=lambda *a: None,
+        half_export=False,
+    )
     t.run(progress=False)
     if rank == 0:
         queue.put({k: v.clone() for k, v in t.model.state_dict().items()})
@@ -197,6 +213,6 @@ def test_two_gloo_processes_agree_with_one(tmp_path):
         inputs = torch.cat([h[0] for h in halves])
         labels = torch.cat([h[1] for h in halves])
         train_step(single.model, single.optimizer, inputs, labels, s.loss, single.recipe.lr(0, step))
-    for (name, p), q in zip(single.model.state_dict().items(), distributed.values()):
+    for (name, p), q in zip(single.model.state_dict().items(), distributed.values(), strict=True):
         torch.testing.assert_close(p, q, rtol=1e-4, atol=1e-6, msg=name)
     assert math.isfinite(float(next(iter(distributed.values())).float().sum()))

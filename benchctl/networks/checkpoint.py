@@ -51,8 +51,10 @@ def read_metadata(path: Path) -> dict:
         with safe_open(str(path), framework="pt") as f:
             header = f.metadata() or {}
     except Exception as exc:  # safetensors raises its own types for every malformed header
-        raise CheckpointError(f"{path}: not a readable safetensors checkpoint ({_short(exc)}); "
-                              "the file is damaged or not a benchctl model: retrain or copy it again") from None
+        raise CheckpointError(
+            f"{path}: not a readable safetensors checkpoint ({_short(exc)}); "
+            "the file is damaged or not a benchctl model: retrain or copy it again"
+        ) from None
     return _parse_header(path, header)
 
 
@@ -64,7 +66,7 @@ def load_checkpoint(path: Path, device="cpu") -> tuple[dict, dict]:
     try:
         with safe_open(str(path), framework="pt", device=str(device)) as f:
             header = f.metadata() or {}
-            tensors = {k: f.get_tensor(k) for k in f.keys()}
+            tensors = {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118 (safe_open is not iterable)
     except Exception as exc:
         raise CheckpointError(f"{path}: damaged checkpoint ({_short(exc)}); retrain or copy it again") from None
     return tensors, _parse_header(path, header)
@@ -75,8 +77,10 @@ def check_optics(path: Path, metadata: dict, optics_hash: str, describe: str) ->
     trained = metadata.get("optics", {})
     if metadata.get("optics_hash") != optics_hash:
         theirs = ", ".join(f"{k} {v}" for k, v in trained.items() if k in ("preset", "modulation_lambda_over_d"))
-        raise CheckpointError(f"{path}: trained for other optics ({theirs}; hash {metadata.get('optics_hash')}) than "
-                              f"this bench ({describe}; hash {optics_hash}); train one for it with 'benchctl train'")
+        raise CheckpointError(
+            f"{path}: trained for other optics ({theirs}; hash {metadata.get('optics_hash')}) than "
+            f"this bench ({describe}; hash {optics_hash}); train one for it with 'benchctl train'"
+        )
 
 
 def _existing(path: Path) -> Path:
@@ -92,7 +96,9 @@ def _parse_header(path: Path, header: dict) -> dict:
     try:
         metadata = json.loads(header[HEADER_KEY])
     except json.JSONDecodeError as exc:
-        raise CheckpointError(f"{path}: damaged metadata ({exc.msg} at character {exc.pos}); retrain or copy it again") from None
+        raise CheckpointError(
+            f"{path}: damaged metadata ({exc.msg} at character {exc.pos}); retrain or copy it again"
+        ) from None
     if not isinstance(metadata, dict) or metadata.get("format") != FORMAT:
         found = metadata.get("format") if isinstance(metadata, dict) else type(metadata).__name__
         raise CheckpointError(f"{path}: checkpoint format {found!r}, expected {FORMAT!r}")

@@ -36,8 +36,11 @@ class BasicBlock(nn.Module):
         self.bn1 = nn.BatchNorm2d(cout)
         self.conv2 = nn.Conv2d(cout, cout, 3, 1, 1, bias=False)
         self.bn2 = nn.BatchNorm2d(cout)
-        self.shortcut = (nn.Identity() if stride == 1 and cin == cout else
-                         nn.Sequential(nn.Conv2d(cin, cout, 1, stride, bias=False), nn.BatchNorm2d(cout)))
+        self.shortcut = (
+            nn.Identity()
+            if stride == 1 and cin == cout
+            else nn.Sequential(nn.Conv2d(cin, cout, 1, stride, bias=False), nn.BatchNorm2d(cout))
+        )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         y = torch.relu(self.bn1(self.conv1(x)))
@@ -49,10 +52,11 @@ class ResNet(nn.Module):
         super().__init__()
         self.config = config
         w = config.widths
-        self.stem = nn.Sequential(nn.Conv2d(config.in_channels, w[0], 3, 2, 1, bias=False), nn.BatchNorm2d(w[0]),
-                                  nn.ReLU())
+        self.stem = nn.Sequential(
+            nn.Conv2d(config.in_channels, w[0], 3, 2, 1, bias=False), nn.BatchNorm2d(w[0]), nn.ReLU()
+        )
         layers, cin = [], w[0]
-        for i, (cout, n) in enumerate(zip(w, config.blocks)):
+        for i, (cout, n) in enumerate(zip(w, config.blocks, strict=False)):
             for b in range(n):
                 layers.append(BasicBlock(cin, cout, 2 if b == 0 and i > 0 else 1))
                 cin = cout

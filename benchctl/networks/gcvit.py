@@ -55,13 +55,17 @@ class GCViTConfig:
     def validate(self) -> None:
         if not (len(self.depths) == len(self.num_heads) == len(self.window_px)):
             raise ValueError("depths, num_heads and window_px need one entry per stage")
-        for i, (side, window) in enumerate(zip(self.stage_maps(), self.window_px)):
+        for i, (side, window) in enumerate(zip(self.stage_maps(), self.window_px, strict=False)):
             if side < 1 or side % window:
-                raise ValueError(f"stage {i}: a {side} px map is not a whole number of {window} px windows "
-                                 f"(input {self.input_px} px)")
+                raise ValueError(
+                    f"stage {i}: a {side} px map is not a whole number of {window} px windows "
+                    f"(input {self.input_px} px)"
+                )
             if side // window & (side // window - 1):
-                raise ValueError(f"stage {i}: map/window = {side // window} must be a power of two "
-                                 "(the global query generator halves the map per level)")
+                raise ValueError(
+                    f"stage {i}: map/window = {side // window} must be a power of two "
+                    "(the global query generator halves the map per level)"
+                )
         for i, heads in enumerate(self.num_heads):
             if (self.embed_dim * 2**i) % heads:
                 raise ValueError(f"stage {i}: {self.embed_dim * 2**i} channels do not split into {heads} heads")
@@ -79,8 +83,9 @@ class LayerNorm2d(nn.LayerNorm):
     """LayerNorm over channels of an NCHW tensor."""
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return F.layer_norm(x.permute(0, 2, 3, 1), self.normalized_shape, self.weight, self.bias,
-                            self.eps).permute(0, 3, 1, 2)
+        return F.layer_norm(x.permute(0, 2, 3, 1), self.normalized_shape, self.weight, self.bias, self.eps).permute(
+            0, 3, 1, 2
+        )
 
 
 class SqueezeExcite(nn.Module):
@@ -213,12 +218,24 @@ class Block(nn.Module):
 
 
 class Stage(nn.Module):
-    def __init__(self, dim: int, depth: int, heads: int, window: int, map_px: int, downsample: bool,
-                 mlp_ratio: float, drop_paths: list[float], final_norm: bool):
+    def __init__(
+        self,
+        dim: int,
+        depth: int,
+        heads: int,
+        window: int,
+        map_px: int,
+        downsample: bool,
+        mlp_ratio: float,
+        drop_paths: list[float],
+        final_norm: bool,
+    ):
         super().__init__()
         self.downsample = Downsample(dim // 2, dim) if downsample else nn.Identity()
         self.global_query = GlobalQueryGenerator(dim, int(math.log2(map_px // window)))
-        self.blocks = nn.ModuleList(Block(dim, heads, window, i % 2 == 1, mlp_ratio, drop_paths[i]) for i in range(depth))
+        self.blocks = nn.ModuleList(
+            Block(dim, heads, window, i % 2 == 1, mlp_ratio, drop_paths[i]) for i in range(depth)
+        )
         self.norm = nn.LayerNorm(dim) if final_norm else nn.Identity()
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -241,10 +258,22 @@ class GCViT(nn.Module):
         self.stem = nn.Sequential(nn.Conv2d(config.in_channels, dim, 3, stride=2, padding=1), Downsample(dim, dim))
         rates = torch.linspace(0, config.drop_path, sum(config.depths)).tolist()
         stages, start = [], 0
-        for i, (depth, heads, window, side) in enumerate(zip(config.depths, config.num_heads, config.window_px,
-                                                              config.stage_maps())):
-            stages.append(Stage(dim * 2**i, depth, heads, window, side, i > 0, config.mlp_ratio,
-                                rates[start:start + depth], i == len(config.depths) - 1))
+        for i, (depth, heads, window, side) in enumerate(
+            zip(config.depths, config.num_heads, config.window_px, config.stage_maps(), strict=False)
+        ):
+            stages.append(
+                Stage(
+                    dim * 2**i,
+                    depth,
+                    heads,
+                    window,
+                    side,
+                    i > 0,
+                    config.mlp_ratio,
+                    rates[start : start + depth],
+                    i == len(config.depths) - 1,
+                )
+            )
             start += depth
         self.stages = nn.Sequential(*stages)
         self.head = nn.Linear(dim * 2 ** (len(config.depths) - 1), config.n_outputs)

@@ -27,12 +27,16 @@ def load_network(path: Path, device="cpu"):
     tensors, meta = load_checkpoint(path, device)
     try:
         net = EstimatorNet(meta["architecture"], meta["config"])
-        net.load_state_dict({k: v.float() for k, v in tensors.items() if not k.startswith("optim.")}
-                            if meta.get("kind") == "model" else
-                            {k[6:]: v.float() for k, v in tensors.items() if k.startswith("model.")})
+        net.load_state_dict(
+            {k: v.float() for k, v in tensors.items() if not k.startswith("optim.")}
+            if meta.get("kind") == "model"
+            else {k[6:]: v.float() for k, v in tensors.items() if k.startswith("model.")}
+        )
     except (KeyError, TypeError, ValueError, RuntimeError) as exc:
-        raise CheckpointError(f"{path}: weights do not fit the architecture its metadata names "
-                              f"({str(exc).splitlines()[0][:160]}); the file is damaged or mislabelled") from None
+        raise CheckpointError(
+            f"{path}: weights do not fit the architecture its metadata names "
+            f"({str(exc).splitlines()[0][:160]}); the file is damaged or mislabelled"
+        ) from None
     return net.to(device).eval().to(torch.float32), meta
 
 
@@ -68,7 +72,7 @@ class NetworkEstimator:
 
         f, pad = self._frame_px, self._pad
         with torch.inference_mode():
-            self._input[0, 0, pad:pad + f, pad:pad + f].copy_(torch.from_numpy(np.asarray(frame, np.float32)))
+            self._input[0, 0, pad : pad + f, pad : pad + f].copy_(torch.from_numpy(np.asarray(frame, np.float32)))
             return self._net(self._input)[0].float().cpu().numpy()
 
     def warm_up(self) -> None:
@@ -81,9 +85,13 @@ class NetworkEstimator:
         if self.backend != "eager":
             with torch.inference_mode():
                 x = torch.zeros_like(self._input).contiguous()
-                x[0, 0, self._pad:self._pad + self._frame_px, self._pad:self._pad + self._frame_px] = torch.from_numpy(frame)
+                x[0, 0, self._pad : self._pad + self._frame_px, self._pad : self._pad + self._frame_px] = (
+                    torch.from_numpy(frame)
+                )
                 want = self._eager(x)[0].float().cpu().numpy()
             err = float(np.sqrt(np.mean((got - want) ** 2)) / max(np.sqrt(np.mean(want**2)), 1e-30))
             if err > AGREEMENT:
-                raise RuntimeError(f"inference backend {self.backend!r} disagrees with eager by {err:.1e} of the "
-                                   f"output rms (limit {AGREEMENT:g}); use --inference-backend eager")
+                raise RuntimeError(
+                    f"inference backend {self.backend!r} disagrees with eager by {err:.1e} of the "
+                    f"output rms (limit {AGREEMENT:g}); use --inference-backend eager"
+                )

@@ -22,8 +22,9 @@ class ScreenBatch:
     The real and imaginary parts of one complex FFT of circular Gaussian noise are two
     independent screens of the same statistics; both are used, halving the cost per screen."""
 
-    def __init__(self, crop_px: int, pixel_m: float, L0_m: float, fft_px: int | None = None,
-                 subharmonics: int = 3, device="cpu"):
+    def __init__(
+        self, crop_px: int, pixel_m: float, L0_m: float, fft_px: int | None = None, subharmonics: int = 3, device="cpu"
+    ):
         import torch
 
         n = fft_px or 2 * crop_px

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchctl.training.generator import OpticsSpec
+from benchctl.networks.optics_spec import OpticsSpec
 from benchctl.training.heldout import (
     D_OVER_R0_BINS,
     binned,
@@ -29,8 +29,17 @@ from benchctl.training.heldout import (
 NOISE_SEED = 7
 
 
-def evaluate(meta: dict, frames: np.ndarray, labels: np.ndarray, r0_m: np.ndarray, models: dict[str, Path],
-             modulations=(0.0, 3.0, 5.0, 12.0), snrs=(None, 7.0, 1.41, 0.7), batch: int = 64, log=print) -> dict:
+def evaluate(
+    meta: dict,
+    frames: np.ndarray,
+    labels: np.ndarray,
+    r0_m: np.ndarray,
+    models: dict[str, Path],
+    modulations=(0.0, 3.0, 5.0, 12.0),
+    snrs=(None, 7.0, 1.41, 0.7),
+    batch: int = 64,
+    log=print,
+) -> dict:
     """Table 1 as a dict: ``rows`` (one per estimator) with errors per SNR label and D/r0 bin."""
     from benchctl.networks.gcvit import parameter_count
     from benchctl.networks.inference import NetworkEstimator, load_network
@@ -41,23 +50,38 @@ def evaluate(meta: dict, frames: np.ndarray, labels: np.ndarray, r0_m: np.ndarra
     d_r0 = spec.diameter_m / r0_m
     rows = []
     open_loop = per_mode_error_nm(np.zeros_like(labels), labels, wavelength)
-    rows.append({"estimator": "zero (open loop)", "parameters": 0, "latency_ms": 0.0,
-                 "errors": {_label(s): binned(open_loop, d_r0) for s in snrs}})
+    rows.append(
+        {
+            "estimator": "zero (open loop)",
+            "parameters": 0,
+            "latency_ms": 0.0,
+            "errors": {_label(s): binned(open_loop, d_r0) for s in snrs},
+        }
+    )
     reference = frames_reference(spec) if models else None
     for name, path in models.items():
         net, net_meta = load_network(path)
         if net_meta.get("optics_hash") != spec.optics_hash():
-            raise ValueError(f"{path}: trained for optics {net_meta.get('optics_hash')}, the dataset is "
-                             f"{spec.optics_hash()}; evaluate it on a dataset of its own optics")
+            raise ValueError(
+                f"{path}: trained for optics {net_meta.get('optics_hash')}, the dataset is "
+                f"{spec.optics_hash()}; evaluate it on a dataset of its own optics"
+            )
         errors = {}
         for snr in snrs:
             x = network_frame(noisy(frames, snr, NOISE_SEED), reference)
             est = _batched(net, x, net_meta["input"], batch)
             errors[_label(snr)] = binned(per_mode_error_nm(est, labels, wavelength), d_r0)
         estimator = NetworkEstimator(net, net_meta)
-        rows.append({"estimator": name, "parameters": parameter_count(net.backbone),
-                     "latency_ms": _latency_ms(lambda: estimator.estimate(x[0])), "errors": errors,
-                     "samples_seen": net_meta.get("samples_seen"), "stages_run": net_meta.get("stages_run")})
+        rows.append(
+            {
+                "estimator": name,
+                "parameters": parameter_count(net.backbone),
+                "latency_ms": _latency_ms(lambda e=estimator, f=x[0]: e.estimate(f)),
+                "errors": errors,
+                "samples_seen": net_meta.get("samples_seen"),
+                "stages_run": net_meta.get("stages_run"),
+            }
+        )
         log(f"{name}: {errors[_label(None)]['all'][0]:.1f} nm noiseless")
     for m in modulations:
         mspec = with_modulation(spec, m)
@@ -68,11 +92,23 @@ def evaluate(meta: dict, frames: np.ndarray, labels: np.ndarray, r0_m: np.ndarra
             signals = normalized_frame(noisy(mframes, snr, NOISE_SEED), reference, valid)
             errors[_label(snr)] = binned(per_mode_error_nm(signals @ matrix.T, labels, wavelength), d_r0)
         sig0 = signals[0]
-        rows.append({"estimator": f"linear {m:g} λ/D", "parameters": int(matrix.size),
-                     "latency_ms": _latency_ms(lambda: matrix @ sig0), "errors": errors})
+        rows.append(
+            {
+                "estimator": f"linear {m:g} λ/D",
+                "parameters": int(matrix.size),
+                "latency_ms": _latency_ms(lambda m=matrix, v=sig0: m @ v),
+                "errors": errors,
+            }
+        )
         log(f"linear {m:g} λ/D: {errors[_label(None)]['all'][0]:.1f} nm noiseless")
-    return {"samples": int(len(labels)), "optics": meta["optics"], "optics_hash": spec.optics_hash(),
-            "bins": [f"{lo:g}-{hi:g}" for lo, hi in D_OVER_R0_BINS], "snrs": [_label(s) for s in snrs], "rows": rows}
+    return {
+        "samples": len(labels),
+        "optics": meta["optics"],
+        "optics_hash": spec.optics_hash(),
+        "bins": [f"{lo:g}-{hi:g}" for lo, hi in D_OVER_R0_BINS],
+        "snrs": [_label(s) for s in snrs],
+        "rows": rows,
+    }
 
 
 def frames_reference(spec: OpticsSpec) -> np.ndarray:
@@ -90,7 +126,7 @@ def _batched(net, x: np.ndarray, input_meta: dict, batch: int) -> np.ndarray:
     out = []
     with torch.inference_mode():
         for i in range(0, len(x), batch):
-            t = F.pad(torch.as_tensor(x[i:i + batch]), (pad,) * 4)[:, None]
+            t = F.pad(torch.as_tensor(x[i : i + batch]), (pad,) * 4)[:, None]
             out.append(net(t).float().numpy())
     return np.concatenate(out)
 
@@ -114,15 +150,23 @@ def markdown(table: dict) -> str:
     """Table 1 as Markdown: one row per estimator, errors mean ± std in nm."""
     lines = []
     for snr in table["snrs"]:
-        lines.append(f"\n**{snr}** — per-mode residual error, nm (mean ± std) over {table['samples']} held-out samples\n")
-        lines.append("| estimator | parameters | batch-1 latency | all D/r0 | " + " | ".join(
-            f"D/r0 {b}" for b in table["bins"]) + " |")
+        lines.append(
+            f"\n**{snr}** — per-mode residual error, nm (mean ± std) over {table['samples']} held-out samples\n"
+        )
+        lines.append(
+            "| estimator | parameters | batch-1 latency | all D/r0 | "
+            + " | ".join(f"D/r0 {b}" for b in table["bins"])
+            + " |"
+        )
         lines.append("|---|---|---|---|" + "---|" * len(table["bins"]))
         for row in table["rows"]:
             e = row["errors"][snr]
             cells = [f"{e[k][0]:.1f} ± {e[k][1]:.1f}" if k in e else "–" for k in ["all", *table["bins"]]]
-            lines.append(f"| {row['estimator']} | {_count(row['parameters'])} | {row['latency_ms']:.2f} ms | "
-                         + " | ".join(cells) + " |")
+            lines.append(
+                f"| {row['estimator']} | {_count(row['parameters'])} | {row['latency_ms']:.2f} ms | "
+                + " | ".join(cells)
+                + " |"
+            )
     return "\n".join(lines).lstrip() + "\n"
 
 
@@ -139,7 +183,7 @@ def plot(table: dict, png: Path) -> None:
 
     centres = [np.sqrt(lo * hi) for lo, hi in D_OVER_R0_BINS]
     fig, axes = plt.subplots(1, len(table["snrs"]), figsize=(4.2 * len(table["snrs"]), 4), sharey=True, squeeze=False)
-    for ax, snr in zip(axes[0], table["snrs"]):
+    for ax, snr in zip(axes[0], table["snrs"], strict=False):
         for row in table["rows"]:
             e = row["errors"][snr]
             mean = [e.get(b, [np.nan])[0] for b in table["bins"]]

@@ -21,46 +21,18 @@ of the model, so a GPU never waits on a CPU data loader.
 from __future__ import annotations
 
 import hashlib
-import json
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import numpy as np
 
+from benchctl.networks.optics_spec import OpticsSpec
 from benchctl.optics.presets import get_preset
 from benchctl.optics.pupil import circular_pupil
 from benchctl.optics.pywfs import PyramidWFS
 from benchctl.optics.screen_batch import ScreenBatch
 from benchctl.optics.signals import network_frame
 from benchctl.optics.zernike import zernike_basis
-
-COMMAND_GRID_PX = 128  # the loop's modal command grid (calib.slm_modes.SLMModes default)
-
-
-@dataclass(frozen=True)
-class OpticsSpec:
-    """What a network is trained for; its hash must match the bench a checkpoint is used on."""
-
-    preset: str = "compact"
-    modulation_lambda_over_d: float = 0.0
-    wavelength_m: float = 550e-9
-    diameter_m: float = 1.5
-    L0_m: float = 25.0
-    grid_px: int = COMMAND_GRID_PX
-    slm_levels: int = 256
-    slm_oversampling: int = 8  # SLM px per model px the field is averaged from (the bench: 560 / 40 = 14)
-    camera_subpupil_px: float = 110.0  # sub-pupil diameter on the WFS camera, px
-    camera_roi_px: int = 620  # side of the WFS camera ROI, px
-
-    def to_dict(self) -> dict:
-        return asdict(self)
-
-    def optics_hash(self) -> str:
-        """12 hex digits over the numbers that change what a frame looks like for a phase."""
-        p = get_preset(self.preset)
-        key = {"subpupil_px": p.subpupil_px, "fft_px": p.fft_px, "n_modes": p.n_modes,
-               "modulation_lambda_over_d": round(self.modulation_lambda_over_d, 6), "grid_px": self.grid_px}
-        return hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:12]
 
 
 @dataclass(frozen=True)
@@ -83,8 +55,15 @@ def batch_seed(seed: int, stage: int, step: int, rank: int) -> int:
 class WFSDataGenerator:
     """Batches (network input (B, 1, P, P), labels (B, n_modes) rad) for ``input_px`` P."""
 
-    def __init__(self, spec: OpticsSpec, input_px: int, device="cpu", max_shift_px: float = 0.1,
-                 max_rotation_deg: float = 0.1, max_magnification: float = 0.002):
+    def __init__(
+        self,
+        spec: OpticsSpec,
+        input_px: int,
+        device="cpu",
+        max_shift_px: float = 0.1,
+        max_rotation_deg: float = 0.1,
+        max_magnification: float = 0.002,
+    ):
         import torch
 
         self.spec, self.device = spec, torch.device(device)
@@ -95,23 +74,36 @@ class WFSDataGenerator:
         if input_px < self.frame_px or (input_px - self.frame_px) % 2:
             raise ValueError(f"network input {input_px} px must be the {self.frame_px} px frame plus an even margin")
         self.input_px = input_px
-        self.max_shift_px, self.max_rotation_deg, self.max_magnification = max_shift_px, max_rotation_deg, max_magnification
+        self.max_shift_px, self.max_rotation_deg, self.max_magnification = (
+            max_shift_px,
+            max_rotation_deg,
+            max_magnification,
+        )
         g = spec.grid_px
         self.basis = zernike_basis(g, j_max=self.n_modes + 1)
         self._pupil_index = torch.as_tensor(np.flatnonzero(self.basis.pupil.ravel()), device=self.device)
-        self._projector = torch.as_tensor(self.basis.matrix / self.basis.n_valid, dtype=torch.float32, device=self.device)  # (n_valid, modes)
+        self._projector = torch.as_tensor(
+            self.basis.matrix / self.basis.n_valid, dtype=torch.float32, device=self.device
+        )  # (n_valid, modes)
         self._modes = torch.as_tensor(self.basis.matrix.T, dtype=torch.float32, device=self.device)  # (modes, n_valid)
         self.fine_px = spec.slm_oversampling * preset.subpupil_px
         level_phase = torch.arange(spec.slm_levels, dtype=torch.float64) * (2 * math.pi / spec.slm_levels)
         self._level_field = torch.polar(torch.ones_like(level_phase), level_phase).to(torch.complex64).to(self.device)
         self._stop = torch.as_tensor(circular_pupil(self.fine_px), dtype=torch.float32, device=self.device)
-        self._area = torch.as_tensor(_area_matrix(self.fine_px, preset.subpupil_px), dtype=torch.complex64,
-                                     device=self.device)
-        roundtrip = camera_roundtrip_matrix(preset.frame_px, preset.subpupil_px, spec.camera_subpupil_px,
-                                            spec.camera_roi_px).tocoo()
-        self._roundtrip = torch.sparse_coo_tensor(np.vstack([roundtrip.row, roundtrip.col]), roundtrip.data,
-                                                  roundtrip.shape, dtype=torch.float32, device=self.device,
-                                                  check_invariants=False).coalesce()
+        self._area = torch.as_tensor(
+            _area_matrix(self.fine_px, preset.subpupil_px), dtype=torch.complex64, device=self.device
+        )
+        roundtrip = camera_roundtrip_matrix(
+            preset.frame_px, preset.subpupil_px, spec.camera_subpupil_px, spec.camera_roi_px
+        ).tocoo()
+        self._roundtrip = torch.sparse_coo_tensor(
+            np.vstack([roundtrip.row, roundtrip.col]),
+            roundtrip.data,
+            roundtrip.shape,
+            dtype=torch.float32,
+            device=self.device,
+            check_invariants=False,
+        ).coalesce()
         self.screens = ScreenBatch(g, spec.diameter_m / g, spec.L0_m, device=self.device)
         self.reference = self.frames_of_phase(torch.zeros((1, g, g), device=self.device), misregister=False)[0]
 
@@ -120,7 +112,10 @@ class WFSDataGenerator:
         """Screens (B, g, g) rad at the WFS wavelength for r0 (B,) at 550 nm, and their labels (B, n_modes)."""
         import torch
 
-        r0 = torch.as_tensor(r0_550_m, dtype=torch.float32, device=self.device) * (self.spec.wavelength_m / 550e-9) ** 1.2
+        r0 = (
+            torch.as_tensor(r0_550_m, dtype=torch.float32, device=self.device)
+            * (self.spec.wavelength_m / 550e-9) ** 1.2
+        )
         phase = self.screens.draw(r0, generator)
         return phase, self.project(phase)
 
@@ -145,7 +140,11 @@ class WFSDataGenerator:
         fine = F.interpolate(phase[:, None], size=(self.fine_px,) * 2, mode="bilinear", align_corners=False)[:, 0]
         # exp(i·level·2π/L) is 2π-periodic in the level, so wrapping and quantising is one
         # rounding and a table look-up of the L level fields.
-        levels = torch.round(fine.mul_(self.spec.slm_levels / (2 * math.pi))).to(torch.int64).remainder_(self.spec.slm_levels)
+        levels = (
+            torch.round(fine.mul_(self.spec.slm_levels / (2 * math.pi)))
+            .to(torch.int64)
+            .remainder_(self.spec.slm_levels)
+        )
         field = self._level_field[levels] * self._stop
         model_field = self._area @ field @ self._area.T
         frames = self.wfs.forward_field(model_field)
@@ -237,11 +236,22 @@ def camera_roundtrip_matrix(frame_px: int, subpupil_px: int, camera_subpupil_px:
     for dy, dx, w in ((0, 0, (1 - fx) * (1 - fy)), (0, 1, fx * (1 - fy)), (1, 0, (1 - fx) * fy), (1, 1, fx * fy)):
         xi, yi = x0 + dx, y0 + dy
         ok = (xi >= 0) & (xi < frame_px) & (yi >= 0) & (yi < frame_px)
-        rows.append((cy * roi_px + cx)[ok]); cols.append((yi * frame_px + xi)[ok]); vals.append(w[ok])
-    placement = sparse.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
-                                  shape=(roi_px * roi_px, frame_px * frame_px))
-    nominal = Registration(centre_xy=(c_cam, c_cam), scale=scale, rotation_deg=0.0, subpupil_centres_xy=(),
-                           radius_px=camera_subpupil_px / 2, frame_px=frame_px, residual_rms=0.0)
+        rows.append((cy * roi_px + cx)[ok])
+        cols.append((yi * frame_px + xi)[ok])
+        vals.append(w[ok])
+    placement = sparse.csr_matrix(
+        (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+        shape=(roi_px * roi_px, frame_px * frame_px),
+    )
+    nominal = Registration(
+        centre_xy=(c_cam, c_cam),
+        scale=scale,
+        rotation_deg=0.0,
+        subpupil_centres_xy=(),
+        radius_px=camera_subpupil_px / 2,
+        frame_px=frame_px,
+        residual_rms=0.0,
+    )
     back_to_model = CameraToModel(nominal, (roi_px, roi_px)).matrix
     return (back_to_model @ placement).tocsr()
 

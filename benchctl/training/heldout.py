@@ -20,20 +20,31 @@ from pathlib import Path
 
 import numpy as np
 
-from benchctl.training.generator import OpticsSpec, WFSDataGenerator, add_photon_noise, batch_seed
+from benchctl.networks.optics_spec import OpticsSpec
+from benchctl.training.generator import WFSDataGenerator, add_photon_noise, batch_seed
 
 HELDOUT_STAGE = 1_000
 HELDOUT_SEED = 20240101
 D_OVER_R0_BINS = ((7.5, 15.0), (15.0, 30.0), (30.0, 75.0), (75.0, 150.0))
 
 
-def write_dataset(out: Path, spec: OpticsSpec, samples: int, shard_size: int = 500, seed: int = HELDOUT_SEED,
-                  progress=None, log=print) -> Path:
+def write_dataset(
+    out: Path, spec: OpticsSpec, samples: int, shard_size: int = 500, seed: int = HELDOUT_SEED, progress=None, log=print
+) -> Path:
     """Write (or complete) a held-out set in ``out``; shards already there are kept."""
     out = Path(out)
-    meta = {"format": "benchctl-dataset/1", "optics": spec.to_dict(), "optics_hash": spec.optics_hash(),
-            "seed": seed, "stage": HELDOUT_STAGE, "shard_size": shard_size, "samples": samples,
-            "r0_range_m": [0.01, 0.20], "noise": "none (added at evaluation)", "misregistration": False}
+    meta = {
+        "format": "benchctl-dataset/1",
+        "optics": spec.to_dict(),
+        "optics_hash": spec.optics_hash(),
+        "seed": seed,
+        "stage": HELDOUT_STAGE,
+        "shard_size": shard_size,
+        "samples": samples,
+        "r0_range_m": [0.01, 0.20],
+        "noise": "none (added at evaluation)",
+        "misregistration": False,
+    }
     path = out / "dataset.json"
     if path.exists():
         old = json.loads(path.read_text())
@@ -82,8 +93,9 @@ def read_dataset(folder: Path) -> tuple[dict, np.ndarray, np.ndarray, np.ndarray
             with np.load(shard, allow_pickle=False) as z:
                 parts.append((z["frames"], z["labels"], z["r0_m"]))
         except Exception as exc:  # numpy raises several types for a damaged zip
-            raise ValueError(f"{shard}: damaged shard ({type(exc).__name__}); delete it and rerun "
-                             "'benchctl dataset' to rewrite it") from None
+            raise ValueError(
+                f"{shard}: damaged shard ({type(exc).__name__}); delete it and rerun 'benchctl dataset' to rewrite it"
+            ) from None
     if not parts:
         raise ValueError(f"{folder}: no shards; write them with 'benchctl dataset --out {folder}'")
     return meta, *(np.concatenate([p[i] for p in parts]) for i in range(3))
@@ -125,8 +137,12 @@ def linear_model_reconstructor(spec: OpticsSpec, amplitude_rad: float = 0.1, rco
     valid = generator.wfs.subpupil_mask()
     reference = generator.reference.numpy()
     eye = torch.eye(generator.n_modes) * amplitude_rad
-    signals = [normalized_frame(generator.frames_of_phase(generator.modal_phase(sign * eye), misregister=False).numpy(),
-                                reference, valid) for sign in (1, -1)]
+    signals = [
+        normalized_frame(
+            generator.frames_of_phase(generator.modal_phase(sign * eye), misregister=False).numpy(), reference, valid
+        )
+        for sign in (1, -1)
+    ]
     im = ((signals[0] - signals[1]) / (2 * amplitude_rad)).T  # (n_valid, modes)
     return reconstructor(im, "tsvd", rcond).matrix, valid, reference
 
@@ -159,4 +175,3 @@ def binned(errors: np.ndarray, d_over_r0: np.ndarray) -> dict:
 
 def with_modulation(spec: OpticsSpec, modulation: float) -> OpticsSpec:
     return replace(spec, modulation_lambda_over_d=modulation)
-

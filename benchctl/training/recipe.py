@@ -67,15 +67,21 @@ def paper_recipe(samples_per_stage: int = 200_000, batch_size: int = 32, seed: i
     strong = SampleRange(r0_min_m=0.01, r0_max_m=0.06)
     full = SampleRange(r0_min_m=0.01, r0_max_m=0.20)
     noisy = SampleRange(r0_min_m=0.01, r0_max_m=0.20, snr_min=0.7, snr_max=7.0)
-    stages = (Stage(STAGE_NAMES[0], "mae", 1e-5, samples_per_stage, strong),
-              Stage(STAGE_NAMES[1], "mse", 1e-6, samples_per_stage, full),
-              Stage(STAGE_NAMES[2], "mae", 1e-6, samples_per_stage, full, closed_loop=True),
-              Stage(STAGE_NAMES[3], "mae", 1e-6, samples_per_stage, noisy))
+    stages = (
+        Stage(STAGE_NAMES[0], "mae", 1e-5, samples_per_stage, strong),
+        Stage(STAGE_NAMES[1], "mse", 1e-6, samples_per_stage, full),
+        Stage(STAGE_NAMES[2], "mae", 1e-6, samples_per_stage, full, closed_loop=True),
+        Stage(STAGE_NAMES[3], "mae", 1e-6, samples_per_stage, noisy),
+    )
     return Recipe(stages=stages, batch_size=batch_size, seed=seed)
 
 
-def with_overrides(recipe: Recipe, lr: dict[str, float] | None = None, samples: dict[str, int] | None = None,
-                   only: tuple[str, ...] | None = None) -> Recipe:
+def with_overrides(
+    recipe: Recipe,
+    lr: dict[str, float] | None = None,
+    samples: dict[str, int] | None = None,
+    only: tuple[str, ...] | None = None,
+) -> Recipe:
     """``lr`` / ``samples``: stage name (or 1-based number) → value; ``only``: keep these stages."""
     stages = list(recipe.stages)
     for overrides, attr in ((lr or {}, "lr"), (samples or {}, "samples")):

@@ -11,7 +11,6 @@ for use is exported to ``<run>/model.safetensors`` (half precision optional).
 from __future__ import annotations
 
 import csv
-import math
 import os
 import time
 from pathlib import Path
@@ -22,15 +21,23 @@ from torch import nn
 
 from benchctl.networks.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from benchctl.networks.estimator_net import EstimatorNet, architecture_config
-from benchctl.training.generator import OpticsSpec, SampleRange, WFSDataGenerator
+from benchctl.networks.optics_spec import OpticsSpec
+from benchctl.training.generator import SampleRange, WFSDataGenerator
 from benchctl.training.heldout import per_mode_error_nm
 from benchctl.training.recipe import Recipe, Stage
 
 VALIDATION_SEED = 2**31 - 1  # a stream the training batches never use
 
 
-def train_step(model: nn.Module, optimizer: torch.optim.Optimizer, inputs: torch.Tensor, labels: torch.Tensor,
-               loss_name: str, lr: float, autocast_dtype=None) -> float:
+def train_step(
+    model: nn.Module,
+    optimizer: torch.optim.Optimizer,
+    inputs: torch.Tensor,
+    labels: torch.Tensor,
+    loss_name: str,
+    lr: float,
+    autocast_dtype=None,
+) -> float:
     """One optimiser step on a batch; returns the loss (rad or rad²)."""
     for group in optimizer.param_groups:
         group["lr"] = lr
@@ -48,8 +55,18 @@ def train_step(model: nn.Module, optimizer: torch.optim.Optimizer, inputs: torch
 class Trainer:
     """Trains ``architecture`` on ``spec``'s optics with ``recipe`` into the folder ``run_dir``."""
 
-    def __init__(self, run_dir: Path, spec: OpticsSpec, recipe: Recipe, architecture: str, input_px: int,
-                 device: str = "auto", log=print, checkpoint_every_s: float = 600.0, half_export: bool = True):
+    def __init__(
+        self,
+        run_dir: Path,
+        spec: OpticsSpec,
+        recipe: Recipe,
+        architecture: str,
+        input_px: int,
+        device: str = "auto",
+        log=print,
+        checkpoint_every_s: float = 600.0,
+        half_export: bool = True,
+    ):
         self.run_dir, self.spec, self.recipe, self.architecture = Path(run_dir), spec, recipe, architecture
         self.log, self.checkpoint_every_s, self.half_export = log, checkpoint_every_s, half_export
         self.distributed = int(os.environ.get("WORLD_SIZE", "1")) > 1
@@ -66,8 +83,9 @@ class Trainer:
         self.model.to(self.device)
         if self.device.type == "cuda":
             self.model = self.model.to(memory_format=torch.channels_last)
-        self.optimizer = torch.optim.AdamW(self.model.parameters(), lr=recipe.stages[0].lr,
-                                           weight_decay=recipe.weight_decay)
+        self.optimizer = torch.optim.AdamW(
+            self.model.parameters(), lr=recipe.stages[0].lr, weight_decay=recipe.weight_decay
+        )
         self.stage, self.step, self.samples_seen, self.elapsed_s = 0, 0, 0, 0.0
         self.history: list[dict] = []
         self._ddp = None
@@ -80,16 +98,36 @@ class Trainer:
     def metadata(self) -> dict:
         import benchctl
 
-        return {"kind": "training-state", "architecture": self.architecture, "config": self.model.config,
-                "optics": self.spec.to_dict(), "optics_hash": self.spec.optics_hash(), "preset": self.spec.preset,
-                "input": {"function": "benchctl.optics.signals.network_frame", "frame_px": self.generator.frame_px,
-                          "input_px": self.generator.input_px, "padding": "zeros, centred"},
-                "modal_basis": {"kind": "noll-zernike, orthonormal on the pixel pupil", "grid_px": self.spec.grid_px,
-                                "j_min": 2, "j_max": self.generator.n_modes + 1, "units": "rad rms at the WFS wavelength"},
-                "recipe": self.recipe.to_dict(), "stage": self.stage, "step": self.step,
-                "samples_seen": self.samples_seen, "elapsed_s": self.elapsed_s, "world_size": self.world,
-                "stages_run": [s.name for s in self.recipe.stages[:self.stage]], "history": self.history[-200:],
-                "versions": {"benchctl": benchctl.__version__, "torch": torch.__version__}}
+        return {
+            "kind": "training-state",
+            "architecture": self.architecture,
+            "config": self.model.config,
+            "optics": self.spec.to_dict(),
+            "optics_hash": self.spec.optics_hash(),
+            "preset": self.spec.preset,
+            "input": {
+                "function": "benchctl.optics.signals.network_frame",
+                "frame_px": self.generator.frame_px,
+                "input_px": self.generator.input_px,
+                "padding": "zeros, centred",
+            },
+            "modal_basis": {
+                "kind": "noll-zernike, orthonormal on the pixel pupil",
+                "grid_px": self.spec.grid_px,
+                "j_min": 2,
+                "j_max": self.generator.n_modes + 1,
+                "units": "rad rms at the WFS wavelength",
+            },
+            "recipe": self.recipe.to_dict(),
+            "stage": self.stage,
+            "step": self.step,
+            "samples_seen": self.samples_seen,
+            "elapsed_s": self.elapsed_s,
+            "world_size": self.world,
+            "stages_run": [s.name for s in self.recipe.stages[: self.stage]],
+            "history": self.history[-200:],
+            "versions": {"benchctl": benchctl.__version__, "torch": torch.__version__},
+        }
 
     def save_state(self) -> None:
         if self.rank:
@@ -107,12 +145,16 @@ class Trainer:
             return False
         tensors, meta = load_checkpoint(self.state_path, self.device)
         if meta.get("optics_hash") != self.spec.optics_hash() or meta.get("architecture") != self.architecture:
-            raise CheckpointError(f"{self.state_path}: the run was started for {meta.get('architecture')} on optics "
-                                  f"{meta.get('optics_hash')}, not {self.architecture} on {self.spec.optics_hash()}; "
-                                  "use a new --out folder")
+            raise CheckpointError(
+                f"{self.state_path}: the run was started for {meta.get('architecture')} on optics "
+                f"{meta.get('optics_hash')}, not {self.architecture} on {self.spec.optics_hash()}; "
+                "use a new --out folder"
+            )
         if meta.get("recipe", {}).get("stages") != self.recipe.to_dict()["stages"]:
-            raise CheckpointError(f"{self.state_path}: the run was started with another recipe; resume it with the "
-                                  "same options (see its metadata) or use a new --out folder")
+            raise CheckpointError(
+                f"{self.state_path}: the run was started with another recipe; resume it with the "
+                "same options (see its metadata) or use a new --out folder"
+            )
         self.model.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})
         opt = self.optimizer.state_dict()
         for pid in range(len(opt["param_groups"][0]["params"])):
@@ -121,15 +163,21 @@ class Trainer:
                 opt["state"][pid] = {k.split(".", 2)[2]: tensors[k] for k in keys}
         self.optimizer.load_state_dict(opt)
         self.stage, self.step = meta["stage"], meta["step"]
-        self.samples_seen, self.elapsed_s, self.history = meta["samples_seen"], meta["elapsed_s"], meta.get("history", [])
+        self.samples_seen, self.elapsed_s, self.history = (
+            meta["samples_seen"],
+            meta["elapsed_s"],
+            meta.get("history", []),
+        )
         return True
 
     def export(self, path: Path | None = None, metrics: dict | None = None) -> Path:
         """The model for use: weights (float16 where ``half_export``) and metadata, no optimiser."""
         path = path or self.run_dir / "model.safetensors"
         dtype = torch.float16 if self.half_export else torch.float32
-        tensors = {k: (v.to(dtype) if v.is_floating_point() and k.startswith("backbone.") else v)
-                   for k, v in self.model.state_dict().items()}
+        tensors = {
+            k: (v.to(dtype) if v.is_floating_point() and k.startswith("backbone.") else v)
+            for k, v in self.model.state_dict().items()
+        }
         meta = {**self.metadata(), "kind": "model", "metrics": metrics or {}, "weights_dtype": str(dtype)[6:]}
         return save_checkpoint(path, tensors, meta)
 
@@ -143,8 +191,9 @@ class Trainer:
 
     def batch(self, stage: int, step: int):
         s: Stage = self.recipe.stages[stage]
-        inputs, labels, r0 = self.generator.batch(self.recipe.batch_size, s.ranges, self.recipe.seed, stage, step,
-                                                  self.rank)
+        inputs, labels, _r0 = self.generator.batch(
+            self.recipe.batch_size, s.ranges, self.recipe.seed, stage, step, self.rank
+        )
         if s.closed_loop:
             inputs, labels = self._closed_loop(s, stage, step)
         if self.device.type == "cuda":
@@ -156,7 +205,8 @@ class Trainer:
 
         gen = torch.Generator(device=self.device).manual_seed(batch_seed(self.recipe.seed, stage, step, self.rank) ^ 1)
         r0 = s.ranges.r0_min_m + (s.ranges.r0_max_m - s.ranges.r0_min_m) * torch.rand(
-            self.recipe.batch_size, generator=gen, device=self.device)
+            self.recipe.batch_size, generator=gen, device=self.device
+        )
         phase, labels = self.generator.phases(r0, gen)
         first = self.generator.network_input(self.generator.frames_of_phase(phase, gen))
         self.model.eval()
@@ -166,8 +216,10 @@ class Trainer:
 
     def initialise_standardisation(self, samples: int = 2048) -> None:
         """Input mean/std and output scale from the full-range distribution (fixed for the whole run)."""
-        chunks = [self.generator.batch(256, SampleRange(), self.recipe.seed, stage=10_000, step=i)
-                  for i in range(max(1, samples // 256))]
+        chunks = [
+            self.generator.batch(256, SampleRange(), self.recipe.seed, stage=10_000, step=i)
+            for i in range(max(1, samples // 256))
+        ]
         self.model.set_standardisation(torch.cat([c[0] for c in chunks]), torch.cat([c[1] for c in chunks]))
 
     @torch.no_grad()
@@ -195,9 +247,11 @@ class Trainer:
             self.initialise_standardisation()
         total = sum(self.recipe.steps(i) for i in range(len(self.recipe.stages)))
         done = sum(self.recipe.steps(i) for i in range(self.stage)) + self.step
-        self.log(f"{'resuming' if resumed else 'starting'} {self.architecture} on {self.device} x{self.world}: "
-                 f"stage {self.stage + 1}/{len(self.recipe.stages)}, step {done}/{total}, "
-                 f"{self.samples_seen} samples seen")
+        self.log(
+            f"{'resuming' if resumed else 'starting'} {self.architecture} on {self.device} x{self.world}: "
+            f"stage {self.stage + 1}/{len(self.recipe.stages)}, step {done}/{total}, "
+            f"{self.samples_seen} samples seen"
+        )
         bar = _progress_bar(total, done) if progress and not self.rank else None
         writer = _tensorboard(self.run_dir) if not self.rank else None
         started, last_save, running, steps_run = time.perf_counter(), time.perf_counter(), [], 0
@@ -234,8 +288,10 @@ class Trainer:
                         last_save = time.perf_counter()
                 validation = self.validate()
                 self._record(s, float(np.mean(running or [float("nan")])) if running else loss, lr, writer, validation)
-                self.log(f"stage {s.name} done: validation per-mode error {validation['val_error_nm']:.1f} nm "
-                         f"(open loop {validation['val_open_loop_nm']:.1f} nm)")
+                self.log(
+                    f"stage {s.name} done: validation per-mode error {validation['val_error_nm']:.1f} nm "
+                    f"(open loop {validation['val_open_loop_nm']:.1f} nm)"
+                )
                 self.stage, self.step, running = self.stage + 1, 0, []
                 self.save_state()
             return self._stop(validation, bar, "recipe complete")
@@ -256,14 +312,30 @@ class Trainer:
     def _record(self, s: Stage, loss: float, lr: float, writer, validation: dict) -> None:
         if self.rank:
             return
-        row = {"stage": s.name, "stage_index": self.stage, "step": self.step, "samples_seen": self.samples_seen,
-               "elapsed_s": round(self.elapsed_s, 2), "loss": loss, "lr": lr, **validation}
+        row = {
+            "stage": s.name,
+            "stage_index": self.stage,
+            "step": self.step,
+            "samples_seen": self.samples_seen,
+            "elapsed_s": round(self.elapsed_s, 2),
+            "loss": loss,
+            "lr": lr,
+            **validation,
+        }
         if validation:
             self.history.append(row)
         path = self.run_dir / "log.csv"
-        fields = ["stage", "stage_index", "step", "samples_seen", "elapsed_s", "loss", "lr", "val_error_nm",
-                  "val_open_loop_nm"] + [f"val_error_nm_dr0_{a}_{b}" for a, b in (("7.5", "15"), ("15", "30"),
-                                                                                  ("30", "75"), ("75", "150.1"))]
+        fields = [
+            "stage",
+            "stage_index",
+            "step",
+            "samples_seen",
+            "elapsed_s",
+            "loss",
+            "lr",
+            "val_error_nm",
+            "val_open_loop_nm",
+        ] + [f"val_error_nm_dr0_{a}_{b}" for a, b in (("7.5", "15"), ("15", "30"), ("30", "75"), ("75", "150.1"))]
         new = not path.exists()
         with open(path, "a", newline="") as f:
             w = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")
@@ -297,8 +369,12 @@ def plot_losses(csv_path: Path, png_path: Path) -> None:
         if val:
             b.plot([int(r["samples_seen"]) for r in val], [float(r["val_error_nm"]) for r in val], "o-", label=stage)
     a.set(xlabel="samples seen", ylabel="training loss (MAE: rad, MSE: rad²)", yscale="log", title="training loss")
-    b.set(xlabel="samples seen", ylabel="per-mode error (nm, validation, noiseless)", yscale="log",
-          title="validation: D/r0 7.5–150")
+    b.set(
+        xlabel="samples seen",
+        ylabel="per-mode error (nm, validation, noiseless)",
+        yscale="log",
+        title="validation: D/r0 7.5–150",
+    )
     for ax in (a, b):
         ax.grid(True, which="both", alpha=0.3)
         ax.legend()
@@ -319,4 +395,3 @@ def _tensorboard(run_dir: Path):
     except ImportError:  # tensorboard is an optional extra; the CSV and PNG carry the same numbers
         return None
     return SummaryWriter(str(run_dir / "tensorboard"))
-

@@ -13,8 +13,8 @@ from pathlib import Path
 import numpy as np
 
 from benchctl.networks.checkpoint import CheckpointError, check_optics, read_metadata
+from benchctl.networks.optics_spec import OpticsSpec
 from benchctl.reconstructors import ReconstructorContext, ReconstructorError
-from benchctl.training.generator import OpticsSpec
 
 
 def packaged_model(preset: str, modulation_lambda_over_d: float) -> Path:
@@ -22,9 +22,11 @@ def packaged_model(preset: str, modulation_lambda_over_d: float) -> Path:
     name = f"{preset}-mod{modulation_lambda_over_d:g}-gcvit.safetensors"
     path = Path(str(resources.files("benchctl") / "models" / name))
     if not path.is_file():
-        raise ReconstructorError(f"no GCViT ships for the {preset} preset at modulation {modulation_lambda_over_d:g} "
-                                 f"λ/D; train one ('benchctl train --preset {preset} --modulation "
-                                 f"{modulation_lambda_over_d:g}') and pass it with --checkpoint")
+        raise ReconstructorError(
+            f"no GCViT ships for the {preset} preset at modulation {modulation_lambda_over_d:g} "
+            f"λ/D; train one ('benchctl train --preset {preset} --modulation "
+            f"{modulation_lambda_over_d:g}') and pass it with --checkpoint"
+        )
     return path
 
 
@@ -37,9 +39,12 @@ def bench_optics(context: ReconstructorContext) -> OpticsSpec:
         modulation = float(simulation.get("modulation_lambda_over_d", 0.0))
     else:
         modulation = float(simulation.modulation_lambda_over_d)
-    return OpticsSpec(preset=context.preset.name, modulation_lambda_over_d=modulation,
-                      wavelength_m=context.config.telescope.wavelength_m,
-                      grid_px=int(context.calibration.metadata.get("mode_grid_px", 128)))
+    return OpticsSpec(
+        preset=context.preset.name,
+        modulation_lambda_over_d=modulation,
+        wavelength_m=context.config.telescope.wavelength_m,
+        grid_px=int(context.calibration.metadata.get("mode_grid_px", 128)),
+    )
 
 
 class NetworkReconstructor:
@@ -63,10 +68,16 @@ def gcvit(context: ReconstructorContext) -> NetworkReconstructor:
     from benchctl.networks.inference import NetworkEstimator, load_network
 
     spec = bench_optics(context)
-    path = Path(context.checkpoint) if context.checkpoint else packaged_model(spec.preset, spec.modulation_lambda_over_d)
+    path = (
+        Path(context.checkpoint) if context.checkpoint else packaged_model(spec.preset, spec.modulation_lambda_over_d)
+    )
     try:
-        check_optics(path, read_metadata(path), spec.optics_hash(),
-                     f"{spec.preset}, modulation {spec.modulation_lambda_over_d:g} λ/D")
+        check_optics(
+            path,
+            read_metadata(path),
+            spec.optics_hash(),
+            f"{spec.preset}, modulation {spec.modulation_lambda_over_d:g} λ/D",
+        )
         net, meta = load_network(path)
     except CheckpointError as exc:
         raise ReconstructorError(str(exc)) from None

@@ -49,7 +49,9 @@ COMMANDS: list[Command] = [
     Command("replay", "benchctl.replay", "summary of a recorded session"),
     Command("dataset", "benchctl.dataset", "write the fixed, seeded held-out set of WFS frames and modal labels"),
     Command("train", "benchctl.train", "train the network estimator (GCViT) on the simulated optics, resumable"),
-    Command("evaluate", "benchctl.evaluate", "the paper's Table 1: networks and linear reconstructors on the held-out set"),
+    Command(
+        "evaluate", "benchctl.evaluate", "the paper's Table 1: networks and linear reconstructors on the held-out set"
+    ),
 ]
 
 

@@ -24,6 +24,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=[0.0, 3.0, 5.0, 12.0],
         help="modulations of the linear reconstructor (λ/D; default 0 3 5 12)",
     )
+    parser.add_argument(
+        "--snrs",
+        nargs="*",
+        default=["none", "7", "1.41", "0.7"],
+        metavar="SNR",
+        help="noise levels: 'none' (noiseless) or the paper's SNR (default none 7 1.41 0.7)",
+    )
     parser.add_argument("--samples", type=int, help="use only the first N samples")
     parser.add_argument("--out", type=Path, help="output folder (default benchctl-data/evaluation)")
     parser.add_argument("--json", action="store_true", help="print the table as one JSON object")
@@ -40,8 +47,12 @@ def run(args: argparse.Namespace) -> int:
     for item in args.model:
         name, sep, path = item.rpartition("=")
         models[name if sep else Path(path).stem] = Path(path)
+    try:
+        snrs = tuple(None if s.lower() == "none" else float(s) for s in args.snrs)
+    except ValueError:
+        raise ValueError(f"--snrs takes 'none' or numbers, got {' '.join(args.snrs)}") from None
     table = evaluate(
-        meta, frames, labels, r0, models, tuple(args.modulations), log=lambda line: print(line, file=sys.stderr)
+        meta, frames, labels, r0, models, tuple(args.modulations), snrs, log=lambda line: print(line, file=sys.stderr)
     )
     paths = write(table, args.out or Path.cwd() / "benchctl-data" / "evaluation")
     if args.json:

@@ -95,11 +95,11 @@ def test_generated_frames_match_the_twins_frames_for_the_same_phase(generator):
     # The twin's chain (8-bit SLM at 560 px, camera at 110 px sub-pupils, the loop's
     # resampling back to the model grid) and the generator's model of it (SLM pixels at 8 per
     # model px, the camera round trip as one sparse operator) must give the network the same
-    # input. 6 % of the input's rms is the tolerance: the twin's 560 px field and the
-    # generator's 320 px field differ at the rim; at D/r0 = 150 that is ~4 %.
+    # input: the loop's own Preprocessor.network_input against the generator's. 6 % of the
+    # input's rms is the tolerance: the twin's 560 px field and the generator's 320 px field
+    # differ at the rim; at D/r0 = 150 that is ~4 %.
     from benchctl.calibration_store import plan_from_config
     from benchctl.config import load_config, open_bench
-    from benchctl.optics.signals import network_frame
     from calib.procedure import calibrate, preprocessor_for
     from calib.slm_modes import SLMModes
 
@@ -114,7 +114,7 @@ def test_generated_frames_match_the_twins_frames_for_the_same_phase(generator):
             phase, _ = generator.phases(torch.tensor([1.5 / d_r0]), g)
             bench.slm.write(modes.to_slm(phase[0].numpy()))
             frame = bench.wfs_camera.grab(1.0)
-            twin = network_frame(pre.model_frame(frame.data), cal.reference_model)
+            twin = pre.network_input(frame.data)
             ours = generator.network_input(generator.frames_of_phase(phase, misregister=False))[0, 0, 8:-8, 8:-8]
             assert np.std(twin - ours.numpy()) / np.std(twin) < 0.06, d_r0
 

@@ -2,8 +2,9 @@
 
 ``NetworkEstimator.estimate(frame)``: frame (F, F) float32, the network input of one WFS frame
 (``optics.signals.network_frame``) → (n_modes,) float32 rad rms. Backends: ``eager``,
-``channels-last``, ``compile`` (torch.compile) — each checked against eager at load to 1e-4 of
-the output rms, so a backend that computes something else is never used.
+``channels-last``, ``compile`` (torch.compile) — each checked against eager at warm-up to 1e-4
+of the output rms, so a backend that computes something else is never used. torch runs one
+intra-op thread by default (``threads``).
 """
 
 from __future__ import annotations
@@ -43,9 +44,14 @@ def load_network(path: Path, device="cpu"):
 class NetworkEstimator:
     """Batch-1 estimation with a network; ``backend`` one of ``BACKENDS``."""
 
-    def __init__(self, net, metadata: dict, backend: str = "eager", device="cpu"):
+    def __init__(self, net, metadata: dict, backend: str = "eager", device="cpu", threads: int | None = 1):
         import torch
 
+        if threads:
+            # The loop is one thread and the recording writer has the other core: two intra-op
+            # threads there measured 150x slower at batch 1 (1.5 s against 10 ms), each
+            # parallel region waiting for a thread the scheduler has given away.
+            torch.set_num_threads(threads)
         if backend not in BACKENDS:
             raise ValueError(f"unknown inference backend {backend!r}; choose one of {', '.join(BACKENDS)}")
         self.metadata, self.backend, self.device = metadata, backend, torch.device(device)

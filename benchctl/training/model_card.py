@@ -1,0 +1,64 @@
+"""The model card of a shipped network, written from its checkpoint and its evaluation JSON
+(no figure typed by hand): what it is, the exact training command, wall time, machine,
+samples seen, and its measured Table 1.
+
+    python -m benchctl.training.model_card MODEL.safetensors EVALUATION.json --command "..." > CARD.md
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from benchctl.networks.checkpoint import read_metadata
+from benchctl.training.evaluation import markdown
+
+
+def model_card(model: Path, evaluation: dict, command: str, machine: str) -> str:
+    meta = read_metadata(model)
+    optics = meta["optics"]
+    lines = [
+        f"# {model.name}",
+        "",
+        f"{meta['architecture']} estimator of the {optics['preset']} preset's non-modulated PyWFS"
+        if not optics["modulation_lambda_over_d"]
+        else f"{meta['architecture']} estimator at modulation {optics['modulation_lambda_over_d']:g} λ/D",
+        f"({meta['config']['n_outputs']} Noll modes j = 2…{meta['config']['n_outputs'] + 1}, rad rms at "
+        f"{optics['wavelength_m'] * 1e9:.0f} nm; input: the normalised {meta['input']['frame_px']} px frame "
+        f"zero-padded to {meta['input']['input_px']} px). Optics hash `{meta['optics_hash']}`; weights "
+        f"{meta.get('weights_dtype', 'float32')}.",
+        "",
+        "## Training",
+        "",
+        f"- command: `{command}`",
+        f"- machine: {machine}",
+        f"- wall time in training steps: {meta['elapsed_s'] / 3600:.2f} h; samples seen: {meta['samples_seen']}",
+        f"- stages run: {', '.join(meta.get('stages_run') or []) or 'none complete'}",
+        "- stages (loss, peak lr, samples, r0 range m, SNR):",
+    ]
+    for s in meta["recipe"]["stages"]:
+        r = s["ranges"]
+        snr = f"{r['snr_min']:g}-{r['snr_max']:g}" if r["snr_min"] is not None else "noiseless"
+        lines.append(
+            f"  - {s['name']}: {s['loss']}, {s['lr']:g}, {s['samples']}, {r['r0_min_m']:g}-{r['r0_max_m']:g}, {snr}"
+            + (", on residuals after its own correction" if s["closed_loop"] else "")
+        )
+    lines += ["", "## Evaluation (`benchctl evaluate`, held-out set)", "", markdown(evaluation)]
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description="write a model card from a checkpoint and its evaluation")
+    parser.add_argument("model", type=Path)
+    parser.add_argument("evaluation", type=Path)
+    parser.add_argument("--command", required=True)
+    parser.add_argument("--machine", required=True)
+    args = parser.parse_args(argv)
+    sys.stdout.write(model_card(args.model, json.loads(args.evaluation.read_text()), args.command, args.machine))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

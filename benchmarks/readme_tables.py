@@ -258,6 +258,76 @@ def pupil_rim_remedies(results: Results) -> str:
     )
 
 
+@table("gcvit_table1")
+def gcvit_table1(results: Results) -> str:
+    """The paper's Table 1 on our held-out set (noiseless and SNR 1.41), from ``benchctl evaluate``."""
+    from benchctl.training.evaluation import markdown
+
+    table = results["gcvit_evaluation"]["results"]
+    shown = {**table, "snrs": [s for s in table["snrs"] if s in ("noiseless", "SNR 1.41")]}
+    return markdown(shown).strip() + "\n\n" + source(results, "gcvit_evaluation")
+
+
+@table("gcvit_closed_loop")
+def gcvit_closed_loop(results: Results) -> str:
+    rows = []
+    for r in results["gcvit_closed_loop"]["results"]:
+        if r["part"] == "rate":
+            continue
+        rows.append(
+            [
+                r["part"],
+                f"{r['d_over_r0']:g}",
+                "—" if r["snr"] is None else f"{r['snr']:g}",
+                r["label"],
+                r["state"],
+                "—" if r["strehl_mean"] is None else strehl(r["strehl_mean"]),
+                "—" if r["residual_nm_mean"] is None else f"{r['residual_nm_mean']:.0f}",
+                "—" if r["residual_nm_last50"] is None else f"{r['residual_nm_last50']:.0f}",
+                "—" if r["fitting_nm"] is None else f"{r['fitting_nm']:.0f}",
+            ]
+        )
+    headers = ["case", "D/r0", "SNR", "estimator", "end", "SR closed", "residual nm", "last 50 frames nm", "fitting nm"]
+    frames = results["gcvit_closed_loop"]["settings"]["frames"]
+    note = f"{frames} frames a run, gain 0.5, full-pupil residual (nm rms) over the closed frames."
+    return markdown_table(headers, rows) + "\n\n" + note + " " + source(results, "gcvit_closed_loop")
+
+
+@table("gcvit_rate")
+def gcvit_rate(results: Results) -> str:
+    rows = [r for r in results["gcvit_closed_loop"]["results"] if r["part"] == "rate"]
+    by = {name: [r["loop_rate_hz"] for r in rows if r["label"] == name] for name in ("gcvit", "linear")}
+    ratio = statistics.median(g / lin for g, lin in zip(by["gcvit"], by["linear"], strict=True))
+    body = markdown_table(
+        ["reconstructor", "frames/s with recording (each run)", "median"],
+        [
+            [name, ", ".join(f"{v:.0f}" for v in values), f"{statistics.median(values):.0f}"]
+            for name, values in by.items()
+        ],
+    )
+    return body + f"\n\nGCViT / linear, median of the pairs: {ratio:.2f}. " + source(results, "gcvit_closed_loop")
+
+
+@table("inference")
+def inference(results: Results) -> str:
+    rows = [
+        [
+            r["preset"],
+            r["network"],
+            f"{r['parameters_m']:.2f} M",
+            r["backend"],
+            str(r["threads"]),
+            sig(r["latency_ms"]),
+            f"{r['speedup_vs_eager']:.2f}×",
+            f"{r['throughput_per_s']:.0f}",
+            f"{r['agrees']:.0e}",
+        ]
+        for r in results["inference"]["results"]
+    ]
+    headers = ["preset", "network", "params", "backend", "threads", "batch-1 ms", "vs eager", "batch-64 /s", "rms diff"]
+    return markdown_table(headers, rows) + "\n\n" + source(results, "inference")
+
+
 # -- the README ---------------------------------------------------------------------------------
 def load_results(directory: Path = RESULTS_DIR) -> dict[str, dict[str, Any]]:
     return {path.stem: json.loads(path.read_text()) for path in sorted(directory.glob("*.json"))}

@@ -1,0 +1,102 @@
+"""The shipped GCViT as the sim bench's reconstructor: loaded through its entry point, refused
+on other optics, closing the non-modulated loop, and re-estimating a recording in replay."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from benchctl.config import load_config
+from benchctl.gcvit_reconstructor import packaged_model
+from benchctl.optics.presets import get_preset
+from benchctl.reconstructors import ReconstructorContext, ReconstructorError, make_reconstructor
+
+
+@pytest.fixture(scope="module")
+def calibrated(tmp_path_factory) -> Path:
+    from benchctl.calibrate import calibrate_bench
+
+    folder = tmp_path_factory.mktemp("bench")
+    calibrate_bench(
+        load_config(None), out=folder / "benchctl-data" / "calibrations" / "sim.npz", plots=False, log=lambda *a: None
+    )
+    return folder
+
+
+def _context(config_name: str, calibrated: Path) -> ReconstructorContext:
+    from calib.calibration_file import load_calibration
+
+    loaded = load_config(config_name)
+    cal = load_calibration(calibrated / "benchctl-data" / "calibrations" / "sim.npz")
+    return ReconstructorContext(
+        calibration=cal,
+        checkpoint=None,
+        preset=get_preset(loaded.config.preset),
+        simulated=True,
+        truth=None,
+        config=loaded.config,
+    )
+
+
+def _benchctl(*args: str, cwd: Path) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "benchctl", *args],
+        cwd=cwd,
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+    )
+
+
+def test_the_sim_bench_runs_the_shipped_gcvit(calibrated):
+    assert load_config(None).config.loop.reconstructor.name == "gcvit"
+    path = packaged_model("compact", 0.0)
+    assert path.stat().st_size <= 25 * 2**20
+    rec = make_reconstructor("gcvit", _context(None, calibrated))
+    assert rec.input_kind == "model_frame" and rec.n_modes == 209
+
+
+def test_a_modulated_bench_refuses_the_non_modulated_model(calibrated):
+    context = _context("sim-modulated", calibrated)
+    context = ReconstructorContext(**{**context.__dict__, "checkpoint": packaged_model("compact", 0.0)})
+    with pytest.raises(ReconstructorError, match=r"modulation_lambda_over_d 0.*modulation 3 λ/D"):
+        make_reconstructor("gcvit", context)
+
+
+def test_gcvit_corrects_frozen_turbulence_and_replay_reestimates(calibrated):
+    # D/r0 = 7.5 (r0 = 20 cm) frozen, closed at frame 5: the linear non-modulated reconstructor
+    # does not correct this (README); the network must bring the residual well below the
+    # open-loop level within 60 frames. The issue's full criteria (D/r0 = 25 within 30 % of
+    # the fitting residual after 1000 frames) are measured by benchmarks/gcvit_closed_loop.py.
+    done = _benchctl(
+        "close-loop",
+        "--r0",
+        "20cm",
+        "--wind",
+        "0",
+        "--frames",
+        "60",
+        "--close-at",
+        "5",
+        "--json",
+        "--out",
+        "frozen.mcap",
+        cwd=calibrated,
+    )
+    assert done.returncode == 0, done.stderr
+    summary = json.loads(done.stdout)
+    assert summary["reconstructor"] == "gcvit" and summary["state"] == "completed"
+    assert summary["residual_rms_nm_mean_closed"] < 0.5 * summary["open_loop_residual_nm"]
+    replay = _benchctl("replay", "frozen.mcap", "--reconstructor", "gcvit", "--json", cwd=calibrated)
+    assert replay.returncode == 0, replay.stderr
+    reestimation = json.loads(replay.stdout)["reestimation"]
+    # The same network on the same recorded frames: the estimates it gives offline are the ones
+    # the loop applied (float32 arithmetic in the same order).
+    assert reestimation["frames"] >= 59
+    assert reestimation["difference_nm_mean"] < 0.01

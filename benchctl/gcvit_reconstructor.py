@@ -7,6 +7,7 @@ modal basis) is refused with one line naming the difference.
 
 from __future__ import annotations
 
+import warnings
 from importlib import resources
 from pathlib import Path
 
@@ -48,24 +49,51 @@ def bench_optics(context: ReconstructorContext) -> OpticsSpec:
 
 
 class NetworkReconstructor:
-    """``estimate(frame)``: network input (F, F) → (n_modes,) float32 rad rms."""
+    """``estimate(frame)``: network input (F, F) → (n_modes,) float32 rad rms, on the fastest
+    inference backend installed that agrees with eager (checked in ``warm_up``)."""
 
     input_kind = "model_frame"
 
-    def __init__(self, estimator, name: str, checkpoint: Path):
-        self.name, self.checkpoint, self._estimator = name, checkpoint, estimator
-        self.n_modes = estimator.n_modes
+    def __init__(self, net, metadata: dict, name: str, checkpoint: Path):
+        from benchctl.networks.inference import NetworkEstimator, best_backend
+
+        self.name, self.checkpoint, self._net, self._metadata = name, checkpoint, net, metadata
+        self.n_modes = int(metadata["config"]["n_outputs"])
+        backend = best_backend()
+        try:
+            self._estimator = NetworkEstimator(net, metadata, backend=backend)
+        except Exception as exc:  # an exporter or runtime that cannot take this network: eager always can
+            self._fall_back(backend, exc)
+
+    def _fall_back(self, backend: str, why: Exception) -> None:
+        from benchctl.networks.inference import NetworkEstimator
+
+        warnings.warn(
+            f"inference backend {backend!r} unusable ({str(why).splitlines()[0][:120]}); running the "
+            "network in eager torch",
+            RuntimeWarning,
+            stacklevel=3,
+        )
+        self._estimator = NetworkEstimator(self._net, self._metadata, backend="eager")
+
+    @property
+    def backend(self) -> str:
+        return self._estimator.backend
 
     def estimate(self, x: np.ndarray) -> np.ndarray:
         return self._estimator.estimate(x)
 
     def warm_up(self) -> None:
-        self._estimator.warm_up()
+        try:
+            self._estimator.warm_up()
+        except RuntimeError as exc:
+            self._fall_back(self._estimator.backend, exc)
+            self._estimator.warm_up()
 
 
 def gcvit(context: ReconstructorContext) -> NetworkReconstructor:
     """Factory of the ``benchctl.reconstructors`` entry point ``gcvit``."""
-    from benchctl.networks.inference import NetworkEstimator, load_network
+    from benchctl.networks.inference import load_network
 
     spec = bench_optics(context)
     path = (
@@ -81,4 +109,4 @@ def gcvit(context: ReconstructorContext) -> NetworkReconstructor:
         net, meta = load_network(path)
     except CheckpointError as exc:
         raise ReconstructorError(str(exc)) from None
-    return NetworkReconstructor(NetworkEstimator(net, meta, backend="eager"), "gcvit", path)
+    return NetworkReconstructor(net, meta, "gcvit", path)

@@ -107,7 +107,7 @@ def test_batch1_estimator_agrees_with_the_batched_network(tmp_path):
     x = torch.nn.functional.pad(torch.from_numpy(frame), (8, 8, 8, 8))[None, None]
     with torch.no_grad():
         want = net.eval()(x)[0].numpy()
-    for backend in ("eager", "channels-last"):
+    for backend in ("eager", "channels-last", "onnxruntime"):
         est = NetworkEstimator(load_network(path)[0], meta, backend=backend)
         est.warm_up()
         np.testing.assert_allclose(est.estimate(frame), want, rtol=1e-4, atol=1e-6 * np.abs(want).max())

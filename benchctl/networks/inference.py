@@ -2,9 +2,11 @@
 
 ``NetworkEstimator.estimate(frame)``: frame (F, F) float32, the network input of one WFS frame
 (``optics.signals.network_frame``) → (n_modes,) float32 rad rms. Backends: ``eager``,
-``channels-last``, ``compile`` (torch.compile) — each checked against eager at warm-up to 1e-4
-of the output rms, so a backend that computes something else is never used. torch runs one
-intra-op thread by default (``threads``).
+``channels-last``, ``compile`` (torch.compile), ``onnxruntime`` (the network exported with
+torch.onnx and run by ONNX Runtime's CPU provider: ``benchmarks/inference.py`` measures it the
+fastest at batch 1 on a CPU) — each checked against eager at warm-up to 1e-4 of the output
+rms, so a backend that computes something else is never used. One intra-op thread by
+default (``threads``).
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ import numpy as np
 
 from benchctl.networks.checkpoint import CheckpointError, load_checkpoint
 
-BACKENDS = ("eager", "channels-last", "compile")
+BACKENDS = ("eager", "channels-last", "compile", "onnxruntime")
 AGREEMENT = 1e-4  # of the output rms
 
 
@@ -47,6 +49,7 @@ class NetworkEstimator:
     def __init__(self, net, metadata: dict, backend: str = "eager", device="cpu", threads: int | None = 1):
         import torch
 
+        self._threads = threads or 1
         if threads:
             # The loop is one thread and the recording writer has the other core: two intra-op
             # threads there measured 150x slower at batch 1 (1.5 s against 10 ms), each
@@ -71,6 +74,8 @@ class NetworkEstimator:
             return net.to(memory_format=torch.channels_last)
         if backend == "compile":
             return torch.compile(net, dynamic=False)
+        if backend == "onnxruntime":
+            return _onnx_runner(net, self._input, self._threads)
         return net
 
     def estimate(self, frame: np.ndarray) -> np.ndarray:
@@ -79,7 +84,8 @@ class NetworkEstimator:
         f, pad = self._frame_px, self._pad
         with torch.inference_mode():
             self._input[0, 0, pad : pad + f, pad : pad + f].copy_(torch.from_numpy(np.asarray(frame, np.float32)))
-            return self._net(self._input)[0].float().cpu().numpy()
+            out = self._net(self._input)
+        return np.asarray(out[0], np.float32) if isinstance(out, np.ndarray) else out[0].float().cpu().numpy()
 
     def warm_up(self) -> None:
         """Run once (torch.compile compiles here, not at frame 0) and check the backend against eager."""
@@ -101,3 +107,32 @@ class NetworkEstimator:
                     f"inference backend {self.backend!r} disagrees with eager by {err:.1e} of the "
                     f"output rms (limit {AGREEMENT:g}); use --inference-backend eager"
                 )
+
+
+def best_backend() -> str:
+    """``onnxruntime`` where it and ``onnx`` are installed (the ``onnx`` extra), else ``eager``."""
+    import importlib.util
+
+    return "onnxruntime" if importlib.util.find_spec("onnxruntime") and importlib.util.find_spec("onnx") else "eager"
+
+
+def _onnx_runner(net, example, threads: int):
+    """A callable (1, 1, P, P) tensor → (1, n) numpy running ``net`` exported to ONNX."""
+    import tempfile
+    import warnings
+    from pathlib import Path
+
+    import onnxruntime as ort
+    import torch
+
+    with tempfile.TemporaryDirectory() as folder:
+        path = Path(folder) / "net.onnx"
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # the exporter's notes on tracing a fixed-shape network
+            torch.onnx.export(
+                net, (example.contiguous(),), str(path), input_names=["x"], output_names=["y"], dynamo=False
+            )
+        options = ort.SessionOptions()
+        options.intra_op_num_threads, options.inter_op_num_threads = threads, 1
+        session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+    return lambda x: session.run(None, {"x": x.numpy()})[0]

@@ -9,8 +9,8 @@ frozen screen at D/r0 = 75, gain 0.5, closed at frame 20; residual (nm, inner pu
 frame beside the fitting residual. ``sequences``: the paper's two layers (5 and 10 m/s at
 250 Hz), gain 0.5, closed at frame 100: GCViT non-modulated against linear at 0/3/5/12 λ/D and
 the truth reconstructor, mean SR and residual over the closed frames. ``rate``: frames/s of
-the plain compact loop with recording, GCViT and linear non-modulated, alternating in pairs in
-one run. Any CNN checkpoint given with ``--cnn FILE`` joins the frozen comparison (the paper's
+the compact loop with recording (D/r0 = 10, frozen), GCViT and linear non-modulated,
+alternating in pairs in one run. Any CNN checkpoint given with ``--cnn FILE`` joins the frozen comparison (the paper's
 "CNNs err at the pupil border"). JSON: benchmarks/results/gcvit_closed_loop.json; PNG beside it.
 """
 
@@ -136,7 +136,9 @@ def rate(folder: Path, frames: int, pairs: int) -> list[dict]:
     rows = []
     for i in range(pairs):
         for name in ("gcvit", "linear") if i % 2 == 0 else ("linear", "gcvit"):
-            row = run_case(folder, 3.0, name, frames, 0, record=True)
+            # D/r0 = 10, frozen, inside the network's training range (7.5-150): the rate does not
+            # depend on the correction, but a run the safety opens would stop early.
+            row = run_case(folder, 10.0, name, frames, 0, wind=[0.0], record=True)
             row["label"], row["pair"] = name, i
             rows.append(row)
             print(f"  rate pair {i} {name}: {row['loop_rate_hz']:.1f} frames/s", flush=True)

@@ -70,33 +70,40 @@ def test_a_modulated_bench_refuses_the_non_modulated_model(calibrated):
 
 
 def test_gcvit_corrects_frozen_turbulence_and_replay_reestimates(calibrated):
-    # D/r0 = 7.5 (r0 = 20 cm) frozen, closed at frame 5: the linear non-modulated reconstructor
-    # does not correct this (README); the network must bring the residual well below the
-    # open-loop level within 60 frames. The full criteria (D/r0 = 25 within 30 % of
-    # the fitting residual after 1000 frames) are measured by benchmarks/gcvit_closed_loop.py.
-    done = _benchctl(
-        "close-loop",
-        "--r0",
-        "20cm",
-        "--wind",
-        "0",
-        "--frames",
-        "60",
-        "--close-at",
-        "5",
-        "--json",
-        "--out",
-        "frozen.mcap",
-        cwd=calibrated,
-    )
-    assert done.returncode == 0, done.stderr
-    summary = json.loads(done.stdout)
-    assert summary["reconstructor"] == "gcvit" and summary["state"] == "completed"
-    assert summary["residual_rms_nm_mean_closed"] < 0.5 * summary["open_loop_residual_nm"]
-    replay = _benchctl("replay", "frozen.mcap", "--reconstructor", "gcvit", "--json", cwd=calibrated)
+    # D/r0 = 25 (r0 = 6 cm) frozen, closed at frame 5, the default non-modulated twin. Side by
+    # side on the same bench: the network must take the full-pupil residual well below the
+    # open-loop level and below the linear non-modulated reconstructor's (which the paper and
+    # this project find cannot hold this loop). The full criteria (within 30 % of the
+    # fitting residual after 1000 frames) are measured by benchmarks/gcvit_closed_loop.py.
+    runs = {}
+    for name in ("gcvit", "linear"):
+        done = _benchctl(
+            "close-loop",
+            "--r0",
+            "6cm",
+            "--wind",
+            "0",
+            "--frames",
+            "60",
+            "--close-at",
+            "5",
+            "--json",
+            "--reconstructor",
+            name,
+            "--out",
+            f"{name}.mcap",
+            cwd=calibrated,
+        )
+        assert done.returncode == 0, done.stderr
+        runs[name] = json.loads(done.stdout)
+    gcvit, linear = runs["gcvit"], runs["linear"]
+    assert gcvit["reconstructor"] == "gcvit" and gcvit["state"] == "completed"
+    assert gcvit["residual_rms_nm_mean_closed"] < 0.5 * gcvit["open_loop_residual_nm"]
+    assert gcvit["residual_rms_nm_mean_closed"] < 0.8 * linear["residual_rms_nm_mean_closed"]
+    replay = _benchctl("replay", "gcvit.mcap", "--reconstructor", "gcvit", "--json", cwd=calibrated)
     assert replay.returncode == 0, replay.stderr
     reestimation = json.loads(replay.stdout)["reestimation"]
     # The same network on the same recorded frames: the estimates it gives offline are the ones
-    # the loop applied (float32 arithmetic in the same order).
+    # the loop applied.
     assert reestimation["frames"] >= 59
     assert reestimation["difference_nm_mean"] < 0.01

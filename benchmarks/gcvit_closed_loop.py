@@ -196,7 +196,8 @@ def main(argv=None) -> int:
                 "sequences": lambda: sequences(folder, args.frames, args.d_over_r0, args.snr),
                 "rate": lambda: rate(folder, args.frames, args.pairs),
             }[part]()
-            rows += [{**r, "part": part} for r in new]
+            command = " ".join([Path(sys.argv[0]).name, *sys.argv[1:]])
+            rows += [{**r, "part": part, "command": command} for r in new]
     columns = [
         ("part", "part"),
         ("d_over_r0", "D/r0"),

@@ -288,9 +288,14 @@ def gcvit_closed_loop(results: Results) -> str:
             ]
         )
     headers = ["case", "D/r0", "SNR", "estimator", "end", "SR closed", "residual nm", "last 50 frames nm", "fitting nm"]
-    frames = results["gcvit_closed_loop"]["settings"]["frames"]
-    note = f"{frames} frames a run, gain 0.5, full-pupil residual (nm rms) over the closed frames."
-    return markdown_table(headers, rows) + "\n\n" + note + " " + source(results, "gcvit_closed_loop")
+    runs = results["gcvit_closed_loop"]["results"]
+    commands = ", ".join(f"`{c}`" for c in dict.fromkeys(r["command"] for r in runs if r["part"] != "rate"))
+    note = (
+        "Gain 0.5, full-pupil residual (nm rms) over the closed frames; frozen: closed at frame 20, "
+        f"sequences: the paper's wind, closed at frame 100. Source: `benchmarks/results/gcvit_closed_loop.json` "
+        f"({commands})."
+    )
+    return markdown_table(headers, rows) + "\n\n" + note
 
 
 @table("gcvit_rate")

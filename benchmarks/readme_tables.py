@@ -334,6 +334,28 @@ def inference(results: Results) -> str:
 
 
 # -- the README ---------------------------------------------------------------------------------
+@table("turbulence")
+def turbulence(results: Results) -> str:
+    r = results["turbulence"]["results"]
+    timing = markdown_table(
+        ["code", "wind", "CPU ms/frame", "wall ms/frame"],
+        [
+            [t["code"], t["wind"], fixed(t["cpu_ms_per_frame"], 2), fixed(t["wall_ms_per_frame"], 2)]
+            for t in r["timings"]
+        ],
+    )
+    memory = markdown_table(
+        ["frames", "traced peak MiB", "screen buffers MiB"],
+        [[f"{m['frames']:,}", fixed(m["traced_peak_mib"], 2), fixed(m["screen_buffers_mib"], 2)] for m in r["memory"]],
+    )
+    load = results["turbulence"]["machine"]["load_average_1_5_15_min"]
+    note = (
+        "128 px screens onto the 128 px command grid, frames in order past the first 1100; CPU time beside wall "
+        f"time, the machine shared (load average {load[0]:g} on 2 cores during the run)."
+    )
+    return timing + "\n\n" + memory + "\n\n" + note + " " + source(results, "turbulence")
+
+
 def load_results(directory: Path = RESULTS_DIR) -> dict[str, dict[str, Any]]:
     return {path.stem: json.loads(path.read_text()) for path in sorted(directory.glob("*.json"))}
 
@@ -346,6 +368,59 @@ def _generate(name: str, results: Results, indent: str) -> list[str]:
     except KeyError as exc:
         raise TableError(f"table {name!r}: {exc} missing from benchmarks/results") from exc
     return [f"{indent}{line}".rstrip() + "\n" for line in body.split("\n")]
+
+
+@table("soak")
+def soak(results: Results) -> str:
+    data = results["soak"]["results"]
+    totals, settings = data["totals"], results["soak"]["settings"]
+    kinds = sorted(set(totals["faults_injected"]) | set(totals["faults_reported"]))
+    faults = markdown_table(
+        ["fault", "injected", "reported"],
+        [[k, str(totals["faults_injected"].get(k, 0)), str(totals["faults_reported"].get(k, 0))] for k in kinds],
+    )
+    rates = [w["rate_hz"] for w in data["windows"] if w["rate_hz"]]
+    p99 = [w["latency_ms_p99"] for w in data["windows"]]
+    growth = data["memory_growth_mib"]
+    loop_rss = [m["loop_rss_mib"] for m in data["memory"] if m["loop_rss_mib"]]
+    writer_rss = [m["writer_rss_mib"] for m in data["memory"] if m["writer_rss_mib"]]
+    lines = [
+        f"{totals['frames_produced']} frames in {totals['sessions']} sessions "
+        f"({totals['sessions_ended_by_slm_fault']} ended by an SLM write error or disconnect, each followed by a "
+        f"fresh session: the reconnect); {totals['telemetry_recorded']} frames recorded, "
+        f"{totals['wfs_images_recorded']} WFS images recorded of {totals['wfs_images_expected']} expected "
+        f"(frames less timed-out and stuck ones), {totals['recorder_dropped_messages']} messages dropped by the "
+        f"recorder.",
+        "",
+        faults,
+        "",
+        f"Loop rate per {settings['window']} frames {min(rates):.0f}–{max(rates):.0f} frames/s (median "
+        f"{statistics.median(rates):.0f}), latency p99 {min(p99):.1f}–{max(p99):.1f} ms; resident memory "
+        f"of the loop process {min(loop_rss):.0f}–{max(loop_rss):.0f} MiB (growth from the second to the last "
+        f"quarter {growth['loop']:+.1f} MiB), of the recording writer {min(writer_rss):.0f}–{max(writer_rss):.0f} "
+        f"MiB ({growth['writer']:+.1f} MiB). " + source(results, "soak"),
+    ]
+    return "\n".join(lines)
+
+
+@table("crash")
+def crash(results: Results) -> str:
+    rows = []
+    for way in ("SIGKILL", "SIGTERM", "SIGHUP", "SIGINT"):
+        runs = [r for r in results["crash"]["results"] if r["way"] == way]
+        rows.append(
+            [
+                way,
+                str(len(runs)),
+                ", ".join(str(r["frames_finished"]) for r in runs),
+                ", ".join(str(r["lost"]) for r in runs),
+                "yes" if all(r["finalised"] for r in runs) else "no (cut short)",
+                ", ".join(sorted({str(r["end_state"]) for r in runs})),
+                ", ".join(sorted({str(r["exit_status"]) for r in runs})),
+            ]
+        )
+    headers = ["ended by", "runs", "frames run", "frames lost", "finalised", "end state", "exit status"]
+    return markdown_table(headers, rows) + "\n\n" + source(results, "crash")
 
 
 def render(readme: str, results: Results) -> str:

@@ -16,6 +16,7 @@ from benchctl.optics.presets import Preset
 from benchctl.optics.pywfs import PyramidWFS
 from calib.calibration_file import Calibration
 from calib.frames import Switchable, average_frames, measure_dark, measure_reference
+from calib.im_check import check_interaction_matrix, model_interaction_matrix
 from calib.interaction import Progress, push_pull, reconstructor
 from calib.preprocess import Preprocessor
 from calib.registration import CameraToModel, Registration, register_pupils
@@ -128,6 +129,11 @@ def calibrate(
         if bar is not None:
             bar.close()
     rec = reconstructor(im, plan.method, plan.rcond, plan.tikhonov_alpha)
+    im_check = check_interaction_matrix(
+        im, model_interaction_matrix(model_sensor(plan), modes, valid, plan.amplitude_rad), modes.basis
+    )
+    for line in im_check.summary():
+        log(line)
     elapsed = time.perf_counter() - started
     from benchctl import __version__
 
@@ -152,6 +158,7 @@ def calibrate(
         "template_modulation_lambda_over_d": plan.template_modulation_lambda_over_d,
         "dark": dark is not None,
         "duration_s": elapsed,
+        "im_check": im_check.to_dict(),
         "plan": {k: v for k, v in asdict(plan).items() if k != "preset"},
     }
     return Calibration(

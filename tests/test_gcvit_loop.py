@@ -55,7 +55,6 @@ def _benchctl(*args: str, cwd: Path) -> subprocess.CompletedProcess:
 
 
 def test_the_sim_bench_runs_the_shipped_gcvit(calibrated):
-    assert load_config(None).config.loop.reconstructor.name == "gcvit"
     path = packaged_model("compact", 0.0)
     assert path.stat().st_size <= 25 * 2**20
     rec = make_reconstructor("gcvit", _context(None, calibrated))

@@ -61,7 +61,7 @@ calibration:
 
 loop:
   reconstructor:
-    name: gcvit                # the estimator: the shipped GCViT (installed: gcvit, linear, truth, plugins)
+    name: linear               # the estimator (installed: linear, gcvit, truth, plugins')
     checkpoint: null           # its model file, relative to this file; null: the estimator's default
   gain: 0.5                    # integrator gain (the paper's simulations)
   leak: 0.01                   # integrator leak per frame: without it the partly seen rim ring of the

@@ -21,6 +21,7 @@ from benchctl.loop.stop import StopSignals
 from benchctl.loop.truth import ModelGridTruth, WavefrontTruth
 from benchctl.optics.noise import flux_scale_for_snr
 from benchctl.optics.psf import peak_strehl
+from benchctl.progress import Progress
 from benchctl.reconstructors import ReconstructorContext, make_reconstructor
 from benchctl.turbulence import TurbulenceSequence, TurbulenceSpec
 from calib.calibration_file import CalibrationError, check_compatible, check_registration, load_calibration
@@ -51,8 +52,11 @@ class LoopRequest:
     out: Path | None = None
     seed: int | None = None
     record: bool = True
-    compression: str = "zstd"
+    compression: str | None = None  # None: the config's recording.compression
     force: bool = False  # replace an existing ``out``
+    record_images: bool | None = None  # None: the config's recording.images
+    record_every: dict[str, int] | None = None  # topic -> every N frames, over the config's recording.every_frames
+    live: tuple[str, int] | None = None  # (host, port): serve the recorded topics to Foxglove (sessions.live)
 
 
 @dataclass
@@ -243,15 +247,14 @@ def _run_session(request: LoopRequest, log, progress: bool, on_frame, stop: Stop
                     config=cfg,
                 ),
             )
-            bar = _progress(frames) if progress else None
+            bar = Progress(frames, "close-loop") if progress else None
 
             def each_frame(k, telemetry):
                 if on_frame is not None:
                     on_frame(k, telemetry)
                 if bar is not None:
-                    bar.update(1)
-                    if k % 25 == 0 and telemetry["strehl"] is not None:
-                        bar.set_postfix(state=telemetry["state"], SR=f"{telemetry['strehl']:.3f}", refresh=False)
+                    shown = k % 25 == 0 and telemetry["strehl"] is not None
+                    bar.update(1, **({"state": telemetry["state"], "SR": telemetry["strehl"]} if shown else {}))
 
             # From here a stop signal ends the run at a frame boundary, and the recording, once
             # open, is always finalised with the run's end state.
@@ -260,6 +263,11 @@ def _run_session(request: LoopRequest, log, progress: bool, on_frame, stop: Stop
                 if request.record:
                     metadata = _metadata(loaded, cal, request, settings, spec, plan, rec_name)
                     recording = _Recording.open(request, loaded, rec_name, metadata)
+                    if request.live is not None:
+                        log(
+                            f"live view: ws://{request.live[0]}:{recording.writer.live_port} (Foxglove: Open "
+                            "connection → Foxglove WebSocket; layout: sessions/foxglove_layout.json)"
+                        )
                     _attach(recording.writer, cal_path, psf_reference)
                 executor = LoopExecutor(
                     bench,
@@ -274,6 +282,7 @@ def _run_session(request: LoopRequest, log, progress: bool, on_frame, stop: Stop
                     wavelength_m=cfg.telescope.wavelength_m,
                     on_frame=each_frame,
                     stop=stop,
+                    record_plan=cfg.recording.plan(request.record_images, request.record_every),
                 )
                 # One BLAS thread for the loop: its matrices are small, and on a 2-core machine an
                 # idle OpenBLAS worker spins on the core the recording process needs, which multiplies
@@ -322,6 +331,7 @@ class _Recording:
     def open(cls, request: LoopRequest, loaded, reconstructor: str, metadata: dict) -> _Recording:
         from sessions.writer import SessionFileExists, SessionWriter
 
+        compression = request.compression or loaded.config.recording.compression
         if request.out is not None:
             # Checked before the set-up; written beside it when it is to be replaced.
             replace = request.force and request.out.exists()
@@ -331,7 +341,7 @@ class _Recording:
                 else request.out
             )
             request.out.parent.mkdir(parents=True, exist_ok=True)
-            writer = SessionWriter(tmp, metadata, compression=request.compression)
+            writer = SessionWriter(tmp, metadata, compression=compression, live=request.live)
             writer.open()
             return cls(writer, request.out, tmp, replace)
         # The default name: the UTC second, then -2, -3 ... where a concurrent run took it.
@@ -340,7 +350,7 @@ class _Recording:
         stem = f"{datetime.now(timezone.utc):%Y%m%dT%H%M%SZ}-r0-{request.r0_550_m * 100:g}cm-{reconstructor}"
         for attempt in range(1, 1000):
             path = folder / (f"{stem}.mcap" if attempt == 1 else f"{stem}-{attempt}.mcap")
-            writer = SessionWriter(path, metadata, compression=request.compression)
+            writer = SessionWriter(path, metadata, compression=compression, live=request.live)
             try:
                 writer.open()
             except SessionFileExists:
@@ -376,6 +386,7 @@ def end_state(result: LoopResult, settings: LoopSettings) -> dict:
         "frames_planned": settings.frames,
         "closed_at": result.closed_at,
         "close_frame_planned": settings.close_at_frame,
+        "fitting_residual_nm": result.fitting_residual_nm,
         "ended_utc": datetime.now(timezone.utc).isoformat(timespec="milliseconds"),
         "dropped_frames": result.dropped_frames,
         "fault_counts": fault_counts(result.faults),
@@ -423,12 +434,6 @@ def _psf_reference(bench) -> np.ndarray:
     return np.asarray(bench.science_camera.psf_reference(), np.float64)
 
 
-def _progress(total: int):
-    from tqdm import tqdm
-
-    return tqdm(total=total, desc="close-loop", unit="frame", dynamic_ncols=True, file=sys.stderr, mininterval=0.5)
-
-
 def _metadata(loaded, cal, request, settings, spec, plan, rec_name) -> dict:
     import mcap
 
@@ -468,6 +473,7 @@ def live_summary(
     """The replay summary's fields, from the values the loop computed as it ran."""
     closed = result.closed_at
     strehl = [v for v in (result.strehl[closed:] if closed is not None else []) if v is not None]
+    opened = [v for v in (result.strehl[:closed] if closed is not None else result.strehl) if v is not None]
     residual = [r for r in (result.residual_nm[closed:] if closed is not None else []) if r is not None]
     times = result.frame_times_s
     return {
@@ -476,6 +482,7 @@ def live_summary(
         "r0_m": request.r0_550_m,
         "reconstructor": reconstructor,
         "gain": settings.gain,
+        "strehl_mean_open": float(np.mean(opened)) if opened else None,
         "strehl_mean_closed": float(np.mean(strehl)) if strehl else None,
         "residual_rms_nm_mean_closed": float(np.mean(residual)) if residual else None,
         "loop_rate_hz": (len(times) - 1) / (times[-1] - times[0]) if len(times) > 1 and times[-1] > times[0] else None,

@@ -5,6 +5,7 @@ loop's rate and per-stage latency with and without recording.
     python benchmarks/closed_loop.py --frames 300    # shorter sequences
     python benchmarks/closed_loop.py --timings-only  # loop rate and latency only
     python benchmarks/closed_loop.py --error-budget  # the error budget (parts: --budget-parts)
+    python benchmarks/closed_loop.py --live-only     # the live view's cost to the loop
 
 Paper comparison (Weinberger et al. 2024, sec. 4): two frozen-flow layers at 5 and 10 m/s
 sampled at 250 Hz, D/r0 = 15 and 150 (r0 = 10 cm and 1 cm at 550 nm, D = 1.5 m), PyWFS
@@ -39,6 +40,11 @@ quadrature difference of two runs' mean residuals (σ_term² = σ_run² − σ_r
   bench       truth at gain 0.3 at r0 = 6 / 10 / 20 cm, SR of the PSF integrated over frames
               100-300, beside the paper's bench figures (GCViT: 0.28 / 0.56 / 0.77), with the
               wind advanced by 1, 0.25 and 0.1 of a 250 Hz step per loop frame.
+
+Live view (--live-only; JSON: benchmarks/results/closed_loop_live.json): compact preset, recording on,
+``--live`` off and on with a Foxglove client (``sessions.live_client``) on loopback
+subscribed to every channel, as adjacent pairs in alternating order; the live cost is
+1 - rate on / rate off of the median pair.
 """
 
 from __future__ import annotations
@@ -110,7 +116,7 @@ def paper_case(folder: Path, d_over_r0: float, modulation: float, snr: float, fr
 TIMING_R0_M = 0.5  # D/r0 = 3
 
 
-def timing_case(folder: Path, preset: str, record: bool, frames: int) -> dict:
+def timing_case(folder: Path, preset: str, record: bool, frames: int, live: bool = False) -> dict:
     import resource
 
     import numpy as np
@@ -125,6 +131,20 @@ def timing_case(folder: Path, preset: str, record: bool, frames: int) -> dict:
                 stages[name].append(telemetry["timings_ms"].get(name, 0.0))
             stages["latency"].append(telemetry["latency_ms"])
 
+    clients = []
+
+    def log(line: str) -> None:
+        # The live view with a Foxglove client subscribed to every channel, as the app would be.
+        if line.startswith("live view: ws://127.0.0.1:"):
+            from sessions.live_client import LiveClient
+
+            clients.append(
+                LiveClient(
+                    "127.0.0.1", int(line.split("ws://127.0.0.1:", 1)[1].split()[0]), timeout_s=600, keep_payloads=False
+                )
+            )
+            clients[0].start()
+
     request = LoopRequest(
         r0_550_m=TIMING_R0_M,
         config=_config(folder, preset=preset),
@@ -132,10 +152,16 @@ def timing_case(folder: Path, preset: str, record: bool, frames: int) -> dict:
         close_at=100,
         record=record,
         out=folder / f"{preset}-{time.time_ns()}.mcap" if record else None,
+        live=("127.0.0.1", 0) if live else None,
     )
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
-    outcome = run_session(request, log=lambda *a: None, on_frame=on_frame)
+    outcome = run_session(request, log=log, on_frame=on_frame)
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    received = None
+    if clients:
+        clients[0].stop()
+        clients[0].join(10)
+        received = {topic: clients[0].counts.get(topic, 0) for topic in sorted(clients[0].advertised)}
     times = np.asarray(outcome.result.frame_times_s)
     frames_run = outcome.result.frames_run
     # The whole writer process, its start-up included, over the frames it recorded.
@@ -143,6 +169,8 @@ def timing_case(folder: Path, preset: str, record: bool, frames: int) -> dict:
     row = {
         "preset": preset,
         "recording": record,
+        "live": live,
+        "live_messages_received": received,
         "frames": frames_run,
         "state": outcome.result.state,
         "rate_hz": float((len(times) - 51) / (times[-1] - times[50])),
@@ -410,6 +438,12 @@ def main() -> None:
     parser.add_argument("--timing-frames", type=int, default=800, help="frames per timing run (default 800)")
     parser.add_argument("--timings-only", action="store_true", help="skip the paper comparison")
     parser.add_argument(
+        "--live-only",
+        action="store_true",
+        help="only the live view's cost (recording with and without --live, a client "
+        "subscribed to every channel), into closed_loop_live.json",
+    )
+    parser.add_argument(
         "--error-budget",
         action="store_true",
         help="run the error budget only (fitting, servo-lag, noise, estimation, the paper's bench)",
@@ -455,6 +489,9 @@ def main() -> None:
             parser.error(f"unknown --budget-parts {', '.join(sorted(unknown))}; choose from {', '.join(BUDGET_PARTS)}")
         d_values = tuple(float(d) for d in args.budget_d_over_r0.split(","))
         run_error_budget(work, parts, d_values, args.budget_frames, machine, args)
+        return
+    if args.live_only:
+        live_cost(work, args, machine)
         return
     paper_rows: list[dict] = []
     if not args.timings_only:
@@ -530,6 +567,47 @@ def main() -> None:
         "timings": timing_rows,
     }
     path = write_json(RESULTS_DIR / "closed_loop.json", "closed_loop", results, vars(args), machine=machine)
+    print(f"wrote {path}")
+
+
+def live_cost(work: Path, args, machine: dict) -> None:
+    """Recording with the live view off and on (a client subscribed to every channel), compact
+    preset, as adjacent pairs in alternating order; the median pair's rate ratio is the cost."""
+
+    runs: dict[bool, list[dict]] = {False: [], True: []}
+    costs = []
+    for repeat in range(args.timing_repeats):
+        pair = {}
+        for live in (False, True) if repeat % 2 == 0 else (True, False):
+            pair[live] = timing_case(work, "compact", True, args.timing_frames, live=live)
+            runs[live].append(pair[live])
+        costs.append(1 - pair[True]["rate_hz"] / pair[False]["rate_hz"])
+    rows = []
+    for live, case_rows in runs.items():
+        median = sorted(case_rows, key=lambda r: r["rate_hz"])[len(case_rows) // 2]
+        rows.append(
+            {
+                **median,
+                "rate_hz_runs": [r["rate_hz"] for r in case_rows],
+                **({"live_cost": statistics.median(costs), "live_cost_runs": costs} if live else {}),
+            }
+        )
+    print(f"\nLive view cost, compact preset, recording on ({machine['cpu_model']}, {machine['usable_cores']} cores)\n")
+    print(
+        format_table(
+            rows,
+            [
+                ("live", "live"),
+                ("rate_hz", "rate Hz"),
+                ("live_cost", "live cost"),
+                ("writer_cpu_ms_per_frame", "writer CPU ms"),
+                ("record_p50_ms", "record p50"),
+                ("latency_p50_ms", "latency p50"),
+                ("latency_p99_ms", "latency p99"),
+            ],
+        )
+    )
+    path = write_json(RESULTS_DIR / "closed_loop_live.json", "closed_loop_live", rows, vars(args), machine=machine)
     print(f"wrote {path}")
 
 

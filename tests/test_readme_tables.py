@@ -27,9 +27,21 @@ def test_the_readme_tables_are_the_json():
 
 
 def test_every_table_has_its_place_in_the_readme():
+    """A table whose benchmark has written results must be in the README. One whose results
+    file does not exist yet (the benchmark not run) can wait for it: its function raises
+    TableError for the missing file the moment its markers are added."""
     lines = {line.strip() for line in README.splitlines()}
-    missing = [name for name in readme_tables.TABLES if f"<!-- table:{name} -->" not in lines]
-    assert not missing, f"registered in benchmarks/readme_tables.py but not in README.md: {missing}"
+    results = readme_tables.load_results()
+    missing = []
+    for name, fn in readme_tables.TABLES.items():
+        if f"<!-- table:{name} -->" in lines:
+            continue
+        try:
+            fn(results)
+        except KeyError:
+            continue  # its results file is not there yet
+        missing.append(name)
+    assert not missing, f"registered in benchmarks/readme_tables.py, with results, but not in README.md: {missing}"
 
 
 def test_a_changed_result_changes_the_readme(tmp_path):

@@ -287,8 +287,13 @@ def soak(results: Results) -> str:
     growth = data["memory_growth_mib"]
     loop_rss = [m["loop_rss_mib"] for m in data["memory"] if m["loop_rss_mib"]]
     writer_rss = [m["writer_rss_mib"] for m in data["memory"] if m["writer_rss_mib"]]
+    partial = (
+        ""
+        if data.get("complete", True)
+        else f" (partial: the soak asked for {settings['frames']} frames and was stopped after these)"
+    )
     lines = [
-        f"{totals['frames_produced']} frames in {totals['sessions']} sessions "
+        f"{totals['frames_produced']} frames{partial} in {totals['sessions']} sessions "
         f"({totals['sessions_ended_by_slm_fault']} ended by an SLM write error or disconnect, each followed by a "
         f"fresh session: the reconnect); {totals['telemetry_recorded']} frames recorded, "
         f"{totals['wfs_images_recorded']} WFS images recorded of {totals['wfs_images_expected']} expected "

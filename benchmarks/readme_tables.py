@@ -287,6 +287,10 @@ def soak(results: Results) -> str:
     growth = data["memory_growth_mib"]
     loop_rss = [m["loop_rss_mib"] for m in data["memory"] if m["loop_rss_mib"]]
     writer_rss = [m["writer_rss_mib"] for m in data["memory"] if m["writer_rss_mib"]]
+    ended: dict[str, int] = {}
+    for session in data["sessions"]:
+        ended[session["state"]] = ended.get(session["state"], 0) + 1
+    states = ", ".join(f"{n} {state}" for state, n in sorted(ended.items()))
     partial = (
         ""
         if data.get("complete", True)
@@ -295,7 +299,7 @@ def soak(results: Results) -> str:
     lines = [
         f"{totals['frames_produced']} frames{partial} in {totals['sessions']} sessions "
         f"({totals['sessions_ended_by_slm_fault']} ended by an SLM write error or disconnect, each followed by a "
-        f"fresh session: the reconnect); {totals['telemetry_recorded']} frames recorded, "
+        f"fresh session: the reconnect; {states}); {totals['telemetry_recorded']} frames recorded, "
         f"{totals['wfs_images_recorded']} WFS images recorded of {totals['wfs_images_expected']} expected "
         f"(frames less timed-out and stuck ones), {totals['recorder_dropped_messages']} messages dropped by the "
         f"recorder.",

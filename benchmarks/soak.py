@@ -8,7 +8,10 @@ Faults are drawn from a seeded generator at configured rates per loop frame: WFS
 WFS stuck frames, science timeouts, WFS device frame drops (every n-th frame id), SLM write
 errors, SLM disconnects. A write error or a disconnect ends the session ("fault", SLM flat,
 recording finalised), and the next session opens the devices again: the reconnect. Each
-session records an MCAP file, read back afterwards.
+session records an MCAP file, read back afterwards. The turbulence is r0 = 10 cm at 550 nm
+(D/r0 = 15) on the default non-modulated twin, where the linear loop diverges within a few
+hundred frames (README, closed-loop table): the divergence safety ends those sessions, one
+more way a run ends, and the next session starts afresh.
 
 Per session and in total: frames produced (the loop's) against frames recorded (telemetry
 messages and WFS images read back from the file), faults injected (from the drawn schedule,

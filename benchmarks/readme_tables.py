@@ -315,26 +315,6 @@ def soak(results: Results) -> str:
     return "\n".join(lines)
 
 
-@table("crash")
-def crash(results: Results) -> str:
-    rows = []
-    for way in ("SIGKILL", "SIGTERM", "SIGHUP", "SIGINT"):
-        runs = [r for r in results["crash"]["results"] if r["way"] == way]
-        rows.append(
-            [
-                way,
-                str(len(runs)),
-                ", ".join(str(r["frames_finished"]) for r in runs),
-                ", ".join(str(r["lost"]) for r in runs),
-                "yes" if all(r["finalised"] for r in runs) else "no (cut short)",
-                ", ".join(sorted({str(r["end_state"]) for r in runs})),
-                ", ".join(sorted({str(r["exit_status"]) for r in runs})),
-            ]
-        )
-    headers = ["ended by", "runs", "frames run", "frames lost", "finalised", "end state", "exit status"]
-    return markdown_table(headers, rows) + "\n\n" + source(results, "crash")
-
-
 def render(readme: str, results: Results) -> str:
     """``readme`` with every marked block regenerated. A marker is a line of its own (indented
     inside a list item, the block is indented alike); raises TableError on an unknown name,

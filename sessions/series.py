@@ -308,7 +308,13 @@ def _psf_reference(reader: SessionReader, shape: tuple[int, ...]) -> np.ndarray:
     data = reader.attachments.get(schemas.PSF_REFERENCE)
     if data is None:
         raise SessionReadError(f"{reader.path}: no {schemas.PSF_REFERENCE} attachment; Strehl cannot be recomputed")
-    reference = np.load(io.BytesIO(data), allow_pickle=False).astype(np.float64)
+    try:
+        reference = np.load(io.BytesIO(data), allow_pickle=False).astype(np.float64)
+    except (ValueError, SyntaxError, EOFError, OSError) as exc:  # numpy's errors for a damaged .npy header or body
+        raise SessionReadError(
+            f"{reader.path}: the {schemas.PSF_REFERENCE} attachment is damaged ({type(exc).__name__}); "
+            "Strehl cannot be recomputed from this recording"
+        ) from None
     if reference.shape != shape:
         raise SessionReadError(
             f"{reader.path}: {schemas.PSF_REFERENCE} is {reference.shape} but "

@@ -40,6 +40,24 @@ def _wind(text: str) -> list[float]:
     return speeds
 
 
+def _every(text: str) -> tuple[str, int]:
+    from sessions.decimation import parse_every
+
+    try:
+        return parse_every(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def _address(text: str) -> tuple[str, int]:
+    from sessions.live import parse_address
+
+    try:
+        return parse_address(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--r0",
@@ -90,7 +108,31 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--seed", type=whole_number(0), help="turbulence seed (default: the config's simulation seed or 0)"
     )
-    parser.add_argument("--no-record", action="store_true", help="run without recording")
+    parser.add_argument("--no-record", action="store_true", help="run without recording (and so without plots)")
+    parser.add_argument(
+        "--no-plots", action="store_true", help="draw no plots beside the recording (default: <recording>.plots/*.png)"
+    )
+    parser.add_argument(
+        "--no-images",
+        action="store_true",
+        help="record no images (WFS, science, SLM, truth): telemetry, estimate and command only",
+    )
+    parser.add_argument(
+        "--record-every",
+        type=_every,
+        action="append",
+        metavar="TOPIC=N",
+        help="record TOPIC every N frames, e.g. /wfs/image=10 (repeatable; over the config's recording.every_frames)",
+    )
+    parser.add_argument(
+        "--live",
+        nargs="?",
+        const="",
+        type=_address,
+        metavar="HOST:PORT",
+        help="serve the recorded topics to Foxglove while recording (default 127.0.0.1:8765; "
+        "needs pip install 'benchctl[live]')",
+    )
     parser.add_argument("--json", action="store_true", help="print the summary as one JSON object")
 
 
@@ -115,13 +157,25 @@ def run(args: argparse.Namespace) -> int:
         out=args.out,
         seed=args.seed,
         record=not args.no_record,
+        record_images=False if args.no_images else None,
+        record_every=dict(args.record_every) if args.record_every else None,
+        live=args.live,
         force=args.force,
     )
+    if args.live is not None:
+        import importlib.util
+
+        if args.no_record:
+            raise ValueError("--live serves what is recorded; drop --no-record")
+        if importlib.util.find_spec("foxglove") is None:
+            raise ValueError("--live needs the foxglove-sdk package: pip install -c constraints.txt -e '.[live]'")
     # With --json stdout is the summary object alone; every other line goes to stderr.
     log = (lambda *parts: print(*parts, file=sys.stderr)) if args.json else print
     outcome = run_session(request, log=log, progress=True)
     result = outcome.result
     summary = {**outcome.summary, "recording": str(outcome.path) if outcome.path is not None else None}
+    plots = _draw_plots(outcome.path) if outcome.path is not None and not args.no_plots else None
+    summary["plots"] = str(plots) if plots is not None else None
     try:
         if args.json:
             print(strict_json(summary))
@@ -143,3 +197,23 @@ def run(args: argparse.Namespace) -> int:
     if result.state == "interrupted" and result.signal:
         return exit_status(signal.Signals[result.signal])
     return EXIT[result.state]
+
+
+def _draw_plots(recording: Path) -> Path | None:
+    """The session's figures beside its recording, drawn from the file as ``replay --plots``
+    draws them; their folder, or None (and a warning: the run's status is unchanged) where
+    the recording cannot be plotted."""
+    from sessions.plots import plots_dir_for, title_of, write_session_plots
+    from sessions.reader import SessionReader, SessionReadError
+    from sessions.series import read_series
+
+    try:
+        with SessionReader(recording) as reader:
+            series = read_series(reader)
+        return write_session_plots(series, plots_dir_for(recording), title_of(reader.metadata, recording))[0].parent
+    except (SessionReadError, OSError) as exc:
+        print(
+            f"benchctl: warning: {recording}: no plots drawn ({exc}); try 'benchctl replay {recording} --plots DIR'",
+            file=sys.stderr,
+        )
+        return None

@@ -258,7 +258,151 @@ def pupil_rim_remedies(results: Results) -> str:
     )
 
 
+@table("gcvit_table1")
+def gcvit_table1(results: Results) -> str:
+    """The paper's Table 1 on our held-out set (noiseless and SNR 1.41), from ``benchctl evaluate``."""
+    from benchctl.training.evaluation import markdown
+
+    table = results["gcvit_evaluation"]["results"]
+    shown = {**table, "snrs": [s for s in table["snrs"] if s in ("noiseless", "SNR 1.41")]}
+    return markdown(shown).strip() + "\n\n" + source(results, "gcvit_evaluation")
+
+
+@table("gcvit_closed_loop")
+def gcvit_closed_loop(results: Results) -> str:
+    rows = []
+    for r in results["gcvit_closed_loop"]["results"]:
+        if r["part"] == "rate":
+            continue
+        rows.append(
+            [
+                r["part"],
+                f"{r['d_over_r0']:g}",
+                "—" if r["snr"] is None else f"{r['snr']:g}",
+                r["label"],
+                r["state"],
+                "—" if r["strehl_mean"] is None else strehl(r["strehl_mean"]),
+                "—" if r["residual_nm_mean"] is None else f"{r['residual_nm_mean']:.0f}",
+                "—" if r["residual_nm_last50"] is None else f"{r['residual_nm_last50']:.0f}",
+                "—" if r["fitting_nm"] is None else f"{r['fitting_nm']:.0f}",
+            ]
+        )
+    headers = ["case", "D/r0", "SNR", "estimator", "end", "SR closed", "residual nm", "last 50 frames nm", "fitting nm"]
+    runs = results["gcvit_closed_loop"]["results"]
+    commands = ", ".join(f"`{c}`" for c in dict.fromkeys(r["command"] for r in runs if r["part"] != "rate"))
+    note = (
+        "Gain 0.5, full-pupil residual (nm rms) over the closed frames; frozen: closed at frame 20, "
+        f"sequences: the paper's wind, closed at frame 100. Source: `benchmarks/results/gcvit_closed_loop.json` "
+        f"({commands})."
+    )
+    return markdown_table(headers, rows) + "\n\n" + note
+
+
+@table("gcvit_rate")
+def gcvit_rate(results: Results) -> str:
+    rows = [r for r in results["gcvit_closed_loop"]["results"] if r["part"] == "rate"]
+    by = {name: [r["loop_rate_hz"] for r in rows if r["label"] == name] for name in ("gcvit", "linear")}
+    ratio = statistics.median(g / lin for g, lin in zip(by["gcvit"], by["linear"], strict=True))
+    body = markdown_table(
+        ["reconstructor", "frames/s with recording (each run)", "median"],
+        [
+            [name, ", ".join(f"{v:.0f}" for v in values), f"{statistics.median(values):.0f}"]
+            for name, values in by.items()
+        ],
+    )
+    return body + f"\n\nGCViT / linear, median of the pairs: {ratio:.2f}. " + source(results, "gcvit_closed_loop")
+
+
+@table("inference")
+def inference(results: Results) -> str:
+    rows = [
+        [
+            r["preset"],
+            r["network"],
+            f"{r['parameters_m']:.2f} M",
+            r["backend"],
+            str(r["threads"]),
+            sig(r["latency_ms"]),
+            f"{r['speedup_vs_eager']:.2f}×",
+            f"{r['throughput_per_s']:.0f}",
+            f"{r['agrees']:.0e}",
+        ]
+        for r in results["inference"]["results"]
+    ]
+    headers = ["preset", "network", "params", "backend", "threads", "batch-1 ms", "vs eager", "batch-64 /s", "rms diff"]
+    return markdown_table(headers, rows) + "\n\n" + source(results, "inference")
+
+
 # -- the README ---------------------------------------------------------------------------------
+@table("turbulence")
+def turbulence(results: Results) -> str:
+    r = results["turbulence"]["results"]
+    timing = markdown_table(
+        ["code", "wind", "CPU ms/frame", "wall ms/frame"],
+        [
+            [t["code"], t["wind"], fixed(t["cpu_ms_per_frame"], 2), fixed(t["wall_ms_per_frame"], 2)]
+            for t in r["timings"]
+        ],
+    )
+    memory = markdown_table(
+        ["frames", "traced peak MiB", "screen buffers MiB"],
+        [[f"{m['frames']:,}", fixed(m["traced_peak_mib"], 2), fixed(m["screen_buffers_mib"], 2)] for m in r["memory"]],
+    )
+    load = results["turbulence"]["machine"]["load_average_1_5_15_min"]
+    note = (
+        "128 px screens onto the 128 px command grid, frames in order past the first 1100; CPU time beside wall "
+        f"time, the machine shared (load average {load[0]:g} on 2 cores during the run)."
+    )
+    return timing + "\n\n" + memory + "\n\n" + note + " " + source(results, "turbulence")
+
+
+@table("error_budget")
+def error_budget(results: Results) -> str:
+    terms = [t for t in results["error_budget"]["results"]["terms"] if t["term_nm"] is not None]
+    d_values = sorted({t["d_over_r0"] for t in terms})
+    # Rows in the benchmark's own order (fitting, servo-lag, noise, estimation), taken from the
+    # D/r0 that has the most terms.
+    fullest = max(d_values, key=lambda d: sum(t["d_over_r0"] == d for t in terms))
+    names = [t["term"] for t in terms if t["d_over_r0"] == fullest]
+    names += [n for n in dict.fromkeys(t["term"] for t in terms) if n not in names]
+    cell = {(t["term"], t["d_over_r0"]): t for t in terms}
+
+    def text(t: dict[str, Any] | None) -> str:
+        if t is None:
+            return ""
+        diverged = ", diverged" if t["state"] == "diverged" else ""
+        sr = "" if t["run_strehl"] is None else f" ({strehl(t['run_strehl'])}{diverged})"
+        return f"{t['term_nm']:.0f}{sr}"
+
+    rows = [[name] + [text(cell.get((name, d))) for d in d_values] for name in names]
+    frames = results["error_budget"]["settings"]["budget_frames"]
+    note = (
+        f"Each cell: the term in nm of wavefront (σ_term² = σ_run² − σ_reference², means over frames "
+        f"100-{frames}) and, in brackets, the mean SR of the run that carries it. The runs come from "
+        "several invocations (parts); each run's settings are in the JSON (`runs`)."
+    )
+    return (
+        markdown_table(["term"] + [f"D/r0 = {d:g}" for d in d_values], rows)
+        + "\n\n"
+        + note
+        + " "
+        + source(results, "error_budget")
+    )
+
+
+@table("bench_ceiling")
+def bench_ceiling(results: Results) -> str:
+    bench = results["error_budget"]["results"]["bench"]
+    scales = [k for k in bench[0] if k.startswith("truth_sr_x")]
+    rows = [
+        [f"{b['r0_cm']:g}", f"{b['d_over_r0']:g}", strehl(b["paper_gcvit_sr"])]
+        + [strehl(b[k]) if b[k] is not None else "" for k in scales]
+        for b in bench
+    ]
+    headers = ["r0 cm", "D/r0", "paper's bench, GCViT"] + [f"truth, wind × {k[len('truth_sr_x') :]}" for k in scales]
+    return markdown_table(headers, rows) + "\n\n" + source(results, "error_budget")
+
+
 def load_results(directory: Path = RESULTS_DIR) -> dict[str, dict[str, Any]]:
     return {path.stem: json.loads(path.read_text()) for path in sorted(directory.glob("*.json"))}
 

@@ -61,7 +61,7 @@ calibration:
 
 loop:
   reconstructor:
-    name: linear               # the estimator (installed reconstructors: linear, truth, plugins')
+    name: linear               # the estimator (installed: linear, gcvit, truth, plugins')
     checkpoint: null           # its model file, relative to this file; null: the estimator's default
   gain: 0.5                    # integrator gain (the paper's simulations)
   leak: 0.01                   # integrator leak per frame: without it the partly seen rim ring of the
@@ -74,9 +74,15 @@ loop:
   frames: 1000                 # frames per run
   rate_hz: 250Hz               # loop rate (the paper's sequences)
   wind_speeds_m_s: [5, 10]     # two frozen-flow layers (the paper's 5 and 10 m/s)
-  wind_directions_deg: [0, 90] # one direction per layer
+  wind_directions_deg: [0, 90] # where each layer blows toward: 0 = +x (columns), 90 = +y (rows)
   L0_m: 25m                    # outer scale of the von Karman turbulence
   divergence_residual_ratio: 1.5 # sim: open the loop, SLM flat, when the residual passes 1.5x the turbulence of that frame
   divergence_command_rad: 50   # command norm past which the same happens
+
+recording:                     # what `close-loop` records (benchctl-data/recordings/*.mcap)
+  images: true                 # false: telemetry, estimate and command only (README: sizes per 1000 frames)
+  every_frames:                # topic: record every N frames; telemetry is always every frame
+    /slm/phase: 10
+  compression: zstd            # zstd, lz4 or none
 
 data_dir: benchctl-data        # calibrations, recordings, plots; relative to the working directory

@@ -431,10 +431,19 @@ def soak(results: Results) -> str:
     growth = data["memory_growth_mib"]
     loop_rss = [m["loop_rss_mib"] for m in data["memory"] if m["loop_rss_mib"]]
     writer_rss = [m["writer_rss_mib"] for m in data["memory"] if m["writer_rss_mib"]]
+    ended: dict[str, int] = {}
+    for session in data["sessions"]:
+        ended[session["state"]] = ended.get(session["state"], 0) + 1
+    states = ", ".join(f"{n} {state}" for state, n in sorted(ended.items()))
+    partial = (
+        ""
+        if data.get("complete", True)
+        else f" (partial: the soak asked for {settings['frames']} frames and was stopped after these)"
+    )
     lines = [
-        f"{totals['frames_produced']} frames in {totals['sessions']} sessions "
+        f"{totals['frames_produced']} frames{partial} in {totals['sessions']} sessions "
         f"({totals['sessions_ended_by_slm_fault']} ended by an SLM write error or disconnect, each followed by a "
-        f"fresh session: the reconnect); {totals['telemetry_recorded']} frames recorded, "
+        f"fresh session: the reconnect; {states}); {totals['telemetry_recorded']} frames recorded, "
         f"{totals['wfs_images_recorded']} WFS images recorded of {totals['wfs_images_expected']} expected "
         f"(frames less timed-out and stuck ones), {totals['recorder_dropped_messages']} messages dropped by the "
         f"recorder.",
@@ -448,26 +457,6 @@ def soak(results: Results) -> str:
         f"MiB ({growth['writer']:+.1f} MiB). " + source(results, "soak"),
     ]
     return "\n".join(lines)
-
-
-@table("crash")
-def crash(results: Results) -> str:
-    rows = []
-    for way in ("SIGKILL", "SIGTERM", "SIGHUP", "SIGINT"):
-        runs = [r for r in results["crash"]["results"] if r["way"] == way]
-        rows.append(
-            [
-                way,
-                str(len(runs)),
-                ", ".join(str(r["frames_finished"]) for r in runs),
-                ", ".join(str(r["lost"]) for r in runs),
-                "yes" if all(r["finalised"] for r in runs) else "no (cut short)",
-                ", ".join(sorted({str(r["end_state"]) for r in runs})),
-                ", ".join(sorted({str(r["exit_status"]) for r in runs})),
-            ]
-        )
-    headers = ["ended by", "runs", "frames run", "frames lost", "finalised", "end state", "exit status"]
-    return markdown_table(headers, rows) + "\n\n" + source(results, "crash")
 
 
 def render(readme: str, results: Results) -> str:

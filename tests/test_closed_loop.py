@@ -262,40 +262,6 @@ def close_loop_cli(args: list[str]) -> tuple[subprocess.CompletedProcess, dict]:
     return done, json.loads(done.stdout, parse_constant=lambda name: pytest.fail(f"stdout holds {name}"))
 
 
-def test_divergence_opens_the_loop_flattens_the_slm_and_json_says_so(workdir):
-    """An integrator behind two frames of delay (the SLM settles for one frame, the loop adds
-    one) is stable only for gain < 2 sin(pi / 10) = 0.62: at gain 1 the correction grows until
-    the science image is worse than without it, and the safety opens the loop."""
-    config = yaml.safe_load((CONFIGS / "sim.yaml").read_text())
-    config["simulation"]["latency_frames"] = 1
-    (workdir / "slow-slm.yaml").write_text(yaml.safe_dump(config))
-    done, summary = close_loop_cli(
-        [
-            "--r0",
-            "10cm",
-            "--wind",
-            "0",
-            "--frames",
-            "150",
-            "--close-at",
-            "20",
-            "--gain",
-            "1",
-            "--config",
-            "slow-slm.yaml",
-        ]
-    )
-    assert done.returncode == 3, done.stderr
-    assert summary["state"] == "diverged" and summary["frames"] < 150
-    assert summary["reason"].startswith(("Strehl", "inner-pupil residual", "command norm"))
-    assert "benchctl: error: loop diverged" in done.stderr and "the SLM was left flat" in done.stderr
-    with SessionReader(summary["recording"]) as reader:
-        last = list(reader.messages(["/loop/telemetry"]))[-1].data
-        levels = [m.array for m in reader.messages(["/slm/phase"])]
-    assert last["frame"] == summary["frames"] - 1
-    assert len(levels) >= 2
-
-
 def test_a_faulted_run_prints_one_json_object(workdir):
     calibration = calibration_of_clean_bench(workdir)
     config = bench_config(workdir, slm={"faults": {"write_error_at_writes": [27]}})

@@ -110,5 +110,7 @@ def test_a_third_party_reconstructor_closes_the_loop_and_replays(plugin_dir, cal
     assert replay.returncode == 2 and replay.stderr.count("\n") == 1
     assert "truth reconstructor reads the simulated bench's ground truth" in replay.stderr
 
-    done = benchctl(["close-loop", "--r0", "50cm", "--frames", "5", "--reconstructor", "acme-frame"], calibrated)
+    done = benchctl(
+        ["close-loop", "--r0", "50cm", "--frames", "5", "--close-at", "2", "--reconstructor", "acme-frame"], calibrated
+    )
     assert done.returncode == 2 and "no reconstructor named 'acme-frame' is installed" in done.stderr

@@ -1,9 +1,10 @@
 """Where calibrations live (``<data_dir>/calibrations/``), how the right one is found for a
-bench, and the plan a bench config implies."""
+bench, the plan a bench config implies, and making a new one."""
 
 from __future__ import annotations
 
 import math
+import time
 from pathlib import Path
 
 from benchctl.optics.presets import get_preset
@@ -36,7 +37,7 @@ def plan_from_config(loaded, **overrides) -> CalibrationPlan:
     values.update({k: v for k, v in overrides.items() if v is not None})
     # The registration template needs the sensor's modulation: the twin's is in its
     # simulation section; the real PULPOS pyramid is not modulated.
-    modulation = float((cfg.simulation or {}).get("modulation_lambda_over_d", 0.0))
+    modulation = loaded.simulation.modulation_lambda_over_d if loaded.simulation is not None else 0.0
     return CalibrationPlan(
         preset=get_preset(cfg.preset),
         wavelength_m=cfg.telescope.wavelength_m,
@@ -118,3 +119,60 @@ def check_made_for(cal, loaded, plan: CalibrationPlan) -> tuple[list[str], list[
             f"{loaded.hash[:12]}); check it is meant for this bench"
         )
     return refusals, warnings
+
+
+def _progress_bar(total: int, desc: str):
+    from benchctl.progress import Progress
+
+    return Progress(total, desc, unit="mode")
+
+
+def plots_folder(path: Path) -> Path:
+    """Where the plots of the calibration file ``path`` go."""
+    return path.parent / f"{path.stem}-plots"
+
+
+def calibrate_bench(
+    loaded, out: Path | None = None, plots: bool = True, log=print, force: bool = False, bench=None, **overrides
+) -> Path:
+    """Calibrate the bench of ``loaded`` (``bench``: that bench already opened; else it is
+    opened here) and save the file under the data folder (or ``out``); returns its path.
+    ``out`` (and its plots folder) is checked before the calibration starts: an existing file
+    is refused unless ``force``. ``overrides`` (not None) replace the config's calibration settings."""
+    from benchctl.files import OutputExistsError, check_new
+    from calib.procedure import calibrate
+
+    plan = plan_from_config(loaded, **overrides)
+    if plan.n_modes > plan.preset.n_modes * 4:
+        raise ValueError(f"--modes {plan.n_modes} is more than the {plan.preset.name} preset's pupil can carry")
+    if out is not None:
+        if out.suffix != ".npz":
+            raise ValueError(f"--out {out}: a calibration file is an .npz; give a name ending in .npz")
+        check_new(out, force, "calibration file")
+        if plots and plots_folder(out).exists() and not force:
+            raise OutputExistsError(
+                f"{plots_folder(out)}: exists (the plots of {out}); choose another --out, "
+                "pass --no-plots, or --force to replace them"
+            )
+    started = time.perf_counter()
+    if bench is None:
+        from benchctl.config import open_bench
+
+        with open_bench(loaded) as opened:
+            cal = calibrate(opened, plan, progress=lambda n: _progress_bar(n, "push-pull"), log=log)
+    else:
+        cal = calibrate(bench, plan, progress=lambda n: _progress_bar(n, "push-pull"), log=log)
+    path = out or calibrations_dir(loaded) / f"{cal.id}.npz"
+    cal.save(path, force=force)
+    m = cal.metadata
+    log(f"calibration written to {path}")
+    log(
+        f"  valid pixels {m['n_valid']}, modes {m['n_modes']} ({m['modes_kept']} kept, {m['method']}), "
+        f"condition number {m['condition_number']:.1f}, {time.perf_counter() - started:.1f} s"
+    )
+    if plots:
+        from benchctl.calibration_plots import write_calibration_plots
+
+        for p in write_calibration_plots(cal, plots_folder(path)):
+            log(f"  plot {p}")
+    return path

@@ -13,10 +13,11 @@ from pathlib import Path
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from benchctl.calibration_store import check_made_for, data_dir, find_calibration, plan_from_config
+from benchctl.calibration_store import calibrate_bench, check_made_for, data_dir, find_calibration, plan_from_config
 from benchctl.config import LoadedConfig, load_config, open_bench
 from benchctl.files import check_new, publish
-from benchctl.loop.executor import LoopExecutor, LoopResult, LoopSettings
+from benchctl.loop.executor import LoopExecutor, LoopResult
+from benchctl.loop.settings import LoopSettings
 from benchctl.loop.stop import StopSignals
 from benchctl.loop.truth import ModelGridTruth, WavefrontTruth
 from benchctl.optics.noise import flux_scale_for_snr
@@ -34,7 +35,8 @@ from sessions.schemas import END_STATE, MAX_FAULTS_RECORDED
 
 @dataclass(frozen=True)
 class LoopRequest:
-    """What the user asked for; None means "the config's value"."""
+    """What the user asked for: the turbulence, the bench, where to record, and overrides of
+    the config's loop settings (None: the config's value), applied by ``settings``."""
 
     r0_550_m: float
     config: str | Path | None = None
@@ -57,6 +59,29 @@ class LoopRequest:
     record_images: bool | None = None  # None: the config's recording.images
     record_every: dict[str, int] | None = None  # topic -> every N frames, over the config's recording.every_frames
     live: tuple[str, int] | None = None  # (host, port): serve the recorded topics to Foxglove (sessions.live)
+
+    def settings(self, loop: LoopSettings) -> LoopSettings:
+        """``loop`` (the config's) with this request's overrides: one validated copy."""
+        directions = None
+        if self.wind_m_s is not None and len(self.wind_m_s) != len(loop.wind_directions_deg):
+            directions = [0.0] * len(self.wind_m_s)  # another number of layers: each along x
+        reconstructor = None
+        if self.reconstructor is not None or self.checkpoint is not None:
+            name = self.reconstructor or loop.reconstructor.name
+            # The config's checkpoint belongs to the config's reconstructor.
+            kept = loop.reconstructor.checkpoint if name == loop.reconstructor.name else None
+            checkpoint = str(self.checkpoint) if self.checkpoint is not None else kept
+            reconstructor = {"name": name, "checkpoint": checkpoint}
+        return loop.with_overrides(
+            reconstructor=reconstructor,
+            gain=self.gain,
+            leak=self.leak,
+            frames=self.frames,
+            close_at_frame=self.close_at,
+            wind_speeds_m_s=self.wind_m_s,
+            wind_directions_deg=directions,
+            rate_hz=self.rate_hz,
+        )
 
 
 @dataclass
@@ -132,17 +157,12 @@ def _run_session(request: LoopRequest, log, progress: bool, on_frame, stop: Stop
     simulated = cfg.simulation is not None
     if (request.snr is not None or request.magnitude is not None) and not simulated:
         raise ValueError("--snr and --mag set the simulated source; on a real bench the source is what it is")
-    lc = cfg.loop
-    rec_name = request.reconstructor or lc.reconstructor.name
-    checkpoint = (
-        request.checkpoint
-        if request.checkpoint is not None
-        else (Path(lc.reconstructor.checkpoint) if lc.reconstructor.checkpoint else None)
-    )
+    settings = request.settings(cfg.loop)
+    rec_name = settings.reconstructor.name
+    checkpoint = Path(settings.reconstructor.checkpoint) if settings.reconstructor.checkpoint else None
     if checkpoint is not None and not checkpoint.is_file():
         raise FileNotFoundError(f"{checkpoint}: no such checkpoint file; give --checkpoint an existing model file")
-    frames = request.frames or lc.frames
-    close_at = lc.close_at_frame if request.close_at is None else request.close_at
+    frames, close_at = settings.frames, settings.close_at_frame
     if close_at >= frames:
         raise ValueError(
             f"the loop closes at frame {close_at} but the run has {frames} frames (0 .. {frames - 1}), "
@@ -152,18 +172,16 @@ def _run_session(request: LoopRequest, log, progress: bool, on_frame, stop: Stop
         if request.out.suffix != ".mcap":
             raise ValueError(f"--out {request.out}: a recording is an .mcap file; give a name ending in .mcap")
         check_new(request.out, request.force, "recording")
-    wind = request.wind_m_s if request.wind_m_s is not None else lc.wind_speeds_m_s
-    directions = lc.wind_directions_deg if len(lc.wind_directions_deg) == len(wind) else [0.0] * len(wind)
-    rate = request.rate_hz or lc.rate_hz
-    seed = request.seed if request.seed is not None else int((cfg.simulation or {}).get("seed", 0))
+    sim = loaded.simulation
+    seed = request.seed if request.seed is not None else (sim.seed if sim is not None else 0)
     spec = TurbulenceSpec(
         r0_550_m=request.r0_550_m,
         wavelength_m=cfg.telescope.wavelength_m,
         diameter_m=cfg.telescope.diameter_m,
-        wind_speeds_m_s=tuple(wind),
-        wind_directions_deg=tuple(directions),
-        L0_m=lc.L0_m,
-        rate_hz=rate,
+        wind_speeds_m_s=tuple(settings.wind_speeds_m_s),
+        wind_directions_deg=tuple(settings.wind_directions_deg),
+        L0_m=settings.L0_m,
+        rate_hz=settings.rate_hz,
         frames=frames,
         seed=seed,
     )
@@ -172,8 +190,6 @@ def _run_session(request: LoopRequest, log, progress: bool, on_frame, stop: Stop
 
     cal_path = _resolve_calibration(loaded, request, open_bench(loaded), plan, log)  # geometry only: not opened
     if cal_path is None:
-        from benchctl.calibrate import calibrate_bench
-
         log("no calibration of this bench yet: calibrating the simulated bench first")
         cal_path = calibrate_bench(loaded, log=log)
     cal = load_calibration(cal_path)
@@ -203,16 +219,6 @@ def _run_session(request: LoopRequest, log, progress: bool, on_frame, stop: Stop
         log(f"source magnitude {magnitude:.2f} gives WFS SNR {request.snr:g}")
         loaded = with_simulation(loaded, magnitude=magnitude)
 
-    settings = LoopSettings(
-        frames=frames,
-        rate_hz=rate,
-        close_at_frame=close_at,
-        gain=request.gain if request.gain is not None else lc.gain,
-        leak=request.leak if request.leak is not None else lc.leak,
-        clip_rad=lc.clip_rad,
-        divergence_residual_ratio=lc.divergence_residual_ratio,
-        divergence_command_rad=lc.divergence_command_rad,
-    )
     bench = open_bench(loaded)
     result, recording, close_error = None, None, None
     try:
@@ -231,9 +237,9 @@ def _run_session(request: LoopRequest, log, progress: bool, on_frame, stop: Stop
             truth = (
                 WavefrontTruth(
                     ModelGridTruth(modes.basis.pupil, plan.preset.subpupil_px, modes),
-                    int(cfg.simulation.get("latency_frames", 0)),
+                    sim.latency_frames,
                 )
-                if simulated
+                if sim is not None
                 else None
             )
             reconstructor = make_reconstructor(
@@ -443,6 +449,7 @@ def _metadata(loaded, cal, request, settings, spec, plan, rec_name) -> dict:
         "config": loaded.config.model_dump(mode="json"),
         "config_source": loaded.source,
         "calibration_id": cal.id,
+        "loop": settings.model_dump(mode="json"),
         "reconstructor": rec_name,
         "gain": settings.gain,
         "leak": settings.leak,
@@ -475,6 +482,7 @@ def live_summary(
     strehl = [v for v in (result.strehl[closed:] if closed is not None else []) if v is not None]
     opened = [v for v in (result.strehl[:closed] if closed is not None else result.strehl) if v is not None]
     residual = [r for r in (result.residual_nm[closed:] if closed is not None else []) if r is not None]
+    inner = [r for r in (result.residual_inner_nm[closed:] if closed is not None else []) if r is not None]
     times = result.frame_times_s
     return {
         "frames": result.frames_run,
@@ -485,6 +493,7 @@ def live_summary(
         "strehl_mean_open": float(np.mean(opened)) if opened else None,
         "strehl_mean_closed": float(np.mean(strehl)) if strehl else None,
         "residual_rms_nm_mean_closed": float(np.mean(residual)) if residual else None,
+        "residual_inner_rms_nm_mean_closed": float(np.mean(inner)) if inner else None,
         "loop_rate_hz": (len(times) - 1) / (times[-1] - times[0]) if len(times) > 1 and times[-1] > times[0] else None,
         "latency_ms_p50": float(np.percentile(result.latency_ms, 50)) if result.latency_ms else None,
         "latency_ms_p99": float(np.percentile(result.latency_ms, 99)) if result.latency_ms else None,
@@ -496,6 +505,7 @@ def live_summary(
         ),
         "fitting_residual_nm": result.fitting_residual_nm,
         "open_loop_residual_nm": result.open_loop_residual_nm,
+        "open_loop_strehl": result.open_loop_strehl,
         "state": result.state,
         "reason": result.reason,
         "faults": fault_counts(result.faults),

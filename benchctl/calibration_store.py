@@ -121,7 +121,8 @@ def check_made_for(cal, loaded, plan: CalibrationPlan) -> tuple[list[str], list[
     return refusals, warnings
 
 
-def _progress_bar(total: int, desc: str):
+def progress_bar(total: int, desc: str):
+    """The calibration's bar over ``total`` modes (calib.procedure.calibrate's ``progress``)."""
     from benchctl.progress import Progress
 
     return Progress(total, desc, unit="mode")
@@ -159,9 +160,9 @@ def calibrate_bench(
         from benchctl.config import open_bench
 
         with open_bench(loaded) as opened:
-            cal = calibrate(opened, plan, progress=lambda n: _progress_bar(n, "push-pull"), log=log)
+            cal = calibrate(opened, plan, progress=lambda n: progress_bar(n, "push-pull"), log=log)
     else:
-        cal = calibrate(bench, plan, progress=lambda n: _progress_bar(n, "push-pull"), log=log)
+        cal = calibrate(bench, plan, progress=lambda n: progress_bar(n, "push-pull"), log=log)
     path = out or calibrations_dir(loaded) / f"{cal.id}.npz"
     cal.save(path, force=force)
     m = cal.metadata

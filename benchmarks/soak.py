@@ -63,7 +63,7 @@ def schedule(rng: np.random.Generator, frames: int, rates: dict[str, float]) -> 
     return drawn
 
 
-def session_config(folder: Path, index: int, faults: dict[str, list[int]]) -> Path:
+def session_config(folder: Path, index: int, faults: dict[str, list[int]], drop_every: int) -> Path:
     from importlib.resources import files
 
     import yaml
@@ -78,7 +78,7 @@ def session_config(folder: Path, index: int, faults: dict[str, list[int]]) -> Pa
     config["wfs_camera"]["settings"]["faults"] = {
         "timeout_at_frames": [k + PRE_LOOP_WFS_GRABS + 1 for k in faults["wfs_timeout"]],
         "stuck_at_frames": [k + PRE_LOOP_WFS_GRABS + 1 for k in faults["wfs_stuck"]],
-        "drop_every": DROP_EVERY,
+        "drop_every": drop_every,
     }
     config["science_camera"]["settings"]["faults"] = {"timeout_at_frames": [k + 1 for k in faults["science_timeout"]]}
     path = folder / f"soak-{index}.yaml"
@@ -140,12 +140,13 @@ def run_soak(
     seed: int,
     window: int,
     folder: Path,
+    drop_every: int = DROP_EVERY,
     log=print,
     after_session=None,
 ) -> dict:
     """Sessions until ``total_frames`` loop frames have run; ``after_session(results)`` gets
     the results so far after each (the full soak takes long: partial figures are kept)."""
-    from benchctl.calibrate import calibrate_bench
+    from benchctl.calibration_store import calibrate_bench
     from benchctl.closed_loop_session import LoopRequest, run_session
     from benchctl.config import load_config
     from sessions.reader import SessionReader
@@ -158,7 +159,7 @@ def run_soak(
     while done < total_frames:
         frames = min(session_frames, total_frames - done)
         faults = schedule(rng, frames, rates)
-        config = session_config(folder, len(sessions), faults)
+        config = session_config(folder, len(sessions), faults, drop_every)
         sampler = _Sampler(done, window, windows, samples)
         lines: list[str] = []
         outcome = run_session(
@@ -177,7 +178,7 @@ def run_soak(
         wfs_timeouts = sum(k < grabs_run for k in faults["wfs_timeout"])
         delivered = PRE_LOOP_WFS_GRABS + grabs_run - wfs_timeouts
         injected = injected_counts(faults, result.frames_run)
-        drops = expected_drops(delivered_before, delivered, DROP_EVERY)
+        drops = expected_drops(delivered_before, delivered, drop_every)
         if drops:
             injected["wfs_camera dropped"] = drops
         dropped_reported = sum(int(f["detail"].split()[0]) for f in result.faults if f["kind"] == "dropped")
@@ -288,6 +289,12 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--session-frames", type=int, default=2500)
     parser.add_argument("--window", type=int, default=250, help="frames per rate/latency/memory sample")
     parser.add_argument("--seed", type=int, default=11)
+    parser.add_argument(
+        "--drop-every",
+        type=int,
+        default=DROP_EVERY,
+        help=f"the WFS twin skips every n-th frame id (default {DROP_EVERY})",
+    )
     parser.add_argument("--out", type=Path, default=RESULTS_DIR / "soak.json")
     for kind, rate in DEFAULT_RATES.items():
         parser.add_argument(
@@ -304,7 +311,7 @@ def main(argv: list[str] | None = None) -> dict:
         "frames": args.frames,
         "session_frames": args.session_frames,
         "rates_per_frame": rates,
-        "drop_every": DROP_EVERY,
+        "drop_every": args.drop_every,
         "seed": args.seed,
         "window": args.window,
     }
@@ -327,6 +334,7 @@ def main(argv: list[str] | None = None) -> dict:
                 args.seed,
                 args.window,
                 Path(folder),
+                args.drop_every,
                 after_session=lambda partial: save(partial, complete=False),
             )
         finally:

@@ -39,8 +39,8 @@ def test_a_terminal_gets_a_bar_redrawn_in_place():
 
 
 def test_calibration_gets_the_same_progress():
-    # calib.procedure.calibrate takes progress(total) -> a tqdm-like bar: benchctl.calibrate gives it one.
-    from benchctl.calibrate import progress_bar
+    # calib.procedure.calibrate takes progress(total) -> a tqdm-like bar: the calibration store gives it one.
+    from benchctl.calibration_store import progress_bar
 
     assert isinstance(progress_bar(209, "push-pull"), Progress)
 

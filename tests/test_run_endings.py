@@ -198,8 +198,10 @@ def test_close_loop_stopped_by_a_signal_prints_its_summary_and_exits_128_plus_th
     assert child.returncode == 128 + signum, err
     assert "Traceback" not in err
     name = signal.Signals(signum).name
-    assert f"loop interrupted: {name} received" in out and "the SLM was left flat" in out
-    assert f"recording: {recording}" in out and "strehl_mean_closed" in out
+    # The summary on stdout, the ending (an error: the run did not complete) on stderr.
+    assert f"loop interrupted: {name} received" in err and "the SLM was left flat" in err
+    summary = dict(line.split(None, 1) for line in out.splitlines() if len(line.split(None, 1)) == 2)
+    assert summary["recording"] == str(recording) and "strehl_mean_closed" in summary
     with SessionReader(recording) as reader:
         assert not reader.truncated and reader.end_state["signal"] == name
 

@@ -25,6 +25,8 @@ def test_short_soak_loses_nothing_beyond_the_injected_faults(tmp_path):
             "50",
             "--seed",
             "5",
+            "--drop-every",
+            "37",  # the sessions end (fault, divergence) before the full soak's 997th frame id
             "--out",
             str(out),
             "--wfs-timeout-rate",

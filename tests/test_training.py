@@ -183,7 +183,8 @@ def _ddp_worker(rank: int, world: int, port: int, folder: str, queue) -> None:
     )
     t.run(progress=False)
     if rank == 0:
-        queue.put({k: v.clone() for k, v in t.model.state_dict().items()})
+        # numpy, pickled by value: a tensor would travel as a shared-memory handle that dies with this process
+        queue.put({k: v.detach().cpu().numpy().copy() for k, v in t.model.state_dict().items()})
     torch.distributed.destroy_process_group()
 
 
@@ -207,12 +208,21 @@ def test_two_gloo_processes_agree_with_one(tmp_path):
     torch.manual_seed(0)
     single = Trainer(tmp_path / "one", OpticsSpec(), _tiny_recipe(3, batch=4), "gcvit-narrow", 96, log=lambda *a: None)
     single.initialise_standardisation()
+    start = {k: v.clone() for k, v in single.model.state_dict().items()}
     s = single.recipe.stages[0]
     for step in range(single.recipe.steps(0)):
         halves = [single.generator.batch(4, s.ranges, single.recipe.seed, 0, step, rank) for rank in (0, 1)]
         inputs = torch.cat([h[0] for h in halves])
         labels = torch.cat([h[1] for h in halves])
         train_step(single.model, single.optimizer, inputs, labels, s.loss, single.recipe.lr(0, step))
-    for (name, p), q in zip(single.model.state_dict().items(), distributed.values(), strict=True):
-        torch.testing.assert_close(p, q, rtol=1e-4, atol=1e-6, msg=name)
-    assert math.isfinite(float(next(iter(distributed.values())).float().sum()))
+    # AdamW moves an element by about the learning rate whatever its gradient's size, so a
+    # gradient near zero whose sign the all-reduce's summation order flips moves it the other
+    # way: a handful of elements differ by ~lr. Compared is the whole update: 2.5e-4 apart
+    # here, where ranks that did not average their gradients would be ~1 apart.
+    update = torch.cat([(p - start[k]).flatten().double() for k, p in single.model.state_dict().items()])
+    other = torch.cat(
+        [(torch.from_numpy(distributed[k]) - start[k]).flatten().double() for k in single.model.state_dict()]
+    )
+    assert float(update.norm()) > 0
+    assert float((other - update).norm() / update.norm()) < 0.01
+    assert math.isfinite(float(next(iter(distributed.values())).astype(float).sum()))

@@ -236,6 +236,24 @@ def load_config(path: str | Path | None = None) -> LoadedConfig:
     return LoadedConfig(config, source, config_dir, tuple(warnings), missing)
 
 
+def write_sim_variant(path: Path, overrides: dict[str, object]) -> Path:
+    """The packaged ``sim.yaml`` with ``overrides`` (dotted keys, e.g.
+    ``{"simulation.modulation_lambda_over_d": 3.0}``) written to ``path``, for benchmarks and
+    tests that run the twin in another configuration (``load_config`` checks the result as
+    any config: a misspelt key is refused there). Returns ``path``."""
+    from importlib.resources import files
+
+    config = yaml.safe_load((files("benchctl") / "configs" / DEFAULT_CONFIG).read_text())
+    for dotted, value in overrides.items():
+        *parents, key = dotted.split(".")
+        section = config
+        for name in parents:
+            section = section[name]
+        section[key] = value
+    path.write_text(yaml.safe_dump(config))
+    return path
+
+
 def _packaged_names() -> list[str]:
     from importlib.resources import files
 

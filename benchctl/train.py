@@ -66,6 +66,30 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="peak learning rate of one stage (defaults: the paper's 1e-5, 1e-6, 1e-6, 1e-6)",
     )
     parser.add_argument("--stages", nargs="+", metavar="STAGE", help="run only these stages (names or 1-4)")
+    parser.add_argument(
+        "--residual-scale-min",
+        type=float,
+        metavar="S",
+        help="closed-loop stages: keep s·(in-band error), s log-uniform in [S, 1] (default 1: one correction)",
+    )
+    parser.add_argument(
+        "--open-loop-fraction",
+        type=float,
+        metavar="F",
+        help="closed-loop stages: this fraction of samples uncorrected (default 0)",
+    )
+    parser.add_argument(
+        "--independent-error-fraction",
+        type=float,
+        metavar="F",
+        help="closed-loop stages: this fraction of samples with another screen's modes as the in-band error",
+    )
+    parser.add_argument(
+        "--init-from",
+        type=Path,
+        metavar="FILE",
+        help="start a new run from this model's (or training state's) weights, same architecture and optics",
+    )
     parser.add_argument("--batch-size", type=int, default=32)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--device", default="auto", help="auto (a GPU where there is one), cpu, cuda, cuda:1 ...")
@@ -83,7 +107,13 @@ def recipe_from_args(args: argparse.Namespace):
         raise ValueError("--samples and --batch-size must be positive")
     recipe = paper_recipe(args.samples, args.batch_size, args.seed)
     return with_overrides(
-        recipe, lr=dict(args.lr), samples=dict(args.stage_samples), only=tuple(args.stages) if args.stages else None
+        recipe,
+        lr=dict(args.lr),
+        samples=dict(args.stage_samples),
+        only=tuple(args.stages) if args.stages else None,
+        residual_scale_min=args.residual_scale_min,
+        open_loop_fraction=args.open_loop_fraction,
+        independent_error_fraction=args.independent_error_fraction,
     )
 
 
@@ -110,6 +140,7 @@ def run(args: argparse.Namespace) -> int:
         log=lambda line: print(line, file=sys.stderr),
         checkpoint_every_s=args.checkpoint_minutes * 60,
         half_export=not args.full_precision,
+        init_from=args.init_from,
     )
     validation = trainer.run(
         progress=not args.no_progress and sys.stderr.isatty(),

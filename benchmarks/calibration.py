@@ -27,14 +27,10 @@ from _common import RESULTS_DIR, format_table, machine_description, write_json
 
 
 def _loaded(preset: str):
-    from importlib.resources import files
+    from benchctl.config import load_config, write_sim_variant
 
-    from benchctl.config import load_config
-
-    text = (files("benchctl") / "configs" / "sim.yaml").read_text().replace("preset: compact", f"preset: {preset}", 1)
-    with tempfile.NamedTemporaryFile("w", suffix=".yaml", delete=False) as f:
-        f.write(text)
-    return load_config(f.name)
+    folder = Path(tempfile.mkdtemp(prefix="benchctl-calibration-"))
+    return load_config(write_sim_variant(folder / f"sim-{preset}.yaml", {"preset": preset}))
 
 
 def driver_fps(bench, frames: int = 100) -> float:

@@ -69,17 +69,16 @@ STAGES = ("grab", "preprocess", "estimate", "control", "slm_write", "science", "
 
 
 def _config(folder: Path, preset: str = "compact", modulation: float = 0.0, latency_frames: int = 0) -> Path:
-    from importlib.resources import files
+    from benchctl.config import write_sim_variant
 
-    import yaml
-
-    config = yaml.safe_load((files("benchctl") / "configs" / "sim.yaml").read_text())
-    config["preset"] = preset
-    config["simulation"]["modulation_lambda_over_d"] = modulation
-    config["simulation"]["latency_frames"] = latency_frames
-    path = folder / f"sim-{preset}-mod{modulation:g}-lat{latency_frames}.yaml"
-    path.write_text(yaml.safe_dump(config))
-    return path
+    return write_sim_variant(
+        folder / f"sim-{preset}-mod{modulation:g}-lat{latency_frames}.yaml",
+        {
+            "preset": preset,
+            "simulation.modulation_lambda_over_d": modulation,
+            "simulation.latency_frames": latency_frames,
+        },
+    )
 
 
 def paper_case(folder: Path, d_over_r0: float, modulation: float, snr: float, frames: int) -> dict:

@@ -33,15 +33,10 @@ D_M = 1.5
 
 
 def _config(folder: Path, modulation: float) -> Path:
-    from importlib.resources import files
+    from benchctl.config import write_sim_variant
 
-    import yaml
-
-    config = yaml.safe_load((files("benchctl") / "configs" / "sim.yaml").read_text())
-    config["simulation"]["modulation_lambda_over_d"] = modulation
     path = folder / f"sim-mod{modulation:g}.yaml"
-    path.write_text(yaml.safe_dump(config))
-    return path
+    return write_sim_variant(path, {"simulation.modulation_lambda_over_d": modulation})
 
 
 def run_case(

@@ -32,12 +32,10 @@ D_M, D_OVER_R0 = 1.5, 15
 
 def case(folder: Path, subpupil_px: int) -> dict:
     """One size, run as the compact preset (the preset table is replaced for this call only)."""
-    from importlib.resources import files
-
-    import yaml
     from scipy.ndimage import binary_erosion
 
     from benchctl.closed_loop_session import LoopRequest, run_session
+    from benchctl.config import write_sim_variant
     from benchctl.loop.truth import ModelGridTruth
     from benchctl.optics import presets
     from benchctl.optics.pupil import weighted_rms
@@ -52,10 +50,7 @@ def case(folder: Path, subpupil_px: int) -> dict:
     work.mkdir()
     os.chdir(work)  # its own calibrations
     try:
-        config = yaml.safe_load((files("benchctl") / "configs" / "sim.yaml").read_text())
-        config["simulation"]["modulation_lambda_over_d"] = 3.0
-        path = work / "sim.yaml"
-        path.write_text(yaml.safe_dump(config))
+        path = write_sim_variant(work / "sim.yaml", {"simulation.modulation_lambda_over_d": 3.0})
         outcome = run_session(
             LoopRequest(
                 r0_550_m=D_M / D_OVER_R0, config=path, frames=200, close_at=100, wind_m_s=[0.0, 0.0], gain=0.5, leak=0.0

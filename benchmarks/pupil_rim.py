@@ -129,17 +129,12 @@ def outer_ring_log(log: list):
 
 
 def config(folder: Path, modulation: float, rim_filter: float | None, leak: float) -> Path:
-    from importlib.resources import files
+    from benchctl.config import write_sim_variant
 
-    import yaml
-
-    cfg = yaml.safe_load((files("benchctl") / "configs" / "sim.yaml").read_text())
-    cfg["simulation"]["modulation_lambda_over_d"] = modulation
-    cfg["loop"]["rim_filter_energy"] = rim_filter
-    cfg["loop"]["leak"] = leak
-    path = folder / f"sim-mod{modulation:g}-rim{rim_filter}-leak{leak:g}.yaml"
-    path.write_text(yaml.safe_dump(cfg))
-    return path
+    return write_sim_variant(
+        folder / f"sim-mod{modulation:g}-rim{rim_filter}-leak{leak:g}.yaml",
+        {"simulation.modulation_lambda_over_d": modulation, "loop.rim_filter_energy": rim_filter, "loop.leak": leak},
+    )
 
 
 def run(

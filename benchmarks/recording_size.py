@@ -39,16 +39,12 @@ MODES = {"full": {}, "decimated": {"record_every": DECIMATED}, "no-images": {"re
 
 
 def _config(folder: Path, preset: str) -> Path:
-    from importlib.resources import files
+    from benchctl.config import write_sim_variant
 
-    import yaml
-
-    config = yaml.safe_load((files("benchctl") / "configs" / "sim.yaml").read_text())
-    config["preset"] = preset
-    config["simulation"]["modulation_lambda_over_d"] = 3  # a loop that stays closed with wind (README table)
-    path = folder / f"sim-{preset}.yaml"
-    path.write_text(yaml.safe_dump(config))
-    return path
+    # modulation 3 λ/D: a loop that stays closed with wind (README table)
+    return write_sim_variant(
+        folder / f"sim-{preset}.yaml", {"preset": preset, "simulation.modulation_lambda_over_d": 3}
+    )
 
 
 def _topic_bytes(path: Path) -> dict[str, int]:

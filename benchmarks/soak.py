@@ -64,26 +64,25 @@ def schedule(rng: np.random.Generator, frames: int, rates: dict[str, float]) -> 
 
 
 def session_config(folder: Path, index: int, faults: dict[str, list[int]], drop_every: int) -> Path:
-    from importlib.resources import files
+    from benchctl.config import write_sim_variant
 
-    import yaml
-
-    config = yaml.safe_load((files("benchctl") / "configs" / "sim.yaml").read_text())
     slm_writes = [k + PRE_LOOP_SLM_WRITES for k in faults["slm_write_error"]]
     disconnects = [k + PRE_LOOP_SLM_WRITES for k in faults["slm_disconnect"]]
-    config["slm"]["settings"]["faults"] = {
-        "write_error_at_writes": slm_writes,
-        "disconnect_at_write": disconnects[0] if disconnects else None,
-    }
-    config["wfs_camera"]["settings"]["faults"] = {
-        "timeout_at_frames": [k + PRE_LOOP_WFS_GRABS + 1 for k in faults["wfs_timeout"]],
-        "stuck_at_frames": [k + PRE_LOOP_WFS_GRABS + 1 for k in faults["wfs_stuck"]],
-        "drop_every": drop_every,
-    }
-    config["science_camera"]["settings"]["faults"] = {"timeout_at_frames": [k + 1 for k in faults["science_timeout"]]}
-    path = folder / f"soak-{index}.yaml"
-    path.write_text(yaml.safe_dump(config))
-    return path
+    return write_sim_variant(
+        folder / f"soak-{index}.yaml",
+        {
+            "slm.settings.faults": {
+                "write_error_at_writes": slm_writes,
+                "disconnect_at_write": disconnects[0] if disconnects else None,
+            },
+            "wfs_camera.settings.faults": {
+                "timeout_at_frames": [k + PRE_LOOP_WFS_GRABS + 1 for k in faults["wfs_timeout"]],
+                "stuck_at_frames": [k + PRE_LOOP_WFS_GRABS + 1 for k in faults["wfs_stuck"]],
+                "drop_every": drop_every,
+            },
+            "science_camera.settings.faults": {"timeout_at_frames": [k + 1 for k in faults["science_timeout"]]},
+        },
+    )
 
 
 def expected_drops(delivered_before: int, delivered_total: int, every: int) -> int:

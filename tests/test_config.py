@@ -344,3 +344,14 @@ def test_open_bench_builds_the_simulated_devices_without_opening_them(tmp_path):
     assert bench.slm.serial == "SIM-HSP1920"
     assert bench.wfs_camera.shape == (620, 620)
     assert bench.science_camera.kind == "camera"
+
+
+def test_a_sim_variant_changes_only_what_it_names_and_is_checked_as_any_config(tmp_path):
+    from benchctl.config import write_sim_variant
+
+    base = load_config(None)
+    variant = load_config(write_sim_variant(tmp_path / "mod3.yaml", {"simulation.modulation_lambda_over_d": 3.0}))
+    assert variant.config.simulation["modulation_lambda_over_d"] == 3.0
+    assert variant.config.loop == base.config.loop and variant.config.preset == base.config.preset
+    with pytest.raises(ConfigError, match="modulaton_lambda_over_d"):
+        load_config(write_sim_variant(tmp_path / "typo.yaml", {"simulation.modulaton_lambda_over_d": 3.0}))

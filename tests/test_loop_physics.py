@@ -22,27 +22,25 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import yaml
 from scipy.ndimage import binary_erosion
 
 from benchctl.closed_loop_session import LoopRequest, run_session
+from benchctl.config import write_sim_variant
 from benchctl.loop.truth import ModelGridTruth
 from benchctl.optics.presets import get_preset
 from benchctl.optics.pupil import weighted_rms
 from calib.slm_modes import SLMModes
 from sessions.reader import SessionReader
 
-CONFIGS = Path(__file__).resolve().parents[1] / "benchctl" / "configs"
 D_M = 1.5
 NM_PER_RAD = 550.0 / (2 * np.pi)
 
 
 def config_with_modulation(tmp_path: Path, modulation_lambda_over_d: float) -> Path:
-    config = yaml.safe_load((CONFIGS / "sim.yaml").read_text())
-    config["simulation"]["modulation_lambda_over_d"] = modulation_lambda_over_d
-    path = tmp_path / f"sim-mod{modulation_lambda_over_d:g}.yaml"
-    path.write_text(yaml.safe_dump(config))
-    return path
+    return write_sim_variant(
+        tmp_path / f"sim-mod{modulation_lambda_over_d:g}.yaml",
+        {"simulation.modulation_lambda_over_d": modulation_lambda_over_d},
+    )
 
 
 def frozen_loop(tmp_path, monkeypatch, d_over_r0: float, modulation: float, frames: int):

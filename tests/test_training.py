@@ -226,3 +226,95 @@ def test_two_gloo_processes_agree_with_one(tmp_path):
     assert float(update.norm()) > 0
     assert float((other - update).norm() / update.norm()) < 0.01
     assert math.isfinite(float(next(iter(distributed.values())).astype(float).sum()))
+
+
+def test_a_converged_residual_keeps_the_high_orders_and_the_scaled_in_band_error(generator):
+    # The closed-loop sample at scale s: the residual's in-band modes are s·(labels − estimate)
+    # (its label), and what no 209-mode correction removes — the phase minus its projection —
+    # is the uncorrected phase's, whatever the estimate.
+    g = torch.Generator().manual_seed(8)
+    phase, labels = generator.phases(torch.full((3,), 0.06), g)
+    estimate = labels + 0.3 * torch.randn(labels.shape, generator=g)
+    scale = torch.tensor([1.0, 0.1, 0.0])
+    residual_phase = phase - generator.modal_phase(labels - scale[:, None] * (labels - estimate))
+    _, error = generator.residual_batch(phase, labels, estimate, None, SampleRange(misregistration=False), scale)
+    torch.testing.assert_close(error, scale[:, None] * (labels - estimate))
+    torch.testing.assert_close(generator.project(residual_phase), error, atol=2e-4, rtol=0)
+    pupil = torch.as_tensor(generator.basis.pupil)
+    high_orders = (phase - generator.modal_phase(labels))[:, pupil]
+    left = (residual_phase - generator.modal_phase(error))[:, pupil]
+    torch.testing.assert_close(left, high_orders, atol=1e-4, rtol=0)
+    # s = 0: only the high orders are left, a small fraction of the D/r0 = 25 screen.
+    assert float(high_orders[2].std()) < 0.3 * float(phase[2][pupil].std())
+
+
+def test_closed_loop_overrides_reach_the_closed_loop_stages_only():
+    from benchctl.training.recipe import paper_recipe, with_overrides
+
+    recipe = with_overrides(
+        paper_recipe(), residual_scale_min=0.01, open_loop_fraction=0.15, independent_error_fraction=0.5
+    )
+    changed = [
+        (s.name, s.residual_scale_min, s.open_loop_fraction, s.independent_error_fraction)
+        for s in recipe.stages
+        if s.closed_loop
+    ]
+    assert changed == [("closed-loop", 0.01, 0.15, 0.5)]
+    assert all(
+        (s.residual_scale_min, s.open_loop_fraction, s.independent_error_fraction) == (1.0, 0, 0)
+        for s in recipe.stages
+        if not s.closed_loop
+    )
+    bad_values = (
+        {"residual_scale_min": 0.0},
+        {"residual_scale_min": 2.0},
+        {"open_loop_fraction": 1.0},
+        {"independent_error_fraction": -0.1},
+    )
+    for bad in bad_values:
+        with pytest.raises(ValueError, match="--residual-scale-min|--open-loop-fraction|--independent-error-fraction"):
+            with_overrides(paper_recipe(), **bad)
+
+
+def test_an_independent_error_is_another_screens_modes_not_the_networks_own(tmp_path):
+    # The same draw twice (stage 0, step 0): with the network's own error, an untrained
+    # network (estimating next to nothing) leaves about the phase's modes; with another
+    # screen's modes the error is as large but uncorrelated with those.
+    from dataclasses import replace
+
+    torch.manual_seed(0)
+    trainer = Trainer(tmp_path, OpticsSpec(), _tiny_recipe(1, batch=32, closed_loop=True), "gcvit-narrow", 96)
+    trainer.initialise_standardisation(256)
+    stage = replace(trainer.recipe.stages[0], residual_scale_min=0.999)
+    _, own = trainer._closed_loop(replace(stage, independent_error_fraction=0.0), 0, 0)
+    _, other = trainer._closed_loop(replace(stage, independent_error_fraction=0.999), 0, 0)
+    assert 0.5 < float(other.norm() / own.norm()) < 2.0
+    assert abs(float(torch.nn.functional.cosine_similarity(own.flatten(), other.flatten(), dim=0))) < 0.2
+
+
+def test_a_run_initialised_from_a_model_starts_from_its_weights_and_refuses_another_kind(tmp_path):
+    from benchctl.networks.checkpoint import CheckpointError, read_metadata
+
+    torch.manual_seed(0)
+    first = Trainer(tmp_path / "a", OpticsSpec(), _tiny_recipe(2), "gcvit-narrow", 96, log=lambda *a: None)
+    first.run(progress=False)
+    model = first.export(metrics={})
+    second = Trainer(
+        tmp_path / "b", OpticsSpec(), _tiny_recipe(1, closed_loop=True), "gcvit-narrow", 96, init_from=model
+    )
+    second.initialise_from(model)
+    for (name, p), q in zip(first.model.state_dict().items(), second.model.state_dict().values(), strict=True):
+        # The export keeps the backbone in float16: the weights come back to its precision.
+        torch.testing.assert_close(p, q, rtol=1e-3, atol=1e-3, msg=name)
+    second.run(progress=False)
+    meta = read_metadata(tmp_path / "b" / "model.safetensors")
+    assert meta["initialised_from"]["samples_seen"] == first.samples_seen and meta["samples_seen"] == 8
+    # The model card counts both runs and lists the first one's stages.
+    from benchctl.training.model_card import model_card
+
+    card = model_card(tmp_path / "b" / "model.safetensors", {"snrs": []}, "benchctl train ...", "this machine")
+    assert f"samples seen: {first.samples_seen + 8}" in card and "initialised from model.safetensors" in card
+    assert card.count("  - s: mae") == 2
+    other = Trainer(tmp_path / "c", OpticsSpec(), _tiny_recipe(1), "resnet", 96, init_from=model)
+    with pytest.raises(CheckpointError, match="--init-from is gcvit-narrow"):
+        other.run(progress=False)

@@ -192,12 +192,18 @@ class WFSDataGenerator:
             frames = self.add_photon_noise(frames, ranges.snr_min + (ranges.snr_max - ranges.snr_min) * v, generator)
         return self.network_input(frames), labels, r0
 
-    def residual_batch(self, phase, labels, estimate, generator, ranges: SampleRange):
+    def residual_batch(self, phase, labels, estimate, generator, ranges: SampleRange, scale=None):
         """Closed-loop retraining sample: the residual phase − modal_phase(estimate) through the
-        PyWFS again; labels − estimate are its modes (the paper's closed-loop retraining)."""
-        residual = phase - self.modal_phase(estimate)
+        PyWFS again; labels − estimate are its modes (the paper's closed-loop retraining).
+        ``scale`` (B,): the in-band error kept is scale·(labels − estimate), on the residual's
+        high orders (the part no 209-mode correction removes) — a loop further converged;
+        scale 1 is the paper's sample."""
+        error = labels - estimate
+        if scale is not None:
+            error = error * scale[:, None]
+        residual = phase - self.modal_phase(labels - error)
         frames = self.frames_of_phase(residual, generator if ranges.misregistration else None)
-        return self.network_input(frames), labels - estimate
+        return self.network_input(frames), error
 
 
 def add_photon_noise(frames, snr, generator):

@@ -34,19 +34,46 @@ def model_card(model: Path, evaluation: dict, command: str, machine: str) -> str
         "",
         f"- command: `{command}`",
         f"- machine: {machine}",
-        f"- wall time in training steps: {meta['elapsed_s'] / 3600:.2f} h; samples seen: {meta['samples_seen']}",
-        f"- stages run: {', '.join(meta.get('stages_run') or []) or 'none complete'}",
-        "- stages (loss, peak lr, samples, r0 range m, SNR):",
     ]
-    for s in meta["recipe"]["stages"]:
-        r = s["ranges"]
-        snr = f"{r['snr_min']:g}-{r['snr_max']:g}" if r["snr_min"] is not None else "noiseless"
+    runs = _lineage(meta)
+    total_s = sum(run.get("elapsed_s") or 0 for run in runs)
+    total_samples = sum(run.get("samples_seen") or 0 for run in runs)
+    lines.append(f"- wall time in training steps: {total_s / 3600:.2f} h; samples seen: {total_samples}")
+    for i, run in enumerate(runs):
+        head = "this run" if i == 0 else f"initialised from {runs[i - 1]['initialised_from']['path']}"
         lines.append(
-            f"  - {s['name']}: {s['loss']}, {s['lr']:g}, {s['samples']}, {r['r0_min_m']:g}-{r['r0_max_m']:g}, {snr}"
-            + (", on residuals after its own correction" if s["closed_loop"] else "")
+            f"- {head}: {(run.get('elapsed_s') or 0) / 3600:.2f} h, {run.get('samples_seen')} samples, stages run "
+            f"{', '.join(run.get('stages_run') or []) or 'none complete'}; stages (loss, peak lr, samples, "
+            "r0 range m, SNR):"
         )
+        lines += [f"  - {_stage_line(s)}" for s in run["recipe"]["stages"]]
     lines += ["", "## Evaluation (`benchctl evaluate`, held-out set)", "", markdown(evaluation)]
     return "\n".join(lines) + "\n"
+
+
+def _lineage(meta: dict) -> list[dict]:
+    """This run's metadata, then that of the run it was initialised from, and so on back."""
+    runs, run = [meta], meta
+    while run.get("initialised_from"):
+        parent = run["initialised_from"]
+        run = {**parent, "initialised_from": parent.get("before")}
+        runs.append(run)
+    return runs
+
+
+def _stage_line(s: dict) -> str:
+    r = s["ranges"]
+    snr = f"{r['snr_min']:g}-{r['snr_max']:g}" if r["snr_min"] is not None else "noiseless"
+    line = f"{s['name']}: {s['loss']}, {s['lr']:g}, {s['samples']}, {r['r0_min_m']:g}-{r['r0_max_m']:g}, {snr}"
+    if s["closed_loop"]:
+        line += ", on residuals after its own correction"
+        if s.get("residual_scale_min", 1.0) < 1:
+            line += f", in-band error scaled by {s['residual_scale_min']:g}-1 (log-uniform)"
+        if s.get("open_loop_fraction"):
+            line += f", {s['open_loop_fraction']:.0%} uncorrected"
+        if s.get("independent_error_fraction"):
+            line += f", {s['independent_error_fraction']:.0%} with an independent screen's modes as the error"
+    return line
 
 
 def main(argv=None) -> int:

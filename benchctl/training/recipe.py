@@ -19,7 +19,16 @@ STAGE_NAMES = ("open-loop-strong", "open-loop-full", "closed-loop", "noise")
 @dataclass(frozen=True)
 class Stage:
     """One stage: ``loss`` mae | mse, peak learning rate, samples to draw, draw ranges;
-    ``closed_loop``: train on residuals after the current network's own correction."""
+    ``closed_loop``: train on residuals after the current network's own correction.
+
+    A converging loop leaves ever less of the in-band error: with ``residual_scale_min`` < 1
+    the closed-loop sample keeps the scale s of the network's in-band error, s log-uniform in
+    [residual_scale_min, 1] (1: the paper's one correction), down to a residual that is the
+    uncorrectable high orders alone; ``open_loop_fraction`` of the samples keep the
+    uncorrected phase (the frame at which the loop closes); ``independent_error_fraction`` of
+    them take, in place of the network's own error, the in-band part of an independent screen
+    (scaled the same way): a loop's residual is also what its lag and gain leave, weighted to
+    the low orders as turbulence is, not only what the network misreads."""
 
     name: str
     loss: str
@@ -27,6 +36,9 @@ class Stage:
     samples: int
     ranges: SampleRange
     closed_loop: bool = False
+    residual_scale_min: float = 1.0
+    open_loop_fraction: float = 0.0
+    independent_error_fraction: float = 0.0
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -81,13 +93,29 @@ def with_overrides(
     lr: dict[str, float] | None = None,
     samples: dict[str, int] | None = None,
     only: tuple[str, ...] | None = None,
+    residual_scale_min: float | None = None,
+    open_loop_fraction: float | None = None,
+    independent_error_fraction: float | None = None,
 ) -> Recipe:
-    """``lr`` / ``samples``: stage name (or 1-based number) → value; ``only``: keep these stages."""
+    """``lr`` / ``samples``: stage name (or 1-based number) → value; ``only``: keep these
+    stages; ``residual_scale_min`` / ``open_loop_fraction`` / ``independent_error_fraction``:
+    of every closed-loop stage."""
     stages = list(recipe.stages)
     for overrides, attr in ((lr or {}, "lr"), (samples or {}, "samples")):
         for key, value in overrides.items():
             i = _stage_index(stages, key)
             stages[i] = replace(stages[i], **{attr: value})
+    if residual_scale_min is not None and not 0 < residual_scale_min <= 1:
+        raise ValueError(f"--residual-scale-min {residual_scale_min}: give a scale in (0, 1]")
+    fractions = {"open_loop_fraction": open_loop_fraction, "independent_error_fraction": independent_error_fraction}
+    for name, value in fractions.items():
+        if value is not None and not 0 <= value < 1:
+            raise ValueError(f"--{name.replace('_', '-')} {value}: give a fraction in [0, 1)")
+    given = {"residual_scale_min": residual_scale_min, **fractions}
+    given = {name: value for name, value in given.items() if value is not None}
+    for i, stage in enumerate(stages):
+        if stage.closed_loop:
+            stages[i] = replace(stage, **given)
     if only:
         keep = {_stage_index(stages, key) for key in only}
         stages = [s for i, s in enumerate(stages) if i in keep]

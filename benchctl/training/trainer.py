@@ -11,6 +11,7 @@ for use is exported to ``<run>/model.safetensors`` (half precision optional).
 from __future__ import annotations
 
 import csv
+import math
 import os
 import time
 from pathlib import Path
@@ -66,8 +67,11 @@ class Trainer:
         log=print,
         checkpoint_every_s: float = 600.0,
         half_export: bool = True,
+        init_from: Path | None = None,
     ):
         self.run_dir, self.spec, self.recipe, self.architecture = Path(run_dir), spec, recipe, architecture
+        self.init_from = Path(init_from) if init_from is not None else None
+        self.initialised_from: dict | None = None
         self.log, self.checkpoint_every_s, self.half_export = log, checkpoint_every_s, half_export
         self.distributed = int(os.environ.get("WORLD_SIZE", "1")) > 1
         if self.distributed and not torch.distributed.is_initialized():
@@ -125,6 +129,7 @@ class Trainer:
             "elapsed_s": self.elapsed_s,
             "world_size": self.world,
             "stages_run": [s.name for s in self.recipe.stages[: self.stage]],
+            "initialised_from": self.initialised_from,
             "history": self.history[-200:],
             "versions": {"benchctl": benchctl.__version__, "torch": torch.__version__},
         }
@@ -168,7 +173,37 @@ class Trainer:
             meta["elapsed_s"],
             meta.get("history", []),
         )
+        self.initialised_from = meta.get("initialised_from")
         return True
+
+    def initialise_from(self, path: Path) -> None:
+        """Start from the weights (and input/output standardisation) of a model or training
+        state for the same architecture and optics; the optimiser and schedule start afresh.
+        Its training so far is kept in the metadata (``initialised_from``)."""
+        import hashlib
+
+        tensors, meta = load_checkpoint(path, self.device)
+        if meta.get("optics_hash") != self.spec.optics_hash() or meta.get("architecture") != self.architecture:
+            raise CheckpointError(
+                f"{path}: --init-from is {meta.get('architecture')} on optics {meta.get('optics_hash')}, "
+                f"this run {self.architecture} on {self.spec.optics_hash()}; start from a model of this run's kind"
+            )
+        weights = (
+            {k[6:]: v for k, v in tensors.items() if k.startswith("model.")}
+            if meta.get("kind") == "training-state"
+            else tensors
+        )
+        own = self.model.state_dict()
+        self.model.load_state_dict({k: v.to(own[k].dtype) for k, v in weights.items()})
+        self.initialised_from = {
+            "path": path.name,
+            "sha256": hashlib.sha256(path.read_bytes()).hexdigest(),
+            "samples_seen": meta.get("samples_seen"),
+            "elapsed_s": meta.get("elapsed_s"),
+            "stages_run": meta.get("stages_run"),
+            "recipe": meta.get("recipe"),
+            "before": meta.get("initialised_from"),
+        }
 
     def export(self, path: Path | None = None, metrics: dict | None = None) -> Path:
         """The model for use: weights (float16 where ``half_export``) and metadata, no optimiser."""
@@ -191,11 +226,12 @@ class Trainer:
 
     def batch(self, stage: int, step: int):
         s: Stage = self.recipe.stages[stage]
-        inputs, labels, _r0 = self.generator.batch(
-            self.recipe.batch_size, s.ranges, self.recipe.seed, stage, step, self.rank
-        )
         if s.closed_loop:
             inputs, labels = self._closed_loop(s, stage, step)
+        else:
+            inputs, labels, _r0 = self.generator.batch(
+                self.recipe.batch_size, s.ranges, self.recipe.seed, stage, step, self.rank
+            )
         if self.device.type == "cuda":
             inputs = inputs.contiguous(memory_format=torch.channels_last)
         return inputs, labels
@@ -212,7 +248,18 @@ class Trainer:
         self.model.eval()
         with torch.no_grad():
             estimate = self.model(first).float()
-        return self.generator.residual_batch(phase, labels, estimate, gen, s.ranges)
+        scale = None
+        if s.residual_scale_min < 1 or s.open_loop_fraction > 0 or s.independent_error_fraction > 0:
+            u, v, w = torch.rand((3, self.recipe.batch_size), generator=gen, device=self.device)
+            if s.independent_error_fraction > 0:
+                # estimate = labels − (another screen's modes): that screen's in-band part is the error
+                _, other = self.generator.phases(r0[torch.randperm(len(r0), generator=gen, device=self.device)], gen)
+                estimate = torch.where((w < s.independent_error_fraction)[:, None], labels - other, estimate)
+            open_loop = v < s.open_loop_fraction
+            # No correction (estimate 0, scale 1): the sample is the open-loop phase itself.
+            scale = torch.where(open_loop, 1.0, torch.exp(u * math.log(s.residual_scale_min)))
+            estimate = torch.where(open_loop[:, None], 0.0, estimate)
+        return self.generator.residual_batch(phase, labels, estimate, gen, s.ranges, scale)
 
     def initialise_standardisation(self, samples: int = 2048) -> None:
         """Input mean/std and output scale from the full-range distribution (fixed for the whole run)."""
@@ -243,7 +290,9 @@ class Trainer:
         validation."""
         self.run_dir.mkdir(parents=True, exist_ok=True)
         resumed = self.resume()
-        if not resumed:
+        if not resumed and self.init_from is not None:
+            self.initialise_from(self.init_from)
+        elif not resumed:
             self.initialise_standardisation()
         total = sum(self.recipe.steps(i) for i in range(len(self.recipe.stages)))
         done = sum(self.recipe.steps(i) for i in range(self.stage)) + self.step

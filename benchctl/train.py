@@ -142,10 +142,24 @@ def run(args: argparse.Namespace) -> int:
         half_export=not args.full_precision,
         init_from=args.init_from,
     )
-    validation = trainer.run(
-        progress=not args.no_progress and sys.stderr.isatty(),
-        max_wall_s=args.max_minutes * 60 if args.max_minutes else None,
-    )
+    try:
+        validation = trainer.run(
+            progress=not args.no_progress and sys.stderr.isatty(),
+            max_wall_s=args.max_minutes * 60 if args.max_minutes else None,
+        )
+    except KeyboardInterrupt as exc:  # the trainer saved its state before passing it on
+        import signal
+
+        from benchctl.loop.stop import exit_status
+
+        signum = signal.Signals(getattr(exc, "signum", signal.SIGINT))
+        saved = (
+            f"its state is saved in {out}: rerun the same command to resume"
+            if trainer.state_path.is_file()
+            else "it stopped before its first step; nothing was saved"
+        )
+        print(f"benchctl: train stopped by {signum.name}; {saved}", file=sys.stderr)
+        return exit_status(signum)
     if validation:
         print(f"validation per-mode error {validation['val_error_nm']:.1f} nm; model: {out / 'model.safetensors'}")
     return 0

@@ -318,3 +318,22 @@ def test_a_run_initialised_from_a_model_starts_from_its_weights_and_refuses_anot
     other = Trainer(tmp_path / "c", OpticsSpec(), _tiny_recipe(1), "resnet", 96, init_from=model)
     with pytest.raises(CheckpointError, match="--init-from is gcvit-narrow"):
         other.run(progress=False)
+
+
+def test_a_stopped_training_says_its_state_is_saved_and_resumes(tmp_path):
+    import signal
+    import subprocess
+    import sys
+
+    out = tmp_path / "run"
+    command = [sys.executable, "-m", "benchctl", "train", "--threads", "1", "--samples", "100000", "--out", str(out)]
+    child = subprocess.Popen(command, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
+    line = ""
+    while not line.startswith("starting"):
+        line = child.stderr.readline()
+        assert line or child.poll() is None, child.communicate()
+    child.send_signal(signal.SIGTERM)
+    _, err = child.communicate(timeout=120)
+    assert child.returncode == 128 + signal.SIGTERM, err
+    assert f"its state is saved in {out}: rerun the same command to resume" in err.splitlines()[-1]
+    assert (out / "state.safetensors").is_file() and "Traceback" not in err

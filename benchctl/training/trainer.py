@@ -296,17 +296,17 @@ class Trainer:
             self.initialise_standardisation()
         total = sum(self.recipe.steps(i) for i in range(len(self.recipe.stages)))
         done = sum(self.recipe.steps(i) for i in range(self.stage)) + self.step
-        self.log(
-            f"{'resuming' if resumed else 'starting'} {self.architecture} on {self.device} x{self.world}: "
-            f"stage {self.stage + 1}/{len(self.recipe.stages)}, step {done}/{total}, "
-            f"{self.samples_seen} samples seen"
-        )
-        bar = _progress_bar(total, done) if progress and not self.rank else None
-        writer = _tensorboard(self.run_dir) if not self.rank else None
-        started, last_save, running, steps_run = time.perf_counter(), time.perf_counter(), [], 0
-        autocast = torch.bfloat16 if self.device.type == "cuda" else None
-        validation = {}
-        try:
+        bar, validation = None, {}
+        try:  # from here a stop saves the state: the log line below tells a watcher it may stop the run
+            self.log(
+                f"{'resuming' if resumed else 'starting'} {self.architecture} on {self.device} x{self.world}: "
+                f"stage {self.stage + 1}/{len(self.recipe.stages)}, step {done}/{total}, "
+                f"{self.samples_seen} samples seen"
+            )
+            bar = _progress_bar(total, done) if progress and not self.rank else None
+            writer = _tensorboard(self.run_dir) if not self.rank else None
+            started, last_save, running, steps_run = time.perf_counter(), time.perf_counter(), [], 0
+            autocast = torch.bfloat16 if self.device.type == "cuda" else None
             while self.stage < len(self.recipe.stages):
                 s = self.recipe.stages[self.stage]
                 steps = self.recipe.steps(self.stage)

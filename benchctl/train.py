@@ -85,6 +85,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="closed-loop stages: this fraction of samples with another screen's modes as the in-band error",
     )
     parser.add_argument(
+        "--loop-pool",
+        type=int,
+        metavar="N",
+        help="closed-loop stages: train on N frozen loops run by the network itself (default 0: off)",
+    )
+    parser.add_argument(
+        "--loop-lifetime",
+        type=int,
+        metavar="FRAMES",
+        help="with --loop-pool: a loop lives 1..FRAMES of its frames, then a fresh screen (default 40)",
+    )
+    parser.add_argument(
         "--init-from",
         type=Path,
         metavar="FILE",
@@ -114,6 +126,8 @@ def recipe_from_args(args: argparse.Namespace):
         residual_scale_min=args.residual_scale_min,
         open_loop_fraction=args.open_loop_fraction,
         independent_error_fraction=args.independent_error_fraction,
+        loop_pool=args.loop_pool,
+        loop_lifetime=args.loop_lifetime,
     )
 
 

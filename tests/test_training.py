@@ -134,31 +134,59 @@ def test_a_tiny_model_learns(tmp_path):
     assert np.mean(losses[-5:]) < 0.6 * np.mean(losses[:5])
 
 
-def test_resume_continues_exactly(tmp_path):
+@pytest.mark.parametrize("loop_pool", [0, 6])
+def test_resume_continues_exactly(tmp_path, loop_pool):
     # A closed-loop stage: its batches also depend on the network itself, so a resumed run
-    # matches only if weights, moments, step and data stream are all restored.
+    # matches only if weights, moments, step and data stream are all restored — with the
+    # network's own loops (loop_pool) their state too (6 loops, 4 a batch: they wrap around).
+    from dataclasses import replace
+
     def trainer(folder):
         torch.manual_seed(0)
-        return Trainer(
-            folder,
-            OpticsSpec(),
-            _tiny_recipe(6, batch=4, closed_loop=True),
-            "gcvit-narrow",
-            96,
-            log=lambda *a: None,
-            half_export=False,
-        )
+        recipe = _tiny_recipe(6, batch=4, closed_loop=True)
+        recipe = replace(recipe, stages=(replace(recipe.stages[0], loop_pool=loop_pool, loop_lifetime=3),))
+        return Trainer(folder, OpticsSpec(), recipe, "gcvit-narrow", 96, log=lambda *a: None, half_export=False)
 
     straight = trainer(tmp_path / "a")
     straight.run(progress=False)
     first = trainer(tmp_path / "b")
     first.run(progress=False, max_steps=3)
-    assert first.step == 3
+    assert first.step == 3 and (tmp_path / "b" / "loop-pool-rank0.safetensors").is_file() == bool(loop_pool)
     resumed = trainer(tmp_path / "b")
     resumed.run(progress=False)
     assert resumed.samples_seen == straight.samples_seen == 24
     for (name, p), q in zip(straight.model.state_dict().items(), resumed.model.state_dict().values(), strict=True):
         torch.testing.assert_close(p, q, msg=name)
+    # The stage is over: its loops are gone with it.
+    assert not (tmp_path / "b" / "loop-pool-rank0.safetensors").exists()
+
+
+def test_the_networks_own_loops_integrate_its_estimates(tmp_path):
+    # One frame of a pool loop: the labels are the in-band residual the frame shows, and the
+    # loop's command moves by gain x the network's estimate of that frame.
+    from dataclasses import replace
+
+    from benchctl.gcvit_reconstructor import packaged_model
+
+    torch.manual_seed(0)
+    recipe = _tiny_recipe(2, batch=4, closed_loop=True)
+    stage = replace(recipe.stages[0], loop_pool=4, loop_lifetime=10, loop_gain=0.5)
+    trainer = Trainer(tmp_path, OpticsSpec(), replace(recipe, stages=(stage,)), "gcvit-narrow", 96)
+    trainer.initialise_from(packaged_model("compact", 0.0))  # a trained network: its loops converge
+    inputs, first = trainer._loop_pool_batch(stage, 0, 0)
+    pool = trainer._pool
+    torch.testing.assert_close(first, pool["labels"])  # fresh loops: open loop, nothing corrected yet
+    with torch.no_grad():
+        estimate = trainer.model.eval()(inputs).float()
+    torch.testing.assert_close(pool["command"], 0.5 * estimate)
+    # Loops at the end of their life, or run away, start afresh.
+    alive = pool["age"] < pool["life"]
+    labels = pool["labels"].clone()
+    _, second = trainer._loop_pool_batch(stage, 0, 1)
+    assert 0 < int(alive.sum()) < 4
+    torch.testing.assert_close(second[alive], labels[alive] - 0.5 * estimate[alive])
+    torch.testing.assert_close(second[~alive], pool["labels"][~alive])
+    assert not torch.allclose(pool["labels"][~alive], labels[~alive])
 
 
 def _free_port() -> int:

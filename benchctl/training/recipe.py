@@ -28,7 +28,14 @@ class Stage:
     uncorrected phase (the frame at which the loop closes); ``independent_error_fraction`` of
     them take, in place of the network's own error, the in-band part of an independent screen
     (scaled the same way): a loop's residual is also what its lag and gain leave, weighted to
-    the low orders as turbulence is, not only what the network misreads."""
+    the low orders as turbulence is, not only what the network misreads.
+
+    ``loop_pool`` > 0 replaces those draws with that many frozen-turbulence loops run by the
+    network being trained (integrator gain ``loop_gain``): each batch advances the next
+    batch-size of them by one frame and trains on the frames they show, so the network learns
+    the residuals its own loop converges to — the states where it reads no error although
+    some is left. A loop is replaced by a fresh screen after a lifetime drawn uniformly in
+    1 … ``loop_lifetime`` of its frames (its first frame is an open-loop sample)."""
 
     name: str
     loss: str
@@ -39,6 +46,9 @@ class Stage:
     residual_scale_min: float = 1.0
     open_loop_fraction: float = 0.0
     independent_error_fraction: float = 0.0
+    loop_pool: int = 0
+    loop_gain: float = 0.5
+    loop_lifetime: int = 40
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -96,10 +106,12 @@ def with_overrides(
     residual_scale_min: float | None = None,
     open_loop_fraction: float | None = None,
     independent_error_fraction: float | None = None,
+    loop_pool: int | None = None,
+    loop_lifetime: int | None = None,
 ) -> Recipe:
     """``lr`` / ``samples``: stage name (or 1-based number) → value; ``only``: keep these
-    stages; ``residual_scale_min`` / ``open_loop_fraction`` / ``independent_error_fraction``:
-    of every closed-loop stage."""
+    stages; ``residual_scale_min`` / ``open_loop_fraction`` / ``independent_error_fraction`` /
+    ``loop_pool`` / ``loop_lifetime``: of every closed-loop stage."""
     stages = list(recipe.stages)
     for overrides, attr in ((lr or {}, "lr"), (samples or {}, "samples")):
         for key, value in overrides.items():
@@ -111,7 +123,15 @@ def with_overrides(
     for name, value in fractions.items():
         if value is not None and not 0 <= value < 1:
             raise ValueError(f"--{name.replace('_', '-')} {value}: give a fraction in [0, 1)")
-    given = {"residual_scale_min": residual_scale_min, **fractions}
+    for name, value in (("loop_pool", loop_pool), ("loop_lifetime", loop_lifetime)):
+        if value is not None and value < (0 if name == "loop_pool" else 1):
+            raise ValueError(f"--{name.replace('_', '-')} {value}: give a whole number of at least 1")
+    given = {
+        "residual_scale_min": residual_scale_min,
+        **fractions,
+        "loop_pool": loop_pool,
+        "loop_lifetime": loop_lifetime,
+    }
     given = {name: value for name, value in given.items() if value is not None}
     for i, stage in enumerate(stages):
         if stage.closed_loop:

@@ -93,6 +93,7 @@ class Trainer:
         self.stage, self.step, self.samples_seen, self.elapsed_s = 0, 0, 0, 0.0
         self.history: list[dict] = []
         self._ddp = None
+        self._pool: dict | None = None  # the closed-loop stage's own loops (loop_pool), per rank
 
     # -- state -------------------------------------------------------------------------------
     @property
@@ -135,6 +136,7 @@ class Trainer:
         }
 
     def save_state(self) -> None:
+        self._save_pool()
         if self.rank:
             return
         tensors = {f"model.{k}": v for k, v in self.model.state_dict().items()}
@@ -143,6 +145,17 @@ class Trainer:
             for key, value in state.items():
                 tensors[f"optim.{pid}.{key}"] = value if torch.is_tensor(value) else torch.tensor(value)
         save_checkpoint(self.state_path, tensors, self.metadata())
+
+    def _save_pool(self) -> None:
+        # Every rank runs its own loops: each keeps them in its own file for an exact resume.
+        if self._pool is None:
+            self.pool_path.unlink(missing_ok=True)
+            return
+        save_checkpoint(
+            self.pool_path,
+            {k: v.contiguous() for k, v in self._pool.items()},
+            {"kind": "loop-pool", "stage": self.stage, "step": self.step, "rank": self.rank},
+        )
 
     def resume(self) -> bool:
         """Load ``state.safetensors`` if the run folder has one; False when starting fresh."""
@@ -174,6 +187,15 @@ class Trainer:
             meta.get("history", []),
         )
         self.initialised_from = meta.get("initialised_from")
+        if self.pool_path.exists():
+            pool, pool_meta = load_checkpoint(self.pool_path, self.device)
+            if (pool_meta.get("stage"), pool_meta.get("step")) != (self.stage, self.step):
+                raise CheckpointError(
+                    f"{self.pool_path}: saved at stage {pool_meta.get('stage')} step {pool_meta.get('step')}, "
+                    f"the state at stage {self.stage} step {self.step}: the run folder is inconsistent; "
+                    "restore both files from one save"
+                )
+            self._pool = {k: pool[k] for k in self.POOL_KEYS}
         return True
 
     def initialise_from(self, path: Path) -> None:
@@ -226,7 +248,9 @@ class Trainer:
 
     def batch(self, stage: int, step: int):
         s: Stage = self.recipe.stages[stage]
-        if s.closed_loop:
+        if s.closed_loop and s.loop_pool:
+            inputs, labels = self._loop_pool_batch(s, stage, step)
+        elif s.closed_loop:
             inputs, labels = self._closed_loop(s, stage, step)
         else:
             inputs, labels, _r0 = self.generator.batch(
@@ -260,6 +284,57 @@ class Trainer:
             scale = torch.where(open_loop, 1.0, torch.exp(u * math.log(s.residual_scale_min)))
             estimate = torch.where(open_loop[:, None], 0.0, estimate)
         return self.generator.residual_batch(phase, labels, estimate, gen, s.ranges, scale)
+
+    # -- the network's own loops -------------------------------------------------------------
+    POOL_KEYS = ("phase", "labels", "command", "age", "life")
+
+    @property
+    def pool_path(self) -> Path:
+        return self.run_dir / f"loop-pool-rank{self.rank}.safetensors"
+
+    def _fresh_loops(self, s: Stage, n: int, gen) -> dict:
+        r0 = s.ranges.r0_min_m + (s.ranges.r0_max_m - s.ranges.r0_min_m) * torch.rand(
+            n, generator=gen, device=self.device
+        )
+        phase, labels = self.generator.phases(r0, gen)
+        life = torch.randint(1, s.loop_lifetime + 1, (n,), generator=gen, device=self.device)
+        return {
+            "phase": phase,
+            "labels": labels,
+            "command": torch.zeros_like(labels),
+            "age": torch.zeros(n, dtype=torch.int64, device=self.device),
+            "life": life,
+        }
+
+    def _loop_pool_batch(self, s: Stage, stage: int, step: int):
+        """The next batch-size of the pool's frozen loops, one frame on: their network inputs
+        and in-band residuals (the labels); then each loop integrates the network's estimate."""
+        from benchctl.training.generator import batch_seed
+
+        gen = torch.Generator(device=self.device).manual_seed(batch_seed(self.recipe.seed, stage, step, self.rank) ^ 2)
+        if self._pool is None:
+            self._pool = self._fresh_loops(s, s.loop_pool, gen)
+        pool, b = self._pool, self.recipe.batch_size
+        index = (step * b + torch.arange(b, device=self.device)) % s.loop_pool
+        expired = index[pool["age"][index] >= pool["life"][index]]
+        if len(expired):
+            for key, value in self._fresh_loops(s, len(expired), gen).items():
+                pool[key][expired] = value
+        phase, labels, command = pool["phase"][index], pool["labels"][index], pool["command"][index]
+        target = labels - command  # the in-band residual the frame shows
+        frames = self.generator.frames_of_phase(
+            phase - self.generator.modal_phase(command), gen if s.ranges.misregistration else None
+        )
+        inputs = self.generator.network_input(frames)
+        self.model.eval()
+        with torch.no_grad():
+            estimate = self.model(inputs).float()
+        command = command + s.loop_gain * estimate
+        pool["command"][index] = command
+        # A loop that has run away (residual above its open-loop phase) ends with this frame.
+        runaway = (labels - command).norm(dim=1) > labels.norm(dim=1)
+        pool["age"][index] = torch.where(runaway, pool["life"][index], pool["age"][index] + 1)
+        return inputs, target
 
     def initialise_standardisation(self, samples: int = 2048) -> None:
         """Input mean/std and output scale from the full-range distribution (fixed for the whole run)."""
@@ -341,7 +416,7 @@ class Trainer:
                     f"stage {s.name} done: validation per-mode error {validation['val_error_nm']:.1f} nm "
                     f"(open loop {validation['val_open_loop_nm']:.1f} nm)"
                 )
-                self.stage, self.step, running = self.stage + 1, 0, []
+                self.stage, self.step, running, self._pool = self.stage + 1, 0, [], None
                 self.save_state()
             return self._stop(validation, bar, "recipe complete")
         except KeyboardInterrupt:

@@ -77,20 +77,50 @@ def reestimates(
         yield frame, new, None
 
 
+def recorded_truth_modes(reader: SessionReader) -> dict[int, np.ndarray]:
+    """Frame → (n_modes,) rad rms: the Noll modes of the true residual each WFS frame saw, on a
+    simulated session recorded with its truth (``/sim/truth/residual`` and its weights);
+    empty otherwise."""
+    from sessions.series import ModalProjector
+
+    projector, pending, modes = ModalProjector(), {}, {}
+    for message in reader.messages([schemas.TRUTH_RESIDUAL, schemas.TRUTH_WEIGHT]):
+        frame = int(message.frame_id)
+        if message.topic == schemas.TRUTH_RESIDUAL:
+            pending[frame] = message.array
+        elif frame in pending:
+            modes[frame] = projector.project(pending.pop(frame), message.array).astype(np.float32)
+    return modes
+
+
 def reestimation_summary(reader: SessionReader, name: str, checkpoint: Path | None = None) -> dict:
     """``reconstructor``, ``frames`` re-estimated, and ``difference_nm_mean``: the mean over
     frames of the wavefront rms (nm; the modes are orthonormal, so the norm of the modal
-    difference) between the new estimate and the one the loop recorded."""
+    difference) between the new estimate and the one the loop recorded. On a simulated session
+    recorded with its truth, also each one's error against the true residual's modes:
+    ``truth_error_nm_mean`` (the new estimates) and ``recorded_truth_error_nm_mean`` (the
+    loop's), over the frames that have both."""
     cal = recorded_calibration(reader)
     rec = recorded_reconstructor(reader, name, checkpoint, cal)
     nm_per_rad = float(reader.metadata["wavelength_m"]) / (2 * math.pi) * 1e9
-    frames, differences = 0, []
-    for _, new, recorded in reestimates(reader, rec, cal):
+    truth = recorded_truth_modes(reader)
+    frames, differences, new_errors, recorded_errors = 0, [], [], []
+    for frame, new, recorded in reestimates(reader, rec, cal):
         frames += 1
         if recorded is not None:
             differences.append(float(np.linalg.norm(new - recorded)) * nm_per_rad)
-    return {
+        true = truth.get(frame)
+        if true is not None and len(true) == len(new):
+            new_errors.append(float(np.linalg.norm(new - true)) * nm_per_rad)
+            if recorded is not None:
+                recorded_errors.append(float(np.linalg.norm(recorded - true)) * nm_per_rad)
+    summary = {
         "reconstructor": name,
         "frames": frames,
         "difference_nm_mean": float(np.mean(differences)) if differences else None,
     }
+    if new_errors:
+        summary["truth_frames"] = len(new_errors)
+        summary["truth_error_nm_mean"] = float(np.mean(new_errors))
+        summary["recorded_truth_error_nm_mean"] = float(np.mean(recorded_errors)) if recorded_errors else None
+    return summary

@@ -112,7 +112,7 @@ def read_series(reader: SessionReader) -> SessionSeries:
     full_nm: list[float] = []
     inner_nm: list[float] = []
     pending_residual: dict[int, np.ndarray] = {}
-    projector = _ModalProjector()
+    projector = ModalProjector()
     estimates: list[list[float]] = []
 
     topics = [
@@ -257,7 +257,7 @@ def horizontal_profiles(series: SessionSeries) -> tuple[np.ndarray, np.ndarray, 
     return x.astype(np.float64), psf[row].astype(np.float64), ref[ref_row].astype(np.float64)
 
 
-class _ModalProjector:
+class ModalProjector:
     """Accumulates the Noll-mode coefficients of residual phases on the model pupil grid.
 
     Each residual, piston removed with its light weights w, is projected on the Zernike basis
@@ -272,6 +272,12 @@ class _ModalProjector:
         self.coefficients: list[np.ndarray] = []
 
     def add(self, frame: int, residual: np.ndarray, weight: np.ndarray) -> None:
+        self.frames.append(frame)
+        self.coefficients.append(self.project(residual, weight))
+
+    def project(self, residual: np.ndarray, weight: np.ndarray) -> np.ndarray:
+        """(n_modes,) rad rms: the Noll coefficients of one model-grid residual (n, n) with its
+        light weights (n, n)."""
         if self._basis is None:
             from benchctl.optics.zernike import zernike_basis
 
@@ -281,11 +287,10 @@ class _ModalProjector:
         values = np.where(lit, residual, 0.0).astype(np.float64)
         piston = (w * values).sum() / w.sum()
         weighted = w * np.where(lit, values - piston, 0.0)
-        self.frames.append(frame)
         # ⟨Z_j, φ⟩ in the light-weighted inner product: the plain projection where every pixel
         # is lit, and where the rim is partly lit (or its light incoherent) its phase counts
         # for the light it carries, as in the residual rms.
-        self.coefficients.append(self._basis.project(weighted) * (self._basis.n_valid / w[self._basis.pupil].sum()))
+        return self._basis.project(weighted) * (self._basis.n_valid / w[self._basis.pupil].sum())
 
 
 def _settled_mean_square(closed_at: int, frames: list[int], coefficients: list) -> np.ndarray:

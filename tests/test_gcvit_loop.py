@@ -106,3 +106,17 @@ def test_gcvit_corrects_frozen_turbulence_and_replay_reestimates(calibrated):
     # the loop applied.
     assert reestimation["frames"] >= 59
     assert reestimation["difference_nm_mean"] < 0.01
+    assert reestimation["truth_error_nm_mean"] == pytest.approx(reestimation["recorded_truth_error_nm_mean"], rel=1e-4)
+    # Open-loop frames of the linear run read again by the network: against the true residual
+    # its estimates are far closer than the non-modulated linear ones (held-out, noiseless: 23
+    # against 53 nm per mode, README Table 1).
+    opened = _benchctl(
+        "close-loop", "--r0", "6cm", "--wind", "0", "--frames", "8", "--close-at", "7", "--reconstructor", "linear",
+        "--out", "open.mcap", "--no-plots", "--json", cwd=calibrated,
+    )  # fmt: skip
+    assert opened.returncode == 0, opened.stderr
+    replay = _benchctl("replay", "open.mcap", "--reconstructor", "gcvit", "--json", cwd=calibrated)
+    assert replay.returncode == 0, replay.stderr
+    on_linear = json.loads(replay.stdout)["reestimation"]
+    assert on_linear["truth_frames"] == 8
+    assert on_linear["truth_error_nm_mean"] < 0.5 * on_linear["recorded_truth_error_nm_mean"]

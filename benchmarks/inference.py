@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -47,24 +46,12 @@ def _copy(net):
     return copy.deepcopy(net)
 
 
-def _onnx_session(net, x, threads: int):
-    import onnxruntime as ort
-    import torch
-
-    path = Path(tempfile.mkdtemp()) / "net.onnx"
-    torch.onnx.export(net, (x,), str(path), input_names=["x"], output_names=["y"], dynamo=False)
-    options = ort.SessionOptions()
-    options.intra_op_num_threads = threads
-    options.inter_op_num_threads = 1
-    session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
-    return lambda t: session.run(None, {"x": t.numpy()})[0]
-
-
 def measure(preset: str, threads: int, quick: bool) -> list[dict]:
     import torch
 
     from benchctl.networks.estimator_net import EstimatorNet, architecture_config
     from benchctl.networks.gcvit import parameter_count
+    from benchctl.networks.inference import onnx_runner
 
     torch.set_num_threads(threads)
     arch, px = NETWORKS[preset]
@@ -86,7 +73,7 @@ def measure(preset: str, threads: int, quick: bool) -> list[dict]:
             with torch.inference_mode():
                 want = net(x.contiguous()).numpy()
                 t0 = time.perf_counter()
-                call = _onnx_session(net, x.contiguous(), threads) if name == "onnxruntime" else None
+                call = onnx_runner(net, x.contiguous(), threads) if name == "onnxruntime" else None
                 if call is None:
                     got = model(x).numpy()  # compiles here for torch.compile
                 else:

@@ -75,7 +75,7 @@ class NetworkEstimator:
         if backend == "compile":
             return torch.compile(net, dynamic=False)
         if backend == "onnxruntime":
-            return _onnx_runner(net, self._input, self._threads)
+            return onnx_runner(net, self._input, self._threads)
         return net
 
     def estimate(self, frame: np.ndarray) -> np.ndarray:
@@ -116,7 +116,7 @@ def best_backend() -> str:
     return "onnxruntime" if importlib.util.find_spec("onnxruntime") and importlib.util.find_spec("onnx") else "eager"
 
 
-def _onnx_runner(net, example, threads: int):
+def onnx_runner(net, example, threads: int):
     """A callable (1, 1, P, P) tensor → (1, n) numpy running ``net`` exported to ONNX."""
     import tempfile
     import warnings

@@ -65,6 +65,11 @@ def _stage_line(s: dict) -> str:
     r = s["ranges"]
     snr = f"{r['snr_min']:g}-{r['snr_max']:g}" if r["snr_min"] is not None else "noiseless"
     line = f"{s['name']}: {s['loss']}, {s['lr']:g}, {s['samples']}, {r['r0_min_m']:g}-{r['r0_max_m']:g}, {snr}"
+    if s["closed_loop"] and s.get("loop_pool"):
+        return line + (
+            f", on {s['loop_pool']} frozen loops run by the network itself (gain {s['loop_gain']:g}, "
+            f"each renewed after 1-{s['loop_lifetime']} frames)"
+        )
     if s["closed_loop"]:
         line += ", on residuals after its own correction"
         if s.get("residual_scale_min", 1.0) < 1:

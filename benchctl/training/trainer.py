@@ -407,11 +407,11 @@ class Trainer:
                         running = []
                     if time.perf_counter() - last_save > self.checkpoint_every_s:
                         validation = self.validate()
-                        self._record(s, float(np.mean(running or [loss])), lr, writer, validation)
+                        self._record(s, _mean_or_nan(running), lr, writer, validation)
                         self.save_state()
                         last_save = time.perf_counter()
                 validation = self.validate()
-                self._record(s, float(np.mean(running or [float("nan")])) if running else loss, lr, writer, validation)
+                self._record(s, _mean_or_nan(running), lr, writer, validation)
                 self.log(
                     f"stage {s.name} done: validation per-mode error {validation['val_error_nm']:.1f} nm "
                     f"(open loop {validation['val_open_loop_nm']:.1f} nm)"
@@ -472,6 +472,12 @@ class Trainer:
             for k, v in validation.items():
                 writer.add_scalar(f"validation/{k}", v, self.samples_seen)
             writer.flush()
+
+
+def _mean_or_nan(losses: list[float]) -> float:
+    # A validation row right after a logged one has no batches of its own: no loss, not one
+    # batch's (which drew a dip into loss.png at every stage end).
+    return float(np.mean(losses)) if losses else float("nan")
 
 
 def plot_losses(csv_path: Path, png_path: Path) -> None:

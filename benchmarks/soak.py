@@ -9,9 +9,10 @@ WFS stuck frames, science timeouts, WFS device frame drops (every n-th frame id)
 errors, SLM disconnects. A write error or a disconnect ends the session ("fault", SLM flat,
 recording finalised), and the next session opens the devices again: the reconnect. Each
 session records an MCAP file, read back afterwards. The turbulence is r0 = 10 cm at 550 nm
-(D/r0 = 15) on the default non-modulated twin, where the linear loop diverges within a few
-hundred frames (README, closed-loop table): the divergence safety ends those sessions, one
-more way a run ends, and the next session starts afresh.
+(D/r0 = 15) with the paper's wind on the twin with a 3 λ/D modulated PyWFS, whose linear
+loop holds there (README, closed-loop table): on the default non-modulated twin that loop
+is opened by the divergence safety within about fifty frames of closing, and a soak of
+100-frame sessions would not exercise a long one.
 
 Per session and in total: frames produced (the loop's) against frames recorded (telemetry
 messages and WFS images read back from the file), faults injected (from the drawn schedule,
@@ -52,6 +53,7 @@ DEFAULT_RATES = {  # per loop frame
     "slm_disconnect": 5e-5,
 }
 DROP_EVERY = 997  # the WFS twin skips every n-th device frame id
+SOAK_BENCH = {"simulation.modulation_lambda_over_d": 3.0}  # a loop that holds at D/r0 = 15
 
 
 def schedule(rng: np.random.Generator, frames: int, rates: dict[str, float]) -> dict[str, list[int]]:
@@ -71,6 +73,7 @@ def session_config(folder: Path, index: int, faults: dict[str, list[int]], drop_
     return write_sim_variant(
         folder / f"soak-{index}.yaml",
         {
+            **SOAK_BENCH,
             "slm.settings.faults": {
                 "write_error_at_writes": slm_writes,
                 "disconnect_at_write": disconnects[0] if disconnects else None,
@@ -147,11 +150,12 @@ def run_soak(
     the results so far after each (the full soak takes long: partial figures are kept)."""
     from benchctl.calibration_store import calibrate_bench
     from benchctl.closed_loop_session import LoopRequest, run_session
-    from benchctl.config import load_config
+    from benchctl.config import load_config, write_sim_variant
     from sessions.reader import SessionReader
 
     os.chdir(folder)
-    calibration = calibrate_bench(load_config(None), plots=False, log=lambda *a: None)
+    bench = write_sim_variant(folder / "soak-bench.yaml", SOAK_BENCH)
+    calibration = calibrate_bench(load_config(bench), plots=False, log=lambda *a: None)
     rng = np.random.default_rng(seed)
     sessions, samples, windows = [], [], []
     done, started = 0, time.perf_counter()

@@ -24,7 +24,7 @@ def test_short_soak_loses_nothing_beyond_the_injected_faults(tmp_path):
             "--window",
             "50",
             "--seed",
-            "5",
+            "4",
             "--drop-every",
             "37",  # the sessions end (fault, divergence) before the full soak's 997th frame id
             "--out",
@@ -36,9 +36,9 @@ def test_short_soak_loses_nothing_beyond_the_injected_faults(tmp_path):
             "--science-timeout-rate",
             "0.01",
             "--slm-write-error-rate",
-            "0.002",
+            "0.004",
             "--slm-disconnect-rate",
-            "0.002",
+            "0.004",
         ]
     )
     totals = results["totals"]

@@ -35,7 +35,10 @@ import os, sys
 from benchctl.closed_loop_session import LoopRequest, run_session
 
 report = os.fdopen(int(sys.argv[1]), "w", buffering=1)
-run_session(LoopRequest(r0_550_m=0.1, frames=100000, close_at=20, out=__import__("pathlib").Path(sys.argv[2])),
+# The 3 λ/D twin: its loop holds at r0 = 10 cm (the non-modulated one is opened by the safety
+# within ~50 frames of closing, and every way would read "diverged" before the signal came).
+run_session(LoopRequest(r0_550_m=0.1, config="sim-modulated", frames=100000, close_at=20,
+                        out=__import__("pathlib").Path(sys.argv[2])),
             log=lambda *a: None, on_frame=lambda k, t: report.write(f"{k}\n"))
 """
 WAYS = ("SIGKILL", "SIGTERM", "SIGHUP", "SIGINT")
@@ -98,13 +101,13 @@ def main(argv: list[str] | None = None) -> list[dict]:
     rows = []
     with tempfile.TemporaryDirectory(prefix="benchctl-crash-") as name:
         folder = Path(name)
-        from benchctl.calibrate import calibrate_bench
+        from benchctl.calibration_store import calibrate_bench
         from benchctl.config import load_config
 
         here = Path.cwd()
         os.chdir(folder)
         try:
-            calibrate_bench(load_config(None), plots=False, log=lambda *a: None)
+            calibrate_bench(load_config("sim-modulated"), plots=False, log=lambda *a: None)
         finally:
             os.chdir(here)
         started = time.perf_counter()

@@ -459,6 +459,33 @@ def soak(results: Results) -> str:
     return "\n".join(lines)
 
 
+@table("crash")
+def crash(results: Results) -> str:
+    runs = (
+        results["crash"]["results"]["runs"]
+        if isinstance(results["crash"]["results"], dict)
+        else results["crash"]["results"]
+    )
+    rows = []
+    for way in dict.fromkeys(r["way"] for r in runs):
+        mine = [r for r in runs if r["way"] == way]
+        rows.append(
+            [
+                way,
+                str(len(mine)),
+                ", ".join(str(r["frames_finished"]) for r in mine),
+                str(sum(r["lost"] for r in mine)),
+                f"{sum(bool(r['finalised']) for r in mine)} of {len(mine)}",
+                ", ".join(sorted({str(r["end_state"] or "none (cut short)") for r in mine})),
+            ]
+        )
+    return (
+        markdown_table(["ended by", "runs", "frames run", "frames lost", "finalised", "end state"], rows)
+        + "\n\n"
+        + source(results, "crash")
+    )
+
+
 def render(readme: str, results: Results) -> str:
     """``readme`` with every marked block regenerated. A marker is a line of its own (indented
     inside a list item, the block is indented alike); raises TableError on an unknown name,

@@ -49,8 +49,8 @@ DEFAULT_RATES = {  # per loop frame
     "wfs_timeout": 2e-3,
     "wfs_stuck": 2e-3,
     "science_timeout": 1e-3,
-    "slm_write_error": 1e-4,
-    "slm_disconnect": 5e-5,
+    "slm_write_error": 3e-4,
+    "slm_disconnect": 2e-4,  # about ten sessions ended by the SLM in 20 000 frames: the reconnect, exercised
 }
 DROP_EVERY = 997  # the WFS twin skips every n-th device frame id
 SOAK_BENCH = {"simulation.modulation_lambda_over_d": 3.0}  # a loop that holds at D/r0 = 15

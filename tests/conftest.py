@@ -55,6 +55,22 @@ def _sim_calibrations(tmp_path_factory) -> Path:
     return folder / "benchctl-data" / "calibrations"
 
 
+@pytest.fixture(scope="session")
+def sim_calibration(_sim_calibrations) -> Path:
+    """The session's calibration file of the default sim bench (read it, do not change it)."""
+    return next(_sim_calibrations.glob("*.npz"))
+
+
+@pytest.fixture(scope="module")
+def calibrated(tmp_path_factory, _sim_calibrations) -> Path:
+    """A working folder of the module holding a copy of the session's sim calibration."""
+    import shutil
+
+    folder = tmp_path_factory.mktemp("bench")
+    shutil.copytree(_sim_calibrations, folder / "benchctl-data" / "calibrations")
+    return folder
+
+
 @pytest.fixture
 def calibrated_workdir(tmp_path, monkeypatch, _sim_calibrations):
     """The working directory of a test that runs the default sim bench: its calibration is

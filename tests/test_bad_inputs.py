@@ -21,18 +21,10 @@ from benchctl.files import OutputExistsError, atomic_output, check_new
 from calib.calibration_file import CalibrationError, load_calibration
 
 
-@pytest.fixture(scope="module")
-def calibration(tmp_path_factory) -> Path:
-    """One real calibration of the default twin, made once for this module."""
-    from benchctl.calibrate import calibrate_bench
-
-    folder = tmp_path_factory.mktemp("cal")
-    old = Path.cwd()
-    os.chdir(folder)
-    try:
-        return calibrate_bench(load_config(None), plots=False, log=lambda *a: None)
-    finally:
-        os.chdir(old)
+@pytest.fixture
+def calibration(sim_calibration) -> Path:
+    """One real calibration of the default twin: the test session's."""
+    return sim_calibration
 
 
 def rewrite_npz(source: Path, target: Path, **changes) -> Path:

@@ -17,22 +17,11 @@ from benchctl.optics.presets import get_preset
 from benchctl.reconstructors import ReconstructorContext, ReconstructorError, make_reconstructor
 
 
-@pytest.fixture(scope="module")
-def calibrated(tmp_path_factory) -> Path:
-    from benchctl.calibrate import calibrate_bench
-
-    folder = tmp_path_factory.mktemp("bench")
-    calibrate_bench(
-        load_config(None), out=folder / "benchctl-data" / "calibrations" / "sim.npz", plots=False, log=lambda *a: None
-    )
-    return folder
-
-
 def _context(config_name: str, calibrated: Path) -> ReconstructorContext:
     from calib.calibration_file import load_calibration
 
     loaded = load_config(config_name)
-    cal = load_calibration(calibrated / "benchctl-data" / "calibrations" / "sim.npz")
+    cal = load_calibration(next((calibrated / "benchctl-data" / "calibrations").glob("*.npz")))
     return ReconstructorContext(
         calibration=cal,
         checkpoint=None,

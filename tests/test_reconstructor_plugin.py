@@ -24,19 +24,6 @@ def plugin_dir(tmp_path_factory) -> Path:
     return pip_install_target(FIXTURE, tmp_path_factory.mktemp("reconstructor-plugin"))
 
 
-@pytest.fixture(scope="module")
-def calibrated(tmp_path_factory) -> Path:
-    """A working folder holding a calibration of the default simulated bench."""
-    from benchctl.calibration_store import calibrate_bench
-    from benchctl.config import load_config
-
-    folder = tmp_path_factory.mktemp("bench")
-    calibrate_bench(
-        load_config(None), out=folder / "benchctl-data" / "calibrations" / "sim.npz", plots=False, log=lambda *a: None
-    )
-    return folder
-
-
 def fake_context(n_modes=3, simulated=True, truth=None, checkpoint=None):
     calibration = SimpleNamespace(metadata={"n_modes": n_modes}, reconstructor=np.eye(n_modes, 5, dtype=np.float32))
     return ReconstructorContext(

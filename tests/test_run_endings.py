@@ -23,20 +23,11 @@ from sessions.summary import summarize
 FRAMES, CLOSE_AT = 40, 10
 
 
-@pytest.fixture(scope="module")
-def made_once(tmp_path_factory) -> Path:
-    """One calibration of the fault-free default twin for the whole module (a calibration
-    is most of a short run's time)."""
-    from benchctl.calibrate import calibrate_bench
-    from benchctl.config import load_config
-
-    folder = tmp_path_factory.mktemp("store")
-    old = Path.cwd()
-    os.chdir(folder)
-    try:
-        return calibrate_bench(load_config(None), plots=False, log=lambda *a: None)
-    finally:
-        os.chdir(old)
+@pytest.fixture
+def made_once(sim_calibration) -> Path:
+    """One calibration of the fault-free default twin: the test session's (a calibration is
+    most of a short run's time)."""
+    return sim_calibration
 
 
 @pytest.fixture

@@ -123,9 +123,10 @@ def with_overrides(
     for name, value in fractions.items():
         if value is not None and not 0 <= value < 1:
             raise ValueError(f"--{name.replace('_', '-')} {value}: give a fraction in [0, 1)")
-    for name, value in (("loop_pool", loop_pool), ("loop_lifetime", loop_lifetime)):
-        if value is not None and value < (0 if name == "loop_pool" else 1):
-            raise ValueError(f"--{name.replace('_', '-')} {value}: give a whole number of at least 1")
+    if loop_pool is not None and loop_pool < 0:
+        raise ValueError(f"--loop-pool {loop_pool}: give a number of loops, 0 for none")
+    if loop_lifetime is not None and loop_lifetime < 1:
+        raise ValueError(f"--loop-lifetime {loop_lifetime}: give a whole number of frames, at least 1")
     given = {
         "residual_scale_min": residual_scale_min,
         **fractions,

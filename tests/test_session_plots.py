@@ -170,16 +170,18 @@ def _write_modal_session(path: Path) -> np.ndarray:
     metadata = {"close_frame": CLOSE, "wavelength_m": WAVELENGTH_M, "r0_m": 0.1, "reconstructor": "linear", "gain": 0.5}
     reference = np.zeros((16, 16), np.uint16)
     reference[8, 8], reference[8, 7], reference[8, 9] = 1000, 400, 300
-    with SessionWriter(path, metadata, queue_size=4 * FRAMES) as writer:
+    # The ring holds every record (5 a frame): a writer process slowed by a loaded machine must
+    # not drop any, or the variances below are over other frames than the drawn ones.
+    with SessionWriter(path, metadata, queue_size=6 * FRAMES) as writer:
         writer.attach(schemas.PSF_REFERENCE, _npy(reference), "application/x-npy", 0)
         for k in range(FRAMES):
             coefficients = drawn[k - CLOSE] if k >= CLOSE else np.zeros(basis.n_modes)
             phase = np.where(pupil, basis.reconstruct(coefficients) + 3.0, np.nan).astype(np.float32)  # + piston
-            writer.write_image(schemas.TRUTH_RESIDUAL, phase, k, k)
-            writer.write_image(schemas.TRUTH_WEIGHT, pupil.astype(np.float32), k, k)
-            writer.write_image(schemas.SCIENCE_IMAGE, (reference // 2).astype(np.uint16), k, k)
-            writer.write_json(schemas.LOOP_ESTIMATE, {"frame": k, "modes_rad": coefficients * 0.5}, k)
-            writer.write_json(
+            assert writer.write_image(schemas.TRUTH_RESIDUAL, phase, k, k)
+            assert writer.write_image(schemas.TRUTH_WEIGHT, pupil.astype(np.float32), k, k)
+            assert writer.write_image(schemas.SCIENCE_IMAGE, (reference // 2).astype(np.uint16), k, k)
+            assert writer.write_json(schemas.LOOP_ESTIMATE, {"frame": k, "modes_rad": coefficients * 0.5}, k)
+            assert writer.write_json(
                 schemas.LOOP_TELEMETRY,
                 {
                     "frame": k,

@@ -37,7 +37,8 @@ def plan_from_config(loaded, **overrides) -> CalibrationPlan:
     values.update({k: v for k, v in overrides.items() if v is not None})
     # The registration template needs the sensor's modulation: the twin's is in its
     # simulation section; the real PULPOS pyramid is not modulated.
-    modulation = loaded.simulation.modulation_lambda_over_d if loaded.simulation is not None else 0.0
+    simulation = loaded.config.simulation
+    modulation = simulation.modulation_lambda_over_d if simulation is not None else 0.0
     return CalibrationPlan(
         preset=get_preset(cfg.preset),
         wavelength_m=cfg.telescope.wavelength_m,

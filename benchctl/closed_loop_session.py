@@ -94,8 +94,10 @@ class SessionOutcome:
 
 def with_simulation(loaded: LoadedConfig, **source) -> LoadedConfig:
     """A copy of ``loaded`` whose simulated source has ``source`` fields replaced."""
-    sim = dict(loaded.config.simulation or {})
-    sim["source"] = {**sim.get("source", {}), **source}
+    sim = loaded.config.simulation
+    if sim is None:
+        raise ValueError("a real bench's source is what it is: only a simulated bench's can be set")
+    sim = sim.model_copy(update={"source": sim.source.model_copy(update=source)})
     return replace(loaded, config=loaded.config.model_copy(update={"simulation": sim}))
 
 
@@ -172,7 +174,7 @@ def _run_session(request: LoopRequest, log, progress: bool, on_frame, stop: Stop
         if request.out.suffix != ".mcap":
             raise ValueError(f"--out {request.out}: a recording is an .mcap file; give a name ending in .mcap")
         check_new(request.out, request.force, "recording")
-    sim = loaded.simulation
+    sim = cfg.simulation
     seed = request.seed if request.seed is not None else (sim.seed if sim is not None else 0)
     spec = TurbulenceSpec(
         r0_550_m=request.r0_550_m,
@@ -461,7 +463,7 @@ def _metadata(loaded, cal, request, settings, spec, plan, rec_name) -> dict:
         "wind_directions_deg": list(spec.wind_directions_deg),
         "seed": spec.seed,
         "snr": request.snr,
-        "magnitude": (loaded.config.simulation or {}).get("source", {}).get("magnitude"),
+        "magnitude": loaded.config.simulation.source.magnitude if loaded.config.simulation is not None else None,
         "wavelength_m": loaded.config.telescope.wavelength_m,
         "pupil_pixel_scale_m": loaded.config.telescope.diameter_m / plan.preset.subpupil_px,
         "simulated": loaded.config.simulation is not None,

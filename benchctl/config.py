@@ -19,9 +19,8 @@ import hashlib
 import json
 import math
 from dataclasses import dataclass, field
-from functools import cached_property
 from pathlib import Path, PurePosixPath, PureWindowsPath
-from typing import TYPE_CHECKING, Any, Literal, get_args
+from typing import Any, Literal, get_args
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
@@ -32,9 +31,7 @@ from drivers import registry
 from drivers.bench import ROLES as DEVICE_ROLES  # device key of a bench config → the driver kind it needs
 from drivers.bench import build_bench
 from drivers.protocols import DriverContext
-
-if TYPE_CHECKING:
-    from drivers.sim.light_path import SimulationSettings
+from drivers.sim.settings import SimulationSettings
 
 PATH_SUFFIXES = ("_path", "_file", "_dir")
 DEFAULT_CONFIG = "sim.yaml"
@@ -130,8 +127,9 @@ class BenchConfig(_Strict):
     slm: DeviceConfig
     wfs_camera: DeviceConfig
     science_camera: DeviceConfig
-    simulation: dict[str, Any] | None = Field(
-        None, description="the simulated twin's settings (drivers.sim.light_path); absent for a real bench"
+    simulation: SimulationSettings | None = Field(
+        None,
+        description="the simulated twin's settings (its preset defaults to the bench's); absent for a real bench",
     )
     calibration: CalibrationConfig = Field(default_factory=CalibrationConfig)
     loop: LoopSettings = Field(default_factory=LoopSettings)
@@ -141,6 +139,14 @@ class BenchConfig(_Strict):
         min_length=1,
         description="folder for calibrations, recordings and plots, relative to the working directory",
     )
+
+    @model_validator(mode="before")
+    @classmethod
+    def _twin_follows_the_bench_preset(cls, data: object) -> object:
+        # The twin's optics follow the bench's model geometry unless the section says otherwise.
+        if isinstance(data, dict) and isinstance(data.get("simulation"), dict) and "preset" in data:
+            data = {**data, "simulation": {"preset": data["preset"], **data["simulation"]}}
+        return data
 
     def devices(self) -> dict[str, DeviceConfig]:
         """The three devices by role ('slm', 'wfs_camera', 'science_camera')."""
@@ -166,16 +172,6 @@ class LoadedConfig:
     @property
     def hash(self) -> str:
         return config_hash(self.config)
-
-    @cached_property
-    def simulation(self) -> SimulationSettings | None:
-        """The simulated twin's settings, typed (None on a real bench); ``config.simulation``
-        holds the same, validated, as plain data for hashing and recording."""
-        if self.config.simulation is None:
-            return None
-        from drivers.sim.light_path import SimulationSettings
-
-        return SimulationSettings.model_validate(self.config.simulation)
 
 
 # -- loading ---------------------------------------------------------------------------------
@@ -223,16 +219,12 @@ def load_config(path: str | Path | None = None) -> LoadedConfig:
     for role, device in devices.items():
         if role not in missing:
             _check_wavelength(role, device.settings, config.telescope.wavelength_m, errors)
-    simulation = config.simulation
-    if simulation is not None:
-        # The twin's optics follow the bench's model geometry unless the section says otherwise.
-        simulation = _check_simulation({"preset": config.preset, **simulation}, errors)
     loop = config.loop
     checkpoint = loop.reconstructor.checkpoint
     if checkpoint is not None:
         resolved = _resolve_paths({"checkpoint_file": checkpoint}, config_dir)["checkpoint_file"]
         loop = loop.model_copy(update={"reconstructor": loop.reconstructor.model_copy(update={"checkpoint": resolved})})
-    config = config.model_copy(update={**devices, "simulation": simulation, "loop": loop})
+    config = config.model_copy(update={**devices, "loop": loop})
     return LoadedConfig(config, source, config_dir, tuple(warnings), missing)
 
 
@@ -491,15 +483,6 @@ def _kind_of(name: str) -> str | None:
         return None
 
 
-def _check_simulation(simulation: dict, errors: _Errors) -> dict:
-    from drivers.sim.light_path import SimulationSettings
-
-    try:
-        return SimulationSettings.model_validate(simulation).model_dump(mode="json")
-    except ValidationError as exc:
-        raise errors.from_validation(exc, SimulationSettings, prefix=("simulation",)) from None
-
-
 # -- one-line messages -----------------------------------------------------------------------
 
 
@@ -619,7 +602,7 @@ def config_hash(config: BenchConfig) -> str:
             role: {"driver": device.driver, "settings": _without_paths(device.settings)}
             for role, device in config.devices().items()
         },
-        "simulation": config.simulation,
+        "simulation": config.simulation.model_dump(mode="json") if config.simulation is not None else None,
     }
     canonical = json.dumps(geometry, sort_keys=True, separators=(",", ":"), allow_nan=False)
     return hashlib.sha256(canonical.encode("utf-8")).hexdigest()
@@ -639,5 +622,6 @@ def open_bench(loaded: LoadedConfig):
             "install the package that provides it, or use a config with simulated devices (sim.yaml)"
         )
     devices = {role: (device.driver, device.settings) for role, device in config.devices().items()}
-    context = DriverContext(config_dir=str(loaded.config_dir), simulation=dict(config.simulation or {}), shared={})
+    simulation = config.simulation.model_dump(mode="json") if config.simulation is not None else {}
+    context = DriverContext(config_dir=str(loaded.config_dir), simulation=simulation, shared={})
     return build_bench(devices, context)

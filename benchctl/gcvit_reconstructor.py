@@ -34,12 +34,8 @@ def packaged_model(preset: str, modulation_lambda_over_d: float) -> Path:
 def bench_optics(context: ReconstructorContext) -> OpticsSpec:
     """The optics a network must have been trained for on this bench."""
     simulation = context.config.simulation
-    if simulation is None:
-        modulation = 0.0  # the real bench's pyramid is not modulated
-    elif isinstance(simulation, dict):
-        modulation = float(simulation.get("modulation_lambda_over_d", 0.0))
-    else:
-        modulation = float(simulation.modulation_lambda_over_d)
+    # The real bench's pyramid is not modulated.
+    modulation = float(simulation.modulation_lambda_over_d) if simulation is not None else 0.0
     return OpticsSpec(
         preset=context.preset.name,
         modulation_lambda_over_d=modulation,

@@ -88,10 +88,10 @@ class Snapshot:
         return rad * self.wavelength_m / (2 * math.pi) * 1e9
 
 
-def snapshot(config, simulation: dict, r0_550_m: float, modulation_lambda_over_d: float, seed: int) -> Snapshot:
+def snapshot(config, simulation, r0_550_m: float, modulation_lambda_over_d: float, seed: int) -> Snapshot:
     """Simulate one frame of the bench ``config`` (a ``BenchConfig``: telescope, L0) on the
-    twin's optics (``simulation``: its validated settings as a dict; preset, science
-    sampling) at r0 (at 550 nm, m), with the screen drawn from ``seed``."""
+    twin's optics (``simulation``: its ``SimulationSettings``; preset, science sampling) at
+    r0 (at 550 nm, m), with the screen drawn from ``seed``."""
     from benchctl.optics.phasescreen import phase_screen, r0_at_wavelength
     from benchctl.optics.presets import get_preset
     from benchctl.optics.psf import ImagingModel, strehl_ratio
@@ -99,7 +99,7 @@ def snapshot(config, simulation: dict, r0_550_m: float, modulation_lambda_over_d
     from benchctl.optics.pywfs import PyramidWFS
     from benchctl.optics.zernike import zernike_basis
 
-    preset = get_preset(simulation["preset"])
+    preset = get_preset(simulation.preset)
     telescope = config.telescope
     n = preset.subpupil_px
     pupil = circular_pupil(n, telescope.central_obstruction)
@@ -123,7 +123,7 @@ def snapshot(config, simulation: dict, r0_550_m: float, modulation_lambda_over_d
         frames[radius] = sensor.forward(phase)
     # The whole focal plane, not the camera's crop: the seeing halo fits, and the Strehl is
     # then at equal total flux exactly.
-    pad = int(simulation["science"]["pad_factor"])
+    pad = simulation.science.pad_factor
     imaging = ImagingModel(pupil, pad_factor=pad)
     psf = imaging.psf(phase)
     return Snapshot(
@@ -212,11 +212,11 @@ def run(args: argparse.Namespace) -> int:
     config = loaded.config
     simulation = config.simulation
     if simulation is None:  # a real bench's config: simulate it with the twin's defaults
-        from drivers.sim.light_path import SimulationSettings
+        from drivers.sim.settings import SimulationSettings
 
-        simulation = SimulationSettings(preset=config.preset).model_dump(mode="json")
-    modulation = args.modulation or simulation["modulation_lambda_over_d"] or DEFAULT_MODULATION_LAMBDA_OVER_D
-    seed = simulation["seed"] if args.seed is None else args.seed
+        simulation = SimulationSettings(preset=config.preset)
+    modulation = args.modulation or simulation.modulation_lambda_over_d or DEFAULT_MODULATION_LAMBDA_OVER_D
+    seed = simulation.seed if args.seed is None else args.seed
     out_dir = args.out if args.out is not None else Path(config.data_dir) / "simulate"
     check_outputs(out_dir, args.force)
     shot = snapshot(config, simulation, args.r0, modulation, seed)

@@ -281,7 +281,7 @@ def test_snapshot_images_look_like_a_pyramid_sensor():
     from benchctl.simulate import snapshot
 
     loaded = load_config(None)
-    preset = get_preset(loaded.config.simulation["preset"])
+    preset = get_preset(loaded.config.simulation.preset)
     sensor = PyramidWFS(preset.subpupil_px, preset.fft_px)
     weak = snapshot(loaded.config, loaded.config.simulation, 1.5, 3.0, seed=1)
     strong = snapshot(loaded.config, loaded.config.simulation, 0.06, 3.0, seed=1)

@@ -56,8 +56,8 @@ def test_default_is_the_packaged_sim_config():
     assert loaded.config_dir == CONFIGS
     assert (config.name, config.preset) == ("sim", "compact")
     assert (config.telescope.diameter_m, config.telescope.wavelength_m) == pytest.approx((1.5, 550e-9))
-    assert config.simulation["modulation_lambda_over_d"] == 0.0
-    assert config.simulation["preset"] == "compact"  # filled in from the bench's preset
+    assert config.simulation.modulation_lambda_over_d == 0.0
+    assert config.simulation.preset == "compact"  # filled in from the bench's preset
     assert config.loop.rate_hz == 250.0 and config.loop.wind_speeds_m_s == [5.0, 10.0]
 
 
@@ -93,13 +93,13 @@ def test_driver_and_simulation_defaults_are_filled_in(tmp_path):
     config = load_config(write(tmp_path, MINIMAL)).config
     assert config.wfs_camera.settings["roi_shape_px"] == [620, 620]
     assert config.slm.settings["pupil_diameter_px"] == 560
-    assert config.simulation["seed"] == 3 and config.simulation["science"]["pad_factor"] == 4
+    assert config.simulation.seed == 3 and config.simulation.science.pad_factor == 4
 
 
 def test_sim_modulated_config():
     loaded = load_config(CONFIGS / "sim-modulated.yaml")
     assert loaded.warnings == ()
-    assert loaded.config.simulation["modulation_lambda_over_d"] == 3.0
+    assert loaded.config.simulation.modulation_lambda_over_d == 3.0
 
 
 def test_pulpos_validates_with_the_real_drivers():
@@ -351,7 +351,7 @@ def test_a_sim_variant_changes_only_what_it_names_and_is_checked_as_any_config(t
 
     base = load_config(None)
     variant = load_config(write_sim_variant(tmp_path / "mod3.yaml", {"simulation.modulation_lambda_over_d": 3.0}))
-    assert variant.config.simulation["modulation_lambda_over_d"] == 3.0
+    assert variant.config.simulation.modulation_lambda_over_d == 3.0
     assert variant.config.loop == base.config.loop and variant.config.preset == base.config.preset
     with pytest.raises(ConfigError, match="modulaton_lambda_over_d"):
         load_config(write_sim_variant(tmp_path / "typo.yaml", {"simulation.modulaton_lambda_over_d": 3.0}))

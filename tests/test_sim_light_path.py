@@ -15,7 +15,7 @@ from benchctl.optics.pywfs import PyramidWFS
 from benchctl.optics.resample import resize, resize_field
 from drivers import registry
 from drivers.protocols import DriverContext
-from drivers.sim.light_path import SimulationSettings
+from drivers.sim.settings import SimulationSettings
 
 D_SLM = 560  # SLM pupil region, px (HSP1920 twin default)
 

@@ -3,10 +3,9 @@
 from __future__ import annotations
 
 import io
-import math
 import sys
 import uuid
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
 
@@ -14,20 +13,19 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from benchctl.calibration_store import calibrate_bench, check_made_for, data_dir, find_calibration, plan_from_config
-from benchctl.config import LoadedConfig, load_config, open_bench
+from benchctl.config import load_config, open_bench
 from benchctl.files import check_new, publish
 from benchctl.loop.executor import LoopExecutor, LoopResult
 from benchctl.loop.settings import LoopSettings
 from benchctl.loop.stop import StopSignals
 from benchctl.loop.truth import ModelGridTruth, WavefrontTruth
-from benchctl.optics.noise import flux_scale_for_snr
 from benchctl.optics.psf import peak_strehl
 from benchctl.progress import Progress
 from benchctl.reconstructors import ReconstructorContext, make_reconstructor
+from benchctl.simulated_source import magnitude_for_snr, with_source
 from benchctl.turbulence import TurbulenceSequence, TurbulenceSpec
 from calib.calibration_file import CalibrationError, check_compatible, check_registration, load_calibration
 from calib.procedure import bench_geometry, current_registration, preprocessor_for
-from calib.registration import CameraToModel
 from calib.slm_modes import SLMModes
 from drivers.protocols import DeviceError
 from sessions.schemas import END_STATE, MAX_FAULTS_RECORDED
@@ -90,38 +88,6 @@ class SessionOutcome:
     summary: dict
     path: Path | None
     calibration_path: Path
-
-
-def with_simulation(loaded: LoadedConfig, **source) -> LoadedConfig:
-    """A copy of ``loaded`` whose simulated source has ``source`` fields replaced."""
-    sim = loaded.config.simulation
-    if sim is None:
-        raise ValueError("a real bench's source is what it is: only a simulated bench's can be set")
-    sim = sim.model_copy(update={"source": sim.source.model_copy(update=source)})
-    return replace(loaded, config=loaded.config.model_copy(update={"simulation": sim}))
-
-
-def magnitude_for_snr(loaded: LoadedConfig, cal, first_phase_slm: np.ndarray, snr: float) -> float:
-    """Source magnitude at which the WFS image of ``first_phase_slm`` has the paper's SNR =
-    σ(I)/σ(I − I_noisy), I being the detector image at the model's resolution (the paper's
-    268 px frame; here the frame the reconstructor sees). The camera's noiseless magnitude-0
-    image is resampled onto that frame by the calibration's registration, and each model pixel
-    collects the photons (and read noise) of the camera pixels it covers: measured on the
-    camera's own pixels, the same magnitude reads (110 / 40) ≈ 2.8x lower at compact."""
-    noiseless = with_simulation(loaded, magnitude=None)
-    cam_settings = noiseless.config.wfs_camera.settings
-    with open_bench(noiseless) as bench:
-        bench.slm.write(first_phase_slm)
-        adu = bench.wfs_camera.grab().data.astype(np.float64)
-    gain = float(cam_settings.get("gain_adu_per_e", 1.0))
-    electrons = (adu - float(cam_settings.get("offset_adu", 0.0))) / gain
-    registration = cal.registration
-    camera_px_per_model_px = (2 * registration.radius_px / cal.metadata["subpupil_px"]) ** 2
-    resampler = CameraToModel(registration, electrons.shape)
-    model_electrons = resampler.apply(electrons).astype(np.float64) * camera_px_per_model_px
-    read_noise_e = float(cam_settings.get("read_noise_e", 0.0)) * math.sqrt(camera_px_per_model_px)
-    scale = flux_scale_for_snr(model_electrons, snr, read_noise_e)
-    return float(-2.5 * math.log10(scale))
 
 
 def _resolve_calibration(loaded, request, bench, plan, log) -> Path | None:
@@ -190,7 +156,8 @@ def _run_session(request: LoopRequest, log, progress: bool, on_frame, stop: Stop
     plan = plan_from_config(loaded)
     turbulence = TurbulenceSequence(spec)
 
-    cal_path = _resolve_calibration(loaded, request, open_bench(loaded), plan, log)  # geometry only: not opened
+    bench = open_bench(loaded)  # built, not opened: its geometry picks the calibration
+    cal_path = _resolve_calibration(loaded, request, bench, plan, log)
     if cal_path is None:
         log("no calibration of this bench yet: calibrating the simulated bench first")
         cal_path = calibrate_bench(loaded, log=log)
@@ -206,22 +173,20 @@ def _run_session(request: LoopRequest, log, progress: bool, on_frame, stop: Stop
             log(f"benchctl: warning: {cal_path}: {warning}")
 
     if request.magnitude is not None or request.snr is not None:
-        # A lab checks the pupils with the source as calibrated (bright): at SNR < 1 the
-        # registration cannot be fitted on the dimmed source's frames.
-        with open_bench(loaded) as bench:
-            _check_registration(bench, cal, cal_path, plan, log)
-    if request.magnitude is not None:
-        loaded = with_simulation(loaded, magnitude=request.magnitude)
-    elif request.snr is not None:
-        rows, _ = open_bench(loaded).slm.pupil_slices
-        modes_probe = SLMModes(rows.stop - rows.start, cal.metadata["n_modes"], cal.metadata["mode_grid_px"])
-        magnitude = magnitude_for_snr(
-            loaded, cal, modes_probe.to_slm(turbulence.phase(0, modes_probe.grid_px)), request.snr
-        )
-        log(f"source magnitude {magnitude:.2f} gives WFS SNR {request.snr:g}")
-        loaded = with_simulation(loaded, magnitude=magnitude)
+        # A lab checks the pupils with the source bright: at SNR < 1 the registration cannot
+        # be fitted on the dimmed source's frames. The SNR is measured on the same bench.
+        with open_bench(with_source(loaded, magnitude=None)) as bright:
+            _check_registration(bright, cal, cal_path, plan, log)
+            magnitude = request.magnitude
+            if magnitude is None:
+                rows, _ = bright.slm.pupil_slices
+                probe = SLMModes(rows.stop - rows.start, cal.metadata["n_modes"], cal.metadata["mode_grid_px"])
+                first_phase = probe.to_slm(turbulence.phase(0, probe.grid_px))
+                magnitude = magnitude_for_snr(bright, loaded, cal, first_phase, request.snr)
+                log(f"source magnitude {magnitude:.2f} gives WFS SNR {request.snr:g}")
+        loaded = with_source(loaded, magnitude=magnitude)
+        bench = open_bench(loaded)
 
-    bench = open_bench(loaded)
     result, recording, close_error = None, None, None
     try:
         with bench:

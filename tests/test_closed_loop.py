@@ -311,14 +311,15 @@ def test_snr_is_the_papers_on_the_model_resolution_frame(workdir, target):
     pupil edges and so lowers σ(I) a little (measured: +12 % at both levels here)."""
     import cv2
 
-    from benchctl.closed_loop_session import magnitude_for_snr, with_simulation
     from benchctl.config import load_config, open_bench
+    from benchctl.simulated_source import magnitude_for_snr, with_source
     from calib.calibration_file import load_calibration
 
     loaded = load_config(None)
     cal = load_calibration(calibration_of_clean_bench(workdir))
     phase = np.zeros((560, 560), np.float32)
-    magnitude = magnitude_for_snr(loaded, cal, phase, target)
+    with open_bench(with_source(loaded, magnitude=None)) as bright:
+        magnitude = magnitude_for_snr(bright, loaded, cal, phase, target)
 
     def model_frames(config, n):
         with open_bench(config) as bench:
@@ -326,8 +327,8 @@ def test_snr_is_the_papers_on_the_model_resolution_frame(workdir, target):
             frames = [bench.wfs_camera.grab().data.astype(np.float32)[200:420, 200:420] for _ in range(n)]
         return [cv2.resize(f, (80, 80), interpolation=cv2.INTER_AREA).astype(np.float64) for f in frames]
 
-    clean = model_frames(with_simulation(loaded, magnitude=None), 1)[0]
-    noisy = model_frames(with_simulation(loaded, magnitude=magnitude), 4)
+    clean = model_frames(with_source(loaded, magnitude=None), 1)[0]
+    noisy = model_frames(with_source(loaded, magnitude=magnitude), 4)
     flux = 10 ** (-0.4 * magnitude)  # the noiseless frame is at magnitude 0
     measured = [np.std(clean * flux) / np.std(clean * flux - frame) for frame in noisy]
     assert np.mean(measured) == pytest.approx(target, rel=0.15)

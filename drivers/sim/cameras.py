@@ -16,7 +16,8 @@ from pydantic import Field, model_validator
 from drivers.camera_base import Acquisition, CameraBase, CameraSettings
 from drivers.protocols import DriverContext
 from drivers.sim.faults import CameraFaultInjector, CameraFaults
-from drivers.sim.light_path import Detector, DetectorSettings, LightPath
+from drivers.sim.light_path import Detector, LightPath
+from drivers.sim.settings import DetectorSettings
 
 
 class _SimCameraSettings(CameraSettings, DetectorSettings):

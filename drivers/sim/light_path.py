@@ -31,7 +31,6 @@ from collections import deque
 
 import cv2
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
 
 from benchctl.optics.noise import add_noise, photons
 from benchctl.optics.presets import get_preset
@@ -40,20 +39,9 @@ from benchctl.optics.pupil import circular_pupil
 from benchctl.optics.pywfs import PyramidWFS
 from benchctl.optics.resample import resize, resize_field, similarity_transform, warp
 from drivers.protocols import DeviceError, DriverContext
-from drivers.sim.settings import SimulationSettings, Source
+from drivers.sim.settings import DetectorSettings, SimulationSettings, Source
 
 SHARED_KEY = "sim.light_path"
-
-
-class DetectorSettings(BaseModel):
-    """Detector fields of a simulated camera (mixed into its ``Settings``)."""
-
-    model_config = ConfigDict(extra="forbid")
-
-    gain_adu_per_e: float = Field(1.0, gt=0, description="conversion gain, ADU per electron")
-    offset_adu: float = Field(0.0, ge=0, description="bias added to every pixel, ADU")
-    read_noise_e: float = Field(0.0, ge=0, description="read noise, electrons rms (applied with a magnitude)")
-    dark_current_e_per_s: float = Field(0.0, ge=0, description="dark current, electrons per pixel per second")
 
 
 class Detector:

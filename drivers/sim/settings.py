@@ -1,5 +1,5 @@
-"""The bench YAML's ``simulation:`` section, typed: the twin's source, misregistration,
-science sampling and latency.
+"""The simulated twin's settings, typed: the bench YAML's ``simulation:`` section (source,
+misregistration, science sampling, latency) and the detector fields of a simulated camera.
 
 Kept apart from the light path so the bench config can hold these settings typed without
 importing the optics (``benchctl.config`` validates the section; the twins read it).
@@ -71,3 +71,14 @@ class SimulationSettings(BaseModel):
         description="WFS frames after an SLM write that still show the previous state (liquid-crystal settling)",
     )
     science: ScienceOptics = Field(default_factory=ScienceOptics)
+
+
+class DetectorSettings(BaseModel):
+    """Detector fields of a simulated camera (mixed into its ``Settings``)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    gain_adu_per_e: float = Field(1.0, gt=0, description="conversion gain, ADU per electron")
+    offset_adu: float = Field(0.0, ge=0, description="bias added to every pixel, ADU")
+    read_noise_e: float = Field(0.0, ge=0, description="read noise, electrons rms (applied with a magnitude)")
+    dark_current_e_per_s: float = Field(0.0, ge=0, description="dark current, electrons per pixel per second")

@@ -51,9 +51,9 @@ class NetworkEstimator:
 
         self._threads = threads or 1
         if threads:
-            # The loop is one thread and the recording writer has the other core: two intra-op
-            # threads there measured 150x slower at batch 1 (1.5 s against 10 ms), each
-            # parallel region waiting for a thread the scheduler has given away.
+            # The loop is one thread and the recording writer has the other core: with two
+            # intra-op threads each parallel region at batch 1 waits for a thread the
+            # scheduler has given away, and an estimate takes seconds instead of milliseconds.
             torch.set_num_threads(threads)
         if backend not in BACKENDS:
             raise ValueError(f"unknown inference backend {backend!r}; choose one of {', '.join(BACKENDS)}")

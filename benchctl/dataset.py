@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
 
@@ -16,9 +15,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from tqdm import tqdm
-
     from benchctl.networks.optics_spec import OpticsSpec
+    from benchctl.progress import Progress
     from benchctl.training.heldout import write_dataset
 
     if args.samples < 1 or args.shard_size < 1:
@@ -30,7 +28,7 @@ def run(args: argparse.Namespace) -> int:
         spec,
         args.samples,
         args.shard_size,
-        progress=lambda n: tqdm(total=n, unit="shard", desc="dataset", disable=not sys.stderr.isatty()),
+        progress=lambda n: Progress(n, "dataset", unit="shard"),
     )
     print(f"held-out set: {out} ({args.samples} samples, optics {spec.optics_hash()})")
     return 0

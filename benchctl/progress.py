@@ -17,8 +17,9 @@ class Progress:
     """``update(n=1, **fields)`` after each step (tqdm's call, so code written for a tqdm bar
     takes one); ``close()`` at the end (or use ``with``).
 
-    ``fields`` (e.g. state, SR) are shown beside the count. ``stream`` defaults to stderr;
-    ``tty`` overrides the stream's own ``isatty()``; ``clock`` returns seconds (monotonic).
+    ``fields`` (e.g. state, SR) are shown beside the count. ``initial``: steps already done
+    (a resumed run; its rate and ETA count this run's steps only). ``stream`` defaults to
+    stderr; ``tty`` overrides the stream's own ``isatty()``; ``clock`` returns seconds (monotonic).
     """
 
     def __init__(
@@ -26,6 +27,7 @@ class Progress:
         total: int,
         desc: str,
         unit: str = "frame",
+        initial: int = 0,
         stream: TextIO | None = None,
         tty: bool | None = None,
         interval_s: float = 5.0,
@@ -36,17 +38,21 @@ class Progress:
         self._tty = tty if tty is not None else _isatty(self._stream)
         self._interval_s, self._clock = interval_s, clock
         self._bar = None
-        self._done = 0
+        self._initial = self._done = initial
         self._fields: dict[str, object] = {}
         self._start = self._last = None
+        self._at_start = initial
         self._printed = 0
 
     def update(self, step: int = 1, **fields: object) -> None:
         """``step`` more steps done."""
         now = self._clock()
-        if self._start is None:
-            self._start = self._last = now
         self._done += step
+        if self._start is None:
+            # The first update's steps ended at ``now``, when they began is unknown: the rate
+            # counts the steps after it.
+            self._start = self._last = now
+            self._at_start = self._done
         self._fields.update(fields)
         if self._tty:
             if self._bar is None:
@@ -56,6 +62,7 @@ class Progress:
                     total=self.total,
                     desc=self.desc,
                     unit=self.unit,
+                    initial=self._initial,
                     dynamic_ncols=True,
                     file=self._stream,
                     mininterval=0.5,
@@ -84,8 +91,13 @@ class Progress:
 
     def _line(self, now: float) -> None:
         self._printed = self._done
-        elapsed = now - self._start
-        rate = f", {self._done / elapsed:.3g} {self.unit}s/s" if elapsed > 0 else ""
+        elapsed, since_start = now - self._start, self._done - self._at_start
+        rate = ""
+        if elapsed > 0 and since_start > 0:
+            per_s = since_start / elapsed
+            rate = f", {per_s:.3g} {self.unit}s/s"
+            if self.total > self._done:
+                rate += f", ETA {_duration((self.total - self._done) / per_s)}"
         extra = "".join(f", {k} {_text(v)}" for k, v in self._fields.items())
         percent = f" ({100 * self._done / self.total:.0f} %)" if self.total else ""
         print(
@@ -98,6 +110,12 @@ def _isatty(stream: TextIO) -> bool:
         return stream.isatty()
     except (AttributeError, ValueError):  # no isatty, or a closed stream
         return False
+
+
+def _duration(seconds: float) -> str:
+    minutes, s = divmod(round(seconds), 60)
+    hours, m = divmod(minutes, 60)
+    return f"{hours}:{m:02d}:{s:02d}" if hours else f"{m}:{s:02d}"
 
 
 def _text(value: object) -> str:

@@ -25,8 +25,20 @@ def test_a_pipe_gets_one_plain_line_every_interval_and_one_at_the_end():
     assert "\r" not in stream.getvalue()
     # The first update is at 0.01 s, the last at 10.00 s: one line 5 s in, none at 10.01 s, and the final one.
     assert len(lines) == 2
-    assert lines[0].startswith("close-loop: frame 501/1000 (50 %), 100 frames/s, state closed, SR 0.250")
-    assert lines[-1].startswith("close-loop: frame 1000/1000 (100 %)")
+    # 499 frames left at 100 frames/s: 5 s.
+    assert lines[0].startswith("close-loop: frame 501/1000 (50 %), 100 frames/s, ETA 0:05, state closed, SR 0.250")
+    assert lines[-1].startswith("close-loop: frame 1000/1000 (100 %)") and "ETA" not in lines[-1]
+
+
+def test_a_resumed_run_counts_its_own_steps_for_rate_and_eta():
+    stream, clock = io.StringIO(), Clock()
+    with Progress(100_011, "train", unit="step", initial=40_000, stream=stream, tty=False, clock=clock) as progress:
+        for _ in range(601):  # 2 steps/s of the fake clock
+            clock.t += 0.5
+            progress.update()
+    first = stream.getvalue().splitlines()[0]
+    # 10 steps in the 5 s after this run's first (not 40 011): 2 steps/s, 60 000 left -> 8 h 20 min.
+    assert first.startswith("train: step 40011/100011 (40 %), 2 steps/s, ETA 8:20:00"), first
 
 
 def test_a_terminal_gets_a_bar_redrawn_in_place():

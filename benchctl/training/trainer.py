@@ -23,6 +23,7 @@ from torch import nn
 from benchctl.networks.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from benchctl.networks.estimator_net import EstimatorNet, architecture_config
 from benchctl.networks.optics_spec import OpticsSpec
+from benchctl.progress import Progress
 from benchctl.training.generator import SampleRange, WFSDataGenerator
 from benchctl.training.heldout import per_mode_error_nm
 from benchctl.training.recipe import Recipe, Stage
@@ -378,7 +379,7 @@ class Trainer:
                 f"stage {self.stage + 1}/{len(self.recipe.stages)}, step {done}/{total}, "
                 f"{self.samples_seen} samples seen"
             )
-            bar = _progress_bar(total, done) if progress and not self.rank else None
+            bar = Progress(total, "train", unit="step", initial=done) if progress and not self.rank else None
             writer = _tensorboard(self.run_dir) if not self.rank else None
             started, last_save, running, steps_run = time.perf_counter(), time.perf_counter(), [], 0
             autocast = torch.bfloat16 if self.device.type == "cuda" else None
@@ -400,8 +401,7 @@ class Trainer:
                     self.elapsed_s += time.perf_counter() - t0
                     running.append(loss)
                     if bar is not None:
-                        bar.update(1)
-                        bar.set_postfix(stage=s.name, loss=f"{np.mean(running[-50:]):.4g}", lr=f"{lr:.2g}")
+                        bar.update(1, stage=s.name, loss=f"{np.mean(running[-50:]):.4g}", lr=f"{lr:.2g}")
                     if self.step % 50 == 0:
                         self._record(s, float(np.mean(running)), lr, writer, {})
                         running = []
@@ -511,12 +511,6 @@ def plot_losses(csv_path: Path, png_path: Path) -> None:
     fig.tight_layout()
     fig.savefig(png_path, dpi=100)
     plt.close(fig)
-
-
-def _progress_bar(total: int, done: int):
-    from tqdm import tqdm
-
-    return tqdm(total=total, initial=done, unit="step", desc="train", mininterval=2.0, dynamic_ncols=True)
 
 
 def _tensorboard(run_dir: Path):

@@ -76,7 +76,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--open-loop-fraction",
         type=float,
         metavar="F",
-        help="closed-loop stages: this fraction of samples uncorrected (default 0)",
+        help="closed-loop stages: this fraction of samples uncorrected; with --loop-pool, of each batch fresh "
+        "open-loop frames beside the pool's (default 0)",
     )
     parser.add_argument(
         "--independent-error-fraction",

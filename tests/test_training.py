@@ -173,7 +173,7 @@ def test_the_networks_own_loops_integrate_its_estimates(tmp_path):
     stage = replace(recipe.stages[0], loop_pool=4, loop_lifetime=10, loop_gain=0.5)
     trainer = Trainer(tmp_path, OpticsSpec(), replace(recipe, stages=(stage,)), "gcvit-narrow", 96)
     trainer.initialise_from(packaged_model("compact", 0.0))  # a trained network: its loops converge
-    inputs, first = trainer._loop_pool_batch(stage, 0, 0)
+    inputs, first = trainer._loop_pool_batch(stage, 0, 0, 4)
     pool = trainer._pool
     torch.testing.assert_close(first, pool["labels"])  # fresh loops: open loop, nothing corrected yet
     with torch.no_grad():
@@ -182,11 +182,30 @@ def test_the_networks_own_loops_integrate_its_estimates(tmp_path):
     # Loops at the end of their life, or run away, start afresh.
     alive = pool["age"] < pool["life"]
     labels = pool["labels"].clone()
-    _, second = trainer._loop_pool_batch(stage, 0, 1)
+    _, second = trainer._loop_pool_batch(stage, 0, 1, 4)
     assert 0 < int(alive.sum()) < 4
     torch.testing.assert_close(second[alive], labels[alive] - 0.5 * estimate[alive])
     torch.testing.assert_close(second[~alive], pool["labels"][~alive])
     assert not torch.allclose(pool["labels"][~alive], labels[~alive])
+
+
+def test_an_open_loop_share_of_a_pool_batch_is_fresh_open_loop_frames(tmp_path):
+    # 25 % of an 8-sample batch: the last 2 are the generator's open-loop batch for this step,
+    # the first 6 the next 6 pool loops (their first frame: open loop too, but their own screens).
+    from dataclasses import replace
+
+    recipe = _tiny_recipe(2, batch=8, closed_loop=True)
+    stage = replace(recipe.stages[0], loop_pool=12, loop_lifetime=10, open_loop_fraction=0.25)
+    trainer = Trainer(tmp_path, OpticsSpec(), replace(recipe, stages=(stage,)), "gcvit-narrow", 96)
+    inputs, labels = trainer.batch(0, 1)
+    assert inputs.shape[0] == labels.shape[0] == 8
+    fresh_inputs, fresh_labels, _ = trainer.generator.batch(2, stage.ranges, recipe.seed, 0, 1, 0)
+    torch.testing.assert_close(inputs[6:], fresh_inputs)
+    torch.testing.assert_close(labels[6:], fresh_labels)
+    pool = trainer._pool
+    touched = torch.arange(6, 12)  # step 1 of 6 a batch: loops 6-11
+    torch.testing.assert_close(labels[:6], pool["labels"][touched])
+    assert not torch.any(pool["command"][:6]) and torch.all(pool["command"][touched].abs().sum(dim=1) > 0)
 
 
 def _free_port() -> int:

@@ -35,7 +35,9 @@ class Stage:
     batch-size of them by one frame and trains on the frames they show, so the network learns
     the residuals its own loop converges to — the states where it reads no error although
     some is left. A loop is replaced by a fresh screen after a lifetime drawn uniformly in
-    1 … ``loop_lifetime`` of its frames (its first frame is an open-loop sample)."""
+    1 … ``loop_lifetime`` of its frames (its first frame is an open-loop sample). There
+    ``open_loop_fraction`` is the share of each batch that is fresh open-loop frames over the
+    stage's ranges, the rest the pool's."""
 
     name: str
     loss: str

@@ -250,7 +250,15 @@ class Trainer:
     def batch(self, stage: int, step: int):
         s: Stage = self.recipe.stages[stage]
         if s.closed_loop and s.loop_pool:
-            inputs, labels = self._loop_pool_batch(s, stage, step)
+            # A share of fresh open-loop frames keeps what the network knew of strong turbulence:
+            # trained on its converged loops alone it forgets it.
+            n_open = round(s.open_loop_fraction * self.recipe.batch_size)
+            inputs, labels = self._loop_pool_batch(s, stage, step, self.recipe.batch_size - n_open)
+            if n_open:
+                more_inputs, more_labels, _r0 = self.generator.batch(
+                    n_open, s.ranges, self.recipe.seed, stage, step, self.rank
+                )
+                inputs, labels = torch.cat([inputs, more_inputs]), torch.cat([labels, more_labels])
         elif s.closed_loop:
             inputs, labels = self._closed_loop(s, stage, step)
         else:
@@ -307,15 +315,15 @@ class Trainer:
             "life": life,
         }
 
-    def _loop_pool_batch(self, s: Stage, stage: int, step: int):
-        """The next batch-size of the pool's frozen loops, one frame on: their network inputs
-        and in-band residuals (the labels); then each loop integrates the network's estimate."""
+    def _loop_pool_batch(self, s: Stage, stage: int, step: int, b: int):
+        """The next ``b`` of the pool's frozen loops, one frame on: their network inputs and
+        in-band residuals (the labels); then each loop integrates the network's estimate."""
         from benchctl.training.generator import batch_seed
 
         gen = torch.Generator(device=self.device).manual_seed(batch_seed(self.recipe.seed, stage, step, self.rank) ^ 2)
         if self._pool is None:
             self._pool = self._fresh_loops(s, s.loop_pool, gen)
-        pool, b = self._pool, self.recipe.batch_size
+        pool = self._pool
         index = (step * b + torch.arange(b, device=self.device)) % s.loop_pool
         expired = index[pool["age"][index] >= pool["life"][index]]
         if len(expired):

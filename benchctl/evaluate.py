@@ -51,10 +51,10 @@ def run(args: argparse.Namespace) -> int:
         snrs = tuple(None if s.lower() == "none" else float(s) for s in args.snrs)
     except ValueError:
         raise ValueError(f"--snrs takes 'none' or numbers, got {' '.join(args.snrs)}") from None
-    table = evaluate(
+    table, maps = evaluate(
         meta, frames, labels, r0, models, tuple(args.modulations), snrs, log=lambda line: print(line, file=sys.stderr)
     )
-    paths = write(table, args.out or Path.cwd() / "benchctl-data" / "evaluation")
+    paths = write(table, maps, args.out or Path.cwd() / "benchctl-data" / "evaluation")
     if args.json:
         print(json.dumps(table, allow_nan=False))
     else:

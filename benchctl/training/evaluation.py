@@ -27,6 +27,31 @@ from benchctl.training.heldout import (
 )
 
 NOISE_SEED = 7
+BORDER_RADIUS = 0.9  # the border: r > 0.9 R, the summary's inner pupil's complement
+
+
+def pupil_error_map(error: np.ndarray, basis, wavelength_m: float) -> np.ndarray:
+    """rms over samples of the wavefront error, per pupil pixel (n, n) in nm (NaN outside the
+    pupil), from modal errors ``error`` (samples, n_modes; rad rms at ``wavelength_m``) on
+    ``basis`` (``optics.zernike.ZernikeBasis``): diag(Bᵀ C B) for the error covariance C,
+    without building one phase per sample."""
+    covariance = error.T @ error / len(error)
+    modes = basis.matrix  # (n_valid, n_modes)
+    mean_square = np.einsum("pi,ij,pj->p", modes, covariance, modes)
+    out = np.full(basis.pupil.shape, np.nan)
+    out[basis.pupil] = np.sqrt(mean_square) * wavelength_m / (2 * np.pi) * 1e9
+    return out
+
+
+def border_and_inner_nm(error_map: np.ndarray) -> tuple[float, float]:
+    """rms (nm) of a ``pupil_error_map`` over the border (r > 0.9 R) and the inner pupil."""
+    from benchctl.optics.zernike import pixel_coordinates
+
+    y, x = pixel_coordinates(error_map.shape[0])
+    inside = np.isfinite(error_map)
+    border = inside & (np.hypot(x, y) > BORDER_RADIUS)
+    rms = [float(np.sqrt(np.mean(error_map[m] ** 2))) for m in (border, inside & ~border)]
+    return rms[0], rms[1]
 
 
 def evaluate(
@@ -39,13 +64,24 @@ def evaluate(
     snrs=(None, 7.0, 1.41, 0.7),
     batch: int = 64,
     log=print,
-) -> dict:
-    """Table 1 as a dict: ``rows`` (one per estimator) with errors per SNR label and D/r0 bin."""
+) -> tuple[dict, dict[str, np.ndarray]]:
+    """Table 1 as a dict: ``rows`` (one per estimator) with errors per SNR label and D/r0 bin
+    and where in the pupil the noiseless error falls (``pupil_error``: border and inner rms,
+    nm); and each estimator's ``pupil_error_map`` by name."""
     from benchctl.networks.gcvit import parameter_count
     from benchctl.networks.inference import NetworkEstimator, load_network
     from benchctl.optics.signals import network_frame, normalized_frame
+    from benchctl.optics.zernike import zernike_basis
 
     spec = OpticsSpec(**meta["optics"])
+    basis = zernike_basis(spec.grid_px, j_max=labels.shape[1] + 1)
+    maps: dict[str, np.ndarray] = {}
+
+    def where_in_pupil(name: str, estimate: np.ndarray) -> dict:
+        maps[name] = pupil_error_map(estimate - labels, basis, wavelength)
+        border, inner = border_and_inner_nm(maps[name])
+        return {"border_nm": border, "inner_nm": inner, "border_over_inner": border / inner}
+
     wavelength = spec.wavelength_m
     d_r0 = spec.diameter_m / r0_m
     rows = []
@@ -56,6 +92,7 @@ def evaluate(
             "parameters": 0,
             "latency_ms": 0.0,
             "errors": {_label(s): binned(open_loop, d_r0) for s in snrs},
+            "pupil_error": where_in_pupil("zero (open loop)", np.zeros_like(labels)),
         }
     )
     reference = frames_reference(spec) if models else None
@@ -66,11 +103,13 @@ def evaluate(
                 f"{path}: trained for optics {net_meta.get('optics_hash')}, the dataset is "
                 f"{spec.optics_hash()}; evaluate it on a dataset of its own optics"
             )
-        errors = {}
+        errors, pupil_error = {}, {}
         for snr in snrs:
             x = network_frame(noisy(frames, snr, NOISE_SEED), reference)
             est = _batched(net, x, net_meta["input"], batch)
             errors[_label(snr)] = binned(per_mode_error_nm(est, labels, wavelength), d_r0)
+            if snr is None:
+                pupil_error = where_in_pupil(name, est)
         estimator = NetworkEstimator(net, net_meta)
         rows.append(
             {
@@ -78,6 +117,7 @@ def evaluate(
                 "parameters": parameter_count(net.backbone),
                 "latency_ms": _latency_ms(lambda e=estimator, f=x[0]: e.estimate(f)),
                 "errors": errors,
+                "pupil_error": pupil_error,
                 "samples_seen": net_meta.get("samples_seen"),
                 "stages_run": net_meta.get("stages_run"),
             }
@@ -87,10 +127,12 @@ def evaluate(
         mspec = with_modulation(spec, m)
         matrix, valid, reference = linear_model_reconstructor(mspec)
         mframes = frames if m == spec.modulation_lambda_over_d else phases_of_dataset(meta, mspec, len(labels))
-        errors = {}
+        errors, pupil_error = {}, {}
         for snr in snrs:
             signals = normalized_frame(noisy(mframes, snr, NOISE_SEED), reference, valid)
             errors[_label(snr)] = binned(per_mode_error_nm(signals @ matrix.T, labels, wavelength), d_r0)
+            if snr is None:
+                pupil_error = where_in_pupil(f"linear {m:g} λ/D", signals @ matrix.T)
         sig0 = signals[0]
         rows.append(
             {
@@ -98,6 +140,7 @@ def evaluate(
                 "parameters": int(matrix.size),
                 "latency_ms": _latency_ms(lambda m=matrix, v=sig0: m @ v),
                 "errors": errors,
+                "pupil_error": pupil_error,
             }
         )
         log(f"linear {m:g} λ/D: {errors[_label(None)]['all'][0]:.1f} nm noiseless")
@@ -108,7 +151,7 @@ def evaluate(
         "bins": [f"{lo:g}-{hi:g}" for lo, hi in D_OVER_R0_BINS],
         "snrs": [_label(s) for s in snrs],
         "rows": rows,
-    }
+    }, maps
 
 
 def frames_reference(spec: OpticsSpec) -> np.ndarray:
@@ -167,6 +210,16 @@ def markdown(table: dict) -> str:
                 + " | ".join(cells)
                 + " |"
             )
+    if not all("pupil_error" in row for row in table["rows"]):  # a table from before it was measured
+        return "\n".join(lines).lstrip() + "\n"
+    lines.append("\n**Where the noiseless error falls** — rms over samples and pupil pixels, nm\n")
+    lines.append(f"| estimator | border (r > {BORDER_RADIUS:g} R) | inner | border / inner |")
+    lines.append("|---|---|---|---|")
+    for row in table["rows"]:
+        p = row["pupil_error"]
+        lines.append(
+            f"| {row['estimator']} | {p['border_nm']:.1f} | {p['inner_nm']:.1f} | {p['border_over_inner']:.2f} |"
+        )
     return "\n".join(lines).lstrip() + "\n"
 
 
@@ -199,10 +252,38 @@ def plot(table: dict, png: Path) -> None:
     plt.close(fig)
 
 
-def write(table: dict, out: Path) -> dict[str, Path]:
+def plot_error_maps(maps: dict[str, np.ndarray], png: Path) -> None:
+    """The per-pixel rms of each estimator's noiseless error (``evaluate``'s ``maps``), one
+    panel each on a common colour scale, the border circle r = 0.9 R drawn."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = [n for n in maps if not n.startswith("zero")]
+    top = max(float(np.nanmax(maps[n])) for n in names)
+    fig, axes = plt.subplots(1, len(names), figsize=(3.3 * len(names), 3.3), squeeze=False)
+    for ax, name in zip(axes[0], names, strict=True):
+        image = ax.imshow(maps[name], origin="lower", vmin=0, vmax=top, cmap="magma")
+        n = maps[name].shape[0]
+        ax.add_patch(plt.Circle(((n - 1) / 2, (n - 1) / 2), BORDER_RADIUS * n / 2, fill=False, color="c", lw=0.8))
+        ax.set(title=name, xticks=[], yticks=[])
+    fig.colorbar(image, ax=axes[0].tolist(), label="wavefront error rms (nm), noiseless", shrink=0.85)
+    fig.savefig(png, dpi=100)
+    plt.close(fig)
+
+
+def write(table: dict, maps: dict[str, np.ndarray], out: Path) -> dict[str, Path]:
+    """evaluation.json, .md, .png and error_maps.png in ``out``."""
     out.mkdir(parents=True, exist_ok=True)
-    paths = {"json": out / "evaluation.json", "markdown": out / "evaluation.md", "png": out / "evaluation.png"}
+    paths = {
+        "json": out / "evaluation.json",
+        "markdown": out / "evaluation.md",
+        "png": out / "evaluation.png",
+        "maps": out / "error_maps.png",
+    }
     paths["json"].write_text(json.dumps(table, indent=1, allow_nan=False))
     paths["markdown"].write_text(markdown(table))
     plot(table, paths["png"])
+    plot_error_maps(maps, paths["maps"])
     return paths

@@ -77,6 +77,9 @@ def _config(folder: Path, preset: str = "compact", modulation: float = 0.0, late
             "preset": preset,
             "simulation.modulation_lambda_over_d": modulation,
             "simulation.latency_frames": latency_frames,
+            # the linear loop's benchmark (the GCViT's: gcvit_closed_loop.py), no leak
+            "loop.reconstructor.name": "linear",
+            "loop.leak": 0.0,
         },
     )
 

@@ -36,7 +36,9 @@ def _config(folder: Path, modulation: float) -> Path:
     from benchctl.config import write_sim_variant
 
     path = folder / f"sim-mod{modulation:g}.yaml"
-    return write_sim_variant(path, {"simulation.modulation_lambda_over_d": modulation})
+    # Every estimator without a leak (the sim bench's 0.01 is for its GCViT): the comparison is
+    # of the estimators, not of the leak.
+    return write_sim_variant(path, {"simulation.modulation_lambda_over_d": modulation, "loop.leak": 0.0})
 
 
 def run_case(

@@ -53,7 +53,14 @@ def case(folder: Path, subpupil_px: int) -> dict:
         path = write_sim_variant(work / "sim.yaml", {"simulation.modulation_lambda_over_d": 3.0})
         outcome = run_session(
             LoopRequest(
-                r0_550_m=D_M / D_OVER_R0, config=path, frames=200, close_at=100, wind_m_s=[0.0, 0.0], gain=0.5, leak=0.0
+                r0_550_m=D_M / D_OVER_R0,
+                config=path,
+                reconstructor="linear",
+                frames=200,
+                close_at=100,
+                wind_m_s=[0.0, 0.0],
+                gain=0.5,
+                leak=0.0,
             ),
             log=lambda *a: None,
         )

@@ -313,6 +313,49 @@ def gcvit_rate(results: Results) -> str:
     return body + f"\n\nGCViT / linear, median of the pairs: {ratio:.2f}. " + source(results, "gcvit_closed_loop")
 
 
+@table("gcvit_loop_stall")
+def gcvit_loop_stall(results: Results) -> str:
+    r = results["gcvit_loop_stall"]["results"]
+    twin, frame, gains = r["twin"], r["generator_frame"], r["twin"]["fitted_gain"]
+    per_mode = ["loop", "open nm/mode", "settled nm/mode", "settled j2-11 nm/mode", "estimate nm/mode"]
+    rows = [
+        [
+            "twin",
+            sig(twin["open_loop_nm_per_mode"]),
+            sig(twin["settled_nm_per_mode"]),
+            sig(twin["settled_j2_11_nm_per_mode"]),
+            sig(twin["settled_estimate_nm_per_mode"]),
+        ]
+    ]
+    for loops in r["generator_loops"]:
+        what = f"generator, {loops['label']} (median of {loops['loops']}, leak {loops['leak']:g})"
+        keys = ("open_loop_nm_per_mode", "settled_nm_per_mode", "settled_j2_11_nm_per_mode")
+        rows.append([what, *(sig(loops[k][1]) for k in keys), sig(loops["settled_estimate_nm_per_mode"][1])])
+    parts = ("all_open", "all_settled", "j2_11_open", "j2_11_settled")
+    gain_rows = [
+        [name, *(fixed(gains[f"{key}_{part}"], 3) for part in parts)]
+        for name, key in (("gcvit", "gcvit"), ("linear 0 λ/D", "linear"))
+    ]
+    note = (
+        f"Settled: mean of the last frames of {twin['frames_run']}, frozen D/r0 {twin['d_over_r0']:g}, gain "
+        f"{twin['gain']:g}, leak {twin['leak']:g} (its fixed point: an estimate of "
+        f"{sig(twin['leak_equilibrium_estimate_nm_per_mode'])} nm/mode). The twin's last frame through the "
+        f"training generator: network inputs {percent(frame['input_relative_difference'])} apart, estimates "
+        f"{sig(frame['estimate_difference_nm_per_mode'])} nm/mode apart on a residual of "
+        f"{sig(frame['truth_nm_per_mode'])} nm/mode. " + source(results, "gcvit_loop_stall")
+    )
+    return (
+        markdown_table(per_mode, rows)
+        + "\n\n"
+        + markdown_table(
+            ["fitted gain (estimate on true residual)", "209 modes, open", "settled", "j2-11, open", "settled"],
+            gain_rows,
+        )
+        + "\n\n"
+        + note
+    )
+
+
 @table("inference")
 def inference(results: Results) -> str:
     rows = [

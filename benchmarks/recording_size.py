@@ -41,9 +41,10 @@ MODES = {"full": {}, "decimated": {"record_every": DECIMATED}, "no-images": {"re
 def _config(folder: Path, preset: str) -> Path:
     from benchctl.config import write_sim_variant
 
-    # modulation 3 λ/D: a loop that stays closed with wind (README table)
+    # the 3 λ/D linear loop: a loop that stays closed with wind (README table)
     return write_sim_variant(
-        folder / f"sim-{preset}.yaml", {"preset": preset, "simulation.modulation_lambda_over_d": 3}
+        folder / f"sim-{preset}.yaml",
+        {"preset": preset, "simulation.modulation_lambda_over_d": 3, "loop.reconstructor.name": "linear"},
     )
 
 

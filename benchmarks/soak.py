@@ -53,7 +53,8 @@ DEFAULT_RATES = {  # per loop frame
     "slm_disconnect": 2e-4,  # about ten sessions ended by the SLM in 20 000 frames: the reconnect, exercised
 }
 DROP_EVERY = 997  # the WFS twin skips every n-th device frame id
-SOAK_BENCH = {"simulation.modulation_lambda_over_d": 3.0}  # a loop that holds at D/r0 = 15
+# The 3 λ/D linear loop without a leak: a loop that holds at D/r0 = 15.
+SOAK_BENCH = {"simulation.modulation_lambda_over_d": 3.0, "loop.reconstructor.name": "linear", "loop.leak": 0.0}
 
 
 def schedule(rng: np.random.Generator, frames: int, rates: dict[str, float]) -> dict[str, list[int]]:

@@ -97,7 +97,7 @@ def test_recording_has_every_topic_with_its_schema_and_count(workdir):
         assert counts[topic] == FRAMES, topic
     assert counts["/slm/phase"] == len(range(0, FRAMES, 10))  # decimated by 10
     session = {k: json.loads(v) for k, v in metadata["benchctl.session"].items()}
-    assert session["close_frame"] == CLOSE_AT and session["r0_m"] == 0.1 and session["reconstructor"] == "linear"
+    assert session["close_frame"] == CLOSE_AT and session["r0_m"] == 0.1 and session["reconstructor"] == "gcvit"
     assert session["calibration_id"] == outcome.calibration_path.stem
     assert set(attachments) == {"calibration.npz", "psf_reference.npy"}
     assert attachments["calibration.npz"] == outcome.calibration_path.read_bytes()

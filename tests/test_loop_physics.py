@@ -44,12 +44,14 @@ def config_with_modulation(tmp_path: Path, modulation_lambda_over_d: float) -> P
 
 
 def frozen_loop(tmp_path, monkeypatch, d_over_r0: float, modulation: float, frames: int):
-    """Run a frozen-turbulence loop closed at frame 100; return per-frame truth maps."""
+    """Run a frozen-turbulence loop of the linear reconstructor, no leak, closed at frame 100;
+    return per-frame truth maps."""
     tmp_path.mkdir(parents=True, exist_ok=True)
     monkeypatch.chdir(tmp_path)
     request = LoopRequest(
         r0_550_m=D_M / d_over_r0,
         config=config_with_modulation(tmp_path, modulation),
+        reconstructor="linear",
         frames=frames,
         close_at=100,
         wind_m_s=[0.0, 0.0],

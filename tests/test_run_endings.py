@@ -309,8 +309,8 @@ def test_concurrent_runs_in_one_second_get_two_recordings(workdir, monkeypatch):
     monkeypatch.setattr(session_module, "datetime", Frozen)
     first, _ = run(frames=12, close_at=5)
     second, _ = run(frames=12, close_at=5)
-    assert first.path.name == "20260102T030405Z-r0-10cm-linear.mcap"
-    assert second.path.name == "20260102T030405Z-r0-10cm-linear-2.mcap"
+    assert first.path.name == "20260102T030405Z-r0-10cm-gcvit.mcap"  # the sim bench's reconstructor
+    assert second.path.name == "20260102T030405Z-r0-10cm-gcvit-2.mcap"
 
 
 def test_an_existing_out_is_refused_before_any_work_and_replaced_with_force(workdir):

@@ -31,4 +31,4 @@ simulation:                    # the twin's physics; only simulated devices read
                                # half the Strehl with the paper's wind
 
 loop:
-  leak: 0                      # integrator leak per frame (see sim.yaml: the rim filter holds the rim)
+  leak: 0                      # integrator leak per frame: none, the rim filter holds the rim (README, "Pupil rim")

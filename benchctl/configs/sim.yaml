@@ -61,10 +61,14 @@ calibration:
 
 loop:
   reconstructor:
-    name: linear               # the estimator (installed: linear, gcvit, truth, plugins')
+    name: gcvit                # the estimator (installed: linear, gcvit, truth, plugins'): the GCViT
+                               # shipped in the package reads the non-modulated PyWFS image
     checkpoint: null           # its model file, relative to this file; null: the estimator's default
   gain: 0.5                    # integrator gain (the paper's simulations)
-  leak: 0                      # integrator leak per frame: none needed, the rim filter holds the rim
+  leak: 0.01                   # integrator leak per frame: the GCViT's loop settles where the network
+                               # reads almost none of the residual left and, without a leak, drifts
+                               # there until the safety opens it (README, "The GCViT estimator";
+                               # benchmarks/results/gcvit_loop_stall.json); the linear loop needs none
   rim_filter_energy: 0.95      # linear reconstructor: leave out the command directions with > 95 % of
                                # their energy in the outermost ring of model pixels, which the sensor
                                # sees around a flat wavefront but not in closed loop, so they drift

@@ -42,8 +42,8 @@ quadrature difference of two runs' mean residuals (σ_term² = σ_run² − σ_r
               wind advanced by 1, 0.25 and 0.1 of a 250 Hz step per loop frame.
 
 Live view (--live-only; JSON: benchmarks/results/closed_loop_live.json): compact preset, recording on,
-``--live`` off and on with a Foxglove client (``sessions.live_client``) on loopback
-subscribed to every channel, as adjacent pairs in alternating order; the live cost is
+``--live`` off and on with a Foxglove client (``sessions.live_client``, in its own process as
+the app is) on loopback subscribed to every channel, as adjacent pairs in alternating order; the live cost is
 1 - rate on / rate off of the median pair.
 """
 
@@ -118,6 +118,18 @@ def paper_case(folder: Path, d_over_r0: float, modulation: float, snr: float, fr
 TIMING_R0_M = 0.5  # D/r0 = 3
 
 
+def live_client_process(port: int, stop, counts) -> None:
+    """A Foxglove client of the live view until ``stop`` is set; puts topic -> messages received."""
+    from sessions.live_client import LiveClient
+
+    client = LiveClient("127.0.0.1", port, timeout_s=600, keep_payloads=False)
+    client.start()
+    stop.wait()
+    client.stop()
+    client.join(10)
+    counts.put({topic: client.counts.get(topic, 0) for topic in sorted(client.advertised)})
+
+
 def timing_case(folder: Path, preset: str, record: bool, frames: int, live: bool = False) -> dict:
     import resource
 
@@ -133,18 +145,18 @@ def timing_case(folder: Path, preset: str, record: bool, frames: int, live: bool
                 stages[name].append(telemetry["timings_ms"].get(name, 0.0))
             stages["latency"].append(telemetry["latency_ms"])
 
+    import multiprocessing
+
+    spawn = multiprocessing.get_context("spawn")
+    stop, counts = spawn.Event(), spawn.Queue()
     clients = []
 
     def log(line: str) -> None:
-        # The live view with a Foxglove client subscribed to every channel, as the app would be.
+        # The live view with a Foxglove client subscribed to every channel, as the app would be,
+        # in its own process as the app is (a client thread here would take the loop's GIL).
         if line.startswith("live view: ws://127.0.0.1:"):
-            from sessions.live_client import LiveClient
-
-            clients.append(
-                LiveClient(
-                    "127.0.0.1", int(line.split("ws://127.0.0.1:", 1)[1].split()[0]), timeout_s=600, keep_payloads=False
-                )
-            )
+            port = int(line.split("ws://127.0.0.1:", 1)[1].split()[0])
+            clients.append(spawn.Process(target=live_client_process, args=(port, stop, counts), daemon=True))
             clients[0].start()
 
     request = LoopRequest(
@@ -161,9 +173,9 @@ def timing_case(folder: Path, preset: str, record: bool, frames: int, live: bool
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     received = None
     if clients:
-        clients[0].stop()
+        stop.set()
+        received = counts.get(timeout=60)
         clients[0].join(10)
-        received = {topic: clients[0].counts.get(topic, 0) for topic in sorted(clients[0].advertised)}
     times = np.asarray(outcome.result.frame_times_s)
     frames_run = outcome.result.frames_run
     # The whole writer process, its start-up included, over the frames it recorded.

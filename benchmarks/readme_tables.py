@@ -356,6 +356,43 @@ def gcvit_loop_stall(results: Results) -> str:
     )
 
 
+@table("cnn_baseline")
+def cnn_baseline(results: Results) -> str:
+    r = results["cnn_baseline"]["results"]
+    bins = ("7.5_15", "15_30", "30_75", "75_150.1")
+    budget = markdown_table(
+        [
+            "model (validation)",
+            "samples seen",
+            "all D/r0",
+            *(f"D/r0 {b.replace('_', '-').removesuffix('.1')}" for b in bins),
+        ],
+        [
+            [row["model"], f"{row['samples_seen']:,}".replace(",", " "), fixed(row["val_error_nm"], 1)]
+            + [fixed(row[f"val_error_nm_dr0_{b}"], 1) for b in bins]
+            for row in r["equal_budget"]
+        ],
+    )
+    heldout = markdown_table(
+        ["model (held-out, noiseless)", "all D/r0", "border (r > 0.9 R)", "inner", "border / inner"],
+        [
+            [
+                row["model"],
+                fixed(row["all_nm"], 1),
+                sig(row["border_nm"]),
+                sig(row["inner_nm"]),
+                fixed(row["border_over_inner"], 2),
+            ]
+            for row in r["heldout"]
+        ],
+    )
+    note = (
+        "All D/r0: per-mode error, nm; border and inner: the wavefront error's rms over the samples and the "
+        "pixels there, nm. " + source(results, "cnn_baseline")
+    )
+    return budget + "\n\n" + heldout + "\n\n" + note
+
+
 @table("inference")
 def inference(results: Results) -> str:
     rows = [

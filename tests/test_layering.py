@@ -65,8 +65,14 @@ def test_every_module_is_in_a_layer():
 def test_the_layers_contract_covers_all_four_packages_top_to_bottom():
     layers = _layers()
     assert layers[0] == ["benchctl.__main__"] and layers[1] == ["benchctl.cli"]
-    # The bottom layer: the physics, beside the import-free file helpers every layer writes with.
-    assert layers[-1] in (["benchctl.optics"], ["benchctl.optics", "benchctl.files"]) and layers[-2] == ["drivers"]
+    # The bottom layer: the physics, beside helpers every layer uses (files, progress) that
+    # import nothing of ours.
+    bottom = layers[-1]
+    assert bottom[0] == "benchctl.optics" and layers[-2] == ["drivers"]
+    graph = _graph()
+    for helper in bottom[1:]:
+        ours = {m for m in graph.find_modules_directly_imported_by(helper) if m.split(".")[0] in PACKAGES}
+        assert not ours, f"{helper} sits beside the physics but imports {sorted(ours)}"
     flat = [name for layer in layers for name in layer]
     assert {"calib", "sessions"} <= set(flat)
 

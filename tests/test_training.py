@@ -359,7 +359,8 @@ def test_a_run_initialised_from_a_model_starts_from_its_weights_and_refuses_anot
     # The model card counts both runs and lists the first one's stages.
     from benchctl.training.model_card import model_card
 
-    card = model_card(tmp_path / "b" / "model.safetensors", {"snrs": []}, "benchctl train ...", "this machine")
+    no_evaluation = {"snrs": [], "rows": []}
+    card = model_card(tmp_path / "b" / "model.safetensors", no_evaluation, "benchctl train ...", "this machine")
     assert f"samples seen: {first.samples_seen + 8}" in card and "initialised from model.safetensors" in card
     assert card.count("  - s: mae") == 2
     other = Trainer(tmp_path / "c", OpticsSpec(), _tiny_recipe(1), "resnet", 96, init_from=model)

@@ -393,6 +393,32 @@ def cnn_baseline(results: Results) -> str:
     return budget + "\n\n" + heldout + "\n\n" + note
 
 
+@table("live_cost")
+def live_cost(results: Results) -> str:
+    data = results["closed_loop_live"]
+    off, on = (next(r for r in data["results"] if r["live"] is live) for live in (False, True))
+    load = data["machine"].get("load_average_1_5_15_min")
+    rows = [
+        [
+            "on" if row["live"] else "off",
+            ", ".join(f"{v:.0f}" for v in row["rate_hz_runs"]),
+            f"{statistics.median(row['rate_hz_runs']):.0f}",
+            fixed(row["writer_cpu_ms_per_frame"], 2),
+        ]
+        for row in (off, on)
+    ]
+    pairs = ", ".join(percent(c, 0) for c in on["live_cost_runs"])
+    note = (
+        f"Live cost, the median of {len(on['live_cost_runs'])} adjacent pairs: {percent(on['live_cost'])} "
+        f"(pairs {pairs}); load average at the start {load[0]:g}. " + source(results, "closed_loop_live")
+    )
+    return (
+        markdown_table(["live view", "frames/s with recording (each run)", "median", "writer CPU ms/frame"], rows)
+        + "\n\n"
+        + note
+    )
+
+
 @table("inference")
 def inference(results: Results) -> str:
     rows = [

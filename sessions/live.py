@@ -7,8 +7,9 @@ message is served as the very bytes it is recorded with (same schema, same encod
 loop pays nothing for it beyond what recording costs already. The SDK's server runs on its
 own threads and never blocks the caller: a slow client loses its oldest messages
 (``BACKLOG_MESSAGES`` per client), it does not hold up the recording. Images are served at
-most ``image_interval_s`` apart per topic (the app shows a few tens of frames a second; a
-250 Hz loop's 0.77 MB WFS frames would be 190 MB/s), JSON topics every frame.
+most ``image_interval_s`` apart per topic (10 a second by default: enough to watch a loop, and
+a 250 Hz loop's 0.77 MB WFS frames would be 190 MB/s; on a 2-core bench computer every image
+served is CPU the loop shares), JSON topics every frame.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from __future__ import annotations
 from sessions import schemas
 
 DEFAULT_HOST, DEFAULT_PORT = "127.0.0.1", 8765
+DEFAULT_IMAGE_INTERVAL_S = 0.1
 BACKLOG_MESSAGES = 256
 
 
@@ -39,7 +41,7 @@ class LivePublisher:
     """A Foxglove WebSocket server on (host, port); ``start()`` binds it and returns the port
     bound (port 0: any free one), ``publish`` serves one recorded message, ``stop()`` closes."""
 
-    def __init__(self, host: str, port: int, image_interval_s: float = 0.05):
+    def __init__(self, host: str, port: int, image_interval_s: float = DEFAULT_IMAGE_INTERVAL_S):
         self.host, self.port, self.image_interval_s = host, port, image_interval_s
         self._server = None
         self._channels: dict[str, object] = {}

@@ -46,6 +46,7 @@ from typing import Any
 import numpy as np
 
 from sessions import schemas, writer_process
+from sessions.live import DEFAULT_IMAGE_INTERVAL_S
 from sessions.ring import RingWriter, buffer_bytes, padded
 from sessions.writer_process import COMPRESSION, FAILED, FINISH, PAYLOAD_BYTES, RECORD, STATS_BYTES, WRITTEN, jsonable
 
@@ -111,7 +112,7 @@ class SessionWriter:
         soft_limit: float = 0.5,
         buffer_bytes: int = 64 * 1024 * 1024,
         live: tuple[str, int] | None = None,
-        live_image_interval_s: float = 0.05,
+        live_image_interval_s: float = DEFAULT_IMAGE_INTERVAL_S,
     ):
         self.path = os.fspath(path)
         if compression not in COMPRESSION:

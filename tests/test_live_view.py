@@ -49,13 +49,14 @@ def test_every_recorded_channel_is_served_live_with_its_schema(calibrated_workdi
             clients[0].start()
 
     def each_frame(k, telemetry):
-        # Pace the loop (0.05 s a frame, 200 frames at most) while the client subscribes to each
-        # channel as it is advertised (with its first message) and waits for the next message.
+        # Pace the loop (0.05 s a frame, 400 frames at most) while the client subscribes to each
+        # channel as it is advertised (with its first message) and waits for the next message:
+        # images go out every 0.1 s of the loop's 250 Hz clock, one every 25 frames.
         if clients and clients[0].is_alive():
             time.sleep(0.05)
 
-    # D/r0 = 3: weak enough that the non-modulated loop stays closed over the 200 frames.
-    request = LoopRequest(r0_550_m=0.5, frames=200, close_at=10, live=("127.0.0.1", 0), out=tmp_path / "live.mcap")
+    # D/r0 = 3: weak enough that the non-modulated loop stays closed over the 400 frames.
+    request = LoopRequest(r0_550_m=0.5, frames=400, close_at=10, live=("127.0.0.1", 0), out=tmp_path / "live.mcap")
     outcome = run_session(request, log=log, on_frame=each_frame)
     assert outcome.result.state == "completed"
     client = clients[0]

@@ -210,7 +210,7 @@ def markdown(table: dict) -> str:
                 + " | ".join(cells)
                 + " |"
             )
-    if not table["rows"] or not all("pupil_error" in row for row in table["rows"]):  # none, or measured before
+    if not table["rows"]:
         return "\n".join(lines).lstrip() + "\n"
     lines.append("\n**Where the noiseless error falls** — rms over samples and pupil pixels, nm\n")
     lines.append(f"| estimator | border (r > {BORDER_RADIUS:g} R) | inner | border / inner |")

@@ -2,19 +2,20 @@
 on the compact preset with the same command and budget.
 
     python benchmarks/cnn_baseline.py --run gcvit-narrow=training-runs/compact-gcvit-narrow \\
-        --run resnet=training-runs/compact-resnet --samples 100000 \\
+        --run resnet=training-runs/compact-resnet+training-runs/compact-resnet-full --samples 100000 175000 \\
         --model resnet=training-runs/compact-resnet/model.safetensors \\
         --model gcvit-narrow=benchctl/models/compact-mod0-gcvit.safetensors
 
 Two parts. (1) Equal budget: each run's validation rows (``log.csv``: the trainer's fixed,
-noiseless, full-range validation batch, the same for every architecture) up to ``--samples``,
-both runs trained by ``benchctl train`` with the same recipe stage (``--stages
-open-loop-strong``, the paper's stage 1, and its learning rate); the table compares the last
-row of each at or below the budget. (2) The held-out set (``benchctl dataset``), noiseless:
-each ``--model``'s per-mode error per D/r0 bin and where in the pupil its error falls (rms over
-the border r > 0.9 R against the inner pupil, ``benchctl.training.evaluation``), with the
-per-pixel error maps as a PNG. The models of part 2 need not have the same budget (their
-``samples_seen`` is in the table); part 1 is the equal-budget comparison.
+noiseless, full-range validation batch, the same for every architecture), the runs trained by
+``benchctl train`` with the same recipe stages and learning rates (a run continued with
+``--init-from`` is given as its chain, ``DIR+DIR``); for each budget of ``--samples`` the table
+compares each run's last row at or below it (an exact stage end where the budget is one).
+(2) The held-out set (``benchctl dataset``), noiseless: each ``--model``'s per-mode error per
+D/r0 bin and where in the pupil its error falls (rms over the border r > 0.9 R against the
+inner pupil, ``benchctl.training.evaluation``), with the per-pixel error maps as a PNG. The
+models of part 2 need not have the same budget (their ``samples_seen`` is in the table);
+part 1 is the equal-budget comparison.
 
 JSON: benchmarks/results/cnn_baseline.json; PNGs beside it.
 """
@@ -35,33 +36,46 @@ from _common import RESULTS_DIR, format_table, machine_description, write_json
 BIN_KEYS = ("val_error_nm_dr0_7.5_15", "val_error_nm_dr0_15_30", "val_error_nm_dr0_30_75", "val_error_nm_dr0_75_150.1")
 
 
-def validation_rows(run_dir: Path) -> list[dict[str, float]]:
-    """The validation rows of a training run's log.csv (samples seen, overall and binned nm)."""
+def validation_rows(run_dirs: list[Path]) -> list[dict[str, float]]:
+    """The validation rows (samples seen, overall and binned nm) of a training run's log.csv,
+    or of a chain of runs each initialised from the one before (``--init-from``: its samples
+    count from 0, so each is offset by the samples its predecessors had seen)."""
     rows: list[dict[str, float]] = []
-    with open(run_dir / "log.csv", newline="") as file:
-        for row in csv.DictReader(file):
-            if row.get("val_error_nm"):
-                errors = {k: float(row[k]) for k in ("val_error_nm", *BIN_KEYS)}
-                rows.append({"samples_seen": int(row["samples_seen"]), **errors})
+    offset = 0
+    for run_dir in run_dirs:
+        last = 0
+        with open(run_dir / "log.csv", newline="") as file:
+            for row in csv.DictReader(file):
+                last = int(row["samples_seen"])
+                if row.get("val_error_nm"):
+                    errors = {k: float(row[k]) for k in ("val_error_nm", *BIN_KEYS)}
+                    rows.append({"samples_seen": offset + last, **errors})
+        offset += last
     if not rows:
-        raise SystemExit(f"{run_dir}/log.csv has no validation rows: train longer than one checkpoint interval")
+        raise SystemExit(f"{run_dirs[0]}/log.csv has no validation rows: train longer than one checkpoint interval")
     return rows
 
 
-def pairs(items: list[str], what: str) -> dict[str, Path]:
+def pairs(items: list[str], what: str) -> dict[str, str]:
     out = {}
     for item in items:
         name, sep, path = item.partition("=")
         if not sep:
             raise SystemExit(f"{what} {item!r}: give NAME=PATH")
-        out[name] = Path(path)
+        out[name] = path
     return out
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--run", action="append", default=[], metavar="NAME=DIR", help="a training run folder")
-    parser.add_argument("--samples", type=int, default=100_000, help="the equal budget, samples seen")
+    parser.add_argument(
+        "--run",
+        action="append",
+        default=[],
+        metavar="NAME=DIR[+DIR...]",
+        help="a training run folder, or runs each initialised from the one before, joined by +",
+    )
+    parser.add_argument("--samples", type=int, nargs="+", default=[100_000], help="the budgets, samples seen")
     parser.add_argument("--model", action="append", default=[], metavar="NAME=FILE", help="a model to evaluate")
     parser.add_argument("--dataset", type=Path, default=Path("benchctl-data/datasets/heldout-compact-mod0"))
     parser.add_argument("--eval-samples", type=int, default=1000)
@@ -71,14 +85,14 @@ def main(argv: list[str] | None = None) -> int:
 
     budget = []
     curves = {}
-    for name, run_dir in pairs(args.run, "--run").items():
-        rows = validation_rows(run_dir)
-        curves[name] = rows
-        within = [r for r in rows if r["samples_seen"] <= args.samples]
-        if not within:
-            raise SystemExit(f"{run_dir}: no validation row at or below {args.samples} samples")
-        last = within[-1]
-        budget.append({"model": name, "run": str(run_dir), **last})
+    for name, runs in pairs(args.run, "--run").items():
+        rows = curves[name] = validation_rows([Path(p) for p in runs.split("+")])
+        for samples in args.samples:
+            within = [r for r in rows if r["samples_seen"] <= samples]
+            if not within:
+                raise SystemExit(f"{runs}: no validation row at or below {samples} samples")
+            budget.append({"model": name, "run": runs, "budget": samples, **within[-1]})
+    budget.sort(key=lambda r: r["budget"])
 
     evaluated = []
     maps = {}
@@ -88,7 +102,8 @@ def main(argv: list[str] | None = None) -> int:
 
         meta, frames, labels, r0 = read_dataset(args.dataset)
         n = args.eval_samples
-        table, maps = evaluate(meta, frames[:n], labels[:n], r0[:n], pairs(args.model, "--model"), (), (None,))
+        models = {name: Path(path) for name, path in pairs(args.model, "--model").items()}
+        table, maps = evaluate(meta, frames[:n], labels[:n], r0[:n], models, (), (None,))
         for row in table["rows"]:
             errors = row["errors"]["noiseless"]
             evaluated.append(
@@ -102,11 +117,11 @@ def main(argv: list[str] | None = None) -> int:
                 }
             )
 
-    print(f"equal budget: validation rows at or below {args.samples} samples seen")
+    print("budgets: each run's last validation row at or below the budget")
     print(
         format_table(
             budget,
-            [("model", "model"), ("samples_seen", "samples"), ("val_error_nm", "all nm")]
+            [("budget", "budget"), ("model", "model"), ("samples_seen", "samples"), ("val_error_nm", "all nm")]
             + [(k, k.removeprefix("val_error_nm_")) for k in BIN_KEYS],
         )
     )
@@ -128,7 +143,7 @@ def main(argv: list[str] | None = None) -> int:
     out = write_json(
         args.out,
         "cnn_baseline",
-        {"equal_budget": budget, "heldout": evaluated},
+        {"budgets": budget, "heldout": evaluated},
         settings={"samples": args.samples, "runs": args.run, "models": args.model, "eval_samples": args.eval_samples},
         machine=machine,
     )
@@ -141,7 +156,7 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def _plot(curves: dict[str, list[dict[str, float]]], budget: int, png: Path) -> None:
+def _plot(curves: dict[str, list[dict[str, float]]], budgets: list[int], png: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -153,7 +168,8 @@ def _plot(curves: dict[str, list[dict[str, float]]], budget: int, png: Path) -> 
         axes[0].plot(samples, [r["val_error_nm"] for r in rows], "o-", label=name)
         axes[1].plot(samples, [r[BIN_KEYS[-1]] for r in rows], "o-", label=name)
     for ax, title in zip(axes, ("all D/r0 7.5-150", "D/r0 75-150"), strict=True):
-        ax.axvline(budget, color="k", lw=0.8, ls=":")
+        for budget in budgets:
+            ax.axvline(budget, color="k", lw=0.8, ls=":")
         ax.set(xlabel="samples seen", ylabel="per-mode error (nm, validation, noiseless)", title=title, xlim=(0, None))
         ax.grid(True, alpha=0.3)
         ax.legend()

@@ -356,21 +356,26 @@ def gcvit_loop_stall(results: Results) -> str:
     )
 
 
+def count(n: int) -> str:
+    return f"{n:,}".replace(",", " ")
+
+
 @table("cnn_baseline")
 def cnn_baseline(results: Results) -> str:
     r = results["cnn_baseline"]["results"]
     bins = ("7.5_15", "15_30", "30_75", "75_150.1")
     budget = markdown_table(
         [
+            "budget",
             "model (validation)",
             "samples seen",
             "all D/r0",
             *(f"D/r0 {b.replace('_', '-').removesuffix('.1')}" for b in bins),
         ],
         [
-            [row["model"], f"{row['samples_seen']:,}".replace(",", " "), fixed(row["val_error_nm"], 1)]
+            [count(row["budget"]), row["model"], count(row["samples_seen"]), fixed(row["val_error_nm"], 1)]
             + [fixed(row[f"val_error_nm_dr0_{b}"], 1) for b in bins]
-            for row in r["equal_budget"]
+            for row in r["budgets"]
         ],
     )
     heldout = markdown_table(

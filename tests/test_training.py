@@ -368,6 +368,19 @@ def test_a_run_initialised_from_a_model_starts_from_its_weights_and_refuses_anot
         other.run(progress=False)
 
 
+def test_a_validation_row_without_losses_of_its_own_is_saved(tmp_path):
+    # A stage that ends on a 50-step log row validates with no new losses (nan): the state's
+    # metadata is strict JSON, so that row's loss is null there, and the state still saves.
+    from benchctl.networks.checkpoint import read_metadata
+
+    trainer = Trainer(tmp_path, OpticsSpec(), _tiny_recipe(1), "gcvit-narrow", 96, log=lambda *a: None)
+    stage = trainer.recipe.stages[0]
+    trainer._record(stage, float("nan"), 1e-4, None, {"val_error_nm": 30.0, "val_open_loop_nm": 60.0})
+    trainer.save_state()
+    assert read_metadata(trainer.state_path)["history"][-1]["loss"] is None
+    assert "nan" in (tmp_path / "log.csv").read_text().splitlines()[-1]
+
+
 def test_a_stopped_training_says_its_state_is_saved_and_resumes(tmp_path):
     import signal
     import subprocess

@@ -455,7 +455,9 @@ class Trainer:
             **validation,
         }
         if validation:
-            self.history.append(row)
+            # A validation row right after a logged one has no losses of its own: null in the
+            # metadata's strict JSON (the CSV keeps nan).
+            self.history.append({**row, "loss": loss if math.isfinite(loss) else None})
         path = self.run_dir / "log.csv"
         fields = [
             "stage",

@@ -91,7 +91,9 @@ def main(argv: list[str] | None = None) -> int:
             within = [r for r in rows if r["samples_seen"] <= samples]
             if not within:
                 raise SystemExit(f"{runs}: no validation row at or below {samples} samples")
-            budget.append({"model": name, "run": runs, "budget": samples, **within[-1]})
+            budget.append(
+                {"model": name, "run": runs, "budget": samples, **max(within, key=lambda r: r["samples_seen"])}
+            )
     budget.sort(key=lambda r: r["budget"])
 
     evaluated = []

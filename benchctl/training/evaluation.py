@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from benchctl.networks.optics_spec import OpticsSpec
+from benchctl.optics.pupil import INNER_PUPIL_FRACTION, inner_pupil
 from benchctl.training.heldout import (
     D_OVER_R0_BINS,
     binned,
@@ -27,7 +28,6 @@ from benchctl.training.heldout import (
 )
 
 NOISE_SEED = 7
-BORDER_RADIUS = 0.9  # the border: r > 0.9 R, the summary's inner pupil's complement
 
 
 def pupil_error_map(error: np.ndarray, basis, wavelength_m: float) -> np.ndarray:
@@ -44,13 +44,10 @@ def pupil_error_map(error: np.ndarray, basis, wavelength_m: float) -> np.ndarray
 
 
 def border_and_inner_nm(error_map: np.ndarray) -> tuple[float, float]:
-    """rms (nm) of a ``pupil_error_map`` over the border (r > 0.9 R) and the inner pupil."""
-    from benchctl.optics.zernike import pixel_coordinates
-
-    y, x = pixel_coordinates(error_map.shape[0])
-    inside = np.isfinite(error_map)
-    border = inside & (np.hypot(x, y) > BORDER_RADIUS)
-    rms = [float(np.sqrt(np.mean(error_map[m] ** 2))) for m in (border, inside & ~border)]
+    """rms (nm) of a ``pupil_error_map`` over the border (the pupil outside the summary's inner
+    pupil, ``optics.pupil.inner_pupil``) and over the inner pupil."""
+    inside, inner = np.isfinite(error_map), inner_pupil(error_map.shape[0])
+    rms = [float(np.sqrt(np.mean(error_map[m] ** 2))) for m in (inside & ~inner, inside & inner)]
     return rms[0], rms[1]
 
 
@@ -213,7 +210,7 @@ def markdown(table: dict) -> str:
     if not table["rows"]:
         return "\n".join(lines).lstrip() + "\n"
     lines.append("\n**Where the noiseless error falls** — rms over samples and pupil pixels, nm\n")
-    lines.append(f"| estimator | border (r > {BORDER_RADIUS:g} R) | inner | border / inner |")
+    lines.append(f"| estimator | border (r > {INNER_PUPIL_FRACTION:g} R) | inner | border / inner |")
     lines.append("|---|---|---|---|")
     for row in table["rows"]:
         p = row["pupil_error"]
@@ -266,7 +263,8 @@ def plot_error_maps(maps: dict[str, np.ndarray], png: Path) -> None:
     for ax, name in zip(axes[0], names, strict=True):
         image = ax.imshow(maps[name], origin="lower", vmin=0, vmax=top, cmap="magma")
         n = maps[name].shape[0]
-        ax.add_patch(plt.Circle(((n - 1) / 2, (n - 1) / 2), BORDER_RADIUS * n / 2, fill=False, color="c", lw=0.8))
+        border = plt.Circle(((n - 1) / 2, (n - 1) / 2), INNER_PUPIL_FRACTION * n / 2, fill=False, color="c", lw=0.8)
+        ax.add_patch(border)
         ax.set(title=name, xticks=[], yticks=[])
     fig.colorbar(image, ax=axes[0].tolist(), label="wavefront error rms (nm), noiseless", shrink=0.85)
     fig.savefig(png, dpi=100)

@@ -14,6 +14,9 @@ from benchctl.optics.resample import resize
 from benchctl.optics.zernike import zernike_basis
 
 
+_NYQUIST_LIMITS: dict[tuple[int, int, int], np.ndarray] = {}
+
+
 class SLMModes:
     """``phase(coeffs)``: coeffs (n_modes,) rad rms → phase (d, d) float32 on the SLM pupil, zero outside."""
 
@@ -28,6 +31,34 @@ class SLMModes:
 
     def phase(self, coeffs: np.ndarray) -> np.ndarray:
         return self.to_slm(self.grid_phase(coeffs))
+
+    def nyquist_limit_rad(self) -> np.ndarray:
+        """(n_modes,) float32 rad rms: each mode's amplitude at which its steepest phase
+        slope on the SLM pupil reaches π rad per SLM pixel. The SLM shows phase modulo 2π;
+        past that slope neighbouring pixels step by more than π and the wrapped pattern aliases,
+        so a larger command is not displayed as commanded.
+
+        Measured on what the SLM is sent (``phase`` of each unit mode, rim included): the
+        central difference between the neighbours of every pixel whose four neighbours lie in
+        the pupil. About 1 s for 209 modes on a 560 px pupil, once per geometry and process.
+        """
+        key = (self.slm_pupil_px, self.n_modes, self.grid_px)
+        if key not in _NYQUIST_LIMITS:
+            _NYQUIST_LIMITS[key] = self._nyquist_limit_rad()
+        return _NYQUIST_LIMITS[key].copy()
+
+    def _nyquist_limit_rad(self) -> np.ndarray:
+        p = self.slm_pupil
+        inner = p[1:-1, 1:-1] & p[1:-1, 2:] & p[1:-1, :-2] & p[2:, 1:-1] & p[:-2, 1:-1]
+        slopes = np.empty(self.n_modes)
+        unit = np.zeros(self.n_modes, np.float32)
+        for k in range(self.n_modes):
+            unit[:] = 0.0
+            unit[k] = 1.0
+            phase = self.phase(unit)
+            slope = np.hypot(phase[1:-1, 2:] - phase[1:-1, :-2], phase[2:, 1:-1] - phase[:-2, 1:-1]) / 2
+            slopes[k] = slope[inner].max()
+        return (np.pi / slopes).astype(np.float32)
 
     def grid_phase(self, coeffs: np.ndarray) -> np.ndarray:
         """(grid_px, grid_px) float32 phase of ``coeffs`` on the command grid, zero outside the pupil."""

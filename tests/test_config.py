@@ -79,7 +79,7 @@ def test_every_field_has_a_default_but_the_bench_itself():
     assert (lp.gain, lp.leak, lp.clip_rad, lp.close_at_frame, lp.frames, lp.rate_hz) == (
         0.5,
         0.0,
-        10.0,
+        None,
         100,
         1000,
         250.0,

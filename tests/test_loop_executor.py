@@ -80,6 +80,9 @@ class FakeModes:
     def to_slm(self, grid):
         return np.asarray(grid, np.float32).copy()
 
+    def nyquist_limit_rad(self):
+        return np.full(N_MODES, 1e3, np.float32)  # pixel modes: no slope to alias; far above these tests' commands
+
 
 class FakePre:
     def __init__(self):
@@ -151,8 +154,8 @@ def run(reconstructor, frames=8, close_at=3, gain=0.5, timeouts=(), recorder=Non
 
 def test_one_frame_delay_and_the_integrator_write_by_write():
     rec = EchoReconstructor()
-    result, slm, _ = run(rec, frames=8, close_at=3, gain=0.5)
-    assert LoopSettings().clip_rad == 10
+    result, slm, _ = run(rec, frames=8, close_at=3, gain=0.5, clip_rad=10.0)
+    assert LoopSettings().clip_rad is None  # by default each mode's SLM limit; an explicit clip here
     assert result.state == "completed" and result.frames_run == 8 and result.closed_at == 3
     estimates = [x for kind, x in rec.log if kind == "estimate"]
     writes = slm.writes  # writes[0]: turbulence 0 before frame 0; writes[k + 1]: end of frame k
@@ -162,7 +165,7 @@ def test_one_frame_delay_and_the_integrator_write_by_write():
         # Frame k's WFS saw the state written at the end of frame k - 1 (or the first write).
         np.testing.assert_array_equal(estimates[k], writes[k].ravel())
         if k >= 3:
-            command = np.clip(command - 0.5 * estimates[k], -10, 10)  # the default 10 rad clip per mode
+            command = np.clip(command - 0.5 * estimates[k], -10, 10)  # the configured 10 rad clip per mode
         expected = Ramp().phase(k + 1, G).ravel() + command
         np.testing.assert_allclose(writes[k + 1].ravel(), expected, rtol=0, atol=1e-5)
     assert slm.calls[-1][0] == "safe_state"  # the SLM is left flat at the end of every run

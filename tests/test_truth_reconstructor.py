@@ -11,7 +11,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import yaml
 
 from benchctl.closed_loop_session import LoopRequest, run_session
 
@@ -22,12 +21,9 @@ D_M = 1.5
 @pytest.mark.slow
 def test_truth_reconstructor_frozen_ends_at_the_fitting_residual(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    config = yaml.safe_load((CONFIGS / "sim.yaml").read_text())
-    # At D/r0 = 75 tip and tilt alone exceed the default 10 rad clip per mode; the ceiling
-    # is asked of the loop, not of the clip.
-    config["loop"]["clip_rad"] = 200
-    path = tmp_path / "sim-unclipped.yaml"
-    path.write_text(yaml.safe_dump(config))
+    # The sim bench as shipped: its per-mode command clip is each mode's SLM limit; at D/r0 = 75
+    # tip and tilt alone are ~20 rad rms, past the fixed 10 rad clip the bench once had.
+    path = CONFIGS / "sim.yaml"
     for d_over_r0 in (7.5, 25, 75):
         request = LoopRequest(
             r0_550_m=D_M / d_over_r0,

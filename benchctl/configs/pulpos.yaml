@@ -70,7 +70,7 @@ calibration:
 loop:
   gain: 0.3                    # the paper's bench gain
   leak: 0                      # integrator leak per frame
-  clip_rad: 10                 # per-mode command clip, rad rms
+  clip_rad: null               # per-mode command clip, rad rms; null: each mode's SLM limit (slope of pi rad/px)
   close_at_frame: 100          # as in the paper
   frames: 400                  # covers the paper's integrated PSF, frames 100 to 300
   rate_hz: 10Hz                # the bench loop rate in the paper

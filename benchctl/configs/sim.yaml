@@ -73,7 +73,7 @@ loop:
                                # their energy in the outermost ring of model pixels, which the sensor
                                # sees around a flat wavefront but not in closed loop, so they drift
                                # (README, "Pupil rim"; benchmarks/results/pupil_rim.json, remedies)
-  clip_rad: 10                 # per-mode command clip, rad rms
+  clip_rad: null               # per-mode command clip, rad rms; null: each mode's SLM limit (slope of pi rad/px)
   close_at_frame: 100          # open-loop frames before the loop closes
   frames: 1000                 # frames per run
   rate_hz: 250Hz               # loop rate (the paper's sequences)

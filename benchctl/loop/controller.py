@@ -9,12 +9,14 @@ class Integrator:
     """Commands ``c`` (n_modes,) rad rms. The estimate is the residual the WFS saw (turbulence
     plus correction), so the correction moves against it."""
 
-    def __init__(self, n_modes: int, gain: float, leak: float = 0.0, clip_rad: float = 10.0):
+    def __init__(self, n_modes: int, gain: float, leak: float = 0.0, clip_rad: float | np.ndarray = np.inf):
+        """``clip_rad``: the per-mode limit, rad rms, one for all modes or (n_modes,)."""
         if not 0 < gain <= 2:
             raise ValueError(f"integrator gain must be in (0, 2], got {gain}")
         if not 0 <= leak < 1:
             raise ValueError(f"leak must be in [0, 1), got {leak}")
-        self.gain, self.leak, self.clip_rad = gain, leak, clip_rad
+        self.gain, self.leak = gain, leak
+        self.clip_rad = np.broadcast_to(np.asarray(clip_rad, np.float32), (n_modes,))
         self.command = np.zeros(n_modes, np.float32)
 
     def update(self, estimate: np.ndarray) -> np.ndarray:

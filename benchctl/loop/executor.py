@@ -113,7 +113,8 @@ class LoopExecutor:
         self.record_plan = record_plan or RecordPlan()
         self.psf_reference = psf_reference.astype(np.float64)
         self.nm_per_rad = wavelength_m / (2 * math.pi) * 1e9
-        self.controller = Integrator(slm_modes.n_modes, settings.gain, settings.leak, settings.clip_rad)
+        clip = slm_modes.nyquist_limit_rad() if settings.clip_rad is None else settings.clip_rad
+        self.controller = Integrator(slm_modes.n_modes, settings.gain, settings.leak, clip)
         self.safety = DivergenceMonitor(
             settings.divergence_residual_ratio,
             settings.divergence_strehl_ratio,

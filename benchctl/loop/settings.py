@@ -1,7 +1,7 @@
 """The loop's settings: one strict type, read from the bench config's ``loop:`` section and
 handed to the executor as it is; command-line overrides make a validated copy.
 
-Quantities take units (``rate_hz: 250Hz``, ``clip_rad: 10``); a bare number is in the unit
+Quantities take units (``rate_hz: 250Hz``, ``clip_rad: 10rad``); a bare number is in the unit
 the key names.
 """
 
@@ -52,7 +52,13 @@ class LoopSettings(_Strict):
         description="linear reconstructor: leave out the command directions with more than this "
         "fraction of their phase energy in the outermost ring of model pixels (null: keep all; README, 'Pupil rim')",
     )
-    clip_rad: Phase_rad = Field(10.0, gt=0, le=1e3, description="per-mode command clip, rad rms (0 < clip <= 1000)")
+    clip_rad: Phase_rad | None = Field(
+        None,
+        gt=0,
+        le=1e4,
+        description="per-mode command clip, rad rms (0 < clip <= 10000); null: each mode's SLM limit, the "
+        "amplitude at which its steepest slope reaches pi rad per SLM pixel (past it the wrapped pattern aliases)",
+    )
     close_at_frame: int = Field(100, ge=0, le=10**7, description="frame at which the loop closes")
     frames: int = Field(1000, ge=1, le=10**7, description="frames per loop run (1 to 1e7)")
     rate_hz: Frequency_hz = Field(250.0, gt=0, le=1e4, description="loop rate, Hz (0 < f <= 10 kHz)")

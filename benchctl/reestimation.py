@@ -10,7 +10,6 @@ the closed loop's frames.
 
 from __future__ import annotations
 
-import math
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
@@ -19,6 +18,7 @@ import numpy as np
 
 from benchctl.config import BenchConfig
 from benchctl.optics.presets import get_preset
+from benchctl.optics.units import nm_per_rad
 from benchctl.reconstructors import Reconstructor, ReconstructorContext, make_reconstructor
 from calib.calibration_file import Calibration, load_calibration
 from calib.procedure import preprocessor_for
@@ -102,18 +102,18 @@ def reestimation_summary(reader: SessionReader, name: str, checkpoint: Path | No
     loop's), over the frames that have both."""
     cal = recorded_calibration(reader)
     rec = recorded_reconstructor(reader, name, checkpoint, cal)
-    nm_per_rad = float(reader.metadata["wavelength_m"]) / (2 * math.pi) * 1e9
+    nm = nm_per_rad(float(reader.metadata["wavelength_m"]))
     truth = recorded_truth_modes(reader)
     frames, differences, new_errors, recorded_errors = 0, [], [], []
     for frame, new, recorded in reestimates(reader, rec, cal):
         frames += 1
         if recorded is not None:
-            differences.append(float(np.linalg.norm(new - recorded)) * nm_per_rad)
+            differences.append(float(np.linalg.norm(new - recorded)) * nm)
         true = truth.get(frame)
         if true is not None and len(true) == len(new):
-            new_errors.append(float(np.linalg.norm(new - true)) * nm_per_rad)
+            new_errors.append(float(np.linalg.norm(new - true)) * nm)
             if recorded is not None:
-                recorded_errors.append(float(np.linalg.norm(recorded - true)) * nm_per_rad)
+                recorded_errors.append(float(np.linalg.norm(recorded - true)) * nm)
     summary = {
         "reconstructor": name,
         "frames": frames,

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchctl.optics.units import argparse_type, parse_lambda_over_d, parse_length_m, whole_number
+from benchctl.optics.units import argparse_type, nm_per_rad, parse_lambda_over_d, parse_length_m, whole_number
 
 DEFAULT_R0_M = 0.06
 DEFAULT_MODULATION_LAMBDA_OVER_D = 3.0
@@ -85,7 +85,7 @@ class Snapshot:
 
     def nm(self, rad: float) -> float:
         """Wavefront nm of a phase in rad at the WFS wavelength."""
-        return rad * self.wavelength_m / (2 * math.pi) * 1e9
+        return rad * nm_per_rad(self.wavelength_m)
 
 
 def snapshot(config, simulation, r0_550_m: float, modulation_lambda_over_d: float, seed: int) -> Snapshot:

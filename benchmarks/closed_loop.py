@@ -4,6 +4,7 @@ loop's rate and per-stage latency with and without recording.
     python benchmarks/closed_loop.py                 # paper table (1000 frames) + timings
     python benchmarks/closed_loop.py --frames 300    # shorter sequences
     python benchmarks/closed_loop.py --timings-only  # loop rate and latency only
+    python benchmarks/closed_loop.py --paper-only    # the paper table only (the JSON keeps the timings)
     python benchmarks/closed_loop.py --error-budget  # the error budget (parts: --budget-parts)
     python benchmarks/closed_loop.py --live-only     # the live view's cost to the loop
 
@@ -11,8 +12,8 @@ Paper comparison (Weinberger et al. 2024, sec. 4): two frozen-flow layers at 5 a
 sampled at 250 Hz, D/r0 = 15 and 150 (r0 = 10 cm and 1 cm at 550 nm, D = 1.5 m), PyWFS
 modulation 0, 3, 5, 12 λ/D, WFS SNR 9.04, 1.41, 0.57 (the paper's definition; the source
 magnitude that gives it is solved for), gain 0.5, loop closed at frame 100, compact preset,
-linear reconstructor from a noiseless push-pull calibration of each modulation, integrator
-leak 0.01 (the sim default; see sim.yaml) and the paper's one-frame loop delay. Columns:
+linear reconstructor from a noiseless push-pull calibration of each modulation, no integrator
+leak (the sim bench's 0.01 is for its GCViT) and the paper's one-frame loop delay. Columns:
 mean Strehl and mean residual over frames 100 … end (a run the divergence safety opens is
 averaged up to where it stopped, and says so). PNG: benchmarks/results/closed_loop_strehl.png.
 
@@ -28,7 +29,7 @@ and the writer process's CPU time per frame. JSON: benchmarks/results/closed_loo
 Error budget (--error-budget; JSON: benchmarks/results/error_budget.json): at D/r0 = 7.5, 15,
 25 and 150, runs of --budget-frames frames (default 300, closed at frame 100: the closed frames
 are the paper's integration window; means over them; fewer frames than the paper table's 1000
-so that the 54 runs fit in minutes on a 2-core machine), the sim config's leak, each term the
+so that the 54 runs fit in minutes on a 2-core machine), no leak, each term the
 quadrature difference of two runs' mean residuals (σ_term² = σ_run² − σ_reference²):
   fitting     the truth reconstructor (the 209-mode projection of the true residual at the WFS
               frame's time, through the same delay, controller and SLM) on frozen turbulence;
@@ -450,7 +451,11 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=1000, help="frames per paper-comparison run (default 1000)")
     parser.add_argument("--timing-frames", type=int, default=800, help="frames per timing run (default 800)")
-    parser.add_argument("--timings-only", action="store_true", help="skip the paper comparison")
+    only = parser.add_mutually_exclusive_group()
+    only.add_argument("--timings-only", action="store_true", help="skip the paper comparison")
+    only.add_argument(
+        "--paper-only", action="store_true", help="skip the timings (the JSON keeps the last ones); for a busy machine"
+    )
     parser.add_argument(
         "--live-only",
         action="store_true",
@@ -542,7 +547,7 @@ def main() -> None:
     # the recording costs.
     runs: dict[tuple[str, bool], list[dict]] = {}
     costs: dict[str, list[float]] = {}
-    for repeat in range(args.timing_repeats):
+    for repeat in range(0 if args.paper_only else args.timing_repeats):
         for preset in ("compact", "paper"):
             pair = {}
             for record in (False, True) if repeat % 2 == 0 else (True, False):
@@ -557,6 +562,11 @@ def main() -> None:
             row["recording_cost"] = statistics.median(costs[preset])
             row["recording_cost_runs"] = costs[preset]
         timing_rows.append(row)
+    previous = _previous_parts()
+    this_run = _part_source(machine, args)
+    timings_source = this_run
+    if args.paper_only and previous:  # keep the last timings
+        timing_rows, timings_source = previous["timings"], previous["timings_source"]
     print(f"\nLoop rate and latency ({machine['cpu_model']}, {machine['usable_cores']} cores)\n")
     columns = [
         ("preset", "preset"),
@@ -567,21 +577,55 @@ def main() -> None:
     ]
     columns += [(f"{name}_{q}_ms", f"{name} {q}") for name in (*STAGES, "latency") for q in ("p50", "p99")]
     print(format_table(timing_rows, columns))
-    if args.timings_only and (RESULTS_DIR / "closed_loop.json").exists():  # keep the last paper comparison
-        import json
-
-        previous = json.loads((RESULTS_DIR / "closed_loop.json").read_text())["results"]
+    paper_source = this_run
+    if args.timings_only and previous:  # keep the last paper comparison
         paper_rows = [
             {**r, "strehl": previous["strehl_curves"][f"{r['d_over_r0']}/{r['modulation']:g}/{r['snr']}"]}
             for r in previous["paper_comparison"]
         ]
+        paper_source = previous["paper_source"]
     results = {
         "paper_comparison": [{k: v for k, v in r.items() if k != "strehl"} for r in paper_rows],
         "strehl_curves": {f"{r['d_over_r0']}/{r['modulation']:g}/{r['snr']}": r["strehl"] for r in paper_rows},
+        "paper_source": paper_source,
         "timings": timing_rows,
+        "timings_source": timings_source,
     }
     path = write_json(RESULTS_DIR / "closed_loop.json", "closed_loop", results, vars(args), machine=machine)
     print(f"wrote {path}")
+
+
+def _part_source(machine: dict, args) -> dict:
+    """Where one part of closed_loop.json comes from: a part kept from an earlier run keeps its own."""
+    import datetime
+
+    return {
+        "command": " ".join([Path(sys.argv[0]).name, *sys.argv[1:]]),
+        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "cpu_model": machine.get("cpu_model"),
+        "timing_repeats": args.timing_repeats,
+    }
+
+
+def _previous_parts() -> dict | None:
+    """The last closed_loop.json's results, each part with its source (files written before the
+    parts carried one: the file's own command and date)."""
+    import json
+
+    path = RESULTS_DIR / "closed_loop.json"
+    if not path.exists():
+        return None
+    payload = json.loads(path.read_text())
+    results = payload["results"]
+    whole = {
+        "command": payload["command"],
+        "date": payload["date"],
+        "cpu_model": payload["machine"].get("cpu_model"),
+        "timing_repeats": payload["settings"].get("timing_repeats"),
+    }
+    results.setdefault("paper_source", whole)
+    results.setdefault("timings_source", whole)
+    return results
 
 
 def live_cost(work: Path, args, machine: dict) -> None:

@@ -36,7 +36,6 @@ first where there is none).
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 import tempfile
 import time
@@ -45,6 +44,8 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+from benchctl.optics.units import nm_per_rad
 
 if TYPE_CHECKING:
     import torch
@@ -151,7 +152,7 @@ def read_twin(path: Path, state: str, last: int) -> TwinRun:
     return TwinRun(
         state=state,
         closed_at=int(metadata["close_frame"]),
-        nm_per_rad=float(metadata["wavelength_m"]) / (2 * math.pi) * 1e9,
+        nm_per_rad=nm_per_rad(float(metadata["wavelength_m"])),
         metadata=metadata,
         calibration=cal,
         truth=np.stack([truth[k] for k in frames]),
@@ -292,7 +293,7 @@ def generator_loops(
     in-band residual (all modes and j = 2–11) and of the estimate."""
     import torch
 
-    nm = generator.spec.wavelength_m / (2 * math.pi) * 1e9
+    nm = nm_per_rad(generator.spec.wavelength_m)
     labels = generator.project(phase)
     command = torch.zeros_like(labels)
     out: dict[str, list[np.ndarray]] = {"truth": [], "truth_j2_11": [], "estimate": []}

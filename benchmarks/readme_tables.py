@@ -99,6 +99,15 @@ def source(results: Results, *stems: str) -> str:
     return "Source: " + "; ".join(parts) + "."
 
 
+def part_source(results: Results, stem: str, part: str) -> str:
+    """``source`` for one part of a results file whose parts are run apart (each part records
+    the command and date it came from; a file written before that: the file's own)."""
+    own = results[stem]["results"].get(part)
+    if own is None:
+        return source(results, stem)
+    return f"Source: `benchmarks/results/{stem}.json` (`{own['command']}`, {own['date'][:10]})."
+
+
 # -- the tables ---------------------------------------------------------------------------------
 @table("pywfs")
 def pywfs(results: Results) -> str:
@@ -155,7 +164,7 @@ def closed_loop(results: Results) -> str:
 
     rows = [[str(d), lam(m)] + [text(cell[d, m, s]) for s in snrs] for d, m in cases]
     headers = ["D/r0", "modulation"] + [f"SR at SNR {s:g}" for s in snrs]
-    return markdown_table(headers, rows) + "\n\n" + source(results, "closed_loop")
+    return markdown_table(headers, rows) + "\n\n" + part_source(results, "closed_loop", "paper_source")
 
 
 @table("loop_rate")
@@ -186,9 +195,10 @@ def loop_rate(results: Results) -> str:
         "writer CPU ms/frame",
         "latency p50 / p99 ms",
     ]
-    pairs = results["closed_loop"]["settings"]["timing_repeats"]
+    timings = results["closed_loop"]["results"].get("timings_source")
+    pairs = (timings or results["closed_loop"]["settings"])["timing_repeats"]
     note = f"{pairs} adjacent off/on pairs per preset, order alternating."
-    return markdown_table(headers, rows) + "\n\n" + note + " " + source(results, "closed_loop")
+    return markdown_table(headers, rows) + "\n\n" + note + " " + part_source(results, "closed_loop", "timings_source")
 
 
 @table("preset_sampling")

@@ -13,7 +13,6 @@ import numpy as np
 from benchctl.optics.resample import resize
 from benchctl.optics.zernike import zernike_basis
 
-
 _NYQUIST_LIMITS: dict[tuple[int, int, int], np.ndarray] = {}
 
 

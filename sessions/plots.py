@@ -16,7 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from sessions.series import INNER_RADIUS, INTEGRATION_FRAMES, SETTLE_FRAMES, SessionSeries, horizontal_profiles
+from benchctl.optics.pupil import INNER_PUPIL_FRACTION
+from sessions.series import INTEGRATION_FRAMES, SETTLE_FRAMES, SessionSeries, horizontal_profiles
 
 STREHL_RESIDUAL = "strehl_residual.png"
 INTEGRATED_PSF = "integrated_psf.png"
@@ -97,7 +98,7 @@ def plot_strehl_residual(series: SessionSeries, path: Path, title: str = "") -> 
                 series.residual_inner_nm,
                 lw=0.9,
                 color="C2",
-                label=f"inner pupil (r < {INNER_RADIUS:g} R)",
+                label=f"inner pupil (r < {INNER_PUPIL_FRACTION:g} R)",
             )
         bottom.set_yscale("log")
     else:

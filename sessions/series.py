@@ -4,7 +4,7 @@ reduces and what the plots draw, so both come from one computation.
 Strehl ratios are recomputed from ``/science/image`` against the ``psf_reference.npy``
 attachment (max image / max reference at equal source flux and exposure); residuals from
 ``/sim/truth/residual`` weighted by ``/sim/truth/weight``, over the full pupil and over the
-inner pupil (r < ``INNER_RADIUS`` R); the modal residual variance from the truth residual
+inner pupil (r < ``INNER_PUPIL_FRACTION`` R, benchctl.optics.pupil); the modal residual variance from the truth residual
 projected on the Noll Zernike basis of the model grid and from the reconstructor's own
 estimates; telemetry supplies what has no raw record (host log times, stage timings,
 latency, dropped frames, loop state). A topic that was decimated or not recorded leaves its
@@ -14,20 +14,19 @@ series shorter or empty; each series carries its own frame numbers.
 from __future__ import annotations
 
 import io
-import math
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from benchctl.optics.psf import peak_strehl
-from benchctl.optics.pupil import pixel_coordinates, weighted_rms
+from benchctl.optics.pupil import INNER_PUPIL_FRACTION, pixel_coordinates, weighted_rms
+from benchctl.optics.units import nm_per_rad
 from benchctl.optics.zernike import ZernikeBasis
 from sessions import schemas
 from sessions.reader import ImageMessage, SessionReader, SessionReadError
 
 INTEGRATION_FRAMES = 200  # frames summed for the integrated PSF (the paper's frames 100-300)
-INNER_RADIUS = 0.9  # inner pupil: r < 0.9 R, clear of the partly lit rim ring
 # Closed-loop frames the modal residual leaves out: the convergence (gain 0.3-0.5 settles
 # within ~20 frames), whose large low-order residual would otherwise dominate it.
 SETTLE_FRAMES = 50
@@ -101,7 +100,7 @@ def read_series(reader: SessionReader) -> SessionSeries:
     metadata = reader.metadata
     closed_at = _closed_at(reader)
     wavelength_m = metadata.get("wavelength_m")
-    nm_per_rad = wavelength_m / (2 * math.pi) * 1e9 if wavelength_m else None
+    nm = nm_per_rad(wavelength_m) if wavelength_m else None
     telemetry: list[tuple[int, int, bool, float, dict]] = []
     dropped_frames = None
     reference = None
@@ -158,14 +157,14 @@ def read_series(reader: SessionReader) -> SessionSeries:
             residual = pending_residual.pop(frame, None)
             if residual is None:
                 continue
-            if nm_per_rad is None:
+            if nm is None:
                 raise SessionReadError(
                     f"{reader.path}: session metadata has no 'wavelength_m'; residuals in nm cannot be computed"
                 )
             weight = message.array
             residual_frames.append(frame)
-            full_nm.append(weighted_rms(residual, weight) * nm_per_rad)
-            inner_nm.append(weighted_rms(residual, inner_weight(weight)) * nm_per_rad)
+            full_nm.append(weighted_rms(residual, weight) * nm)
+            inner_nm.append(weighted_rms(residual, inner_weight(weight)) * nm)
             if closed_at is not None and frame >= closed_at:
                 projector.add(frame, residual, weight)
 
@@ -184,7 +183,7 @@ def read_series(reader: SessionReader) -> SessionSeries:
     reference_peak = float(np.max(reference)) if reference is not None else None
     series = SessionSeries(
         closed_at=closed_at,
-        nm_per_rad=nm_per_rad,
+        nm_per_rad=nm,
         frames=frames,
         log_time_s=(log_ns - log_ns[0]) * 1e-9 if log_ns.size else np.zeros(0),
         loop_closed=np.array([t[2] for t in telemetry], bool),
@@ -202,14 +201,14 @@ def read_series(reader: SessionReader) -> SessionSeries:
         px_per_lambda_over_d=_science_sampling(metadata),
         source=source,
     )
-    if nm_per_rad is not None:
+    if nm is not None:
         if projector.frames:
             series.modal_variance_true_nm2 = (
-                _settled_mean_square(closed_at, projector.frames, projector.coefficients) * nm_per_rad**2
+                _settled_mean_square(closed_at, projector.frames, projector.coefficients) * nm**2
             )
         if estimates:
             series.modal_variance_estimate_nm2 = (
-                _settled_mean_square(closed_at, [f for f, _ in estimates], [m for _, m in estimates]) * nm_per_rad**2
+                _settled_mean_square(closed_at, [f for f, _ in estimates], [m for _, m in estimates]) * nm**2
             )
         n_modes = max(
             len(v) for v in (series.modal_variance_true_nm2, series.modal_variance_estimate_nm2, []) if v is not None
@@ -231,7 +230,7 @@ def _closed_at(reader: SessionReader) -> int | None:
     return planned if closed else None
 
 
-def inner_weight(weight: np.ndarray, radius: float = INNER_RADIUS) -> np.ndarray:
+def inner_weight(weight: np.ndarray, radius: float = INNER_PUPIL_FRACTION) -> np.ndarray:
     """``weight`` (n, n) on the model pupil grid, zeroed at r ≥ ``radius`` pupil radii."""
     y, x = pixel_coordinates(weight.shape[0])
     return np.where(np.hypot(x, y) < radius, weight, 0.0)

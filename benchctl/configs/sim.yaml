@@ -84,7 +84,8 @@ loop:
                                # the turbulence there in that frame ...
   divergence_strehl_ratio: 0.5 # ... or the Strehl (mean of the last divergence_window_frames) falls
                                # below half the open-loop Strehl ...
-  divergence_command_rad: 50   # ... or the command norm passes 50 rad; never at the loop's best Strehl
+  divergence_command_rad: 200  # ... or the command norm passes 200 rad (the turbulence's own 209-mode norm
+                               # reaches ~55 rad at D/r0 = 150, the paper's strongest); never at the loop's best Strehl
   divergence_window_frames: 10
 
 recording:                     # what `close-loop` records (benchctl-data/recordings/*.mcap)

@@ -29,7 +29,6 @@ camera tolerates ``max_consecutive_timeouts`` in a row (``on_camera_timeout="abo
 
 from __future__ import annotations
 
-import math
 import signal
 import time
 from dataclasses import dataclass, field
@@ -42,6 +41,7 @@ from benchctl.loop.settings import LoopSettings
 from benchctl.loop.truth import WavefrontTruth
 from benchctl.optics.psf import peak_strehl
 from benchctl.optics.pupil import inner_pupil, weighted_rms
+from benchctl.optics.units import nm_per_rad
 from benchctl.reconstructors import EstimateError
 from drivers.protocols import DeviceDisconnected, DeviceError, DeviceTimeout
 from sessions.decimation import RecordPlan
@@ -112,7 +112,7 @@ class LoopExecutor:
         self.stop = stop
         self.record_plan = record_plan or RecordPlan()
         self.psf_reference = psf_reference.astype(np.float64)
-        self.nm_per_rad = wavelength_m / (2 * math.pi) * 1e9
+        self.nm_per_rad = nm_per_rad(wavelength_m)
         clip = slm_modes.nyquist_limit_rad() if settings.clip_rad is None else settings.clip_rad
         self.controller = Integrator(slm_modes.n_modes, settings.gain, settings.leak, clip)
         self.safety = DivergenceMonitor(

@@ -52,6 +52,11 @@ class UnitError(ValueError):
     """A quantity whose number or unit cannot be read; the message says what is accepted."""
 
 
+def nm_per_rad(wavelength_m: float) -> float:
+    """Wavefront nm per radian of phase at ``wavelength_m``: λ / (2π) in nm."""
+    return wavelength_m / (2 * math.pi) * 1e9
+
+
 def _scale(unit: str, units: dict[str, float]) -> float | None:
     """Factor of ``unit``: its exact spelling, else ignoring case and inner spaces, except the
     case of a leading m/M, which is milli against mega ('mHz' is not 'MHz')."""

@@ -17,6 +17,7 @@ import numpy as np
 
 from benchctl.networks.optics_spec import OpticsSpec
 from benchctl.optics.pupil import INNER_PUPIL_FRACTION, inner_pupil
+from benchctl.optics.units import nm_per_rad
 from benchctl.training.heldout import (
     D_OVER_R0_BINS,
     binned,
@@ -39,7 +40,7 @@ def pupil_error_map(error: np.ndarray, basis, wavelength_m: float) -> np.ndarray
     modes = basis.matrix  # (n_valid, n_modes)
     mean_square = np.einsum("pi,ij,pj->p", modes, covariance, modes)
     out = np.full(basis.pupil.shape, np.nan)
-    out[basis.pupil] = np.sqrt(mean_square) * wavelength_m / (2 * np.pi) * 1e9
+    out[basis.pupil] = np.sqrt(mean_square) * nm_per_rad(wavelength_m)
     return out
 
 

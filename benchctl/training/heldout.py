@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from benchctl.networks.optics_spec import OpticsSpec
+from benchctl.optics.units import nm_per_rad
 from benchctl.training.generator import WFSDataGenerator, add_photon_noise, batch_seed
 
 HELDOUT_STAGE = 1_000
@@ -160,7 +161,7 @@ def noisy(frames: np.ndarray, snr: float | None, seed: int) -> np.ndarray:
 def per_mode_error_nm(estimate, truth, wavelength_m: float):
     """(n,) rms over modes of estimate − truth, nm of wavefront (the paper's residual error);
     numpy or torch."""
-    return ((estimate - truth) ** 2).mean(-1) ** 0.5 * (wavelength_m * 1e9 / (2 * math.pi))
+    return ((estimate - truth) ** 2).mean(-1) ** 0.5 * nm_per_rad(wavelength_m)
 
 
 def binned(errors: np.ndarray, d_over_r0: np.ndarray) -> dict:

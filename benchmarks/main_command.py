@@ -1,0 +1,160 @@
+"""The README's main command, `benchctl close-loop --r0 6cm`, as measured: seeds, r0, wind, leak.
+
+    python benchmarks/main_command.py              # every case (about 15 runs of 1000 frames)
+    python benchmarks/main_command.py --seeds 1    # one seed per r0
+
+Every run is the packaged `sim` bench as a user gets it (its reconstructor, the shipped GCViT;
+its gain, leak, wind and 1000 frames closed at frame 100), through the same session runner as
+the command, without recording. Cases:
+
+``default``  r0 = 6, 20 and 50 cm, the config's wind, seeds 1-3: how the plain command ends.
+``frozen``   the same at ``--wind 0`` (r0 6 and 20 cm, seed 1): the outer ring against the inner
+             pupil after 1000 frames.
+``no leak``  r0 = 6 cm with ``--leak 0``, wind and frozen: what the leak holds.
+
+Columns: how the run ended (and at which frame), mean Strehl open and closed, the integrated
+PSF's Strehl, the residual (nm, light-weighted, means over the closed frames) over the full
+pupil, the inner pupil (r < 0.9 R) and the outer ring, the ring from the two as
+σ_ring² = (W σ_full² − W_in σ_inner²) / (W − W_in) with W the flat pupil's light weights, and
+the Maréchal estimates exp(−(2πσ/λ)²) of the full and the inner residual at the science
+wavelength beside the measured closed-loop Strehl. JSON: benchmarks/results/main_command.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from _common import RESULTS_DIR, format_table, machine_description, write_json
+
+
+def _inner_light_fraction(preset_name: str, grid_px: int) -> float:
+    """W_in / W: the inner pupil's share of a flat wavefront's light on the model grid."""
+    from benchctl.loop.truth import ModelGridTruth
+    from benchctl.optics.presets import get_preset
+    from benchctl.optics.pupil import inner_pupil
+    from benchctl.optics.zernike import zernike_basis
+
+    n = get_preset(preset_name).subpupil_px
+    truth = ModelGridTruth(zernike_basis(grid_px).pupil, n, None)
+    weight = truth.to_model(np.zeros((grid_px, grid_px), np.float32))[1]
+    return float((weight * inner_pupil(n)).sum() / weight.sum())
+
+
+def run_case(case: str, r0_cm: float, seed: int, wind_m_s, leak, wavelength_m: float, inner_share: float) -> dict:
+    from benchctl.closed_loop_session import LoopRequest, run_session
+
+    request = LoopRequest(r0_550_m=r0_cm / 100, wind_m_s=wind_m_s, leak=leak, seed=seed, record=False)
+    started = time.perf_counter()
+    outcome = run_session(request, log=lambda *a: None)
+    r, s = outcome.result, outcome.summary
+    full, inner = s.get("residual_rms_nm_mean_closed"), s.get("residual_inner_rms_nm_mean_closed")
+    ring = None
+    if full is not None and inner is not None:
+        ring = math.sqrt(max(full**2 - inner_share * inner**2, 0.0) / (1 - inner_share))
+    # The last 50 closed frames: where a drifting rim would have got to.
+    last = slice(max(r.frames_run - 50, 0), r.frames_run)
+    full_last = [x for x in r.residual_nm[last] if x is not None]
+    inner_last = [x for x in r.residual_inner_nm[last] if x is not None]
+    ring_last = None
+    if full_last and inner_last:
+        f, i = float(np.mean(full_last)), float(np.mean(inner_last))
+        ring_last = math.sqrt(max(f**2 - inner_share * i**2, 0.0) / (1 - inner_share))
+
+    def marechal(nm):
+        return None if nm is None else math.exp(-((2 * math.pi * nm * 1e-9 / wavelength_m) ** 2))
+
+    return {
+        "case": case,
+        "r0_cm": r0_cm,
+        "seed": seed,
+        "wind_m_s": wind_m_s,
+        "leak": leak,
+        "reconstructor": s.get("reconstructor"),
+        "state": r.state,
+        "reason": r.reason,
+        "frames_run": r.frames_run,
+        "strehl_open": s.get("strehl_mean_open"),
+        "strehl_closed": s.get("strehl_mean_closed"),
+        "strehl_integrated": s.get("strehl_integrated"),
+        "residual_full_nm": full,
+        "residual_inner_nm": inner,
+        "residual_ring_nm": ring,
+        "residual_full_last50_nm": float(np.mean(full_last)) if full_last else None,
+        "residual_inner_last50_nm": float(np.mean(inner_last)) if inner_last else None,
+        "residual_ring_last50_nm": ring_last,
+        "open_loop_nm": s.get("open_loop_residual_nm"),
+        "fitting_nm": r.fitting_residual_nm,
+        "marechal_full": marechal(full),
+        "marechal_inner": marechal(inner),
+        "loop_rate_hz": s.get("loop_rate_hz"),
+        "wall_s": time.perf_counter() - started,
+    }
+
+
+def cases(seeds: list[int]) -> list[tuple[str, float, int, list[float] | None, float | None]]:
+    """(case, r0 cm, seed, wind (None: the config's), leak (None: the config's))."""
+    out = [("default", r0, seed, None, None) for r0 in (6.0, 20.0, 50.0) for seed in seeds]
+    out += [("frozen", r0, 1, [0.0], None) for r0 in (6.0, 20.0)]
+    out += [("no leak", 6.0, 1, None, 0.0), ("no leak", 6.0, 1, [0.0], 0.0)]
+    return out
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3])
+    parser.add_argument("--out", type=Path, default=RESULTS_DIR / "main_command.json")
+    args = parser.parse_args(argv)
+    from benchctl.config import load_config
+
+    config = load_config(None).config
+    wavelength_m = config.telescope.wavelength_m
+    inner_share = _inner_light_fraction(config.preset, 128)
+    machine = machine_description(["torch"])
+    rows = []
+    out = args.out.resolve()
+    with tempfile.TemporaryDirectory() as tmp:
+        os.chdir(tmp)  # the calibration goes under this run's own benchctl-data/
+        todo = cases(args.seeds)
+        for n, (case, r0, seed, wind, leak) in enumerate(todo, 1):
+            rows.append(run_case(case, r0, seed, wind, leak, wavelength_m, inner_share))
+            r = rows[-1]
+            print(
+                f"  [{n}/{len(todo)}] {case} r0 {r0:g} cm seed {seed}: {r['state']} at {r['frames_run']}, "
+                f"SR {r['strehl_closed']}, full {r['residual_full_nm']} nm ({r['wall_s']:.0f} s)",
+                flush=True,
+            )
+    columns = [
+        ("case", "case"),
+        ("r0_cm", "r0 cm"),
+        ("seed", "seed"),
+        ("state", "end"),
+        ("frames_run", "frames"),
+        ("strehl_open", "SR open"),
+        ("strehl_closed", "SR closed"),
+        ("strehl_integrated", "SR integrated"),
+        ("residual_full_nm", "full nm"),
+        ("residual_inner_nm", "inner nm"),
+        ("residual_ring_last50_nm", "ring nm (last 50)"),
+        ("marechal_full", "Maréchal full"),
+        ("marechal_inner", "Maréchal inner"),
+        ("loop_rate_hz", "frames/s"),
+    ]
+    print(format_table(rows, columns))
+    settings = {"seeds": args.seeds, "wavelength_m": wavelength_m, "inner_light_fraction": inner_share}
+    write_json(out, "main_command", rows, settings, machine=machine)
+    print(f"written: {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -11,13 +11,17 @@ the command, without recording. Cases:
 ``frozen``   the same at ``--wind 0`` (r0 6 and 20 cm, seed 1): the outer ring against the inner
              pupil after 1000 frames.
 ``no leak``  r0 = 6 cm with ``--leak 0``, wind and frozen: what the leak holds.
+``modulated`` ``--config sim-modulated --wind 0`` at r0 = 6 cm: the linear 3 λ/D loop, whose
+             outer ring the sensor sees less well than the inner pupil.
 
 Columns: how the run ended (and at which frame), mean Strehl open and closed, the integrated
 PSF's Strehl, the residual (nm, light-weighted, means over the closed frames) over the full
 pupil, the inner pupil (r < 0.9 R) and the outer ring, the ring from the two as
 σ_ring² = (W σ_full² − W_in σ_inner²) / (W − W_in) with W the flat pupil's light weights, and
 the Maréchal estimates exp(−(2πσ/λ)²) of the full and the inner residual at the science
-wavelength beside the measured closed-loop Strehl. JSON: benchmarks/results/main_command.json.
+wavelength beside the measured closed-loop Strehl, and the full one times the core factor: the
+peak's loss to the phase varying inside each model pixel, which the light-weighted residual
+leaves out (``_core_factor``). JSON: benchmarks/results/main_command.json.
 """
 
 from __future__ import annotations
@@ -50,10 +54,47 @@ def _inner_light_fraction(preset_name: str, grid_px: int) -> float:
     return float((weight * inner_pupil(n)).sum() / weight.sum())
 
 
-def run_case(case: str, r0_cm: float, seed: int, wind_m_s, leak, wavelength_m: float, inner_share: float) -> dict:
+def _core_factor(loaded, r0_cm: float, seed: int, wind_m_s) -> float:
+    """How much the phase varying inside each model pixel lowers the PSF's peak once the 209
+    modes are corrected: (Σ area·coherence / Σ area)² of the 209-mode fitting residual of the
+    run's first screen, coherence = |⟨exp(iφ)⟩| over the command-grid pixels a model pixel
+    covers. The light-weighted residual leaves this light out; the science image does not."""
+    from benchctl.loop.truth import ModelGridTruth
+    from benchctl.optics.presets import get_preset
+    from benchctl.turbulence import TurbulenceSequence, TurbulenceSpec
+    from calib.slm_modes import SLMModes
+
+    cfg, loop = loaded.config, loaded.config.loop
+    speeds = tuple(wind_m_s) if wind_m_s is not None else tuple(loop.wind_speeds_m_s)
+    directions = tuple(loop.wind_directions_deg) if wind_m_s is None else (0.0,) * len(speeds)
+    spec = TurbulenceSpec(
+        r0_550_m=r0_cm / 100,
+        wavelength_m=cfg.telescope.wavelength_m,
+        diameter_m=cfg.telescope.diameter_m,
+        wind_speeds_m_s=speeds,
+        wind_directions_deg=directions,
+        L0_m=loop.L0_m,
+        rate_hz=loop.rate_hz,
+        seed=seed,
+    )
+    modes = SLMModes(128, cfg.calibration.modes, 128)
+    truth = ModelGridTruth(modes.basis.pupil, get_preset(cfg.preset).subpupil_px, modes)
+    phase = TurbulenceSequence(spec).phase(0, 128)
+    residual = phase - modes.grid_phase(truth.modes(*truth.to_model(phase)))
+    _, weight = truth.to_model(residual)
+    area = truth.to_model(np.zeros_like(residual))[1]
+    return float((np.sum(np.sqrt(weight * area)) / np.sum(area)) ** 2)
+
+
+def run_case(
+    loaded, case: str, r0_cm: float, seed: int, wind_m_s, leak, wavelength_m: float, inner_share: float
+) -> dict:
     from benchctl.closed_loop_session import LoopRequest, run_session
 
-    request = LoopRequest(r0_550_m=r0_cm / 100, wind_m_s=wind_m_s, leak=leak, seed=seed, record=False)
+    config = "sim-modulated" if case == "modulated" else None
+    request = LoopRequest(
+        r0_550_m=r0_cm / 100, config=config, wind_m_s=wind_m_s, leak=leak, seed=seed, record=False
+    )
     started = time.perf_counter()
     outcome = run_session(request, log=lambda *a: None)
     r, s = outcome.result, outcome.summary
@@ -73,12 +114,15 @@ def run_case(case: str, r0_cm: float, seed: int, wind_m_s, leak, wavelength_m: f
     def marechal(nm):
         return None if nm is None else math.exp(-((2 * math.pi * nm * 1e-9 / wavelength_m) ** 2))
 
+    core = _core_factor(loaded, r0_cm, seed, wind_m_s)
+
     return {
         "case": case,
         "r0_cm": r0_cm,
         "seed": seed,
         "wind_m_s": wind_m_s,
         "leak": leak,
+        "config": config or "sim",
         "reconstructor": s.get("reconstructor"),
         "state": r.state,
         "reason": r.reason,
@@ -96,6 +140,8 @@ def run_case(case: str, r0_cm: float, seed: int, wind_m_s, leak, wavelength_m: f
         "fitting_nm": r.fitting_residual_nm,
         "marechal_full": marechal(full),
         "marechal_inner": marechal(inner),
+        "core_factor": core,
+        "marechal_full_core": None if full is None else marechal(full) * core,
         "loop_rate_hz": s.get("loop_rate_hz"),
         "wall_s": time.perf_counter() - started,
     }
@@ -106,6 +152,7 @@ def cases(seeds: list[int]) -> list[tuple[str, float, int, list[float] | None, f
     out = [("default", r0, seed, None, None) for r0 in (6.0, 20.0, 50.0) for seed in seeds]
     out += [("frozen", r0, 1, [0.0], None) for r0 in (6.0, 20.0)]
     out += [("no leak", 6.0, 1, None, 0.0), ("no leak", 6.0, 1, [0.0], 0.0)]
+    out += [("modulated", 6.0, 1, [0.0], None)]
     return out
 
 
@@ -116,7 +163,8 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     from benchctl.config import load_config
 
-    config = load_config(None).config
+    loaded = load_config(None)
+    config = loaded.config
     wavelength_m = config.telescope.wavelength_m
     inner_share = _inner_light_fraction(config.preset, 128)
     machine = machine_description(["torch"])
@@ -126,7 +174,7 @@ def main(argv=None) -> int:
         os.chdir(tmp)  # the calibration goes under this run's own benchctl-data/
         todo = cases(args.seeds)
         for n, (case, r0, seed, wind, leak) in enumerate(todo, 1):
-            rows.append(run_case(case, r0, seed, wind, leak, wavelength_m, inner_share))
+            rows.append(run_case(loaded, case, r0, seed, wind, leak, wavelength_m, inner_share))
             r = rows[-1]
             print(
                 f"  [{n}/{len(todo)}] {case} r0 {r0:g} cm seed {seed}: {r['state']} at {r['frames_run']}, "
@@ -147,6 +195,7 @@ def main(argv=None) -> int:
         ("residual_ring_last50_nm", "ring nm (last 50)"),
         ("marechal_full", "Maréchal full"),
         ("marechal_inner", "Maréchal inner"),
+        ("marechal_full_core", "Maréchal full x core"),
         ("loop_rate_hz", "frames/s"),
     ]
     print(format_table(rows, columns))

@@ -323,6 +323,67 @@ def gcvit_rate(results: Results) -> str:
     return body + f"\n\nGCViT / linear, median of the pairs: {ratio:.2f}. " + source(results, "gcvit_closed_loop")
 
 
+@table("main_command")
+def main_command(results: Results) -> str:
+    r = results["main_command"]
+    rows = []
+    for x in r["results"]:
+        wind = "frozen" if x["wind_m_s"] == [0.0] else "5, 10 m/s"
+        config = x.get("config", "sim")
+        leak = ("0.01" if config == "sim" else "0") if x["leak"] is None else f"{x['leak']:g}"
+        end = x["state"] if x["state"] == "completed" else f"{x['state']} at frame {x['frames_run']}"
+
+        def nm(key: str) -> str:
+            return "—" if x[key] is None else f"{x[key]:.0f}"
+
+        def sr(key: str) -> str:
+            return "—" if x[key] is None else strehl(x[key])
+
+        rows.append(
+            [
+                f"`{config}`, {x['reconstructor']}",
+                f"{x['r0_cm']:g}",
+                str(x["seed"]),
+                wind,
+                leak,
+                end,
+                sr("strehl_open"),
+                sr("strehl_closed"),
+                nm("residual_full_nm"),
+                nm("residual_inner_nm"),
+                nm("residual_ring_last50_nm"),
+                sr("marechal_full"),
+                sr("marechal_inner"),
+                sr("marechal_full_core"),
+            ]
+        )
+    headers = [
+        "config, estimator",
+        "r0 cm",
+        "seed",
+        "wind",
+        "leak",
+        "end",
+        "SR open",
+        "SR closed",
+        "full nm",
+        "inner nm",
+        "ring nm, last 50 frames",
+        "Maréchal full",
+        "Maréchal inner",
+        "Maréchal full × core",
+    ]
+    lam_nm = r["settings"]["wavelength_m"] * 1e9
+    note = (
+        "The packaged configs as a user gets them (gain 0.5, 1000 frames closed at frame 100), no recording. "
+        "Residuals: light-weighted rms, means over the closed frames; the ring (0.9 R < r < R) from the "
+        "full and inner residuals and the flat pupil's light weights; Maréchal: exp(−(2πσ/λ)²) at "
+        f"λ = {lam_nm:.0f} nm; × core: times the peak's loss to the phase varying inside each model pixel "
+        "(the 209-mode fitting residual's coherence over the run's first screen). " + source(results, "main_command")
+    )
+    return markdown_table(headers, rows) + "\n\n" + note
+
+
 @table("gcvit_loop_stall")
 def gcvit_loop_stall(results: Results) -> str:
     r = results["gcvit_loop_stall"]["results"]

@@ -92,9 +92,7 @@ def run_case(
     from benchctl.closed_loop_session import LoopRequest, run_session
 
     config = "sim-modulated" if case == "modulated" else None
-    request = LoopRequest(
-        r0_550_m=r0_cm / 100, config=config, wind_m_s=wind_m_s, leak=leak, seed=seed, record=False
-    )
+    request = LoopRequest(r0_550_m=r0_cm / 100, config=config, wind_m_s=wind_m_s, leak=leak, seed=seed, record=False)
     started = time.perf_counter()
     outcome = run_session(request, log=lambda *a: None)
     r, s = outcome.result, outcome.summary

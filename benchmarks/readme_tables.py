@@ -325,6 +325,12 @@ def gcvit_rate(results: Results) -> str:
 
 @table("main_command")
 def main_command(results: Results) -> str:
+    def nm(value: float | None) -> str:
+        return "—" if value is None else f"{value:.0f}"
+
+    def sr(value: float | None) -> str:
+        return "—" if value is None else strehl(value)
+
     r = results["main_command"]
     rows = []
     for x in r["results"]:
@@ -332,12 +338,6 @@ def main_command(results: Results) -> str:
         config = x.get("config", "sim")
         leak = ("0.01" if config == "sim" else "0") if x["leak"] is None else f"{x['leak']:g}"
         end = x["state"] if x["state"] == "completed" else f"{x['state']} at frame {x['frames_run']}"
-
-        def nm(key: str) -> str:
-            return "—" if x[key] is None else f"{x[key]:.0f}"
-
-        def sr(key: str) -> str:
-            return "—" if x[key] is None else strehl(x[key])
 
         rows.append(
             [
@@ -347,14 +347,14 @@ def main_command(results: Results) -> str:
                 wind,
                 leak,
                 end,
-                sr("strehl_open"),
-                sr("strehl_closed"),
-                nm("residual_full_nm"),
-                nm("residual_inner_nm"),
-                nm("residual_ring_last50_nm"),
-                sr("marechal_full"),
-                sr("marechal_inner"),
-                sr("marechal_full_core"),
+                sr(x["strehl_open"]),
+                sr(x["strehl_closed"]),
+                nm(x["residual_full_nm"]),
+                nm(x["residual_inner_nm"]),
+                nm(x["residual_ring_last50_nm"]),
+                sr(x["marechal_full"]),
+                sr(x["marechal_inner"]),
+                sr(x["marechal_full_core"]),
             ]
         )
     headers = [

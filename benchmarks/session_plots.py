@@ -2,8 +2,8 @@
 
     python benchmarks/session_plots.py
 
-Runs ``benchctl close-loop --r0 6cm --config sim-modulated --wind 0`` (1000 frames, closed at
-frame 100) in a scratch folder, then ``benchctl replay <recording> --plots
+Runs ``benchctl close-loop --r0 6cm`` (the packaged sim bench: its GCViT, the paper's wind,
+1000 frames closed at frame 100) in a scratch folder, then ``benchctl replay <recording> --plots
 benchmarks/results/session_plots`` and a comparison with the same run at gain 0.3
 (``sessions compare``, the overlay PNG beside them). The figures in the README are these
 files; the JSON holds both summaries. JSON: benchmarks/results/session_plots.json.
@@ -48,10 +48,6 @@ def main() -> None:
             "close-loop",
             "--r0",
             "6cm",
-            "--config",
-            "sim-modulated",
-            "--wind",
-            "0",
             "--gain",
             gain,
             "--out",
@@ -70,7 +66,7 @@ def main() -> None:
         RESULTS_DIR / "session_plots.json",
         "session_plots",
         rows,
-        settings={"command": "close-loop --r0 6cm --config sim-modulated --wind 0 --gain G", "gains": list(runs)},
+        settings={"command": "close-loop --r0 6cm --gain G", "gains": list(runs)},
         machine=machine,
     )
     print(f"wrote {OUT}/ and {path}", file=sys.stderr)

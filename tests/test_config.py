@@ -85,7 +85,7 @@ def test_every_field_has_a_default_but_the_bench_itself():
         250.0,
     )
     assert (lp.wind_speeds_m_s, lp.wind_directions_deg, lp.L0_m) == ([5.0, 10.0], [0.0, 90.0], 25.0)
-    assert (lp.divergence_residual_ratio, lp.divergence_command_rad) == (1.5, 200.0)
+    assert (lp.divergence_residual_ratio, lp.divergence_command_rad) == (1.5, 50.0)
     assert config.data_dir == "benchctl-data" and config.preset == "compact"
 
 

@@ -10,8 +10,10 @@ frame beside the fitting residual. ``sequences``: the paper's two layers (5 and 
 250 Hz), gain 0.5, closed at frame 100: GCViT non-modulated against linear at 0/3/5/12 λ/D and
 the truth reconstructor, mean SR and residual over the closed frames. ``rate``: frames/s of
 the compact loop with recording (D/r0 = 10, frozen), GCViT and linear non-modulated,
-alternating in pairs in one run. Any CNN checkpoint given with ``--cnn FILE`` joins the frozen comparison (the paper's
-"CNNs err at the pupil border"). JSON: benchmarks/results/gcvit_closed_loop.json; PNG beside it.
+alternating in pairs in one run. Other network checkpoints given with ``--network LABEL=FILE``
+(repeatable) join the frozen comparison and the sequences under their label: a CNN (the
+paper's "CNNs err at the pupil border") or another training of the GCViT. JSON:
+benchmarks/results/gcvit_closed_loop.json; PNG beside it.
 """
 
 from __future__ import annotations
@@ -97,12 +99,13 @@ def run_case(
     }
 
 
-def frozen(folder: Path, frames: int, cnn: Path | None) -> list[dict]:
-    cases = [("gcvit", None), ("linear", None), ("truth", None)] + ([("gcvit", cnn)] if cnn else [])
+def frozen(folder: Path, frames: int, networks: dict[str, Path]) -> list[dict]:
+    cases = [("gcvit", "gcvit", None), ("linear", "linear", None), ("truth", "truth", None)]
+    cases += [(label, "gcvit", path) for label, path in networks.items()]
     rows = []
-    for name, checkpoint in cases:
+    for label, name, checkpoint in cases:
         row = run_case(folder, 75.0, name, frames, 20, wind=[0.0], checkpoint=checkpoint)
-        row["label"] = "cnn" if checkpoint else name
+        row["label"] = label
         rows.append(row)
         print(
             f"  frozen D/r0 75 {row['label']}: {row['state']}, last-50 residual {row['residual_nm_last50']}", flush=True
@@ -110,20 +113,17 @@ def frozen(folder: Path, frames: int, cnn: Path | None) -> list[dict]:
     return rows
 
 
-def sequences(folder: Path, frames: int, d_values, snrs) -> list[dict]:
+def sequences(folder: Path, frames: int, d_values, snrs, networks: dict[str, Path]) -> list[dict]:
+    estimators = [("gcvit", "gcvit", 0.0, None)]
+    estimators += [(label, "gcvit", 0.0, path) for label, path in networks.items()]
+    estimators += [(f"linear {m:g} λ/D", "linear", m, None) for m in (0.0, 3.0, 5.0, 12.0)]
+    estimators += [("truth", "truth", 0.0, None)]
     rows = []
     for d in d_values:
         for snr in snrs:
-            for name, m in (
-                ("gcvit", 0.0),
-                ("linear", 0.0),
-                ("linear", 3.0),
-                ("linear", 5.0),
-                ("linear", 12.0),
-                ("truth", 0.0),
-            ):
-                row = run_case(folder, d, name, frames, 100, modulation=m, snr=snr)
-                row["label"] = f"{name} {m:g} λ/D" if name == "linear" else name
+            for label, name, m, checkpoint in estimators:
+                row = run_case(folder, d, name, frames, 100, modulation=m, snr=snr, checkpoint=checkpoint)
+                row["label"] = label
                 rows.append(row)
                 print(f"  D/r0 {d:g} SNR {snr:g} {row['label']}: SR {row['strehl_mean']}", flush=True)
     return rows
@@ -179,9 +179,21 @@ def main(argv=None) -> int:
     parser.add_argument("--d-over-r0", type=float, nargs="+", default=[15.0, 25.0, 150.0])
     parser.add_argument("--snr", type=float, nargs="+", default=[9.04, 1.41, 0.57])
     parser.add_argument("--pairs", type=int, default=3)
-    parser.add_argument("--cnn", type=Path, help="a CNN checkpoint to add to the frozen comparison")
+    parser.add_argument(
+        "--network",
+        action="append",
+        default=[],
+        metavar="LABEL=FILE",
+        help="another network checkpoint for the frozen and sequence comparisons (repeatable)",
+    )
     parser.add_argument("--out", type=Path, default=RESULTS_DIR / "gcvit_closed_loop.json")
     args = parser.parse_args(argv)
+    networks = {}
+    for item in args.network:
+        label, sep, path = item.partition("=")
+        if not sep or not label or not Path(path).is_file():
+            parser.error(f"--network {item!r}: give LABEL=FILE with an existing checkpoint file")
+        networks[label] = Path(path)
     machine = machine_description(["torch"])
     previous = json.loads(args.out.read_text())["results"] if args.out.exists() else []
     rows = [r for r in previous if r.get("part") not in args.part]
@@ -189,8 +201,8 @@ def main(argv=None) -> int:
         folder = Path(tmp)
         for part in args.part:
             new = {
-                "frozen": lambda: frozen(folder, args.frames, args.cnn),
-                "sequences": lambda: sequences(folder, args.frames, args.d_over_r0, args.snr),
+                "frozen": lambda: frozen(folder, args.frames, networks),
+                "sequences": lambda: sequences(folder, args.frames, args.d_over_r0, args.snr, networks),
                 "rate": lambda: rate(folder, args.frames, args.pairs),
             }[part]()
             command = " ".join([Path(sys.argv[0]).name, *sys.argv[1:]])

@@ -2,6 +2,8 @@
 
     python benchmarks/main_command.py              # every case (about 15 runs of 1000 frames)
     python benchmarks/main_command.py --seeds 1    # one seed per r0
+    python benchmarks/main_command.py --checkpoint FILE --out benchmarks/results/main_command_noise.json
+                                                   # the same with another network (--checkpoint)
 
 Every run is the packaged `sim` bench as a user gets it (its reconstructor, the shipped GCViT;
 its gain, leak, wind and 1000 frames closed at frame 100), through the same session runner as
@@ -11,6 +13,7 @@ the command, without recording. Cases:
 ``frozen``   the same at ``--wind 0`` (r0 6 and 20 cm, seed 1): the outer ring against the inner
              pupil after 1000 frames.
 ``no leak``  r0 = 6 cm with ``--leak 0``, wind and frozen: what the leak holds.
+``snr``      r0 = 10 cm (D/r0 = 15) with ``--snr 1.41`` and ``--snr 0.57``: a dim source.
 ``modulated`` ``--config sim-modulated --wind 0`` at r0 = 6 cm: the linear 3 λ/D loop, whose
              outer ring the sensor sees less well than the inner pupil.
 
@@ -87,12 +90,31 @@ def _core_factor(loaded, r0_cm: float, seed: int, wind_m_s) -> float:
 
 
 def run_case(
-    loaded, case: str, r0_cm: float, seed: int, wind_m_s, leak, wavelength_m: float, inner_share: float
+    loaded,
+    case: str,
+    r0_cm: float,
+    seed: int,
+    wind_m_s,
+    leak,
+    wavelength_m: float,
+    inner_share: float,
+    checkpoint: Path | None = None,
+    snr: float | None = None,
 ) -> dict:
     from benchctl.closed_loop_session import LoopRequest, run_session
 
     config = "sim-modulated" if case == "modulated" else None
-    request = LoopRequest(r0_550_m=r0_cm / 100, config=config, wind_m_s=wind_m_s, leak=leak, seed=seed, record=False)
+    checkpoint = None if config else checkpoint
+    request = LoopRequest(
+        r0_550_m=r0_cm / 100,
+        config=config,
+        wind_m_s=wind_m_s,
+        leak=leak,
+        seed=seed,
+        record=False,
+        checkpoint=checkpoint,
+        snr=snr,
+    )
     started = time.perf_counter()
     outcome = run_session(request, log=lambda *a: None)
     r, s = outcome.result, outcome.summary
@@ -120,6 +142,7 @@ def run_case(
         "seed": seed,
         "wind_m_s": wind_m_s,
         "leak": leak,
+        "snr": snr,
         "config": config or "sim",
         "reconstructor": s.get("reconstructor"),
         "state": r.state,
@@ -145,12 +168,13 @@ def run_case(
     }
 
 
-def cases(seeds: list[int]) -> list[tuple[str, float, int, list[float] | None, float | None]]:
-    """(case, r0 cm, seed, wind (None: the config's), leak (None: the config's))."""
-    out = [("default", r0, seed, None, None) for r0 in (6.0, 20.0, 50.0) for seed in seeds]
-    out += [("frozen", r0, 1, [0.0], None) for r0 in (6.0, 20.0)]
-    out += [("no leak", 6.0, 1, None, 0.0), ("no leak", 6.0, 1, [0.0], 0.0)]
-    out += [("modulated", 6.0, 1, [0.0], None)]
+def cases(seeds: list[int]) -> list[tuple[str, float, int, list[float] | None, float | None, float | None]]:
+    """(case, r0 cm, seed, wind (None: the config's), leak (None: the config's), SNR (None: noiseless))."""
+    out = [("default", r0, seed, None, None, None) for r0 in (6.0, 20.0, 50.0) for seed in seeds]
+    out += [("frozen", r0, 1, [0.0], None, None) for r0 in (6.0, 20.0)]
+    out += [("no leak", 6.0, 1, None, 0.0, None), ("no leak", 6.0, 1, [0.0], 0.0, None)]
+    out += [("snr", 10.0, 1, None, None, snr) for snr in (1.41, 0.57)]
+    out += [("modulated", 6.0, 1, [0.0], None, None)]
     return out
 
 
@@ -158,6 +182,9 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3])
     parser.add_argument("--out", type=Path, default=RESULTS_DIR / "main_command.json")
+    parser.add_argument(
+        "--checkpoint", type=Path, help="the sim bench's network from this file instead of the shipped one"
+    )
     args = parser.parse_args(argv)
     from benchctl.config import load_config
 
@@ -168,11 +195,12 @@ def main(argv=None) -> int:
     machine = machine_description(["torch"])
     rows = []
     out = args.out.resolve()
+    checkpoint = args.checkpoint.resolve() if args.checkpoint else None
     with tempfile.TemporaryDirectory() as tmp:
         os.chdir(tmp)  # the calibration goes under this run's own benchctl-data/
         todo = cases(args.seeds)
-        for n, (case, r0, seed, wind, leak) in enumerate(todo, 1):
-            rows.append(run_case(loaded, case, r0, seed, wind, leak, wavelength_m, inner_share))
+        for n, (case, r0, seed, wind, leak, snr) in enumerate(todo, 1):
+            rows.append(run_case(loaded, case, r0, seed, wind, leak, wavelength_m, inner_share, checkpoint, snr))
             r = rows[-1]
             print(
                 f"  [{n}/{len(todo)}] {case} r0 {r0:g} cm seed {seed}: {r['state']} at {r['frames_run']}, "
@@ -197,7 +225,12 @@ def main(argv=None) -> int:
         ("loop_rate_hz", "frames/s"),
     ]
     print(format_table(rows, columns))
-    settings = {"seeds": args.seeds, "wavelength_m": wavelength_m, "inner_light_fraction": inner_share}
+    settings = {
+        "seeds": args.seeds,
+        "wavelength_m": wavelength_m,
+        "inner_light_fraction": inner_share,
+        "checkpoint": None if checkpoint is None else str(args.checkpoint),
+    }
     write_json(out, "main_command", rows, settings, machine=machine)
     print(f"written: {out}")
     return 0

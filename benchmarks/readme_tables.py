@@ -320,21 +320,35 @@ def gcvit_rate(results: Results) -> str:
             for name, values in by.items()
         ],
     )
-    return body + f"\n\nGCViT / linear, median of the pairs: {ratio:.2f}. " + source(results, "gcvit_closed_loop")
+    # The rate rows are kept across runs of the other parts: cite the run that measured them.
+    command = rows[0]["command"]
+    cited = f"Source: `benchmarks/results/gcvit_closed_loop.json` (`{command}`)."
+    return body + f"\n\nGCViT / linear, median of the pairs: {ratio:.2f}. " + cited
 
 
 @table("main_command")
 def main_command(results: Results) -> str:
+    return _main_command_table(results, "main_command")
+
+
+@table("main_command_noise")
+def main_command_noise(results: Results) -> str:
+    return _main_command_table(results, "main_command_noise")
+
+
+def _main_command_table(results: Results, stem: str) -> str:
     def nm(value: float | None) -> str:
         return "—" if value is None else f"{value:.0f}"
 
     def sr(value: float | None) -> str:
         return "—" if value is None else strehl(value)
 
-    r = results["main_command"]
+    r = results[stem]
     rows = []
     for x in r["results"]:
         wind = "frozen" if x["wind_m_s"] == [0.0] else "5, 10 m/s"
+        if x.get("snr") is not None:
+            wind += f", SNR {x['snr']:g}"
         config = x.get("config", "sim")
         leak = ("0.01" if config == "sim" else "0") if x["leak"] is None else f"{x['leak']:g}"
         end = x["state"] if x["state"] == "completed" else f"{x['state']} at frame {x['frames_run']}"
@@ -361,7 +375,7 @@ def main_command(results: Results) -> str:
         "config, estimator",
         "r0 cm",
         "seed",
-        "wind",
+        "wind, noise",
         "leak",
         "end",
         "SR open",
@@ -374,12 +388,14 @@ def main_command(results: Results) -> str:
         "Maréchal full × core",
     ]
     lam_nm = r["settings"]["wavelength_m"] * 1e9
-    note = (
+    checkpoint = r["settings"].get("checkpoint")
+    network = f"The `sim` rows' network: `--checkpoint {checkpoint}`. " if checkpoint else ""
+    note = network + (
         "The packaged configs as a user gets them (gain 0.5, 1000 frames closed at frame 100), no recording. "
         "Residuals: light-weighted rms, means over the closed frames; the ring (0.9 R < r < R) from the "
         "full and inner residuals and the flat pupil's light weights; Maréchal: exp(−(2πσ/λ)²) at "
         f"λ = {lam_nm:.0f} nm; × core: times the peak's loss to the phase varying inside each model pixel "
-        "(the 209-mode fitting residual's coherence over the run's first screen). " + source(results, "main_command")
+        "(the 209-mode fitting residual's coherence over the run's first screen). " + source(results, stem)
     )
     return markdown_table(headers, rows) + "\n\n" + note
 

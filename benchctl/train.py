@@ -27,6 +27,17 @@ def _pairs(kind):
     return parse
 
 
+def _snr_range(text: str) -> tuple[str, tuple[float, float]]:
+    key, sep, value = text.partition("=")
+    lo, colon, hi = value.partition(":")
+    try:
+        if not sep or not colon:
+            raise ValueError
+        return key, (float(lo), float(hi))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected STAGE=MIN:MAX (e.g. closed-loop=0.7:7), got {text!r}") from None
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from benchctl.networks.estimator_net import ARCHITECTURES
 
@@ -66,6 +77,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="peak learning rate of one stage (defaults: the paper's 1e-5, 1e-6, 1e-6, 1e-6)",
     )
     parser.add_argument("--stages", nargs="+", metavar="STAGE", help="run only these stages (names or 1-4)")
+    parser.add_argument(
+        "--snr",
+        type=_snr_range,
+        action="append",
+        default=[],
+        metavar="STAGE=MIN:MAX",
+        help="draw one stage's frames with photon noise at an SNR uniform in MIN..MAX (the paper's definition; "
+        "default: the noise stage 0.7:7, the others noiseless), e.g. closed-loop=0.7:7",
+    )
     parser.add_argument(
         "--residual-scale-min",
         type=float,
@@ -129,6 +149,7 @@ def recipe_from_args(args: argparse.Namespace):
         independent_error_fraction=args.independent_error_fraction,
         loop_pool=args.loop_pool,
         loop_lifetime=args.loop_lifetime,
+        snr=dict(args.snr),
     )
 
 

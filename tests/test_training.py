@@ -323,6 +323,41 @@ def test_closed_loop_overrides_reach_the_closed_loop_stages_only():
             with_overrides(paper_recipe(), **bad)
 
 
+def test_a_closed_loop_stage_can_train_on_noisy_frames(tmp_path):
+    # --snr closed-loop=2:2: the pool loops' frames carry photon noise at the paper's SNR 2
+    # (measured against the same loops' noiseless frames), the labels are unchanged, and the
+    # other stages keep their own noise (the noise stage 0.7-7, the rest none).
+    from dataclasses import replace
+
+    from benchctl.training.recipe import paper_recipe, with_overrides
+
+    stages = with_overrides(paper_recipe(), snr={"closed-loop": (2.0, 2.0)}).stages
+    assert [(s.name, s.ranges.snr_min, s.ranges.snr_max) for s in stages] == [
+        ("open-loop-strong", None, None),
+        ("open-loop-full", None, None),
+        ("closed-loop", 2.0, 2.0),
+        ("noise", 0.7, 7.0),
+    ]
+    with pytest.raises(ValueError, match="--snr"):
+        with_overrides(paper_recipe(), snr={"closed-loop": (3.0, 1.0)})
+    recipe = _tiny_recipe(2, batch=4, closed_loop=True)
+    quiet = replace(recipe.stages[0], loop_pool=4, ranges=SampleRange(misregistration=False))
+    noisy = replace(quiet, ranges=SampleRange(misregistration=False, snr_min=2.0, snr_max=2.0))
+    runs = {}
+    for name, stage in (("quiet", quiet), ("noisy", noisy)):
+        torch.manual_seed(0)
+        trainer = Trainer(tmp_path / name, OpticsSpec(), replace(recipe, stages=(stage,)), "gcvit-narrow", 96)
+        runs[name] = trainer._loop_pool_batch(stage, 0, 0, 4)
+    torch.testing.assert_close(runs["noisy"][1], runs["quiet"][1])
+    # Back from the network input I/ΣI − I0/ΣI0 (the 80 px frame padded to 96) to the frame
+    # I/ΣI: the SNR is σ(I)/σ(I − I_noisy), and ΣI moves by well under a per cent.
+    reference = trainer.generator.reference
+    offset = reference / reference.sum()
+    quiet, loud = (runs[name][0][:, 0, 8:88, 8:88] + offset for name in ("quiet", "noisy"))
+    measured = (quiet.std(dim=(-2, -1)) / (loud - quiet).std(dim=(-2, -1))).numpy()
+    assert np.mean(measured) == pytest.approx(2.0, rel=0.05)
+
+
 def test_an_independent_error_is_another_screens_modes_not_the_networks_own(tmp_path):
     # The same draw twice (stage 0, step 0): with the network's own error, an untrained
     # network (estimating next to nothing) leaves about the phase's modes; with another

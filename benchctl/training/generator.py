@@ -170,6 +170,16 @@ class WFSDataGenerator:
     def add_photon_noise(self, frames, snr, generator):
         return add_photon_noise(frames, snr, generator)
 
+    def with_noise(self, frames, ranges: SampleRange, generator):
+        """``frames`` (B, F, F) with photon noise at an SNR drawn uniformly in the ranges' (unchanged
+        where the ranges have none)."""
+        import torch
+
+        if ranges.snr_min is None:
+            return frames
+        v = torch.rand(frames.shape[0], generator=generator, device=self.device)
+        return self.add_photon_noise(frames, ranges.snr_min + (ranges.snr_max - ranges.snr_min) * v, generator)
+
     def network_input(self, frames):
         """(B, 1, P, P) network input of model frames (B, F, F): ``network_frame`` zero-padded."""
         from torch.nn import functional as F
@@ -187,10 +197,7 @@ class WFSDataGenerator:
         r0 = ranges.r0_min_m + (ranges.r0_max_m - ranges.r0_min_m) * u
         phase, labels = self.phases(r0, generator)
         frames = self.frames_of_phase(phase, generator if ranges.misregistration else None)
-        if ranges.snr_min is not None:
-            v = torch.rand(size, generator=generator, device=self.device)
-            frames = self.add_photon_noise(frames, ranges.snr_min + (ranges.snr_max - ranges.snr_min) * v, generator)
-        return self.network_input(frames), labels, r0
+        return self.network_input(self.with_noise(frames, ranges, generator)), labels, r0
 
     def residual_batch(self, phase, labels, estimate, generator, ranges: SampleRange, scale=None):
         """Closed-loop retraining sample: the residual phase − modal_phase(estimate) through the
@@ -203,7 +210,7 @@ class WFSDataGenerator:
             error = error * scale[:, None]
         residual = phase - self.modal_phase(labels - error)
         frames = self.frames_of_phase(residual, generator if ranges.misregistration else None)
-        return self.network_input(frames), error
+        return self.network_input(self.with_noise(frames, ranges, generator)), error
 
 
 def add_photon_noise(frames, snr, generator):

@@ -110,8 +110,11 @@ def with_overrides(
     independent_error_fraction: float | None = None,
     loop_pool: int | None = None,
     loop_lifetime: int | None = None,
+    snr: dict[str, tuple[float, float]] | None = None,
 ) -> Recipe:
-    """``lr`` / ``samples``: stage name (or 1-based number) → value; ``only``: keep these
+    """``lr`` / ``samples``: stage name (or 1-based number) → value; ``snr``: stage → (min, max)
+    of the SNR its frames are drawn at (any stage, the closed-loop ones' residual and pool frames
+    included); ``only``: keep these
     stages; ``residual_scale_min`` / ``open_loop_fraction`` / ``independent_error_fraction`` /
     ``loop_pool`` / ``loop_lifetime``: of every closed-loop stage."""
     stages = list(recipe.stages)
@@ -119,6 +122,11 @@ def with_overrides(
         for key, value in overrides.items():
             i = _stage_index(stages, key)
             stages[i] = replace(stages[i], **{attr: value})
+    for key, (lo, hi) in (snr or {}).items():
+        if not 0 < lo <= hi:
+            raise ValueError(f"--snr {key}={lo:g}:{hi:g}: give 0 < MIN <= MAX")
+        i = _stage_index(stages, key)
+        stages[i] = replace(stages[i], ranges=replace(stages[i].ranges, snr_min=lo, snr_max=hi))
     if residual_scale_min is not None and not 0 < residual_scale_min <= 1:
         raise ValueError(f"--residual-scale-min {residual_scale_min}: give a scale in (0, 1]")
     fractions = {"open_loop_fraction": open_loop_fraction, "independent_error_fraction": independent_error_fraction}

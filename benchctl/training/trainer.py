@@ -334,7 +334,7 @@ class Trainer:
         frames = self.generator.frames_of_phase(
             phase - self.generator.modal_phase(command), gen if s.ranges.misregistration else None
         )
-        inputs = self.generator.network_input(frames)
+        inputs = self.generator.network_input(self.generator.with_noise(frames, s.ranges, gen))
         self.model.eval()
         with torch.no_grad():
             estimate = self.model(inputs).float()

@@ -336,6 +336,11 @@ def main_command_noise(results: Results) -> str:
     return _main_command_table(results, "main_command_noise")
 
 
+@table("main_command_noisy_loops")
+def main_command_noisy_loops(results: Results) -> str:
+    return _main_command_table(results, "main_command_noisy_loops")
+
+
 def _main_command_table(results: Results, stem: str) -> str:
     def nm(value: float | None) -> str:
         return "—" if value is None else f"{value:.0f}"

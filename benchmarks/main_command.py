@@ -24,7 +24,7 @@ pupil, the inner pupil (r < 0.9 R) and the outer ring, the ring from the two as
 the Maréchal estimates exp(−(2πσ/λ)²) of the full and the inner residual at the science
 wavelength beside the measured closed-loop Strehl, and the full one times the core factor: the
 peak's loss to the phase varying inside each model pixel, which the light-weighted residual
-leaves out (``_core_factor``). JSON: benchmarks/results/main_command.json.
+leaves out (``_ModelGrid.core_factor``). JSON: benchmarks/results/main_command.json.
 """
 
 from __future__ import annotations
@@ -44,49 +44,55 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import RESULTS_DIR, format_table, machine_description, write_json
 
 
-def _inner_light_fraction(preset_name: str, grid_px: int) -> float:
-    """W_in / W: the inner pupil's share of a flat wavefront's light on the model grid."""
-    from benchctl.loop.truth import ModelGridTruth
-    from benchctl.optics.presets import get_preset
-    from benchctl.optics.pupil import inner_pupil
-    from benchctl.optics.zernike import zernike_basis
+class _ModelGrid:
+    """The loop's model-grid view of the config's optics (its SLM modes on the 128 px command
+    grid, ``loop.truth.ModelGridTruth``) and a flat wavefront's light weights there, built once
+    for every case."""
 
-    n = get_preset(preset_name).subpupil_px
-    truth = ModelGridTruth(zernike_basis(grid_px).pupil, n, None)
-    weight = truth.to_model(np.zeros((grid_px, grid_px), np.float32))[1]
-    return float((weight * inner_pupil(n)).sum() / weight.sum())
+    def __init__(self, config):
+        from benchctl.loop.truth import ModelGridTruth
+        from benchctl.optics.presets import get_preset
+        from benchctl.optics.pupil import inner_pupil
+        from calib.slm_modes import SLMModes
 
+        n = get_preset(config.preset).subpupil_px
+        self.modes = SLMModes(128, config.calibration.modes, 128)
+        self.truth = ModelGridTruth(self.modes.basis.pupil, n, self.modes)
+        self.flat_weight = self.truth.to_model(np.zeros((128, 128), np.float32))[1]
+        # W_in / W: the inner pupil's share of a flat wavefront's light.
+        self.inner_share = float((self.flat_weight * inner_pupil(n)).sum() / self.flat_weight.sum())
 
-def _core_factor(loaded, r0_cm: float, seed: int, wind_m_s) -> float:
-    """How much the phase varying inside each model pixel lowers the PSF's peak once the 209
-    modes are corrected: (Σ area·coherence / Σ area)² of the 209-mode fitting residual of the
-    run's first screen, coherence = |⟨exp(iφ)⟩| over the command-grid pixels a model pixel
-    covers. The light-weighted residual leaves this light out; the science image does not."""
-    from benchctl.loop.truth import ModelGridTruth
-    from benchctl.optics.presets import get_preset
-    from benchctl.turbulence import TurbulenceSequence, TurbulenceSpec
-    from calib.slm_modes import SLMModes
+    def ring_nm(self, full_nm: float, inner_nm: float) -> float:
+        """The outer ring's residual from the full and inner ones: (W σ_full² − W_in σ_inner²) / (W − W_in)."""
+        share = self.inner_share
+        return math.sqrt(max(full_nm**2 - share * inner_nm**2, 0.0) / (1 - share))
 
-    cfg, loop = loaded.config, loaded.config.loop
-    speeds = tuple(wind_m_s) if wind_m_s is not None else tuple(loop.wind_speeds_m_s)
-    directions = tuple(loop.wind_directions_deg) if wind_m_s is None else (0.0,) * len(speeds)
-    spec = TurbulenceSpec(
-        r0_550_m=r0_cm / 100,
-        wavelength_m=cfg.telescope.wavelength_m,
-        diameter_m=cfg.telescope.diameter_m,
-        wind_speeds_m_s=speeds,
-        wind_directions_deg=directions,
-        L0_m=loop.L0_m,
-        rate_hz=loop.rate_hz,
-        seed=seed,
-    )
-    modes = SLMModes(128, cfg.calibration.modes, 128)
-    truth = ModelGridTruth(modes.basis.pupil, get_preset(cfg.preset).subpupil_px, modes)
-    phase = TurbulenceSequence(spec).phase(0, 128)
-    residual = phase - modes.grid_phase(truth.modes(*truth.to_model(phase)))
-    _, weight = truth.to_model(residual)
-    area = truth.to_model(np.zeros_like(residual))[1]
-    return float((np.sum(np.sqrt(weight * area)) / np.sum(area)) ** 2)
+    def core_factor(self, loaded, r0_cm: float, seed: int, wind_m_s) -> float:
+        """How much the phase varying inside each model pixel lowers the PSF's peak once the 209
+        modes are corrected: (Σ area·coherence / Σ area)² of the 209-mode fitting residual of the
+        run's first screen, coherence = |⟨exp(iφ)⟩| over the command-grid pixels a model pixel
+        covers. The light-weighted residual leaves this light out; the science image does not."""
+        from benchctl.turbulence import TurbulenceSequence, TurbulenceSpec
+
+        cfg, loop = loaded.config, loaded.config.loop
+        speeds = tuple(wind_m_s) if wind_m_s is not None else tuple(loop.wind_speeds_m_s)
+        directions = tuple(loop.wind_directions_deg) if wind_m_s is None else (0.0,) * len(speeds)
+        spec = TurbulenceSpec(
+            r0_550_m=r0_cm / 100,
+            wavelength_m=cfg.telescope.wavelength_m,
+            diameter_m=cfg.telescope.diameter_m,
+            wind_speeds_m_s=speeds,
+            wind_directions_deg=directions,
+            L0_m=loop.L0_m,
+            rate_hz=loop.rate_hz,
+            seed=seed,
+        )
+        truth = self.truth
+        phase = TurbulenceSequence(spec).phase(0, 128)
+        residual = phase - self.modes.grid_phase(truth.modes(*truth.to_model(phase)))
+        _, weight = truth.to_model(residual)
+        area = self.flat_weight
+        return float((np.sum(np.sqrt(weight * area)) / np.sum(area)) ** 2)
 
 
 def run_case(
@@ -97,7 +103,7 @@ def run_case(
     wind_m_s,
     leak,
     wavelength_m: float,
-    inner_share: float,
+    grid: _ModelGrid,
     checkpoint: Path | None = None,
     snr: float | None = None,
 ) -> dict:
@@ -119,22 +125,19 @@ def run_case(
     outcome = run_session(request, log=lambda *a: None)
     r, s = outcome.result, outcome.summary
     full, inner = s.get("residual_rms_nm_mean_closed"), s.get("residual_inner_rms_nm_mean_closed")
-    ring = None
-    if full is not None and inner is not None:
-        ring = math.sqrt(max(full**2 - inner_share * inner**2, 0.0) / (1 - inner_share))
+    ring = grid.ring_nm(full, inner) if full is not None and inner is not None else None
     # The last 50 closed frames: where a drifting rim would have got to.
     last = slice(max(r.frames_run - 50, 0), r.frames_run)
     full_last = [x for x in r.residual_nm[last] if x is not None]
     inner_last = [x for x in r.residual_inner_nm[last] if x is not None]
     ring_last = None
     if full_last and inner_last:
-        f, i = float(np.mean(full_last)), float(np.mean(inner_last))
-        ring_last = math.sqrt(max(f**2 - inner_share * i**2, 0.0) / (1 - inner_share))
+        ring_last = grid.ring_nm(float(np.mean(full_last)), float(np.mean(inner_last)))
 
     def marechal(nm):
         return None if nm is None else math.exp(-((2 * math.pi * nm * 1e-9 / wavelength_m) ** 2))
 
-    core = _core_factor(loaded, r0_cm, seed, wind_m_s)
+    core = grid.core_factor(loaded, r0_cm, seed, wind_m_s)
 
     return {
         "case": case,
@@ -191,7 +194,7 @@ def main(argv=None) -> int:
     loaded = load_config(None)
     config = loaded.config
     wavelength_m = config.telescope.wavelength_m
-    inner_share = _inner_light_fraction(config.preset, 128)
+    grid = _ModelGrid(config)
     machine = machine_description(["torch"])
     rows = []
     out = args.out.resolve()
@@ -200,7 +203,7 @@ def main(argv=None) -> int:
         os.chdir(tmp)  # the calibration goes under this run's own benchctl-data/
         todo = cases(args.seeds)
         for n, (case, r0, seed, wind, leak, snr) in enumerate(todo, 1):
-            rows.append(run_case(loaded, case, r0, seed, wind, leak, wavelength_m, inner_share, checkpoint, snr))
+            rows.append(run_case(loaded, case, r0, seed, wind, leak, wavelength_m, grid, checkpoint, snr))
             r = rows[-1]
             print(
                 f"  [{n}/{len(todo)}] {case} r0 {r0:g} cm seed {seed}: {r['state']} at {r['frames_run']}, "
@@ -228,7 +231,7 @@ def main(argv=None) -> int:
     settings = {
         "seeds": args.seeds,
         "wavelength_m": wavelength_m,
-        "inner_light_fraction": inner_share,
+        "inner_light_fraction": grid.inner_share,
         "checkpoint": None if checkpoint is None else str(args.checkpoint),
     }
     write_json(out, "main_command", rows, settings, machine=machine)

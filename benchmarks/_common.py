@@ -155,6 +155,14 @@ def format_table(
     return "\n".join([line, rule] + ["  ".join(c.rjust(w) for c, w in zip(r, widths, strict=True)) for r in body])
 
 
+def invocation() -> dict[str, str]:
+    """This run's ``date`` (UTC, ISO 8601) and ``command`` (script name and arguments)."""
+    return {
+        "date": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        "command": " ".join([Path(sys.argv[0]).name, *sys.argv[1:]]),
+    }
+
+
 def write_json(
     path: str | Path,
     name: str,
@@ -169,8 +177,7 @@ def write_json(
     path.parent.mkdir(parents=True, exist_ok=True)
     payload = {
         "benchmark": name,
-        "date": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
-        "command": " ".join([Path(sys.argv[0]).name, *sys.argv[1:]]),
+        **invocation(),
         "machine": machine or machine_description(extra_packages),
         "settings": settings or {},
         "results": results,

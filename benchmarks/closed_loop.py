@@ -60,7 +60,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from _common import RESULTS_DIR, format_table, machine_description, write_json
+from _common import RESULTS_DIR, format_table, invocation, machine_description, write_json
 
 D_M = 1.5
 D_OVER_R0 = (15, 150)
@@ -597,11 +597,8 @@ def main() -> None:
 
 def _part_source(machine: dict, args) -> dict:
     """Where one part of closed_loop.json comes from: a part kept from an earlier run keeps its own."""
-    import datetime
-
     return {
-        "command": " ".join([Path(sys.argv[0]).name, *sys.argv[1:]]),
-        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        **invocation(),
         "cpu_model": machine.get("cpu_model"),
         "timing_repeats": args.timing_repeats,
     }

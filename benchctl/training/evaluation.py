@@ -208,7 +208,8 @@ def markdown(table: dict) -> str:
                 + " | ".join(cells)
                 + " |"
             )
-    if not table["rows"]:
+    # No rows, or a table written before the pupil errors were measured: no pupil section.
+    if not table["rows"] or not all("pupil_error" in row for row in table["rows"]):
         return "\n".join(lines).lstrip() + "\n"
     lines.append("\n**Where the noiseless error falls** — rms over samples and pupil pixels, nm\n")
     lines.append(f"| estimator | border (r > {INNER_PUPIL_FRACTION:g} R) | inner | border / inner |")

@@ -118,6 +118,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="with --loop-pool: a loop lives 1..FRAMES of its frames, then a fresh screen (default 40)",
     )
     parser.add_argument(
+        "--mode-weighting",
+        type=float,
+        metavar="P",
+        help="weight each mode's error in the loss by its rms^-P over the full range (default 0: the paper's "
+        "loss on rad; 1: on whitened coefficients, every mode alike)",
+    )
+    parser.add_argument(
         "--init-from",
         type=Path,
         metavar="FILE",
@@ -150,6 +157,7 @@ def recipe_from_args(args: argparse.Namespace):
         loop_pool=args.loop_pool,
         loop_lifetime=args.loop_lifetime,
         snr=dict(args.snr),
+        mode_weight_power=args.mode_weighting,
     )
 
 

@@ -433,3 +433,52 @@ def test_a_stopped_training_says_its_state_is_saved_and_resumes(tmp_path):
     assert child.returncode == 128 + signal.SIGTERM, err
     assert f"its state is saved in {out}: rerun the same command to resume" in err.splitlines()[-1]
     assert (out / "state.safetensors").is_file() and "Traceback" not in err
+
+
+def test_mode_weighting_scales_each_modes_error_by_its_rms_to_the_power(tmp_path):
+    # --mode-weighting p: the loss is the mean of |w_j (out_j - label_j)| with w_j ∝ σ_j^-p,
+    # σ_j the network's output scale (each mode's rms over the full range), mean(w) = 1.
+    from dataclasses import replace
+
+    from benchctl.training.recipe import paper_recipe, with_overrides
+
+    recipe = with_overrides(paper_recipe(), mode_weight_power=1.0)
+    assert {s.mode_weight_power for s in recipe.stages} == {1.0}
+    with pytest.raises(ValueError, match="--mode-weighting"):
+        with_overrides(paper_recipe(), mode_weight_power=-1.0)
+
+    torch.manual_seed(0)
+    tiny = _tiny_recipe(2)
+    tiny = replace(tiny, stages=(replace(tiny.stages[0], mode_weight_power=1.0),))
+    trainer = Trainer(tmp_path, OpticsSpec(), tiny, "gcvit-narrow", 96, log=lambda *a: None)
+    trainer.initialise_standardisation(256)
+    sigma = trainer.model.output_scale.double()
+    # The full range's modal rms falls with radial order (von Kármán): tilt's is > 50× j = 210's.
+    assert sigma[0] > 50 * sigma[-1]
+    w = trainer._mode_weights(trainer.recipe.stages[0]).double()
+    assert w.mean().item() == pytest.approx(1.0)
+    torch.testing.assert_close(w * sigma, torch.full_like(w, (w * sigma)[0].item()))
+    assert trainer._mode_weights(replace(trainer.recipe.stages[0], mode_weight_power=0.0)) is None
+
+    inputs, labels = trainer.batch(0, 0)
+    with torch.no_grad():
+        trainer.model.eval()
+        expected = ((trainer.model(inputs).double() - labels.double()) * w).abs().mean().item()
+    # lr 0: the step reports the weighted loss of the weights it started from.
+    got = train_step(trainer.model, trainer.optimizer, inputs, labels, "mae", 0.0, mode_weights=w.float())
+    assert got == pytest.approx(expected, rel=1e-4)
+
+
+def test_a_state_saved_before_the_mode_weighting_existed_resumes(tmp_path):
+    # Older states' recipes have no mode_weight_power: they ran with its default (0) and resume.
+    from benchctl.networks.checkpoint import load_checkpoint, save_checkpoint
+
+    torch.manual_seed(0)
+    first = Trainer(tmp_path, OpticsSpec(), _tiny_recipe(4, batch=4), "gcvit-narrow", 96, log=lambda *a: None)
+    first.run(progress=False, max_steps=2)
+    tensors, meta = load_checkpoint(first.state_path)
+    for stage in meta["recipe"]["stages"]:
+        del stage["mode_weight_power"]
+    save_checkpoint(first.state_path, tensors, meta)
+    again = Trainer(tmp_path, OpticsSpec(), _tiny_recipe(4, batch=4), "gcvit-narrow", 96, log=lambda *a: None)
+    assert again.resume() and again.step == 2

@@ -66,11 +66,13 @@ def _stage_line(s: dict) -> str:
     snr = f"{r['snr_min']:g}-{r['snr_max']:g}" if r["snr_min"] is not None else "noiseless"
     line = f"{s['name']}: {s['loss']}, {s['lr']:g}, {s['samples']}, {r['r0_min_m']:g}-{r['r0_max_m']:g}, {snr}"
     if s["closed_loop"] and s.get("loop_pool"):
-        return line + (
+        line += (
             f", on {s['loop_pool']} frozen loops run by the network itself (gain {s['loop_gain']:g}, "
             f"each renewed after 1-{s['loop_lifetime']} frames)"
         )
-    if s["closed_loop"]:
+        if s.get("open_loop_fraction"):
+            line += f", {s['open_loop_fraction']:.0%} of each batch fresh open-loop frames"
+    elif s["closed_loop"]:
         line += ", on residuals after its own correction"
         if s.get("residual_scale_min", 1.0) < 1:
             line += f", in-band error scaled by {s['residual_scale_min']:g}-1 (log-uniform)"
@@ -78,6 +80,8 @@ def _stage_line(s: dict) -> str:
             line += f", {s['open_loop_fraction']:.0%} uncorrected"
         if s.get("independent_error_fraction"):
             line += f", {s['independent_error_fraction']:.0%} with an independent screen's modes as the error"
+    if s.get("mode_weight_power"):
+        line += f", each mode's error weighted by its rms^-{s['mode_weight_power']:g}"
     return line
 
 

@@ -9,7 +9,7 @@ other retraining stage.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import MISSING, asdict, dataclass, field, fields, replace
 
 from benchctl.training.generator import SampleRange
 
@@ -37,7 +37,12 @@ class Stage:
     some is left. A loop is replaced by a fresh screen after a lifetime drawn uniformly in
     1 … ``loop_lifetime`` of its frames (its first frame is an open-loop sample). There
     ``open_loop_fraction`` is the share of each batch that is fresh open-loop frames over the
-    stage's ranges, the rest the pool's."""
+    stage's ranges, the rest the pool's.
+
+    ``mode_weight_power`` p weights each mode's error in the loss by σ_j^−p (σ_j the mode's rms
+    over the full-range distribution, the network's output scale; weights of mean 1): p = 0 is
+    the paper's loss on coefficients in rad, where a radial order-19 mode (σ ≈ 130× below tilt's)
+    barely moves the shared features; p = 1 is the loss on whitened coefficients."""
 
     name: str
     loss: str
@@ -51,9 +56,15 @@ class Stage:
     loop_pool: int = 0
     loop_gain: float = 0.5
     loop_lifetime: int = 40
+    mode_weight_power: float = 0.0
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+    @classmethod
+    def defaults(cls) -> dict:
+        """The fields that have defaults, with them."""
+        return {f.name: f.default for f in fields(cls) if f.default is not MISSING}
 
 
 @dataclass(frozen=True)
@@ -111,12 +122,14 @@ def with_overrides(
     loop_pool: int | None = None,
     loop_lifetime: int | None = None,
     snr: dict[str, tuple[float, float]] | None = None,
+    mode_weight_power: float | None = None,
 ) -> Recipe:
     """``lr`` / ``samples``: stage name (or 1-based number) → value; ``snr``: stage → (min, max)
     of the SNR its frames are drawn at (any stage, the closed-loop ones' residual and pool frames
     included); ``only``: keep these
     stages; ``residual_scale_min`` / ``open_loop_fraction`` / ``independent_error_fraction`` /
-    ``loop_pool`` / ``loop_lifetime``: of every closed-loop stage."""
+    ``loop_pool`` / ``loop_lifetime``: of every closed-loop stage; ``mode_weight_power``: of
+    every stage."""
     stages = list(recipe.stages)
     for overrides, attr in ((lr or {}, "lr"), (samples or {}, "samples")):
         for key, value in overrides.items():
@@ -147,6 +160,10 @@ def with_overrides(
     for i, stage in enumerate(stages):
         if stage.closed_loop:
             stages[i] = replace(stage, **given)
+    if mode_weight_power is not None:
+        if not 0 <= mode_weight_power <= 2:
+            raise ValueError(f"--mode-weighting {mode_weight_power:g}: give a power in [0, 2] (0: the paper's loss)")
+        stages = [replace(s, mode_weight_power=mode_weight_power) for s in stages]
     if only:
         keep = {_stage_index(stages, key) for key in only}
         stages = [s for i, s in enumerate(stages) if i in keep]

@@ -39,14 +39,18 @@ def train_step(
     loss_name: str,
     lr: float,
     autocast_dtype=None,
+    mode_weights: torch.Tensor | None = None,
 ) -> float:
-    """One optimiser step on a batch; returns the loss (rad or rad²)."""
+    """One optimiser step on a batch; returns the loss (rad or rad², each mode's error times
+    its ``mode_weights`` (n_modes,) where given)."""
     for group in optimizer.param_groups:
         group["lr"] = lr
     model.train()
     with torch.autocast(inputs.device.type, dtype=autocast_dtype, enabled=autocast_dtype is not None):
         out = model(inputs)
     err = out.float() - labels
+    if mode_weights is not None:
+        err = err * mode_weights
     loss = err.abs().mean() if loss_name == "mae" else err.pow(2).mean()
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
@@ -169,7 +173,9 @@ class Trainer:
                 f"{meta.get('optics_hash')}, not {self.architecture} on {self.spec.optics_hash()}; "
                 "use a new --out folder"
             )
-        if meta.get("recipe", {}).get("stages") != self.recipe.to_dict()["stages"]:
+        # A state saved before a Stage field existed ran with that field's default.
+        saved = [{**Stage.defaults(), **st} for st in meta.get("recipe", {}).get("stages") or []]
+        if saved != self.recipe.to_dict()["stages"]:
             raise CheckpointError(
                 f"{self.state_path}: the run was started with another recipe; resume it with the "
                 "same options (see its metadata) or use a new --out folder"
@@ -345,6 +351,14 @@ class Trainer:
         pool["age"][index] = torch.where(runaway, pool["life"][index], pool["age"][index] + 1)
         return inputs, target
 
+    def _mode_weights(self, s: Stage) -> torch.Tensor | None:
+        """(n_modes,) σ_j^−p of mean 1 for the stage's ``mode_weight_power`` p (σ_j the output
+        scale, fixed for the run); None for p = 0, the unweighted loss."""
+        if s.mode_weight_power == 0:
+            return None
+        w = self.model.output_scale.float().pow(-s.mode_weight_power)
+        return w / w.mean()
+
     def initialise_standardisation(self, samples: int = 2048) -> None:
         """Input mean/std and output scale from the full-range distribution (fixed for the whole run)."""
         chunks = [
@@ -402,7 +416,16 @@ class Trainer:
                     t0 = time.perf_counter()
                     inputs, labels = self.batch(self.stage, self.step)
                     lr = self.recipe.lr(self.stage, self.step)
-                    loss = train_step(self._model_for_step(), self.optimizer, inputs, labels, s.loss, lr, autocast)
+                    loss = train_step(
+                        self._model_for_step(),
+                        self.optimizer,
+                        inputs,
+                        labels,
+                        s.loss,
+                        lr,
+                        autocast,
+                        self._mode_weights(s),
+                    )
                     self.step += 1
                     steps_run += 1
                     self.samples_seen += self.recipe.batch_size * self.world

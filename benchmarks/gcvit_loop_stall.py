@@ -26,10 +26,16 @@ screens at the twin's D/r0, the twin's own screen, and ``--loops`` loops over th
 gain and misregistration of the pool the network was trained in (its recipe), no leak: the
 states the closed-loop training saw (its "≈ 5.5 nm per mode"); in-band residual = labels
 − command (command-grid projection). A loop has converged at the first frame its residual is
-within 20 % of its lowest; settled against lowest shows whether it then holds or drifts.
+within 20 % of its lowest; settled against lowest shows whether it then holds or drifts;
+(f) what the network and the linear matrix read of a small change in one mode: the diagonal
+small-signal gain (e_j(φ + δ m_j) − e_j(φ − δ m_j)) / 2δ of each mode j, at ``--gain-screens``
+settled states of (e)'s loops at the twin's r0 and at the same screens' fitting residual (all
+209 modes removed), as means per radial-order band — a pyramid's optical gain, measured for the
+network as for the matrix: a mode the estimator reads with gain ≈ 0 is one its loop leaves.
 
-JSON: benchmarks/results/gcvit_loop_stall.json; PNG beside it (residual and estimate against
-frame since the loop closed). Uses the calibration under ./benchctl-data (calibrates the twin
+JSON: benchmarks/results/gcvit_loop_stall.json; PNGs beside it (residual and estimate against
+frame since the loop closed; ``_gain.png``: (f)'s gains against Noll j). Uses the calibration
+under ./benchctl-data (calibrates the twin
 first where there is none).
 """
 
@@ -285,12 +291,12 @@ def generator_loops(
     gain: float,
     leak: float,
     rng: torch.Generator | None = None,
-) -> dict[str, np.ndarray]:
+) -> tuple[dict[str, np.ndarray], torch.Tensor]:
     """Frozen loops on command-grid phases (B, g, g) rad for ``frames`` frames, as the
     trainer's loop pool: frame k shows phase − modal_phase(c_k), c_{k+1} = (1 − leak)·c_k +
     gain·estimate_k. ``rng``: a torch.Generator for the training's random misregistration per
     frame (None: nominal registration, as the twin). Returns (frames, B) nm per mode of the
-    in-band residual (all modes and j = 2–11) and of the estimate."""
+    in-band residual (all modes and j = 2–11) and of the estimate, and the last command (B, n) rad."""
     import torch
 
     nm = nm_per_rad(generator.spec.wavelength_m)
@@ -306,7 +312,7 @@ def generator_loops(
         out["truth_j2_11"].append(nm_per_mode(residual[:, :LOW_ORDERS], nm))
         out["estimate"].append(nm_per_mode(estimate.numpy(), nm))
         command = (1 - leak) * command + gain * estimate
-    return {name: np.stack(series) for name, series in out.items()}
+    return {name: np.stack(series) for name, series in out.items()}, command
 
 
 def loops_summary(label: str, series: dict[str, np.ndarray], settled: int, **settings: Any) -> dict[str, Any]:
@@ -349,6 +355,90 @@ def pool_settings(metadata: dict[str, Any]) -> dict[str, Any]:
         "leak": 0.0,  # the pool's integrator has none
         "misregistration": ranges["misregistration"],
         "from": "the network's recipe" if stages else "the default recipe",
+    }
+
+
+# -- (f) what each estimator reads of a small change, mode by mode ----------------------------------
+def radial_order(j: np.ndarray) -> np.ndarray:
+    """Radial order n of Noll indices ``j`` (array): n(n+1)/2 < j ≤ (n+1)(n+2)/2."""
+    return np.floor((np.sqrt(8 * np.asarray(j) - 7) - 1) / 2).astype(int)
+
+
+def modal_gains(estimators: dict[str, Any], generator: WFSDataGenerator, bases: torch.Tensor, delta_rad: float) -> dict:
+    """Diagonal small-signal gain (e_j(base + δ m_j) − e_j(base − δ m_j)) / 2δ of each estimator
+    (name → callable: model frames (B, F, F) → estimates (B, n)) for each mode j, at each
+    command-grid phase of ``bases`` (B, g, g) rad: (name → (B, n)). 1 reads the change in full,
+    0 not at all — a pyramid's optical gain, measured for the network as for the matrix. Also
+    (name + "@base" → (B, n) rad) each estimator's estimate of the base phase itself."""
+    import torch
+
+    n = generator.n_modes
+    out: dict[str, np.ndarray] = {name: np.zeros((len(bases), n)) for name in estimators}
+    base_frames = generator.frames_of_phase(bases)
+    for name, estimate in estimators.items():
+        with torch.inference_mode():
+            out[f"{name}@base"] = estimate(base_frames).numpy().astype(np.float64)
+    chunk = 64
+    for b, base in enumerate(bases):
+        for first in range(0, n, chunk):
+            push = generator.modal_phase(torch.eye(n)[first : first + chunk] * delta_rad)
+            frames = generator.frames_of_phase(torch.cat([base + push, base - push]))
+            k = np.arange(len(push))
+            for name, estimate in estimators.items():  # the gains; the base estimates are above
+                with torch.inference_mode():
+                    e = estimate(frames).numpy()
+                out[name][b, first + k] = (e[k, first + k] - e[len(k) + k, first + k]) / (2 * delta_rad)
+    return out
+
+
+def estimators(net: torch.nn.Module, generator: WFSDataGenerator) -> dict[str, Any]:
+    """The network and the linear push-pull matrix of the same optics (calibrated at a flat
+    wavefront), each as model frames (B, F, F) → estimates (B, n) rad."""
+    import torch
+
+    from benchctl.optics.signals import normalized_frame
+    from benchctl.training.heldout import linear_model_reconstructor
+
+    matrix, valid, reference = linear_model_reconstructor(generator.spec)
+    r = torch.as_tensor(matrix, dtype=torch.float32)
+    return {
+        "gcvit": lambda frames: net(generator.network_input(frames)),
+        "linear": lambda frames: torch.as_tensor(normalized_frame(frames.numpy(), reference, valid)) @ r.T,
+    }
+
+
+def fitting_residual(generator: WFSDataGenerator, phase: torch.Tensor) -> torch.Tensor:
+    """Phases (B, g, g) rad less their 209-mode projection: a perfect correction's residual."""
+    return phase - generator.modal_phase(generator.project(phase))
+
+
+GAIN_BANDS = ((1, 1), (2, 3), (4, 5), (6, 7), (8, 10), (11, 13), (14, 19))  # radial orders
+
+
+def gains_summary(gains: dict[str, dict[str, np.ndarray]], nm_per_rad: float) -> dict[str, Any]:
+    """Mean over the probed states and the modes of each radial-order band (and per mode, over
+    the states), for each state name → estimator name → (B, n) gains; ``estimate_nm``: each
+    estimator's estimate of the state itself (its "@base" entry), nm rms per mode over the band
+    (at the fitting residual the truth is 0: what it reads there is aliasing and crosstalk)."""
+    bases = {s: {k[: -len("@base")]: v for k, v in per.items() if k.endswith("@base")} for s, per in gains.items()}
+    gains = {s: {k: v for k, v in per.items() if not k.endswith("@base")} for s, per in gains.items()}
+    n_modes = next(iter(next(iter(gains.values())).values())).shape[1]
+    order = radial_order(np.arange(2, n_modes + 2))
+    bands = {f"n {lo}-{hi}" if lo != hi else f"n {lo}": (order >= lo) & (order <= hi) for lo, hi in GAIN_BANDS}
+    return {
+        "bands": {band: [int(np.flatnonzero(m)[0]) + 2, int(np.flatnonzero(m)[-1]) + 2] for band, m in bands.items()},
+        "by_band": {
+            state: {name: {band: float(g[:, m].mean()) for band, m in bands.items()} for name, g in per.items()}
+            for state, per in gains.items()
+        },
+        "estimate_nm": {
+            state: {
+                name: {band: float(np.sqrt(np.mean(e[:, m] ** 2)) * nm_per_rad) for band, m in bands.items()}
+                for name, e in per.items()
+            }
+            for state, per in bases.items()
+        },
+        "per_mode": {state: {name: g.mean(axis=0).tolist() for name, g in per.items()} for state, per in gains.items()},
     }
 
 
@@ -404,6 +494,36 @@ def plot(twin: dict[str, Any], loops: list[dict[str, Any]], path: Path) -> None:
     for ax in (left, right):
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def plot_gains(modal: dict[str, Any], path: Path) -> None:
+    """PNG at ``path``: each estimator's small-signal gain against Noll j, settled and at the fitting residual."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(9, 4.5))
+    styles = {"settled": "-", "fitting": "--"}
+    for state, per in modal["per_mode"].items():
+        for colour, (name, gains) in zip(("C0", "C1"), per.items(), strict=False):
+            j = np.arange(2, len(gains) + 2)
+            ax.plot(
+                j, gains, color=colour, ls=styles[state], lw=1, label=f"{name}, {state} ({modal['screens']} screens)"
+            )
+    ax.axhline(1, color="k", lw=0.8, ls=":")
+    ax.set(
+        xlabel="Noll j",
+        ylabel=f"small-signal gain (±{modal['delta_rad']:g} rad probe)",
+        title="what each estimator reads of a small change in one mode\n"
+        "settled: the network's frozen loop at D/r0 25; fitting: the 209 modes removed",
+        ylim=(-0.3, 3),
+    )
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
@@ -485,6 +605,33 @@ def print_tables(results: dict[str, Any], settled: int) -> None:
         )
     )
     print()
+    modal = results["modal_gain"]
+    print(
+        format_table(
+            [
+                {
+                    "band": f"{band} (j {lo}-{hi})",
+                    **{
+                        f"{state}_{name}": modal["by_band"][state][name][band]
+                        for state in modal["by_band"]
+                        for name in modal["by_band"][state]
+                    },
+                    **{f"alias_{name}": nm[band] for name, nm in modal["estimate_nm"]["fitting"].items()},
+                }
+                for band, (lo, hi) in modal["bands"].items()
+            ],
+            [
+                ("band", "radial order"),
+                *(
+                    (f"{state}_{name}", f"{name}, {state}")
+                    for state in modal["by_band"]
+                    for name in modal["by_band"][state]
+                ),
+                *((f"alias_{name}", f"{name} reads at fitting, nm/mode") for name in modal["estimate_nm"]["fitting"]),
+            ],
+        )
+    )
+    print()
     print(
         format_table(
             [{"quantity": key, "value": value} for key, value in frame.items()],
@@ -506,6 +653,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--settled", type=int, default=100, help="last frames averaged as settled (default 100)")
     parser.add_argument("--seed", type=int, default=1, help="turbulence seed of the twin and the generator's loops")
     parser.add_argument("--loops", type=int, default=32, help="generator loops per case (default 32)")
+    parser.add_argument("--gain-screens", type=int, default=4, help="(f): settled loops probed (default 4)")
+    parser.add_argument("--delta", type=float, default=0.05, help="(f): probe amplitude, rad rms (default 0.05)")
     parser.add_argument("--checkpoint", type=Path, help="network (default: the model shipped for the compact preset)")
     parser.add_argument("--out", type=Path, default=RESULTS_DIR / "gcvit_loop_stall.json")
     args = parser.parse_args(argv)
@@ -542,7 +691,8 @@ def main(argv: list[str] | None = None) -> int:
     loops = []
     print(f"(e) generator loops: {args.loops} screens at r0 = {args.r0:g} m and the twin's screen ...", flush=True)
     screens, _ = generator.phases(torch.full((args.loops,), args.r0), rng)
-    both = generator_loops(
+    at_r0 = screens
+    both, settled_command = generator_loops(
         net, generator, torch.cat([screens, torch.as_tensor(turbulence)[None]]), closed_frames, args.gain, args.leak
     )
     same = {"r0_range_m": [args.r0, args.r0], "gain": args.gain, "leak": args.leak, "misregistration": False}
@@ -551,10 +701,29 @@ def main(argv: list[str] | None = None) -> int:
     print(f"(e) generator loops: {args.loops} over the pool's r0 range ...", flush=True)
     low, high = pool["r0_range_m"]
     screens, _ = generator.phases(low + (high - low) * torch.rand(args.loops, generator=rng), rng)
-    series = generator_loops(
+    series, _ = generator_loops(
         net, generator, screens, closed_frames, pool["gain"], pool["leak"], rng if pool["misregistration"] else None
     )
     loops.append(loops_summary(f"the pool's r0 {low * 100:g}–{high * 100:g} cm", series, args.settled, **pool))
+    k = min(args.gain_screens, args.loops)
+    print(f"(f) modal gains at {k} settled loops and their fitting residuals ...", flush=True)
+    gains = modal_gains(
+        estimators(net, generator),
+        generator,
+        torch.cat([at_r0[:k] - generator.modal_phase(settled_command[:k]), fitting_residual(generator, at_r0[:k])]),
+        args.delta,
+    )
+    modal = {
+        **gains_summary(
+            {
+                state: {n: g[rows] for n, g in gains.items()}
+                for state, rows in (("settled", slice(0, k)), ("fitting", slice(k, None)))
+            },
+            nm_per_rad(generator.spec.wavelength_m),
+        ),
+        "screens": k,
+        "delta_rad": args.delta,
+    }
     settings = {
         **{k: v for k, v in vars(args).items() if k != "out"},
         "checkpoint": str(checkpoint),
@@ -564,12 +733,15 @@ def main(argv: list[str] | None = None) -> int:
         "twin": twin_results,
         "generator_frame": frame,
         "generator_loops": loops,
+        "modal_gain": modal,
         "wall_s": time.perf_counter() - started,
     }
     print_tables(results, args.settled)
     write_json(args.out, "gcvit_loop_stall", results, settings, machine=machine)
     plot(twin_results, loops, args.out.with_suffix(".png"))
-    print(f"{results['wall_s']:.0f} s; written: {args.out} and {args.out.with_suffix('.png').name}")
+    gain_png = args.out.with_name(args.out.stem + "_gain.png")
+    plot_gains(modal, gain_png)
+    print(f"{results['wall_s']:.0f} s; written: {args.out}, {args.out.with_suffix('.png').name}, {gain_png.name}")
     return 0
 
 

@@ -436,6 +436,33 @@ def gcvit_loop_stall(results: Results) -> str:
         f"{sig(frame['estimate_difference_nm_per_mode'])} nm/mode apart on a residual of "
         f"{sig(frame['truth_nm_per_mode'])} nm/mode. " + source(results, "gcvit_loop_stall")
     )
+    modal = r["modal_gain"]
+    states = (("settled", "settled"), ("fitting", "at the fitting residual"))
+
+    def gain(value: float) -> str:
+        return fixed(value if abs(value) >= 5e-3 else 0.0, 2)  # 0.00, not −0.00
+
+    modal_rows = [
+        [
+            f"{band} (j {lo}–{hi})",
+            *(gain(modal["by_band"][state][name][band]) for name in ("gcvit", "linear") for state, _ in states),
+            *(sig(modal["estimate_nm"]["fitting"][name][band]) for name in ("gcvit", "linear")),
+        ]
+        for band, (lo, hi) in modal["bands"].items()
+    ]
+    modal_headers = [
+        "radial order",
+        *(f"{name}, {label}" for name in ("gcvit", "linear 0 λ/D") for _, label in states),
+        *(f"{name}'s estimate of the fitting residual, nm/mode" for name in ("gcvit", "linear")),
+    ]
+    modal_note = (
+        f"Small-signal gain per mode, (e_j(φ + δ m_j) − e_j(φ − δ m_j)) / 2δ with δ = {modal['delta_rad']:g} rad, "
+        f"mean over the band's modes and {modal['screens']} of the generator's settled loops at r0 = 6 cm "
+        "(settled) and the same screens with their 209 modes removed (at the fitting residual, where the "
+        "true in-band residual is 0: what an estimator reads there is aliasing and crosstalk); linear: the "
+        "push-pull matrix of the same optics, calibrated at a flat wavefront. PNG: "
+        "`benchmarks/results/gcvit_loop_stall_gain.png`."
+    )
     return (
         markdown_table(per_mode, rows)
         + "\n\n"
@@ -444,6 +471,10 @@ def gcvit_loop_stall(results: Results) -> str:
             gain_rows,
         )
         + "\n\n"
+        + markdown_table(modal_headers, modal_rows)
+        + "\n\n"
+        + modal_note
+        + " "
         + note
     )
 

@@ -331,14 +331,9 @@ def main_command(results: Results) -> str:
     return _main_command_table(results, "main_command")
 
 
-@table("main_command_noise")
-def main_command_noise(results: Results) -> str:
-    return _main_command_table(results, "main_command_noise")
-
-
-@table("main_command_noisy_loops")
-def main_command_noisy_loops(results: Results) -> str:
-    return _main_command_table(results, "main_command_noisy_loops")
+@table("main_command_own_loops")
+def main_command_own_loops(results: Results) -> str:
+    return _main_command_table(results, "main_command_own_loops")
 
 
 def _main_command_table(results: Results, stem: str) -> str:

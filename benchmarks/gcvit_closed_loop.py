@@ -12,7 +12,8 @@ the truth reconstructor, mean SR and residual over the closed frames. ``rate``: 
 the compact loop with recording (D/r0 = 10, frozen), GCViT and linear non-modulated,
 alternating in pairs in one run. Other network checkpoints given with ``--network LABEL=FILE``
 (repeatable) join the frozen comparison and the sequences under their label: a CNN (the
-paper's "CNNs err at the pupil border") or another training of the GCViT. JSON:
+paper's "CNNs err at the pupil border") or another training of the GCViT. ``--leak L`` gives
+every frozen and sequence run the same integrator leak (default 0, the paper's loop). JSON:
 benchmarks/results/gcvit_closed_loop.json; PNG beside it.
 """
 
@@ -34,13 +35,13 @@ from _common import RESULTS_DIR, format_table, machine_description, write_json
 D_M = 1.5
 
 
-def _config(folder: Path, modulation: float) -> Path:
+def _config(folder: Path, modulation: float, leak: float) -> Path:
     from benchctl.config import write_sim_variant
 
-    path = folder / f"sim-mod{modulation:g}.yaml"
-    # Every estimator without a leak (the sim bench's 0.01 is for its GCViT): the comparison is
-    # of the estimators, not of the leak.
-    return write_sim_variant(path, {"simulation.modulation_lambda_over_d": modulation, "loop.leak": 0.0})
+    path = folder / f"sim-mod{modulation:g}-leak{leak:g}.yaml"
+    # Every estimator with the same leak, by default none (the paper's; the sim bench's 0.01 is
+    # for its GCViT): the comparison is of the estimators, not of the leak.
+    return write_sim_variant(path, {"simulation.modulation_lambda_over_d": modulation, "loop.leak": leak})
 
 
 def run_case(
@@ -56,12 +57,13 @@ def run_case(
     checkpoint=None,
     record=False,
     seed=1,
+    leak=0.0,
 ) -> dict:
     from benchctl.closed_loop_session import LoopRequest, run_session
 
     request = LoopRequest(
         r0_550_m=D_M / d_over_r0,
-        config=_config(folder, modulation),
+        config=_config(folder, modulation, leak),
         reconstructor=reconstructor,
         checkpoint=checkpoint,
         frames=frames,
@@ -85,6 +87,7 @@ def run_case(
         "modulation": modulation,
         "snr": snr,
         "wind": wind,
+        "leak": leak,
         "state": r.state,
         "frames_run": r.frames_run,
         "strehl_mean": float(np.mean(r.strehl[closed])) if r.frames_run > close_at else None,
@@ -99,12 +102,12 @@ def run_case(
     }
 
 
-def frozen(folder: Path, frames: int, networks: dict[str, Path]) -> list[dict]:
+def frozen(folder: Path, frames: int, networks: dict[str, Path], leak: float = 0.0) -> list[dict]:
     cases = [("gcvit", "gcvit", None), ("linear", "linear", None), ("truth", "truth", None)]
     cases += [(label, "gcvit", path) for label, path in networks.items()]
     rows = []
     for label, name, checkpoint in cases:
-        row = run_case(folder, 75.0, name, frames, 20, wind=[0.0], checkpoint=checkpoint)
+        row = run_case(folder, 75.0, name, frames, 20, wind=[0.0], checkpoint=checkpoint, leak=leak)
         row["label"] = label
         rows.append(row)
         print(
@@ -113,7 +116,7 @@ def frozen(folder: Path, frames: int, networks: dict[str, Path]) -> list[dict]:
     return rows
 
 
-def sequences(folder: Path, frames: int, d_values, snrs, networks: dict[str, Path]) -> list[dict]:
+def sequences(folder: Path, frames: int, d_values, snrs, networks: dict[str, Path], leak: float = 0.0) -> list[dict]:
     estimators = [("gcvit", "gcvit", 0.0, None)]
     estimators += [(label, "gcvit", 0.0, path) for label, path in networks.items()]
     estimators += [(f"linear {m:g} λ/D", "linear", m, None) for m in (0.0, 3.0, 5.0, 12.0)]
@@ -122,7 +125,7 @@ def sequences(folder: Path, frames: int, d_values, snrs, networks: dict[str, Pat
     for d in d_values:
         for snr in snrs:
             for label, name, m, checkpoint in estimators:
-                row = run_case(folder, d, name, frames, 100, modulation=m, snr=snr, checkpoint=checkpoint)
+                row = run_case(folder, d, name, frames, 100, modulation=m, snr=snr, checkpoint=checkpoint, leak=leak)
                 row["label"] = label
                 rows.append(row)
                 print(f"  D/r0 {d:g} SNR {snr:g} {row['label']}: SR {row['strehl_mean']}", flush=True)
@@ -161,7 +164,8 @@ def plot(rows: list[dict], path: Path) -> None:
         yscale="log",
         xlabel="frame",
         ylabel="residual (nm rms, full pupil)",
-        title="frozen turbulence, D/r0 = 75, no noise (compact, non-modulated PyWFS)",
+        title=f"frozen turbulence, D/r0 = 75, no noise, leak {frozen_rows[0].get('leak', 0.0):g} "
+        "(compact, non-modulated PyWFS)",
     )
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
@@ -179,6 +183,12 @@ def main(argv=None) -> int:
     parser.add_argument("--d-over-r0", type=float, nargs="+", default=[15.0, 25.0, 150.0])
     parser.add_argument("--snr", type=float, nargs="+", default=[9.04, 1.41, 0.57])
     parser.add_argument("--pairs", type=int, default=3)
+    parser.add_argument(
+        "--leak",
+        type=float,
+        default=0.0,
+        help="integrator leak of every frozen and sequence run (default 0: the paper's)",
+    )
     parser.add_argument(
         "--network",
         action="append",
@@ -201,8 +211,8 @@ def main(argv=None) -> int:
         folder = Path(tmp)
         for part in args.part:
             new = {
-                "frozen": lambda: frozen(folder, args.frames, networks),
-                "sequences": lambda: sequences(folder, args.frames, args.d_over_r0, args.snr, networks),
+                "frozen": lambda: frozen(folder, args.frames, networks, args.leak),
+                "sequences": lambda: sequences(folder, args.frames, args.d_over_r0, args.snr, networks, args.leak),
                 "rate": lambda: rate(folder, args.frames, args.pairs),
             }[part]()
             command = " ".join([Path(sys.argv[0]).name, *sys.argv[1:]])

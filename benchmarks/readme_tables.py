@@ -290,7 +290,7 @@ def gcvit_closed_loop(results: Results) -> str:
                 f"{r['d_over_r0']:g}",
                 "—" if r["snr"] is None else f"{r['snr']:g}",
                 r["label"],
-                r["state"],
+                r["state"] if r["state"] == "completed" else f"{r['state']} at frame {r['frames_run']}",
                 "—" if r["strehl_mean"] is None else strehl(r["strehl_mean"]),
                 "—" if r["residual_nm_mean"] is None else f"{r['residual_nm_mean']:.0f}",
                 "—" if r["residual_nm_last50"] is None else f"{r['residual_nm_last50']:.0f}",
@@ -300,8 +300,12 @@ def gcvit_closed_loop(results: Results) -> str:
     headers = ["case", "D/r0", "SNR", "estimator", "end", "SR closed", "residual nm", "last 50 frames nm", "fitting nm"]
     runs = results["gcvit_closed_loop"]["results"]
     commands = ", ".join(f"`{c}`" for c in dict.fromkeys(r["command"] for r in runs if r["part"] != "rate"))
+    loops = [r for r in runs if r["part"] != "rate"]
+    frames = max(r["frames_run"] for r in loops)
+    leaks = "/".join(f"{v:g}" for v in sorted({r.get("leak", 0.0) for r in loops}))
     note = (
-        "Gain 0.5, full-pupil residual (nm rms) over the closed frames; frozen: closed at frame 20, "
+        f"Gain 0.5, leak {leaks}, {frames} frames a run (fewer where the divergence safety opened the loop), "
+        "full-pupil residual (nm rms) over the closed frames; frozen: closed at frame 20, "
         f"sequences: the paper's wind, closed at frame 100. Source: `benchmarks/results/gcvit_closed_loop.json` "
         f"({commands})."
     )

@@ -52,6 +52,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from benchctl.optics.units import nm_per_rad
+from benchctl.optics.zernike import noll_to_nm
 
 if TYPE_CHECKING:
     import torch
@@ -359,36 +360,33 @@ def pool_settings(metadata: dict[str, Any]) -> dict[str, Any]:
 
 
 # -- (f) what each estimator reads of a small change, mode by mode ----------------------------------
-def radial_order(j: np.ndarray) -> np.ndarray:
-    """Radial order n of Noll indices ``j`` (array): n(n+1)/2 < j ≤ (n+1)(n+2)/2."""
-    return np.floor((np.sqrt(8 * np.asarray(j) - 7) - 1) / 2).astype(int)
-
-
-def modal_gains(estimators: dict[str, Any], generator: WFSDataGenerator, bases: torch.Tensor, delta_rad: float) -> dict:
+def modal_gains(
+    estimators: dict[str, Any], generator: WFSDataGenerator, bases: torch.Tensor, delta_rad: float
+) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
     """Diagonal small-signal gain (e_j(base + δ m_j) − e_j(base − δ m_j)) / 2δ of each estimator
     (name → callable: model frames (B, F, F) → estimates (B, n)) for each mode j, at each
     command-grid phase of ``bases`` (B, g, g) rad: (name → (B, n)). 1 reads the change in full,
-    0 not at all — a pyramid's optical gain, measured for the network as for the matrix. Also
-    (name + "@base" → (B, n) rad) each estimator's estimate of the base phase itself."""
+    0 not at all — a pyramid's optical gain, measured for the network as for the matrix. Returns
+    (gains, base estimates: name → (B, n) rad, each estimator's estimate of the base phase itself)."""
     import torch
 
     n = generator.n_modes
-    out: dict[str, np.ndarray] = {name: np.zeros((len(bases), n)) for name in estimators}
+    gains: dict[str, np.ndarray] = {name: np.zeros((len(bases), n)) for name in estimators}
     base_frames = generator.frames_of_phase(bases)
-    for name, estimate in estimators.items():
-        with torch.inference_mode():
-            out[f"{name}@base"] = estimate(base_frames).numpy().astype(np.float64)
+    with torch.inference_mode():
+        at_base = {name: estimate(base_frames).numpy().astype(np.float64) for name, estimate in estimators.items()}
     chunk = 64
+    # The probes do not depend on the base: one set of mode phases for every base.
+    pushes = [generator.modal_phase(torch.eye(n)[first : first + chunk] * delta_rad) for first in range(0, n, chunk)]
     for b, base in enumerate(bases):
-        for first in range(0, n, chunk):
-            push = generator.modal_phase(torch.eye(n)[first : first + chunk] * delta_rad)
+        for first, push in zip(range(0, n, chunk), pushes, strict=True):
             frames = generator.frames_of_phase(torch.cat([base + push, base - push]))
             k = np.arange(len(push))
-            for name, estimate in estimators.items():  # the gains; the base estimates are above
+            for name, estimate in estimators.items():
                 with torch.inference_mode():
                     e = estimate(frames).numpy()
-                out[name][b, first + k] = (e[k, first + k] - e[len(k) + k, first + k]) / (2 * delta_rad)
-    return out
+                gains[name][b, first + k] = (e[k, first + k] - e[len(k) + k, first + k]) / (2 * delta_rad)
+    return gains, at_base
 
 
 def estimators(net: torch.nn.Module, generator: WFSDataGenerator) -> dict[str, Any]:
@@ -415,15 +413,15 @@ def fitting_residual(generator: WFSDataGenerator, phase: torch.Tensor) -> torch.
 GAIN_BANDS = ((1, 1), (2, 3), (4, 5), (6, 7), (8, 10), (11, 13), (14, 19))  # radial orders
 
 
-def gains_summary(gains: dict[str, dict[str, np.ndarray]], nm_per_rad: float) -> dict[str, Any]:
+def gains_summary(
+    gains: dict[str, dict[str, np.ndarray]], bases: dict[str, dict[str, np.ndarray]], nm_per_rad: float
+) -> dict[str, Any]:
     """Mean over the probed states and the modes of each radial-order band (and per mode, over
-    the states), for each state name → estimator name → (B, n) gains; ``estimate_nm``: each
-    estimator's estimate of the state itself (its "@base" entry), nm rms per mode over the band
-    (at the fitting residual the truth is 0: what it reads there is aliasing and crosstalk)."""
-    bases = {s: {k[: -len("@base")]: v for k, v in per.items() if k.endswith("@base")} for s, per in gains.items()}
-    gains = {s: {k: v for k, v in per.items() if not k.endswith("@base")} for s, per in gains.items()}
+    the states), for each state name → estimator name → (B, n) gains; ``estimate_nm``: from
+    ``bases`` (the same layout, the estimates of the states themselves, rad), nm rms per mode over
+    the band (at the fitting residual the truth is 0: what it reads there is aliasing and crosstalk)."""
     n_modes = next(iter(next(iter(gains.values())).values())).shape[1]
-    order = radial_order(np.arange(2, n_modes + 2))
+    order = np.array([noll_to_nm(j)[0] for j in range(2, n_modes + 2)])
     bands = {f"n {lo}-{hi}" if lo != hi else f"n {lo}": (order >= lo) & (order <= hi) for lo, hi in GAIN_BANDS}
     return {
         "bands": {band: [int(np.flatnonzero(m)[0]) + 2, int(np.flatnonzero(m)[-1]) + 2] for band, m in bands.items()},
@@ -707,18 +705,16 @@ def main(argv: list[str] | None = None) -> int:
     loops.append(loops_summary(f"the pool's r0 {low * 100:g}–{high * 100:g} cm", series, args.settled, **pool))
     k = min(args.gain_screens, args.loops)
     print(f"(f) modal gains at {k} settled loops and their fitting residuals ...", flush=True)
-    gains = modal_gains(
+    gains, at_base = modal_gains(
         estimators(net, generator),
         generator,
         torch.cat([at_r0[:k] - generator.modal_phase(settled_command[:k]), fitting_residual(generator, at_r0[:k])]),
         args.delta,
     )
+    states = (("settled", slice(0, k)), ("fitting", slice(k, None)))
     modal = {
         **gains_summary(
-            {
-                state: {n: g[rows] for n, g in gains.items()}
-                for state, rows in (("settled", slice(0, k)), ("fitting", slice(k, None)))
-            },
+            *({state: {n: g[rows] for n, g in per.items()} for state, rows in states} for per in (gains, at_base)),
             nm_per_rad(generator.spec.wavelength_m),
         ),
         "screens": k,

@@ -198,6 +198,8 @@ def main(argv=None) -> int:
     )
     parser.add_argument("--out", type=Path, default=RESULTS_DIR / "gcvit_closed_loop.json")
     args = parser.parse_args(argv)
+    if not 0 <= args.leak < 1:
+        parser.error(f"--leak {args.leak:g}: give an integrator leak per frame in [0, 1)")
     networks = {}
     for item in args.network:
         label, sep, path = item.partition("=")

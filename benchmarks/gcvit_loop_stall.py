@@ -658,6 +658,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.close_at < 1:
         parser.error("--close-at must be at least 1: the open-loop frames are the reference")
+    if args.gain_screens < 1 or args.delta <= 0:
+        parser.error("--gain-screens must be at least 1 and --delta a positive amplitude (rad rms)")
     if args.frames - args.close_at <= args.settled:
         parser.error(f"--settled {args.settled} must be below the closed frames (--frames − --close-at)")
 

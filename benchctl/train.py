@@ -14,28 +14,30 @@ from pathlib import Path
 DEFAULT_ARCHITECTURE = {"compact": "gcvit-narrow", "paper": "gcvit-xxtiny"}
 
 
-def _pairs(kind):
+def _integer(text: str) -> int:
+    return int(float(text))  # 1e5 as well as 100000
+
+
+def _range(text: str) -> tuple[float, float]:
+    lo, colon, hi = text.partition(":")
+    if not colon:
+        raise ValueError(text)
+    return float(lo), float(hi)
+
+
+def _pairs(parse_value, form: str):
+    """An argparse type for ``STAGE=VALUE``: (stage, parse_value(VALUE)), one usage line on bad input."""
+
     def parse(text: str):
         key, sep, value = text.partition("=")
-        if not sep:
-            raise argparse.ArgumentTypeError(f"expected STAGE=VALUE, got {text!r}")
         try:
-            return key, kind(float(value)) if kind is int else kind(value)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{value!r} is not a number in {text!r}") from None
+            if not sep:
+                raise ValueError(text)
+            return key, parse_value(value)
+        except (ValueError, OverflowError):
+            raise argparse.ArgumentTypeError(f"expected {form}, got {text!r}") from None
 
     return parse
-
-
-def _snr_range(text: str) -> tuple[str, tuple[float, float]]:
-    key, sep, value = text.partition("=")
-    lo, colon, hi = value.partition(":")
-    try:
-        if not sep or not colon:
-            raise ValueError
-        return key, (float(lo), float(hi))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected STAGE=MIN:MAX (e.g. closed-loop=0.7:7), got {text!r}") from None
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -62,7 +64,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--samples", type=int, default=200_000, help="samples per stage (default 200000)")
     parser.add_argument(
         "--stage-samples",
-        type=_pairs(int),
+        type=_pairs(_integer, "STAGE=N (e.g. 1=400000)"),
         action="append",
         default=[],
         metavar="STAGE=N",
@@ -70,7 +72,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--lr",
-        type=_pairs(float),
+        type=_pairs(float, "STAGE=LR (e.g. 2=2e-4)"),
         action="append",
         default=[],
         metavar="STAGE=LR",
@@ -79,7 +81,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--stages", nargs="+", metavar="STAGE", help="run only these stages (names or 1-4)")
     parser.add_argument(
         "--snr",
-        type=_snr_range,
+        type=_pairs(_range, "STAGE=MIN:MAX (e.g. closed-loop=0.7:7)"),
         action="append",
         default=[],
         metavar="STAGE=MIN:MAX",

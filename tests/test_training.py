@@ -482,3 +482,31 @@ def test_a_state_saved_before_the_mode_weighting_existed_resumes(tmp_path):
     save_checkpoint(first.state_path, tensors, meta)
     again = Trainer(tmp_path, OpticsSpec(), _tiny_recipe(4, batch=4), "gcvit-narrow", 96, log=lambda *a: None)
     assert again.resume() and again.step == 2
+
+
+@pytest.mark.parametrize(
+    ("option", "text", "parsed"),
+    [
+        ("--stage-samples", "1=4e5", ("1", 400_000)),
+        ("--lr", "closed-loop=5e-5", ("closed-loop", 5e-5)),
+        ("--snr", "noise=0.7:7", ("noise", (0.7, 7.0))),
+        ("--stage-samples", "1=inf", None),
+        ("--stage-samples", "1=nan", None),
+        ("--lr", "2", None),
+        ("--snr", "noise=0.7", None),
+        ("--snr", "noise=1:2:3", None),
+    ],
+)
+def test_stage_value_options_parse_or_give_one_usage_line(option, text, parsed, capsys):
+    from benchctl import cli
+
+    argv = ["train", option, text]
+    parser, _ = cli.build_parser(argv)
+    if parsed is None:
+        with pytest.raises(SystemExit) as exc:
+            parser.parse_args(argv)
+        message = capsys.readouterr().err
+        assert exc.value.code == 2 and message.count("\n") == 1 and text in message
+    else:
+        args = parser.parse_args(argv)
+        assert vars(args)[option[2:].replace("-", "_")] == [parsed]

@@ -335,9 +335,9 @@ def main_command(results: Results) -> str:
     return _main_command_table(results, "main_command")
 
 
-@table("main_command_own_loops")
-def main_command_own_loops(results: Results) -> str:
-    return _main_command_table(results, "main_command_own_loops")
+@table("main_command_previous")
+def main_command_previous(results: Results) -> str:
+    return _main_command_table(results, "main_command_previous")
 
 
 def _main_command_table(results: Results, stem: str) -> str:

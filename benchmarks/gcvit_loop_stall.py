@@ -713,12 +713,14 @@ def main(argv: list[str] | None = None) -> int:
         torch.cat([at_r0[:k] - generator.modal_phase(settled_command[:k]), fitting_residual(generator, at_r0[:k])]),
         args.delta,
     )
-    states = (("settled", slice(0, k)), ("fitting", slice(k, None)))
+
+    def by_state(per_estimator: dict[str, np.ndarray]) -> dict[str, dict[str, np.ndarray]]:
+        # the first k probed screens are the settled loops, the last k their fitting residuals
+        rows = {"settled": slice(0, k), "fitting": slice(k, None)}
+        return {state: {name: v[r] for name, v in per_estimator.items()} for state, r in rows.items()}
+
     modal = {
-        **gains_summary(
-            *({state: {n: g[rows] for n, g in per.items()} for state, rows in states} for per in (gains, at_base)),
-            nm_per_rad(generator.spec.wavelength_m),
-        ),
+        **gains_summary(by_state(gains), by_state(at_base), nm_per_rad(generator.spec.wavelength_m)),
         "screens": k,
         "delta_rad": args.delta,
     }

@@ -86,6 +86,11 @@ def lam(modulation: float) -> str:
     return "0 (non-modulated)" if modulation == 0 else f"{modulation:g} λ/D"
 
 
+def end_state(state: str, frames_run: int) -> str:
+    """How a loop run ended: "completed", or its state and the frame the safety stopped it at."""
+    return state if state == "completed" else f"{state} at frame {frames_run}"
+
+
 def markdown_table(headers: Iterable[str], rows: Iterable[Iterable[str]]) -> str:
     headers = list(headers)
     lines = ["| " + " | ".join(headers) + " |", "|" + "---|" * len(headers)]
@@ -290,7 +295,7 @@ def gcvit_closed_loop(results: Results) -> str:
                 f"{r['d_over_r0']:g}",
                 "—" if r["snr"] is None else f"{r['snr']:g}",
                 r["label"],
-                r["state"] if r["state"] == "completed" else f"{r['state']} at frame {r['frames_run']}",
+                end_state(r["state"], r["frames_run"]),
                 "—" if r["strehl_mean"] is None else strehl(r["strehl_mean"]),
                 "—" if r["residual_nm_mean"] is None else f"{r['residual_nm_mean']:.0f}",
                 "—" if r["residual_nm_last50"] is None else f"{r['residual_nm_last50']:.0f}",
@@ -299,8 +304,8 @@ def gcvit_closed_loop(results: Results) -> str:
         )
     headers = ["case", "D/r0", "SNR", "estimator", "end", "SR closed", "residual nm", "last 50 frames nm", "fitting nm"]
     runs = results["gcvit_closed_loop"]["results"]
-    commands = ", ".join(f"`{c}`" for c in dict.fromkeys(r["command"] for r in runs if r["part"] != "rate"))
     loops = [r for r in runs if r["part"] != "rate"]
+    commands = ", ".join(f"`{c}`" for c in dict.fromkeys(r["command"] for r in loops))
     frames = max(r["frames_run"] for r in loops)
     leaks = "/".join(f"{v:g}" for v in sorted({r.get("leak", 0.0) for r in loops}))
     note = (
@@ -355,7 +360,7 @@ def _main_command_table(results: Results, stem: str) -> str:
             wind += f", SNR {x['snr']:g}"
         config = x.get("config", "sim")
         leak = ("0.01" if config == "sim" else "0") if x["leak"] is None else f"{x['leak']:g}"
-        end = x["state"] if x["state"] == "completed" else f"{x['state']} at frame {x['frames_run']}"
+        end = end_state(x["state"], x["frames_run"])
 
         rows.append(
             [

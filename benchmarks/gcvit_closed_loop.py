@@ -164,8 +164,8 @@ def plot(rows: list[dict], path: Path) -> None:
         yscale="log",
         xlabel="frame",
         ylabel="residual (nm rms, full pupil)",
-        title=f"frozen turbulence, D/r0 = 75, no noise, leak {frozen_rows[0].get('leak', 0.0):g} "
-        "(compact, non-modulated PyWFS)",
+        title=f"frozen turbulence, D/r0 = 75, no noise, leak {frozen_rows[0].get('leak', 0.0):g}\n"
+        "compact preset, non-modulated PyWFS",
     )
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)

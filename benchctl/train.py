@@ -15,7 +15,11 @@ DEFAULT_ARCHITECTURE = {"compact": "gcvit-narrow", "paper": "gcvit-xxtiny"}
 
 
 def _integer(text: str) -> int:
-    return int(float(text))  # 1e5 as well as 100000
+    """A whole number, written 100000 or 1e5; 1.7 is refused rather than cut to 1."""
+    value = float(text)
+    if not value.is_integer():
+        raise ValueError(text)
+    return int(value)
 
 
 def _range(text: str) -> tuple[float, float]:

@@ -492,6 +492,7 @@ def test_a_state_saved_before_the_mode_weighting_existed_resumes(tmp_path):
         ("--snr", "noise=0.7:7", ("noise", (0.7, 7.0))),
         ("--stage-samples", "1=inf", None),
         ("--stage-samples", "1=nan", None),
+        ("--stage-samples", "1=1.7", None),
         ("--lr", "2", None),
         ("--snr", "noise=0.7", None),
         ("--snr", "noise=1:2:3", None),

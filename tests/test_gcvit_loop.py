@@ -97,8 +97,10 @@ def test_gcvit_corrects_frozen_turbulence_and_replay_reestimates(calibrated):
     assert reestimation["difference_nm_mean"] < 0.01
     assert reestimation["truth_error_nm_mean"] == pytest.approx(reestimation["recorded_truth_error_nm_mean"], rel=1e-4)
     # Open-loop frames of the linear run read again by the network: against the true residual
-    # its estimates are far closer than the non-modulated linear ones (held-out, noiseless: 23
-    # against 53 nm per mode, README Table 1).
+    # its estimates are far closer than the non-modulated linear ones. Held out (README Table 1,
+    # D/r0 15-30, noiseless) the network's per-mode error is 15 ± 8 nm against the linear
+    # reconstructor's 50 ± 21; these 8 frames are one frozen screen, so the bound allows the
+    # network two standard deviations high: 31 / 50 ≈ 0.6.
     opened = _benchctl(
         "close-loop", "--r0", "6cm", "--wind", "0", "--frames", "8", "--close-at", "7", "--reconstructor", "linear",
         "--out", "open.mcap", "--no-plots", "--json", cwd=calibrated,
@@ -108,4 +110,4 @@ def test_gcvit_corrects_frozen_turbulence_and_replay_reestimates(calibrated):
     assert replay.returncode == 0, replay.stderr
     on_linear = json.loads(replay.stdout)["reestimation"]
     assert on_linear["truth_frames"] == 8
-    assert on_linear["truth_error_nm_mean"] < 0.5 * on_linear["recorded_truth_error_nm_mean"]
+    assert on_linear["truth_error_nm_mean"] < 0.6 * on_linear["recorded_truth_error_nm_mean"]

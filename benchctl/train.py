@@ -29,6 +29,17 @@ def _range(text: str) -> tuple[float, float]:
     return float(lo), float(hi)
 
 
+def _length_range(text: str) -> tuple[float, float]:
+    """``5cm:7.5cm`` → (0.05, 0.075) m; each end as ``--r0`` of close-loop reads it."""
+    from benchctl.optics.units import argparse_type, parse_length_m
+
+    lo, colon, hi = text.partition(":")
+    if not colon:
+        raise ValueError(text)
+    length = argparse_type(parse_length_m, positive=True, bare_max=1.0)
+    return length(lo), length(hi)
+
+
 def _pairs(parse_value, form: str):
     """An argparse type for ``STAGE=VALUE``: (stage, parse_value(VALUE)), one usage line on bad input."""
 
@@ -40,6 +51,8 @@ def _pairs(parse_value, form: str):
             return key, parse_value(value)
         except (ValueError, OverflowError):
             raise argparse.ArgumentTypeError(f"expected {form}, got {text!r}") from None
+        except argparse.ArgumentTypeError as exc:  # a unit parser's own reason
+            raise argparse.ArgumentTypeError(f"expected {form}, got {text!r}: {exc}") from None
 
     return parse
 
@@ -91,6 +104,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="STAGE=MIN:MAX",
         help="draw one stage's frames with photon noise at an SNR uniform in MIN..MAX (the paper's definition; "
         "default: the noise stage 0.7:7, the others noiseless), e.g. closed-loop=0.7:7",
+    )
+    parser.add_argument(
+        "--r0",
+        type=_pairs(_length_range, "STAGE=MIN:MAX (e.g. closed-loop=5cm:7.5cm)"),
+        action="append",
+        default=[],
+        metavar="STAGE=MIN:MAX",
+        help="draw one stage's r0 (at 550 nm) uniform in MIN..MAX (default: the paper's, 1-6 cm for "
+        "open-loop-strong, 1-20 cm for the others), e.g. closed-loop=5cm:7.5cm",
     )
     parser.add_argument(
         "--residual-scale-min",
@@ -163,6 +185,7 @@ def recipe_from_args(args: argparse.Namespace):
         loop_pool=args.loop_pool,
         loop_lifetime=args.loop_lifetime,
         snr=dict(args.snr),
+        r0=dict(args.r0),
         mode_weight_power=args.mode_weighting,
     )
 

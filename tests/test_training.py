@@ -358,6 +358,36 @@ def test_a_closed_loop_stage_can_train_on_noisy_frames(tmp_path):
     assert np.mean(measured) == pytest.approx(2.0, rel=0.05)
 
 
+def test_r0_narrows_one_stage_and_the_loops_of_its_pool(tmp_path):
+    # --r0 closed-loop=MIN:MAX moves that stage's r0 draws, its own loops' screens included, and
+    # nothing else. The pool's in-band labels follow Kolmogorov: modal rms ∝ (D/r0)^(5/6), so
+    # loops drawn at r0 ≈ 1 cm carry (19.5 / 1.05)^(5/6) ≈ 11.4 times the rms of loops at ≈ 20 cm.
+    from dataclasses import replace
+
+    from benchctl.training.recipe import paper_recipe, with_overrides
+
+    narrowed = with_overrides(paper_recipe(), r0={"closed-loop": (0.05, 0.075)}, snr={"closed-loop": (2.0, 2.0)})
+    assert [(s.name, s.ranges.r0_min_m, s.ranges.r0_max_m, s.ranges.snr_min) for s in narrowed.stages] == [
+        ("open-loop-strong", 0.01, 0.06, None),
+        ("open-loop-full", 0.01, 0.20, None),
+        ("closed-loop", 0.05, 0.075, 2.0),
+        ("noise", 0.01, 0.20, 0.7),
+    ]
+    for bad in ((0.075, 0.05), (0.0, 0.05)):
+        with pytest.raises(ValueError, match="--r0"):
+            with_overrides(paper_recipe(), r0={"closed-loop": bad})
+    recipe = _tiny_recipe(1, batch=4, closed_loop=True)
+    trainer = Trainer(tmp_path, OpticsSpec(), recipe, "gcvit-narrow", 96, log=lambda *a: None)
+    rms = {}
+    for name, (lo, hi) in (("strong", (0.010, 0.011)), ("weak", (0.19, 0.20))):
+        overridden = with_overrides(
+            replace(recipe, stages=(replace(recipe.stages[0], name="closed-loop"),)), r0={"closed-loop": (lo, hi)}
+        )
+        loops = trainer._fresh_loops(overridden.stages[0], 96, torch.Generator().manual_seed(3))
+        rms[name] = loops["labels"].pow(2).mean().sqrt().item()
+    assert rms["strong"] / rms["weak"] == pytest.approx((0.195 / 0.0105) ** (5 / 6), rel=0.3)
+
+
 def test_an_independent_error_is_another_screens_modes_not_the_networks_own(tmp_path):
     # The same draw twice (stage 0, step 0): with the network's own error, an untrained
     # network (estimating next to nothing) leaves about the phase's modes; with another
@@ -490,12 +520,18 @@ def test_a_state_saved_before_the_mode_weighting_existed_resumes(tmp_path):
         ("--stage-samples", "1=4e5", ("1", 400_000)),
         ("--lr", "closed-loop=5e-5", ("closed-loop", 5e-5)),
         ("--snr", "noise=0.7:7", ("noise", (0.7, 7.0))),
+        ("--r0", "closed-loop=5cm:75mm", ("closed-loop", (0.05, 0.075))),
+        ("--r0", "3=0.05:0.075", ("3", (0.05, 0.075))),
         ("--stage-samples", "1=inf", None),
         ("--stage-samples", "1=nan", None),
         ("--stage-samples", "1=1.7", None),
         ("--lr", "2", None),
         ("--snr", "noise=0.7", None),
         ("--snr", "noise=1:2:3", None),
+        ("--r0", "closed-loop=5:7", None),  # bare numbers above 1 are metres: a forgotten cm
+        ("--r0", "closed-loop=5cm", None),
+        ("--r0", "closed-loop=5furlongs:7cm", None),
+        ("--r0", "closed-loop=-1cm:7cm", None),
     ],
 )
 def test_stage_value_options_parse_or_give_one_usage_line(option, text, parsed, capsys):

@@ -123,23 +123,26 @@ def with_overrides(
     loop_lifetime: int | None = None,
     snr: dict[str, tuple[float, float]] | None = None,
     mode_weight_power: float | None = None,
+    r0: dict[str, tuple[float, float]] | None = None,
 ) -> Recipe:
     """``lr`` / ``samples``: stage name (or 1-based number) → value; ``snr``: stage → (min, max)
     of the SNR its frames are drawn at (any stage, the closed-loop ones' residual and pool frames
-    included); ``only``: keep these
-    stages; ``residual_scale_min`` / ``open_loop_fraction`` / ``independent_error_fraction`` /
-    ``loop_pool`` / ``loop_lifetime``: of every closed-loop stage; ``mode_weight_power``: of
-    every stage."""
+    included); ``r0``: stage → (min, max) of its r0 at 550 nm, m (its pool loops' included);
+    ``only``: keep these stages; ``residual_scale_min`` / ``open_loop_fraction`` /
+    ``independent_error_fraction`` / ``loop_pool`` / ``loop_lifetime``: of every closed-loop
+    stage; ``mode_weight_power``: of every stage."""
     stages = list(recipe.stages)
     for overrides, attr in ((lr or {}, "lr"), (samples or {}, "samples")):
         for key, value in overrides.items():
             i = _stage_index(stages, key)
             stages[i] = replace(stages[i], **{attr: value})
-    for key, (lo, hi) in (snr or {}).items():
-        if not 0 < lo <= hi:
-            raise ValueError(f"--snr {key}={lo:g}:{hi:g}: give 0 < MIN <= MAX")
-        i = _stage_index(stages, key)
-        stages[i] = replace(stages[i], ranges=replace(stages[i].ranges, snr_min=lo, snr_max=hi))
+    range_options = (("--snr", snr, "snr_min", "snr_max", ""), ("--r0", r0, "r0_min_m", "r0_max_m", " m"))
+    for option, given_ranges, low, high, unit in range_options:
+        for key, (lo, hi) in (given_ranges or {}).items():
+            if not 0 < lo <= hi:
+                raise ValueError(f"{option} {key}={lo:g}:{hi:g}{unit}: give 0 < MIN <= MAX")
+            i = _stage_index(stages, key)
+            stages[i] = replace(stages[i], ranges=replace(stages[i].ranges, **{low: lo, high: hi}))
     if residual_scale_min is not None and not 0 < residual_scale_min <= 1:
         raise ValueError(f"--residual-scale-min {residual_scale_min}: give a scale in (0, 1]")
     fractions = {"open_loop_fraction": open_loop_fraction, "independent_error_fraction": independent_error_fraction}

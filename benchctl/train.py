@@ -11,6 +11,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from benchctl.optics.units import argparse_type, parse_length_m
+
 DEFAULT_ARCHITECTURE = {"compact": "gcvit-narrow", "paper": "gcvit-xxtiny"}
 
 
@@ -22,22 +24,21 @@ def _integer(text: str) -> int:
     return int(value)
 
 
-def _range(text: str) -> tuple[float, float]:
-    lo, colon, hi = text.partition(":")
-    if not colon:
-        raise ValueError(text)
-    return float(lo), float(hi)
+def _range_of(parse_end):
+    """A parser of ``MIN:MAX``, each end read by ``parse_end``."""
+
+    def parse(text: str) -> tuple[float, float]:
+        lo, colon, hi = text.partition(":")
+        if not colon:
+            raise ValueError(text)
+        return parse_end(lo), parse_end(hi)
+
+    return parse
 
 
-def _length_range(text: str) -> tuple[float, float]:
-    """``5cm:7.5cm`` → (0.05, 0.075) m; each end as ``--r0`` of close-loop reads it."""
-    from benchctl.optics.units import argparse_type, parse_length_m
-
-    lo, colon, hi = text.partition(":")
-    if not colon:
-        raise ValueError(text)
-    length = argparse_type(parse_length_m, positive=True, bare_max=1.0)
-    return length(lo), length(hi)
+_range = _range_of(float)
+# Each end of an r0 range as close-loop's --r0 reads it: 5cm, 0.05; a bare 5 is a forgotten unit.
+_length_range = _range_of(argparse_type(parse_length_m, positive=True, bare_max=1.0))
 
 
 def _pairs(parse_value, form: str):

@@ -69,7 +69,8 @@ def genicam(request):
 
 
 def require_aravis() -> None:
-    """Skip, saying why, where Aravis' typelib or PyGObject is missing."""
+    """Skip, saying why, where Aravis' typelib or PyGObject is missing: the calling test, or
+    the whole module where it is called at import (test_aravis.py)."""
     import pytest
 
     try:
@@ -80,7 +81,8 @@ def require_aravis() -> None:
     except (ImportError, ValueError) as exc:
         pytest.skip(
             f"Aravis through PyGObject is not available ({exc}): apt install gir1.2-aravis-0.8 and "
-            "pip install PyGObject to run the Aravis tests against its fake camera"
+            "pip install PyGObject to run the Aravis tests against its fake camera",
+            allow_module_level=True,
         )
 
 

@@ -3,10 +3,14 @@
 ``--slow`` runs the tests marked ``@pytest.mark.slow`` (long physics statistics, end-to-end
 runs); without it they are reported as skipped, with the reason, so the default suite stays
 fast and a reader sees what was left out. The marker itself is declared in pyproject.toml.
+
+The suite runs on one pytest-xdist worker per core (``-n auto`` in pyproject.toml); each
+worker gets its share of the cores as its thread count.
 """
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
@@ -19,6 +23,18 @@ def pytest_addoption(parser: pytest.Parser) -> None:
         default=False,
         help="also run tests marked @pytest.mark.slow (long physics statistics)",
     )
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    # Every worker is a process of its own, and torch and BLAS start one thread per core in
+    # each: n workers would run n² threads on n cores, where OpenMP's threads waiting for one
+    # another turn a millisecond forward pass into seconds. The workers, and every process a
+    # test starts, inherit these; a value set by the caller wins.
+    workers = getattr(config.option, "numprocesses", None)
+    if workers and not os.environ.get("PYTEST_XDIST_WORKER"):
+        share = str(max(1, (os.cpu_count() or 1) // workers))
+        for variable in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+            os.environ.setdefault(variable, share)
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
@@ -39,9 +55,8 @@ def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
 
 @pytest.fixture(scope="session")
 def _sim_calibrations(tmp_path_factory) -> Path:
-    """benchctl-data/calibrations of the default sim bench, calibrated once per test session."""
-    import os
-
+    """benchctl-data/calibrations of the default sim bench, calibrated once per test session
+    (once per worker)."""
     from benchctl.calibrate import calibrate_bench
     from benchctl.config import load_config
 

@@ -3,7 +3,9 @@ and takes the median of repeats, a plain-text table, and JSON output with the ma
 the numbers (so a result file says where it came from).
 
 Benchmarks import this as ``from _common import ...`` (they run as scripts from any
-directory: each adds its own folder to ``sys.path``). Timings are never asserted in tests.
+directory: each adds its own folder to ``sys.path``); tests/conftest.py loads it by path for
+``THREAD_VARIABLES`` and ``usable_cores`` when it sets its workers' threads. Timings are never
+asserted in tests.
 """
 
 from __future__ import annotations
@@ -76,13 +78,17 @@ def _numpy_blas() -> str | None:
         return None
 
 
+def usable_cores() -> int:
+    """Cores this process may run on (its CPU affinity where the OS has one), not the machine's."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:
+        return os.cpu_count() or 1
+
+
 def machine_description(extra_packages: Sequence[str] = ()) -> dict[str, Any]:
     """CPU model, cores (logical and usable by this process), RAM, OS, Python and library
     versions, and the thread settings that decide how many cores numpy/torch use."""
-    try:
-        usable = len(os.sched_getaffinity(0))
-    except AttributeError:
-        usable = os.cpu_count()
     threads: dict[str, Any] = {name: os.environ.get(name) for name in THREAD_VARIABLES}
     packages = {name: _version(name) for name in ("numpy", "scipy", "torch", *extra_packages)}
     if packages.get("torch"):
@@ -98,7 +104,7 @@ def machine_description(extra_packages: Sequence[str] = ()) -> dict[str, Any]:
         "cpu_model": _cpu_model(),
         "load_average_1_5_15_min": load,  # other work on a shared machine skews timings
         "logical_cores": os.cpu_count(),
-        "usable_cores": usable,
+        "usable_cores": usable_cores(),
         "memory_gib": _memory_gib(),
         "os": platform.platform(),
         "python": platform.python_version(),

@@ -32,10 +32,22 @@ def pytest_configure(config: pytest.Config) -> None:
     # test starts, inherit these; a value set by the caller wins.
     workers = getattr(config.option, "numprocesses", None)
     if workers and not os.environ.get("PYTEST_XDIST_WORKER"):
-        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
-        share = str(max(1, cores // workers))
-        for variable in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        machine = _benchmark_helpers()
+        share = str(max(1, machine.usable_cores() // workers))
+        for variable in machine.THREAD_VARIABLES:
             os.environ.setdefault(variable, share)
+
+
+def _benchmark_helpers():
+    """benchmarks/_common.py (stdlib only): the thread variables and core count the benchmarks
+    record with every timing, so that the suite sets the same ones."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("_common", Path(__file__).parents[1] / "benchmarks" / "_common.py")
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:

@@ -184,10 +184,10 @@ def test_a_calibration_of_a_misregistered_bench_is_refused(fine_slm_calibration)
         drift, problems = check_registration(cal, current_registration(moved, plan()))
     assert drift["shift_px"] > 1.0
     assert any("moved" in p and "tolerance 0.5 px" in p for p in problems)
-    # The registration finds the injected 0.5 deg to its own accuracy (test above: 0.1 deg); the
-    # message gives what it found, rounded, and the tolerance. (The exact text "+0.50" held
-    # with two BLAS threads and read "+0.51" with one: the fit's last digits follow the thread count.)
-    assert drift["rotation_deg"] == pytest.approx(0.5, abs=0.1)
+    # The drift is the injected 0.5 deg to 0.01 deg (found: 0.503 with two BLAS threads, 0.506
+    # with one), and the message gives what was found, rounded, and the tolerance. (The text
+    # "+0.50" itself held with two threads and read "+0.51" with one.)
+    assert drift["rotation_deg"] == pytest.approx(0.5, abs=0.01)
     assert f"pupil rotation changed {drift['rotation_deg']:+.2f} deg (tolerance 0.2 deg)" in problems
     # Small drift inside the tolerance is accepted and reported.
     nudged = sim_bench({"misregistration": {"shift_px": (0.2, 0.0)}}, slm={"bit_depth": 12})

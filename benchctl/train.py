@@ -11,7 +11,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from benchctl.optics.units import argparse_type, parse_length_m
+from benchctl.optics.units import argparse_type, parse_frequency_hz, parse_length_m, parse_list, parse_speed_m_s
 
 DEFAULT_ARCHITECTURE = {"compact": "gcvit-narrow", "paper": "gcvit-xxtiny"}
 
@@ -147,6 +147,26 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="with --loop-pool: a loop lives 1..FRAMES of its frames, then a fresh screen (default 40)",
     )
     parser.add_argument(
+        "--loop-leak",
+        type=float,
+        metavar="LEAK",
+        help="with --loop-pool: the pool loops' integrator leak per frame, as the loop's loop.leak "
+        "(default 0); a leaky loop settles later and elsewhere, so give it a --loop-lifetime to get there",
+    )
+    parser.add_argument(
+        "--loop-wind",
+        type=argparse_type(lambda text: parse_list(text, parse_speed_m_s)),
+        metavar="SPEEDS",
+        help="with --loop-pool: the pool loops' turbulence moves, one or two frozen-flow layers at these "
+        "speeds (e.g. 5,10m/s, the sim bench's), each toward a random direction (default 0: frozen)",
+    )
+    parser.add_argument(
+        "--loop-rate",
+        type=argparse_type(parse_frequency_hz, positive=True),
+        metavar="RATE",
+        help="with --loop-wind: the pool loops' frame rate (default 250Hz, the sim bench's)",
+    )
+    parser.add_argument(
         "--mode-weighting",
         type=float,
         metavar="P",
@@ -185,6 +205,9 @@ def recipe_from_args(args: argparse.Namespace):
         independent_error_fraction=args.independent_error_fraction,
         loop_pool=args.loop_pool,
         loop_lifetime=args.loop_lifetime,
+        loop_leak=args.loop_leak,
+        loop_wind_m_s=args.loop_wind,
+        loop_rate_hz=args.loop_rate,
         snr=dict(args.snr),
         r0=dict(args.r0),
         mode_weight_power=args.mode_weighting,

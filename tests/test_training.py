@@ -50,6 +50,47 @@ def test_real_and_imaginary_screens_are_independent():
     assert abs(corr) < 0.05
 
 
+def test_a_moved_screen_is_the_same_pattern_shifted():
+    # Toward increasing column by 3 px and decreasing row by 2: new(y, x) = old(y + 2, x - 3),
+    # subharmonics included; two half-pixel moves make one whole pixel (sub-pixel exact).
+    screens = ScreenBatch(64, 0.02, 25.0)
+    spectrum, coeffs = screens.spectra(3, torch.Generator().manual_seed(5))
+    still = screens.moved(spectrum, coeffs)
+    moved = screens.moved(spectrum, coeffs, torch.tensor([[3.0, -2.0]] * 3))
+    torch.testing.assert_close(moved[:, :-2, 3:], still[:, 2:, :-3], atol=1e-4, rtol=0)
+    half = screens.moved(spectrum, coeffs, torch.tensor([[0.5, 0.0]] * 3))
+    half_again = screens.moved(torch.fft.fft2(torch.fft.ifft2(spectrum)), coeffs, torch.tensor([[1.0, 0.0]] * 3))
+    assert not torch.allclose(half, still, atol=1e-2)
+    torch.testing.assert_close(half_again[:, :, 1:], still[:, :, :-1], atol=1e-4, rtol=0)
+
+
+def test_moving_turbulence_travels_at_the_wind_speed(generator):
+    # Two layers at 5 and 10 m/s, 250 Hz, 1.5 m over 128 px: 1.71 and 3.41 px a frame, each
+    # toward its own random direction. One layer moved 3 px along x a frame: frame 2 is frame 0
+    # moved 6 px toward increasing column (each frame's piston removed: equal up to a constant).
+    n = 64
+    gen = torch.Generator().manual_seed(6)
+    flow = generator.flow(torch.full((n,), 0.06), (5.0, 10.0), 250.0, gen)
+    travel = flow["step_px"].norm(dim=-1)
+    torch.testing.assert_close(travel, torch.tensor([[5.0, 10.0]] * n) / (250 * 1.5 / 128))
+    angles = torch.atan2(flow["step_px"][..., 1], flow["step_px"][..., 0])
+    assert float(angles.std()) > 1.0  # spread over the circle, not one direction
+    one = generator.flow(torch.full((n,), 0.06), (5.0,), 250.0, gen)
+    one["step_px"] = torch.tensor([[[3.0, 0.0]]] * n)
+    first, labels = generator.flow_phases(one, torch.zeros(n, dtype=torch.int64))
+    third, _ = generator.flow_phases(one, torch.full((n,), 2))
+    offset = third[:, :, 6:] - first[:, :, :-6]
+    torch.testing.assert_close(
+        offset - offset.mean(dim=(1, 2), keepdim=True), torch.zeros_like(offset), atol=2e-3, rtol=0
+    )
+    # Each frame is turbulence of the stage's r0: the phase variance of a frozen draw's, and
+    # its labels are its projection.
+    two, _ = generator.flow_phases(flow, torch.full((n,), 7))
+    frozen, _ = generator.phases(torch.full((n,), 0.06), gen)
+    assert float(two.var()) == pytest.approx(float(frozen.var()), rel=0.2)
+    torch.testing.assert_close(labels, generator.project(first))
+
+
 def test_labels_are_the_projection_and_modal_phase_inverts_it(generator):
     coeffs = torch.zeros(2, generator.n_modes)
     coeffs[0, 0], coeffs[1, 5] = 1.0, -0.5  # tip, and Noll j = 7 (coma)
@@ -134,17 +175,19 @@ def test_a_tiny_model_learns(tmp_path):
     assert np.mean(losses[-5:]) < 0.6 * np.mean(losses[:5])
 
 
-@pytest.mark.parametrize("loop_pool", [0, 6])
-def test_resume_continues_exactly(tmp_path, loop_pool):
+@pytest.mark.parametrize("loop_pool, wind", [(0, ()), (6, ()), (6, (5.0, 10.0))])
+def test_resume_continues_exactly(tmp_path, loop_pool, wind):
     # A closed-loop stage: its batches also depend on the network itself, so a resumed run
     # matches only if weights, moments, step and data stream are all restored — with the
-    # network's own loops (loop_pool) their state too (6 loops, 4 a batch: they wrap around).
+    # network's own loops (loop_pool) their state too (6 loops, 4 a batch: they wrap around),
+    # their moving turbulence's included.
     from dataclasses import replace
 
     def trainer(folder):
         torch.manual_seed(0)
         recipe = _tiny_recipe(6, batch=4, closed_loop=True)
-        recipe = replace(recipe, stages=(replace(recipe.stages[0], loop_pool=loop_pool, loop_lifetime=3),))
+        stage = replace(recipe.stages[0], loop_pool=loop_pool, loop_lifetime=3, loop_wind_m_s=wind)
+        recipe = replace(recipe, stages=(stage,))
         return Trainer(folder, OpticsSpec(), recipe, "gcvit-narrow", 96, log=lambda *a: None, half_export=False)
 
     straight = trainer(tmp_path / "a")
@@ -187,6 +230,81 @@ def test_the_networks_own_loops_integrate_its_estimates(tmp_path):
     torch.testing.assert_close(second[alive], labels[alive] - 0.5 * estimate[alive])
     torch.testing.assert_close(second[~alive], pool["labels"][~alive])
     assert not torch.allclose(pool["labels"][~alive], labels[~alive])
+
+
+def test_a_leaky_pool_loop_follows_the_loop_controller(tmp_path):
+    # With --loop-leak the pool's loops run the loop executor's integrator law, leak included:
+    # frame by frame their command is minus benchctl.loop.controller.Integrator's command fed
+    # the same estimates (the controller subtracts, the pool adds the estimated phase).
+    from dataclasses import replace
+
+    from benchctl.gcvit_reconstructor import packaged_model
+    from benchctl.loop.controller import Integrator
+
+    torch.manual_seed(0)
+    recipe = _tiny_recipe(3, batch=4, closed_loop=True)
+    stage = replace(recipe.stages[0], loop_pool=4, loop_lifetime=100, loop_gain=0.5, loop_leak=0.2)
+    trainer = Trainer(tmp_path, OpticsSpec(), replace(recipe, stages=(stage,)), "gcvit-narrow", 96)
+    trainer.initialise_from(packaged_model("compact", 0.0))
+    n = trainer.generator.n_modes
+    leaky = [Integrator(n, gain=0.5, leak=0.2) for _ in range(4)]
+    leak_free = [Integrator(n, gain=0.5) for _ in range(4)]
+    for step in range(3):
+        inputs, _ = trainer._loop_pool_batch(stage, 0, step, 4)
+        trainer._pool["life"][:] = 100  # no loop renewed during the check
+        with torch.no_grad():
+            estimate = trainer.model.eval()(inputs).float().numpy()
+        expected = np.stack([-c.update(e) for c, e in zip(leaky, estimate, strict=True)])
+        np.testing.assert_allclose(trainer._pool["command"].numpy(), expected, rtol=1e-4, atol=1e-6)
+        without = np.stack([-c.update(e) for c, e in zip(leak_free, estimate, strict=True)])
+    # By the third frame the leak has taken a visible share of the command.
+    gap = np.linalg.norm(trainer._pool["command"].numpy() - without, axis=1) / np.linalg.norm(without, axis=1)
+    assert np.all(gap > 0.05)
+
+
+def test_a_pool_loop_with_wind_shows_its_turbulence_one_frame_on(tmp_path):
+    # With --loop-wind a pool loop's next frame is its flow one frame on, less its command:
+    # the labels are that phase's modes minus the command, not the first frame's.
+    from dataclasses import replace
+
+    from benchctl.gcvit_reconstructor import packaged_model
+
+    torch.manual_seed(0)
+    recipe = _tiny_recipe(2, batch=4, closed_loop=True)
+    stage = replace(recipe.stages[0], loop_pool=4, loop_lifetime=100, loop_wind_m_s=(5.0, 10.0))
+    trainer = Trainer(tmp_path, OpticsSpec(), replace(recipe, stages=(stage,)), "gcvit-narrow", 96)
+    trainer.initialise_from(packaged_model("compact", 0.0))
+    _, first = trainer._loop_pool_batch(stage, 0, 0, 4)
+    trainer._pool["life"][:] = 100
+    pool = trainer._pool
+    assert "phase" not in pool and pool["spectrum"].shape[0] == 4
+    command = pool["command"].clone()
+    _, second = trainer._loop_pool_batch(stage, 0, 1, 4)
+    flow = {k: pool[k] for k in ("spectrum", "subharmonics", "scale", "step_px")}
+    _, moved_on = trainer.generator.flow_phases(flow, torch.ones(4, dtype=torch.int64))
+    torch.testing.assert_close(second, moved_on - command)
+    # The turbulence moved on (one 4 ms frame: ≈ 9 % of the modal norm here, mostly high orders).
+    assert float((moved_on - first).norm()) > 0.03 * float(first.norm())
+
+
+def test_the_loop_leak_option_is_checked():
+    from benchctl.training.model_card import _stage_line
+    from benchctl.training.recipe import paper_recipe, with_overrides
+
+    windy = with_overrides(paper_recipe(), loop_pool=8, loop_wind_m_s=[5.0, 10.0])
+    assert windy.stages[2].loop_wind_m_s == (5.0, 10.0) and windy.stages[0].loop_wind_m_s == ()
+    assert "8 loops run by the network itself (gain 0.5, wind 5,10 m/s at 250 Hz" in _stage_line(
+        windy.stages[2].to_dict()
+    )
+    assert with_overrides(paper_recipe(), loop_wind_m_s=[0.0]).stages[2].loop_wind_m_s == ()
+    with pytest.raises(ValueError, match="give one or two layer speeds"):
+        with_overrides(paper_recipe(), loop_wind_m_s=[5.0, 10.0, 20.0])
+    leaky = with_overrides(paper_recipe(), loop_pool=8, loop_leak=0.01)
+    assert [s.loop_leak for s in leaky.stages] == [0.0, 0.0, 0.01, 0.0]  # closed-loop stages only
+    assert "(gain 0.5, leak 0.01, each renewed" in _stage_line(leaky.stages[2].to_dict())
+    assert "leak" not in _stage_line(with_overrides(paper_recipe(), loop_pool=8).stages[2].to_dict())
+    with pytest.raises(ValueError, match="--loop-leak 1: give a leak per frame in"):
+        with_overrides(paper_recipe(), loop_leak=1.0)
 
 
 def test_an_open_loop_share_of_a_pool_batch_is_fresh_open_loop_frames(tmp_path):

@@ -37,7 +37,7 @@ class ScreenBatch:
         amplitude[0, 0] = 0.0
         self._amplitude = torch.as_tensor(amplitude * n * n, dtype=torch.float32, device=self.device)
         x = np.arange(crop_px) * pixel_m
-        waves, weights = [], []
+        waves, weights, wave_frequencies = [], [], []
         for p in range(1, subharmonics + 1):
             s = df / 3**p
             for a in (-1, 0, 1):
@@ -45,23 +45,56 @@ class ScreenBatch:
                     if a or b:
                         waves.append(np.exp(2j * np.pi * (a * s * x[None, :] + b * s * x[:, None])).ravel())
                         weights.append(np.sqrt(von_karman_psd(np.hypot(a * s, b * s), 1.0, L0_m)) * s)
+                        wave_frequencies.append((a * s, b * s))
         self._waves = torch.as_tensor(np.stack(waves), dtype=torch.complex64, device=self.device)
         self._wave_amplitude = torch.as_tensor(np.array(weights), dtype=torch.float32, device=self.device)
+        # Frequencies in cycles per pixel, (x: along a row, y: down a column), to move the screens.
+        self._wave_frequency_px = torch.as_tensor(
+            np.array(wave_frequencies) * pixel_m, dtype=torch.float32, device=self.device
+        )
+        f_px = torch.fft.fftfreq(n, device=self.device)
+        self._fft_frequency_px = (f_px[None, :], f_px[:, None])
 
     def draw(self, r0_m, generator):
         """Screens (B, crop_px, crop_px) rad for Fried parameters ``r0_m`` (B,) m (torch or numpy)."""
         import torch
 
         r0 = torch.as_tensor(r0_m, dtype=torch.float32, device=self.device).reshape(-1)
-        b, n, c = r0.shape[0], self.n, self.crop_px
-        pairs = (b + 1) // 2
-        noise = torch.randn((pairs, 2, n, n), generator=generator, device=self.device)
-        spectrum = torch.complex(noise[:, 0], noise[:, 1]) * self._amplitude
-        complex_screens = torch.fft.ifft2(spectrum)[:, :c, :c]
-        k = self._waves.shape[0]
-        coeffs = torch.randn((pairs, 2, k), generator=generator, device=self.device)
-        coeffs = torch.complex(coeffs[:, 0], coeffs[:, 1]) * self._wave_amplitude
-        complex_screens = complex_screens + (coeffs @ self._waves).reshape(pairs, c, c)
+        b = r0.shape[0]
+        complex_screens = self.moved(*self.spectra((b + 1) // 2, generator))
         screen = torch.cat([complex_screens.real, complex_screens.imag])[:b]
-        screen = screen - screen.mean(dim=(-2, -1), keepdim=True)
-        return screen * r0[:, None, None] ** (-5 / 6)
+        return without_piston(screen) * r0[:, None, None] ** (-5 / 6)
+
+    def spectra(self, b: int, generator):
+        """What ``b`` complex screens at r0 = 1 m are made of: the periodic screen's spectrum
+        (b, fft_px, fft_px) and the subharmonics' coefficients (b, k), complex64. Their real and
+        imaginary parts are two independent screens (``moved`` cuts them)."""
+        import torch
+
+        n, k = self.n, self._waves.shape[0]
+        noise = torch.randn((b, 2, n, n), generator=generator, device=self.device)
+        spectrum = torch.complex(noise[:, 0], noise[:, 1]) * self._amplitude
+        coeffs = torch.randn((b, 2, k), generator=generator, device=self.device)
+        return spectrum, torch.complex(coeffs[:, 0], coeffs[:, 1]) * self._wave_amplitude
+
+    def moved(self, spectrum, coeffs, shift_px=None):
+        """Complex screens (b, crop_px, crop_px) at r0 = 1 m (piston not removed) of ``spectra``,
+        the pattern moved by ``shift_px`` (b, 2) pixels (x: toward increasing column, y: toward
+        increasing row; sub-pixel exact, a phase ramp on every Fourier component, the
+        subharmonics' included). The FFT screen is periodic: the pattern repeats after fft_px of
+        travel."""
+        import torch
+
+        c = self.crop_px
+        if shift_px is not None:
+            dx, dy = shift_px[:, 0, None, None], shift_px[:, 1, None, None]
+            fx, fy = self._fft_frequency_px
+            spectrum = spectrum * torch.exp(-2j * torch.pi * (fx * dx + fy * dy))
+            coeffs = coeffs * torch.exp(-2j * torch.pi * (shift_px @ self._wave_frequency_px.T))
+        screens = torch.fft.ifft2(spectrum)[:, :c, :c]
+        return screens + (coeffs @ self._waves).reshape(-1, c, c)
+
+
+def without_piston(screens):
+    """(B, N, N) screens minus each one's mean over the square."""
+    return screens - screens.mean(dim=(-2, -1), keepdim=True)

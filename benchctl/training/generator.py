@@ -30,7 +30,7 @@ from benchctl.networks.optics_spec import OpticsSpec
 from benchctl.optics.presets import get_preset
 from benchctl.optics.pupil import circular_pupil
 from benchctl.optics.pywfs import PyramidWFS
-from benchctl.optics.screen_batch import ScreenBatch
+from benchctl.optics.screen_batch import ScreenBatch, without_piston
 from benchctl.optics.signals import network_frame
 from benchctl.optics.zernike import zernike_basis
 
@@ -117,6 +117,46 @@ class WFSDataGenerator:
             * (self.spec.wavelength_m / 550e-9) ** 1.2
         )
         phase = self.screens.draw(r0, generator)
+        return phase, self.project(phase)
+
+    def flow(self, r0_550_m, speeds_m_s, rate_hz: float, generator) -> dict:
+        """Frozen-flow turbulence for B loops (r0 (B,) at 550 nm): one layer per wind speed
+        (m/s; one or two, of equal Cn²: the real and imaginary parts of one complex screen),
+        each moving toward a direction drawn uniformly on the circle, sampled at ``rate_hz``.
+        Tensors a pool can keep: 'spectrum' (B, n, n, 2) and 'subharmonics' (B, k, 2) (real views
+        of ``ScreenBatch.spectra``), 'scale' (B,) (r0 at the WFS wavelength)^(−5/6) · (1/L)^½ for
+        L layers, 'step_px' (B, L, 2) the layers' travel per frame in pixels (x, y)."""
+        import torch
+
+        if not 1 <= len(speeds_m_s) <= 2:
+            raise ValueError(f"a pool loop's flow has one or two layers, got {len(speeds_m_s)} wind speeds")
+        r0 = (
+            torch.as_tensor(r0_550_m, dtype=torch.float32, device=self.device)
+            * (self.spec.wavelength_m / 550e-9) ** 1.2
+        )
+        spectrum, coeffs = self.screens.spectra(r0.shape[0], generator)
+        theta = 2 * math.pi * torch.rand((r0.shape[0], len(speeds_m_s)), generator=generator, device=self.device)
+        pixel_m = self.spec.diameter_m / self.spec.grid_px
+        speed_px = torch.as_tensor(speeds_m_s, dtype=torch.float32, device=self.device) / (rate_hz * pixel_m)
+        return {
+            "spectrum": torch.view_as_real(spectrum),
+            "subharmonics": torch.view_as_real(coeffs),
+            "scale": r0 ** (-5 / 6) / math.sqrt(len(speeds_m_s)),
+            "step_px": speed_px[None, :, None] * torch.stack([torch.cos(theta), torch.sin(theta)], dim=-1),
+        }
+
+    def flow_phases(self, flow: dict, frame):
+        """Screens (B, g, g) rad at the WFS wavelength of ``flow`` loops at frame ``frame`` (B,)
+        of each, and their labels (B, n_modes)."""
+        import torch
+
+        spectrum, coeffs = torch.view_as_complex(flow["spectrum"]), torch.view_as_complex(flow["subharmonics"])
+        t = frame.to(torch.float32)[:, None]
+        step = flow["step_px"]
+        phase = self.screens.moved(spectrum, coeffs, t * step[:, 0]).real
+        if step.shape[1] == 2:
+            phase = phase + self.screens.moved(spectrum, coeffs, t * step[:, 1]).imag
+        phase = without_piston(phase) * flow["scale"][:, None, None]
         return phase, self.project(phase)
 
     def project(self, phase):

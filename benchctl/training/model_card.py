@@ -67,8 +67,15 @@ def _stage_line(s: dict) -> str:
     line = f"{s['name']}: {s['loss']}, {s['lr']:g}, {s['samples']}, {r['r0_min_m']:g}-{r['r0_max_m']:g}, {snr}"
     if s["closed_loop"] and s.get("loop_pool"):
         line += (
-            f", on {s['loop_pool']} frozen loops run by the network itself (gain {s['loop_gain']:g}, "
-            f"each renewed after 1-{s['loop_lifetime']} frames)"
+            f", on {s['loop_pool']} {'' if s.get('loop_wind_m_s') else 'frozen '}loops run by the network itself "
+            f"(gain {s['loop_gain']:g}"
+            + (f", leak {s['loop_leak']:g}" if s.get("loop_leak") else "")
+            + (
+                f", wind {','.join(f'{v:g}' for v in s['loop_wind_m_s'])} m/s at {s['loop_rate_hz']:g} Hz"
+                if s.get("loop_wind_m_s")
+                else ""
+            )
+            + f", each renewed after 1-{s['loop_lifetime']} frames)"
         )
         if s.get("open_loop_fraction"):
             line += f", {s['open_loop_fraction']:.0%} of each batch fresh open-loop frames"

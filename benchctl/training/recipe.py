@@ -31,7 +31,10 @@ class Stage:
     the low orders as turbulence is, not only what the network misreads.
 
     ``loop_pool`` > 0 replaces those draws with that many frozen-turbulence loops run by the
-    network being trained (integrator gain ``loop_gain``): each batch advances the next
+    network being trained (integrator gain ``loop_gain``, leak ``loop_leak`` per frame, as the
+    loop's controller; with ``loop_wind_m_s`` their turbulence moves: one or two frozen-flow
+    layers at those speeds, each toward a random direction, a frame every 1/``loop_rate_hz``,
+    as the bench's sequences): each batch advances the next
     batch-size of them by one frame and trains on the frames they show, so the network learns
     the residuals its own loop converges to — the states where it reads no error although
     some is left. A loop is replaced by a fresh screen after a lifetime drawn uniformly in
@@ -56,15 +59,23 @@ class Stage:
     loop_pool: int = 0
     loop_gain: float = 0.5
     loop_lifetime: int = 40
+    loop_leak: float = 0.0
+    loop_wind_m_s: tuple[float, ...] = ()
+    loop_rate_hz: float = 250.0
     mode_weight_power: float = 0.0
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        """The fields as JSON has them (a tuple is a list), so a saved stage compares equal."""
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
 
     @classmethod
     def defaults(cls) -> dict:
-        """The fields that have defaults, with them."""
-        return {f.name: f.default for f in fields(cls) if f.default is not MISSING}
+        """The fields that have defaults, with them, as ``to_dict`` writes them."""
+        return {
+            f.name: list(f.default) if isinstance(f.default, tuple) else f.default
+            for f in fields(cls)
+            if f.default is not MISSING
+        }
 
 
 @dataclass(frozen=True)
@@ -121,6 +132,9 @@ def with_overrides(
     independent_error_fraction: float | None = None,
     loop_pool: int | None = None,
     loop_lifetime: int | None = None,
+    loop_leak: float | None = None,
+    loop_wind_m_s: list[float] | None = None,
+    loop_rate_hz: float | None = None,
     snr: dict[str, tuple[float, float]] | None = None,
     mode_weight_power: float | None = None,
     r0: dict[str, tuple[float, float]] | None = None,
@@ -129,7 +143,8 @@ def with_overrides(
     of the SNR its frames are drawn at (any stage, the closed-loop ones' residual and pool frames
     included); ``r0``: stage → (min, max) of its r0 at 550 nm, m (its pool loops' included);
     ``only``: keep these stages; ``residual_scale_min`` / ``open_loop_fraction`` /
-    ``independent_error_fraction`` / ``loop_pool`` / ``loop_lifetime``: of every closed-loop
+    ``independent_error_fraction`` / ``loop_pool`` / ``loop_lifetime`` / ``loop_leak`` /
+    ``loop_wind_m_s`` (``[]`` or ``[0]``: frozen) / ``loop_rate_hz``: of every closed-loop
     stage; ``mode_weight_power``: of every stage."""
     stages = list(recipe.stages)
     for overrides, attr in ((lr or {}, "lr"), (samples or {}, "samples")):
@@ -153,11 +168,25 @@ def with_overrides(
         raise ValueError(f"--loop-pool {loop_pool}: give a number of loops, 0 for none")
     if loop_lifetime is not None and loop_lifetime < 1:
         raise ValueError(f"--loop-lifetime {loop_lifetime}: give a whole number of frames, at least 1")
+    if loop_leak is not None and not 0 <= loop_leak < 1:
+        raise ValueError(f"--loop-leak {loop_leak:g}: give a leak per frame in [0, 1), as loop.leak")
+    if loop_wind_m_s is not None:
+        if any(v < 0 for v in loop_wind_m_s) or len(loop_wind_m_s) > 2:
+            raise ValueError(
+                f"--loop-wind {','.join(f'{v:g}' for v in loop_wind_m_s)}m/s: give one or two layer speeds "
+                "of 0 m/s or more (0: frozen turbulence)"
+            )
+        loop_wind_m_s = () if not any(loop_wind_m_s) else tuple(float(v) for v in loop_wind_m_s)
+    if loop_rate_hz is not None and not loop_rate_hz > 0:
+        raise ValueError(f"--loop-rate {loop_rate_hz:g}Hz: give a frame rate above 0")
     given = {
         "residual_scale_min": residual_scale_min,
         **fractions,
         "loop_pool": loop_pool,
         "loop_lifetime": loop_lifetime,
+        "loop_leak": loop_leak,
+        "loop_wind_m_s": loop_wind_m_s,
+        "loop_rate_hz": loop_rate_hz,
     }
     given = {name: value for name, value in given.items() if value is not None}
     for i, stage in enumerate(stages):

@@ -29,6 +29,7 @@ from benchctl.training.heldout import per_mode_error_nm
 from benchctl.training.recipe import Recipe, Stage
 
 VALIDATION_SEED = 2**31 - 1  # a stream the training batches never use
+FLOW_KEYS = ("spectrum", "subharmonics", "scale", "step_px")  # a moving-turbulence pool loop's flow
 
 
 def train_step(
@@ -202,7 +203,7 @@ class Trainer:
                     f"the state at stage {self.stage} step {self.step}: the run folder is inconsistent; "
                     "restore both files from one save"
                 )
-            self._pool = {k: pool[k] for k in self.POOL_KEYS}
+            self._pool = pool
         return True
 
     def initialise_from(self, path: Path) -> None:
@@ -301,7 +302,6 @@ class Trainer:
         return self.generator.residual_batch(phase, labels, estimate, gen, s.ranges, scale)
 
     # -- the network's own loops -------------------------------------------------------------
-    POOL_KEYS = ("phase", "labels", "command", "age", "life")
 
     @property
     def pool_path(self) -> Path:
@@ -311,10 +311,16 @@ class Trainer:
         r0 = s.ranges.r0_min_m + (s.ranges.r0_max_m - s.ranges.r0_min_m) * torch.rand(
             n, generator=gen, device=self.device
         )
-        phase, labels = self.generator.phases(r0, gen)
+        if s.loop_wind_m_s:
+            # Moving turbulence: the phase is recomputed at every frame from the flow's spectra.
+            loops = self.generator.flow(r0, s.loop_wind_m_s, s.loop_rate_hz, gen)
+            _, labels = self.generator.flow_phases(loops, torch.zeros(n, dtype=torch.int64, device=self.device))
+        else:
+            phase, labels = self.generator.phases(r0, gen)
+            loops = {"phase": phase}
         life = torch.randint(1, s.loop_lifetime + 1, (n,), generator=gen, device=self.device)
         return {
-            "phase": phase,
+            **loops,
             "labels": labels,
             "command": torch.zeros_like(labels),
             "age": torch.zeros(n, dtype=torch.int64, device=self.device),
@@ -322,8 +328,10 @@ class Trainer:
         }
 
     def _loop_pool_batch(self, s: Stage, stage: int, step: int, b: int):
-        """The next ``b`` of the pool's frozen loops, one frame on: their network inputs and
-        in-band residuals (the labels); then each loop integrates the network's estimate."""
+        """The next ``b`` of the pool's loops, one frame on: their network inputs and in-band
+        residuals (the labels); then each loop integrates the network's estimate. The loops'
+        turbulence is frozen, or with ``loop_wind_m_s`` moves on by one frame at ``loop_rate_hz``
+        (its frame is the loop's age), as the bench's does between two loop frames."""
         from benchctl.training.generator import batch_seed
 
         gen = torch.Generator(device=self.device).manual_seed(batch_seed(self.recipe.seed, stage, step, self.rank) ^ 2)
@@ -335,7 +343,12 @@ class Trainer:
         if len(expired):
             for key, value in self._fresh_loops(s, len(expired), gen).items():
                 pool[key][expired] = value
-        phase, labels, command = pool["phase"][index], pool["labels"][index], pool["command"][index]
+        if "phase" in pool:
+            phase, labels = pool["phase"][index], pool["labels"][index]
+        else:
+            phase, labels = self.generator.flow_phases({k: pool[k][index] for k in FLOW_KEYS}, pool["age"][index])
+            pool["labels"][index] = labels
+        command = pool["command"][index]
         target = labels - command  # the in-band residual the frame shows
         frames = self.generator.frames_of_phase(
             phase - self.generator.modal_phase(command), gen if s.ranges.misregistration else None
@@ -344,7 +357,7 @@ class Trainer:
         self.model.eval()
         with torch.no_grad():
             estimate = self.model(inputs).float()
-        command = command + s.loop_gain * estimate
+        command = (1.0 - s.loop_leak) * command + s.loop_gain * estimate
         pool["command"][index] = command
         # A loop that has run away (residual above its open-loop phase) ends with this frame.
         runaway = (labels - command).norm(dim=1) > labels.norm(dim=1)

@@ -161,6 +161,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "speeds (e.g. 5,10m/s, the sim bench's), each toward a random direction (default 0: frozen)",
     )
     parser.add_argument(
+        "--loop-wind-fraction",
+        type=float,
+        metavar="F",
+        help="with --loop-wind: this fraction of the pool's loops moves, the others are frozen (default 1)",
+    )
+    parser.add_argument(
         "--loop-rate",
         type=argparse_type(parse_frequency_hz, positive=True),
         metavar="RATE",
@@ -208,6 +214,7 @@ def recipe_from_args(args: argparse.Namespace):
         loop_leak=args.loop_leak,
         loop_wind_m_s=args.loop_wind,
         loop_rate_hz=args.loop_rate,
+        loop_wind_fraction=args.loop_wind_fraction,
         snr=dict(args.snr),
         r0=dict(args.r0),
         mode_weight_power=args.mode_weighting,

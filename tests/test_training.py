@@ -83,6 +83,14 @@ def test_moving_turbulence_travels_at_the_wind_speed(generator):
     torch.testing.assert_close(
         offset - offset.mean(dim=(1, 2), keepdim=True), torch.zeros_like(offset), atol=2e-3, rtol=0
     )
+    # With a moving fraction, that share of the loops travels and the rest stand still.
+    mixed = generator.flow(torch.full((200,), 0.06), (5.0, 10.0), 250.0, gen, moving_fraction=0.25)
+    moving = mixed["step_px"].norm(dim=-1).amax(dim=1) > 0
+    assert 30 < int(moving.sum()) < 70
+    torch.testing.assert_close(mixed["step_px"][moving].norm(dim=-1), travel[:1].expand(int(moving.sum()), 2))
+    still, _ = generator.flow_phases({k: v[~moving] for k, v in mixed.items()}, torch.zeros(int((~moving).sum())))
+    later, _ = generator.flow_phases({k: v[~moving] for k, v in mixed.items()}, torch.full((int((~moving).sum()),), 9))
+    torch.testing.assert_close(later, still)
     # Each frame is turbulence of the stage's r0: the phase variance of a frozen draw's, and
     # its labels are its projection.
     two, _ = generator.flow_phases(flow, torch.full((n,), 7))
@@ -297,6 +305,10 @@ def test_the_loop_leak_option_is_checked():
         windy.stages[2].to_dict()
     )
     assert with_overrides(paper_recipe(), loop_wind_m_s=[0.0]).stages[2].loop_wind_m_s == ()
+    half = with_overrides(paper_recipe(), loop_pool=8, loop_wind_m_s=[5.0], loop_wind_fraction=0.5)
+    assert "wind 5 m/s at 250 Hz in 50% of them, each renewed" in _stage_line(half.stages[2].to_dict())
+    with pytest.raises(ValueError, match="--loop-wind-fraction 1.5: give a fraction in"):
+        with_overrides(paper_recipe(), loop_wind_fraction=1.5)
     with pytest.raises(ValueError, match="give one or two layer speeds"):
         with_overrides(paper_recipe(), loop_wind_m_s=[5.0, 10.0, 20.0])
     leaky = with_overrides(paper_recipe(), loop_pool=8, loop_leak=0.01)

@@ -119,10 +119,11 @@ class WFSDataGenerator:
         phase = self.screens.draw(r0, generator)
         return phase, self.project(phase)
 
-    def flow(self, r0_550_m, speeds_m_s, rate_hz: float, generator) -> dict:
+    def flow(self, r0_550_m, speeds_m_s, rate_hz: float, generator, moving_fraction: float = 1.0) -> dict:
         """Frozen-flow turbulence for B loops (r0 (B,) at 550 nm): one layer per wind speed
         (m/s; one or two, of equal Cn²: the real and imaginary parts of one complex screen),
-        each moving toward a direction drawn uniformly on the circle, sampled at ``rate_hz``.
+        each moving toward a direction drawn uniformly on the circle, sampled at ``rate_hz``;
+        a loop moves with probability ``moving_fraction``, the others are frozen (no travel).
         Tensors a pool can keep: 'spectrum' (B, n, n, 2) and 'subharmonics' (B, k, 2) (real views
         of ``ScreenBatch.spectra``), 'scale' (B,) (r0 at the WFS wavelength)^(−5/6) · (1/L)^½ for
         L layers, 'step_px' (B, L, 2) the layers' travel per frame in pixels (x, y)."""
@@ -138,11 +139,13 @@ class WFSDataGenerator:
         theta = 2 * math.pi * torch.rand((r0.shape[0], len(speeds_m_s)), generator=generator, device=self.device)
         pixel_m = self.spec.diameter_m / self.spec.grid_px
         speed_px = torch.as_tensor(speeds_m_s, dtype=torch.float32, device=self.device) / (rate_hz * pixel_m)
+        moving = torch.rand(r0.shape[0], generator=generator, device=self.device) < moving_fraction
+        speed_px = speed_px[None, :] * moving[:, None]
         return {
             "spectrum": torch.view_as_real(spectrum),
             "subharmonics": torch.view_as_real(coeffs),
             "scale": r0 ** (-5 / 6) / math.sqrt(len(speeds_m_s)),
-            "step_px": speed_px[None, :, None] * torch.stack([torch.cos(theta), torch.sin(theta)], dim=-1),
+            "step_px": speed_px[:, :, None] * torch.stack([torch.cos(theta), torch.sin(theta)], dim=-1),
         }
 
     def flow_phases(self, flow: dict, frame):

@@ -72,6 +72,7 @@ def _stage_line(s: dict) -> str:
             + (f", leak {s['loop_leak']:g}" if s.get("loop_leak") else "")
             + (
                 f", wind {','.join(f'{v:g}' for v in s['loop_wind_m_s'])} m/s at {s['loop_rate_hz']:g} Hz"
+                + (f" in {s['loop_wind_fraction']:.0%} of them" if s.get("loop_wind_fraction", 1.0) < 1 else "")
                 if s.get("loop_wind_m_s")
                 else ""
             )

@@ -34,7 +34,7 @@ class Stage:
     network being trained (integrator gain ``loop_gain``, leak ``loop_leak`` per frame, as the
     loop's controller; with ``loop_wind_m_s`` their turbulence moves: one or two frozen-flow
     layers at those speeds, each toward a random direction, a frame every 1/``loop_rate_hz``,
-    as the bench's sequences): each batch advances the next
+    as the bench's sequences; ``loop_wind_fraction`` of the loops, the others frozen): each batch advances the next
     batch-size of them by one frame and trains on the frames they show, so the network learns
     the residuals its own loop converges to — the states where it reads no error although
     some is left. A loop is replaced by a fresh screen after a lifetime drawn uniformly in
@@ -62,6 +62,7 @@ class Stage:
     loop_leak: float = 0.0
     loop_wind_m_s: tuple[float, ...] = ()
     loop_rate_hz: float = 250.0
+    loop_wind_fraction: float = 1.0
     mode_weight_power: float = 0.0
 
     def to_dict(self) -> dict:
@@ -135,6 +136,7 @@ def with_overrides(
     loop_leak: float | None = None,
     loop_wind_m_s: list[float] | None = None,
     loop_rate_hz: float | None = None,
+    loop_wind_fraction: float | None = None,
     snr: dict[str, tuple[float, float]] | None = None,
     mode_weight_power: float | None = None,
     r0: dict[str, tuple[float, float]] | None = None,
@@ -144,7 +146,7 @@ def with_overrides(
     included); ``r0``: stage → (min, max) of its r0 at 550 nm, m (its pool loops' included);
     ``only``: keep these stages; ``residual_scale_min`` / ``open_loop_fraction`` /
     ``independent_error_fraction`` / ``loop_pool`` / ``loop_lifetime`` / ``loop_leak`` /
-    ``loop_wind_m_s`` (``[]`` or ``[0]``: frozen) / ``loop_rate_hz``: of every closed-loop
+    ``loop_wind_m_s`` (``[]`` or ``[0]``: frozen) / ``loop_rate_hz`` / ``loop_wind_fraction``: of every closed-loop
     stage; ``mode_weight_power``: of every stage."""
     stages = list(recipe.stages)
     for overrides, attr in ((lr or {}, "lr"), (samples or {}, "samples")):
@@ -164,6 +166,8 @@ def with_overrides(
     for name, value in fractions.items():
         if value is not None and not 0 <= value < 1:
             raise ValueError(f"--{name.replace('_', '-')} {value}: give a fraction in [0, 1)")
+    if loop_wind_fraction is not None and not 0 <= loop_wind_fraction <= 1:
+        raise ValueError(f"--loop-wind-fraction {loop_wind_fraction:g}: give a fraction in [0, 1]")
     if loop_pool is not None and loop_pool < 0:
         raise ValueError(f"--loop-pool {loop_pool}: give a number of loops, 0 for none")
     if loop_lifetime is not None and loop_lifetime < 1:
@@ -187,6 +191,7 @@ def with_overrides(
         "loop_leak": loop_leak,
         "loop_wind_m_s": loop_wind_m_s,
         "loop_rate_hz": loop_rate_hz,
+        "loop_wind_fraction": loop_wind_fraction,
     }
     given = {name: value for name, value in given.items() if value is not None}
     for i, stage in enumerate(stages):

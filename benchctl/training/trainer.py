@@ -313,7 +313,7 @@ class Trainer:
         )
         if s.loop_wind_m_s:
             # Moving turbulence: the phase is recomputed at every frame from the flow's spectra.
-            loops = self.generator.flow(r0, s.loop_wind_m_s, s.loop_rate_hz, gen)
+            loops = self.generator.flow(r0, s.loop_wind_m_s, s.loop_rate_hz, gen, s.loop_wind_fraction)
             _, labels = self.generator.flow_phases(loops, torch.zeros(n, dtype=torch.int64, device=self.device))
         else:
             phase, labels = self.generator.phases(r0, gen)

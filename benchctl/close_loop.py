@@ -30,7 +30,8 @@ from benchctl.optics.units import (
 EXIT = {"completed": 0, "diverged": 3, "interrupted": 130, "fault": 1}  # interrupted: 128 + signal number
 
 
-def _wind(text: str) -> list[float]:
+def wind_speeds(text: str) -> list[float]:
+    """argparse type of layer wind speeds, ``5,10m/s`` (m/s; 0: frozen), one usage line on bad input."""
     try:
         speeds = parse_list(text, parse_speed_m_s)
     except ValueError as exc:
@@ -90,7 +91,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     noise.add_argument("--mag", type=number_in(-30, 40), help="source magnitude (simulated bench)")
     parser.add_argument(
-        "--wind", type=_wind, metavar="SPEEDS", help="layer speeds, e.g. 5,10m/s; 0 = frozen turbulence"
+        "--wind", type=wind_speeds, metavar="SPEEDS", help="layer speeds, e.g. 5,10m/s; 0 = frozen turbulence"
     )
     parser.add_argument(
         "--rate",

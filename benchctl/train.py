@@ -11,7 +11,8 @@ import argparse
 import sys
 from pathlib import Path
 
-from benchctl.optics.units import argparse_type, parse_frequency_hz, parse_length_m, parse_list, parse_speed_m_s
+from benchctl.close_loop import wind_speeds
+from benchctl.optics.units import argparse_type, parse_frequency_hz, parse_length_m
 
 DEFAULT_ARCHITECTURE = {"compact": "gcvit-narrow", "paper": "gcvit-xxtiny"}
 
@@ -155,7 +156,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--loop-wind",
-        type=argparse_type(lambda text: parse_list(text, parse_speed_m_s)),
+        type=wind_speeds,
         metavar="SPEEDS",
         help="with --loop-pool: the pool loops' turbulence moves, one or two frozen-flow layers at these "
         "speeds (e.g. 5,10m/s, the sim bench's), each toward a random direction (default 0: frozen)",

@@ -66,18 +66,18 @@ def _stage_line(s: dict) -> str:
     snr = f"{r['snr_min']:g}-{r['snr_max']:g}" if r["snr_min"] is not None else "noiseless"
     line = f"{s['name']}: {s['loss']}, {s['lr']:g}, {s['samples']}, {r['r0_min_m']:g}-{r['r0_max_m']:g}, {snr}"
     if s["closed_loop"] and s.get("loop_pool"):
-        line += (
-            f", on {s['loop_pool']} {'' if s.get('loop_wind_m_s') else 'frozen '}loops run by the network itself "
-            f"(gain {s['loop_gain']:g}"
-            + (f", leak {s['loop_leak']:g}" if s.get("loop_leak") else "")
-            + (
-                f", wind {','.join(f'{v:g}' for v in s['loop_wind_m_s'])} m/s at {s['loop_rate_hz']:g} Hz"
-                + (f" in {s['loop_wind_fraction']:.0%} of them" if s.get("loop_wind_fraction", 1.0) < 1 else "")
-                if s.get("loop_wind_m_s")
-                else ""
+        wind = s.get("loop_wind_m_s")
+        loop = [f"gain {s['loop_gain']:g}"]
+        if s.get("loop_leak"):
+            loop.append(f"leak {s['loop_leak']:g}")
+        if wind:
+            share = s.get("loop_wind_fraction", 1.0)
+            loop.append(
+                f"wind {','.join(f'{v:g}' for v in wind)} m/s at {s['loop_rate_hz']:g} Hz"
+                + (f" in {share:.0%} of them" if share < 1 else "")
             )
-            + f", each renewed after 1-{s['loop_lifetime']} frames)"
-        )
+        loop.append(f"each renewed after 1-{s['loop_lifetime']} frames")
+        line += f", on {s['loop_pool']} {'' if wind else 'frozen '}loops run by the network itself ({', '.join(loop)})"
         if s.get("open_loop_fraction"):
             line += f", {s['open_loop_fraction']:.0%} of each batch fresh open-loop frames"
     elif s["closed_loop"]:

@@ -32,10 +32,10 @@ class Stage:
 
     ``loop_pool`` > 0 replaces those draws with that many frozen-turbulence loops run by the
     network being trained (integrator gain ``loop_gain``, leak ``loop_leak`` per frame, as the
-    loop's controller; with ``loop_wind_m_s`` their turbulence moves: one or two frozen-flow
-    layers at those speeds, each toward a random direction, a frame every 1/``loop_rate_hz``,
-    as the bench's sequences; ``loop_wind_fraction`` of the loops, the others frozen): each batch advances the next
-    batch-size of them by one frame and trains on the frames they show, so the network learns
+    loop's controller; with ``loop_wind_m_s`` the turbulence of ``loop_wind_fraction`` of them
+    moves, the others' stays frozen: one or two frozen-flow layers at those speeds, each toward
+    a random direction, a frame every 1/``loop_rate_hz``, as the bench's sequences): each batch
+    advances the next batch-size of them by one frame and trains on the frames they show, so the network learns
     the residuals its own loop converges to — the states where it reads no error although
     some is left. A loop is replaced by a fresh screen after a lifetime drawn uniformly in
     1 … ``loop_lifetime`` of its frames (its first frame is an open-loop sample). There
@@ -67,16 +67,16 @@ class Stage:
 
     def to_dict(self) -> dict:
         """The fields as JSON has them (a tuple is a list), so a saved stage compares equal."""
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+        return {k: _as_json(v) for k, v in asdict(self).items()}
 
     @classmethod
     def defaults(cls) -> dict:
         """The fields that have defaults, with them, as ``to_dict`` writes them."""
-        return {
-            f.name: list(f.default) if isinstance(f.default, tuple) else f.default
-            for f in fields(cls)
-            if f.default is not MISSING
-        }
+        return {f.name: _as_json(f.default) for f in fields(cls) if f.default is not MISSING}
+
+
+def _as_json(value):
+    return list(value) if isinstance(value, tuple) else value
 
 
 @dataclass(frozen=True)

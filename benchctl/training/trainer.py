@@ -312,17 +312,15 @@ class Trainer:
             n, generator=gen, device=self.device
         )
         if s.loop_wind_m_s:
-            # Moving turbulence: the phase is recomputed at every frame from the flow's spectra.
+            # Moving turbulence: its phase and labels are made at each visit from the flow's spectra.
             loops = self.generator.flow(r0, s.loop_wind_m_s, s.loop_rate_hz, gen, s.loop_wind_fraction)
-            _, labels = self.generator.flow_phases(loops, torch.zeros(n, dtype=torch.int64, device=self.device))
         else:
             phase, labels = self.generator.phases(r0, gen)
-            loops = {"phase": phase}
+            loops = {"phase": phase, "labels": labels}
         life = torch.randint(1, s.loop_lifetime + 1, (n,), generator=gen, device=self.device)
         return {
             **loops,
-            "labels": labels,
-            "command": torch.zeros_like(labels),
+            "command": torch.zeros((n, self.generator.n_modes), device=self.device),
             "age": torch.zeros(n, dtype=torch.int64, device=self.device),
             "life": life,
         }
@@ -347,7 +345,6 @@ class Trainer:
             phase, labels = pool["phase"][index], pool["labels"][index]
         else:
             phase, labels = self.generator.flow_phases({k: pool[k][index] for k in FLOW_KEYS}, pool["age"][index])
-            pool["labels"][index] = labels
         command = pool["command"][index]
         target = labels - command  # the in-band residual the frame shows
         frames = self.generator.frames_of_phase(

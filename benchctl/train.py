@@ -186,6 +186,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="FILE",
         help="start a new run from this model's (or training state's) weights, same architecture and optics",
     )
+    parser.add_argument(
+        "--interpolate",
+        type=float,
+        metavar="A",
+        help="with --init-from: export (1 - A) x its weights + A x the trained ones, A in (0, 1) "
+        "(weight-space ensembling, WiSE-FT); the state keeps the trained weights",
+    )
     parser.add_argument("--batch-size", type=int, default=32)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--device", default="auto", help="auto (a GPU where there is one), cpu, cuda, cuda:1 ...")
@@ -246,6 +253,7 @@ def run(args: argparse.Namespace) -> int:
         checkpoint_every_s=args.checkpoint_minutes * 60,
         half_export=not args.full_precision,
         init_from=args.init_from,
+        interpolate=args.interpolate,
     )
     try:
         validation = trainer.run(

@@ -563,6 +563,52 @@ def test_a_run_initialised_from_a_model_starts_from_its_weights_and_refuses_anot
         other.run(progress=False)
 
 
+def test_an_interpolated_export_is_the_weighted_mean_of_its_start_and_its_training(tmp_path):
+    from benchctl.networks.checkpoint import CheckpointError, load_checkpoint, read_metadata
+    from benchctl.training.model_card import model_card
+
+    torch.manual_seed(0)
+    first = Trainer(tmp_path / "a", OpticsSpec(), _tiny_recipe(2), "gcvit-narrow", 96, log=lambda *a: None)
+    first.run(progress=False)
+    start = first.export(tmp_path / "start.safetensors")
+    recipe = _tiny_recipe(3)
+    out = tmp_path / "b"
+    second = Trainer(out, OpticsSpec(), recipe, "gcvit-narrow", 96, log=lambda *a: None, half_export=False,
+                     init_from=start, interpolate=0.25)
+    second.initialise_from(start)
+    init = {k: v.clone() for k, v in second.model.state_dict().items()}
+    second.run(progress=False, max_steps=2)
+    # Stopped part-way and resumed in a new process (a new Trainer): the export reads the start again.
+    resumed = Trainer(out, OpticsSpec(), recipe, "gcvit-narrow", 96, log=lambda *a: None, half_export=False,
+                      init_from=start, interpolate=0.25)
+    validation = resumed.run(progress=False)
+    trained = {k[6:]: v for k, v in load_checkpoint(out / "state.safetensors")[0].items() if k.startswith("model.")}
+    exported, meta = load_checkpoint(out / "model.safetensors")
+    moved = 0.0
+    for name, w in exported.items():
+        if w.is_floating_point():
+            torch.testing.assert_close(w, 0.75 * init[name] + 0.25 * trained[name], rtol=1e-5, atol=1e-6, msg=name)
+            moved = max(moved, float((trained[name] - init[name]).abs().max()))
+    assert moved > 1e-4  # the run trained: the mean is not the start itself
+    # The state keeps the trained weights; the metrics are the exported model's, not the state's.
+    assert torch.equal(resumed.model.state_dict()["backbone.head.weight"], trained["backbone.head.weight"])
+    assert meta["metrics"] == validation and meta["interpolation"]["trained_weight"] == 0.25
+    card = model_card(out / "model.safetensors", {"snrs": [], "rows": []}, "benchctl train ...", "here")
+    assert "weights: 0.75 × those it was initialised from + 0.25 × those this run trained" in card
+    # Another file under the --init-from name is refused, not averaged with.
+    other = first.export(tmp_path / "other.safetensors", metrics={"different": 1.0})
+    stranger = Trainer(out, OpticsSpec(), recipe, "gcvit-narrow", 96, log=lambda *a: None, init_from=other,
+                       interpolate=0.25)
+    with pytest.raises(CheckpointError, match="not the --init-from file this run started from"):
+        stranger.run(progress=False)
+    for bad in (0.0, 1.0, 1.5):
+        with pytest.raises(ValueError, match=f"--interpolate {bad:g}: give a weight in"):
+            Trainer(tmp_path / "c", OpticsSpec(), recipe, "gcvit-narrow", 96, init_from=start, interpolate=bad)
+    with pytest.raises(ValueError, match="with --init-from"):
+        Trainer(tmp_path / "c", OpticsSpec(), recipe, "gcvit-narrow", 96, interpolate=0.5)
+    assert not (tmp_path / "c").exists() and read_metadata(start)["kind"] == "model"
+
+
 def test_a_validation_row_without_losses_of_its_own_is_saved(tmp_path):
     # A stage that ends on a 50-step log row validates with no new losses (nan): the state's
     # metadata is strict JSON, so that row's loss is null there, and the state still saves.

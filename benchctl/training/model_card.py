@@ -35,6 +35,12 @@ def model_card(model: Path, evaluation: dict, command: str, machine: str) -> str
         f"- command: `{command}`",
         f"- machine: {machine}",
     ]
+    if meta.get("interpolation"):
+        a = meta["interpolation"]["trained_weight"]
+        lines.append(
+            f"- weights: {1 - a:g} × those it was initialised from + {a:g} × those this run trained "
+            "(`--interpolate`, weight-space ensembling)"
+        )
     runs = _lineage(meta)
     total_s = sum(run.get("elapsed_s") or 0 for run in runs)
     total_samples = sum(run.get("samples_seen") or 0 for run in runs)

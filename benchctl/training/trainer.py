@@ -74,10 +74,19 @@ class Trainer:
         checkpoint_every_s: float = 600.0,
         half_export: bool = True,
         init_from: Path | None = None,
+        interpolate: float | None = None,
     ):
+        """``interpolate`` α in (0, 1), with ``init_from``: the exported model's weights are
+        (1 − α)·(the ``init_from`` weights) + α·(the trained ones), the state keeps the trained ones."""
+        if interpolate is not None and (init_from is None or not 0 < interpolate < 1):
+            raise ValueError(
+                f"--interpolate {interpolate:g}: give a weight in (0, 1) for the trained weights, with --init-from"
+            )
         self.run_dir, self.spec, self.recipe, self.architecture = Path(run_dir), spec, recipe, architecture
         self.init_from = Path(init_from) if init_from is not None else None
+        self.interpolate = interpolate
         self.initialised_from: dict | None = None
+        self._init_weights: dict[str, torch.Tensor] | None = None
         self.log, self.checkpoint_every_s, self.half_export = log, checkpoint_every_s, half_export
         self.distributed = int(os.environ.get("WORLD_SIZE", "1")) > 1
         if self.distributed and not torch.distributed.is_initialized():
@@ -210,8 +219,22 @@ class Trainer:
         """Start from the weights (and input/output standardisation) of a model or training
         state for the same architecture and optics; the optimiser and schedule start afresh.
         Its training so far is kept in the metadata (``initialised_from``)."""
-        import hashlib
+        weights, meta = self._read_init(path)
+        self.model.load_state_dict(weights)
+        self._init_weights = {k: v.detach().clone() for k, v in self.model.state_dict().items()}
+        self.initialised_from = {
+            "path": path.name,
+            "sha256": _sha256(path),
+            "samples_seen": meta.get("samples_seen"),
+            "elapsed_s": meta.get("elapsed_s"),
+            "stages_run": meta.get("stages_run"),
+            "recipe": meta.get("recipe"),
+            "before": meta.get("initialised_from"),
+        }
 
+    def _read_init(self, path: Path) -> tuple[dict[str, torch.Tensor], dict]:
+        """The weights of a model or training state for this run's architecture and optics, in
+        this model's dtypes, and its metadata."""
         tensors, meta = load_checkpoint(path, self.device)
         if meta.get("optics_hash") != self.spec.optics_hash() or meta.get("architecture") != self.architecture:
             raise CheckpointError(
@@ -224,16 +247,18 @@ class Trainer:
             else tensors
         )
         own = self.model.state_dict()
-        self.model.load_state_dict({k: v.to(own[k].dtype) for k, v in weights.items()})
-        self.initialised_from = {
-            "path": path.name,
-            "sha256": hashlib.sha256(path.read_bytes()).hexdigest(),
-            "samples_seen": meta.get("samples_seen"),
-            "elapsed_s": meta.get("elapsed_s"),
-            "stages_run": meta.get("stages_run"),
-            "recipe": meta.get("recipe"),
-            "before": meta.get("initialised_from"),
-        }
+        return {k: v.to(own[k].dtype) for k, v in weights.items()}, meta
+
+    def _initial_weights(self) -> dict[str, torch.Tensor]:
+        # A resumed run did not load them: read the --init-from file again, the same file.
+        if self._init_weights is None:
+            if self.init_from is None or _sha256(self.init_from) != (self.initialised_from or {}).get("sha256"):
+                raise CheckpointError(
+                    f"{self.init_from}: not the --init-from file this run started from (its sha256 differs); "
+                    "give that file to --interpolate from it"
+                )
+            self._init_weights = self._read_init(self.init_from)[0]
+        return self._init_weights
 
     def export(self, path: Path | None = None, metrics: dict | None = None) -> Path:
         """The model for use: weights (float16 where ``half_export``) and metadata, no optimiser."""
@@ -244,7 +269,28 @@ class Trainer:
             for k, v in self.model.state_dict().items()
         }
         meta = {**self.metadata(), "kind": "model", "metrics": metrics or {}, "weights_dtype": str(dtype)[6:]}
+        if self.interpolate is not None:
+            meta["interpolation"] = {"trained_weight": self.interpolate, "init_sha256": self.initialised_from["sha256"]}
         return save_checkpoint(path, tensors, meta)
+
+    def export_model(self, validation: dict) -> dict:
+        """Export ``model.safetensors``; with ``interpolate`` α, of the weights (1 − α)·init +
+        α·trained (weight-space ensembling of a fine-tune with its start, WiSE-FT, Wortsman et
+        al. 2022), validated again. Returns the exported model's validation."""
+        if self.interpolate is None:
+            self.export(metrics=validation)
+            return validation
+        trained = {k: v.detach().clone() for k, v in self.model.state_dict().items()}
+        init, a = self._initial_weights(), self.interpolate
+        self.model.load_state_dict(
+            {k: (1 - a) * init[k] + a * v if v.is_floating_point() else v for k, v in trained.items()}
+        )
+        try:
+            validation = self.validate()
+            self.export(metrics=validation)
+        finally:
+            self.model.load_state_dict(trained)
+        return validation
 
     # -- training ------------------------------------------------------------------------------
     def _model_for_step(self) -> nn.Module:
@@ -469,7 +515,7 @@ class Trainer:
             bar.close()
         self.save_state()
         if not self.rank:
-            self.export(metrics=validation)
+            validation = self.export_model(validation)
             plot_losses(self.run_dir / "log.csv", self.run_dir / "loss.png")
         self.log(f"{why}: state saved to {self.state_path} ({self.samples_seen} samples seen)")
         return validation
@@ -515,6 +561,12 @@ class Trainer:
             for k, v in validation.items():
                 writer.add_scalar(f"validation/{k}", v, self.samples_seen)
             writer.flush()
+
+
+def _sha256(path: Path) -> str:
+    import hashlib
+
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
 def _mean_or_nan(losses: list[float]) -> float:

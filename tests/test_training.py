@@ -573,14 +573,26 @@ def test_an_interpolated_export_is_the_weighted_mean_of_its_start_and_its_traini
     start = first.export(tmp_path / "start.safetensors")
     recipe = _tiny_recipe(3)
     out = tmp_path / "b"
-    second = Trainer(out, OpticsSpec(), recipe, "gcvit-narrow", 96, log=lambda *a: None, half_export=False,
-                     init_from=start, interpolate=0.25)
+
+    def interpolating(init_from) -> Trainer:
+        return Trainer(
+            out,
+            OpticsSpec(),
+            recipe,
+            "gcvit-narrow",
+            96,
+            log=lambda *a: None,
+            half_export=False,
+            init_from=init_from,
+            interpolate=0.25,
+        )
+
+    second = interpolating(start)
     second.initialise_from(start)
     init = {k: v.clone() for k, v in second.model.state_dict().items()}
     second.run(progress=False, max_steps=2)
     # Stopped part-way and resumed in a new process (a new Trainer): the export reads the start again.
-    resumed = Trainer(out, OpticsSpec(), recipe, "gcvit-narrow", 96, log=lambda *a: None, half_export=False,
-                      init_from=start, interpolate=0.25)
+    resumed = interpolating(start)
     validation = resumed.run(progress=False)
     trained = {k[6:]: v for k, v in load_checkpoint(out / "state.safetensors")[0].items() if k.startswith("model.")}
     exported, meta = load_checkpoint(out / "model.safetensors")
@@ -597,10 +609,8 @@ def test_an_interpolated_export_is_the_weighted_mean_of_its_start_and_its_traini
     assert "weights: 0.75 × those it was initialised from + 0.25 × those this run trained" in card
     # Another file under the --init-from name is refused, not averaged with.
     other = first.export(tmp_path / "other.safetensors", metrics={"different": 1.0})
-    stranger = Trainer(out, OpticsSpec(), recipe, "gcvit-narrow", 96, log=lambda *a: None, init_from=other,
-                       interpolate=0.25)
     with pytest.raises(CheckpointError, match="not the --init-from file this run started from"):
-        stranger.run(progress=False)
+        interpolating(other).run(progress=False)
     for bad in (0.0, 1.0, 1.5):
         with pytest.raises(ValueError, match=f"--interpolate {bad:g}: give a weight in"):
             Trainer(tmp_path / "c", OpticsSpec(), recipe, "gcvit-narrow", 96, init_from=start, interpolate=bad)

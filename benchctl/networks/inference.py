@@ -110,7 +110,8 @@ class NetworkEstimator:
 
 
 def best_backend() -> str:
-    """``onnxruntime`` where it and ``onnx`` are installed (the ``onnx`` extra), else ``eager``."""
+    """``onnxruntime`` where it and ``onnx`` import (both are dependencies; a trimmed install
+    may lack them), else ``eager``."""
     import importlib.util
 
     return "onnxruntime" if importlib.util.find_spec("onnxruntime") and importlib.util.find_spec("onnx") else "eager"

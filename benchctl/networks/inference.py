@@ -105,7 +105,7 @@ class NetworkEstimator:
             if err > AGREEMENT:
                 raise RuntimeError(
                     f"inference backend {self.backend!r} disagrees with eager by {err:.1e} of the "
-                    f"output rms (limit {AGREEMENT:g}); use --inference-backend eager"
+                    f"output rms (limit {AGREEMENT:g})"
                 )
 
 

@@ -221,7 +221,8 @@ class Trainer:
         Its training so far is kept in the metadata (``initialised_from``)."""
         weights, meta = self._read_init(path)
         self.model.load_state_dict(weights)
-        self._init_weights = {k: v.detach().clone() for k, v in self.model.state_dict().items()}
+        if self.interpolate is not None:  # only the interpolated export needs this copy of every weight
+            self._init_weights = {k: v.detach().clone() for k, v in self.model.state_dict().items()}
         self.initialised_from = {
             "path": path.name,
             "sha256": _sha256(path),

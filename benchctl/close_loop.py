@@ -83,6 +83,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--gain", type=number_in(1e-6, 1.0), help="integrator gain (default: the config's)")
     parser.add_argument("--leak", type=number_in(0.0, 0.999), help="integrator leak per frame")
+    parser.add_argument(
+        "--leak-from-order",
+        type=whole_number(1),
+        metavar="N",
+        help="the leak acts on radial orders N and above, the lower ones integrate without it "
+        "(1: every mode; default: the config's loop.leak_from_order)",
+    )
     parser.add_argument("--frames", type=whole_number(1), help="frames to run")
     parser.add_argument("--close-at", type=whole_number(0), help="frame at which the loop closes")
     noise = parser.add_mutually_exclusive_group()
@@ -148,6 +155,7 @@ def run(args: argparse.Namespace) -> int:
         checkpoint=args.checkpoint,
         gain=args.gain,
         leak=args.leak,
+        leak_from_order=args.leak_from_order,
         frames=args.frames,
         close_at=args.close_at,
         snr=args.snr,

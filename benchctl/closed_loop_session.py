@@ -42,6 +42,7 @@ class LoopRequest:
     checkpoint: Path | None = None
     gain: float | None = None
     leak: float | None = None
+    leak_from_order: int | None = None
     frames: int | None = None
     close_at: int | None = None
     snr: float | None = None
@@ -74,6 +75,7 @@ class LoopRequest:
             reconstructor=reconstructor,
             gain=self.gain,
             leak=self.leak,
+            leak_from_order=self.leak_from_order,
             frames=self.frames,
             close_at_frame=self.close_at,
             wind_speeds_m_s=self.wind_m_s,
@@ -420,6 +422,7 @@ def _metadata(loaded, cal, request, settings, spec, plan, rec_name) -> dict:
         "reconstructor": rec_name,
         "gain": settings.gain,
         "leak": settings.leak,
+        "leak_from_order": settings.leak_from_order,
         "r0_m": request.r0_550_m,
         "close_frame": settings.close_at_frame,
         "frames": settings.frames,

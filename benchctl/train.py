@@ -155,6 +155,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "(default 0); a leaky loop settles later and elsewhere, so give it a --loop-lifetime to get there",
     )
     parser.add_argument(
+        "--loop-leak-from-order",
+        type=int,
+        metavar="N",
+        help="with --loop-leak: the leak acts on radial orders N and above only, as the loop's "
+        "loop.leak_from_order (default 1: every mode)",
+    )
+    parser.add_argument(
         "--loop-wind",
         type=wind_speeds,
         metavar="SPEEDS",
@@ -220,6 +227,7 @@ def recipe_from_args(args: argparse.Namespace):
         loop_pool=args.loop_pool,
         loop_lifetime=args.loop_lifetime,
         loop_leak=args.loop_leak,
+        loop_leak_from_order=args.loop_leak_from_order,
         loop_wind_m_s=args.loop_wind,
         loop_rate_hz=args.loop_rate,
         loop_wind_fraction=args.loop_wind_fraction,

@@ -19,6 +19,7 @@ import yaml
 from mcap.reader import make_reader
 
 from benchctl.closed_loop_session import LoopRequest, run_session
+from benchctl.config import load_config
 from sessions.reader import SessionReader
 from sessions.summary import summarize
 
@@ -46,7 +47,6 @@ def workdir(tmp_path, monkeypatch):
 def calibration_of_clean_bench(workdir) -> Path:
     """A calibration of the fault-free twin: a faulty device must fail the loop, not its calibration."""
     from benchctl.calibrate import calibrate_bench
-    from benchctl.config import load_config
 
     return calibrate_bench(load_config(None), plots=False, log=lambda *a: None)
 
@@ -99,6 +99,8 @@ def test_recording_has_every_topic_with_its_schema_and_count(workdir):
     session = {k: json.loads(v) for k, v in metadata["benchctl.session"].items()}
     assert session["close_frame"] == CLOSE_AT and session["r0_m"] == 0.1 and session["reconstructor"] == "gcvit"
     assert session["calibration_id"] == outcome.calibration_path.stem
+    loop = load_config(None).config.loop  # the run's config: the packaged sim bench
+    assert (session["leak"], session["leak_from_order"]) == (loop.leak, loop.leak_from_order)
     assert set(attachments) == {"calibration.npz", "psf_reference.npy"}
     assert attachments["calibration.npz"] == outcome.calibration_path.read_bytes()
     with SessionReader(outcome.path) as session_reader:

@@ -180,6 +180,7 @@ def test_wrong_dimension(tmp_path):
         ("telescope:\n  diameter_m: -1.5m", "'-1.5m'", "input should be greater than 0"),
         ("calibration:\n  modes: 861", "861", "input should be less than or equal to 860"),
         ("loop:\n  gain: .nan", "nan", "input should be less than or equal to 1"),
+        ("loop:\n  leak_from_order: 0", "0", "input should be greater than or equal to 1"),
         ("telescope:\n  wavelength_m: 10um", "'10um'", "input should be less than or equal to 0.000003"),
     ],
 )

@@ -70,6 +70,7 @@ CLOSE_LOOP_OPTIONS = (
     "--r0",
     "--gain",
     "--leak",
+    "--leak-from-order",
     "--frames",
     "--close-at",
     "--snr",

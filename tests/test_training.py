@@ -240,10 +240,12 @@ def test_the_networks_own_loops_integrate_its_estimates(tmp_path):
     assert not torch.allclose(pool["labels"][~alive], labels[~alive])
 
 
-def test_a_leaky_pool_loop_follows_the_loop_controller(tmp_path):
-    # With --loop-leak the pool's loops run the loop executor's integrator law, leak included:
-    # frame by frame their command is minus benchctl.loop.controller.Integrator's command fed
-    # the same estimates (the controller subtracts, the pool adds the estimated phase).
+@pytest.mark.parametrize("first_order", [1, 4])
+def test_a_leaky_pool_loop_follows_the_loop_controller(tmp_path, first_order):
+    # With --loop-leak the pool's loops run the loop executor's integrator law, leak included
+    # (on every mode, or from radial order 4 up as the sim bench's): frame by frame their
+    # command is minus benchctl.loop.controller.Integrator's command fed the same estimates
+    # (the controller subtracts, the pool adds the estimated phase).
     from dataclasses import replace
 
     from benchctl.gcvit_reconstructor import packaged_model
@@ -251,11 +253,15 @@ def test_a_leaky_pool_loop_follows_the_loop_controller(tmp_path):
 
     torch.manual_seed(0)
     recipe = _tiny_recipe(3, batch=4, closed_loop=True)
-    stage = replace(recipe.stages[0], loop_pool=4, loop_lifetime=100, loop_gain=0.5, loop_leak=0.2)
+    stage = replace(
+        recipe.stages[0], loop_pool=4, loop_lifetime=100, loop_gain=0.5, loop_leak=0.2, loop_leak_from_order=first_order
+    )
     trainer = Trainer(tmp_path, OpticsSpec(), replace(recipe, stages=(stage,)), "gcvit-narrow", 96)
     trainer.initialise_from(packaged_model("compact", 0.0))
     n = trainer.generator.n_modes
-    leaky = [Integrator(n, gain=0.5, leak=0.2) for _ in range(4)]
+    # Noll j = 2-10 are radial orders 1-3: the leak spares them from order 4 on.
+    per_mode = np.where(np.arange(n) >= (9 if first_order == 4 else 0), 0.2, 0.0)
+    leaky = [Integrator(n, gain=0.5, leak=per_mode) for _ in range(4)]
     leak_free = [Integrator(n, gain=0.5) for _ in range(4)]
     for step in range(3):
         inputs, _ = trainer._loop_pool_batch(stage, 0, step, 4)
@@ -265,8 +271,10 @@ def test_a_leaky_pool_loop_follows_the_loop_controller(tmp_path):
         expected = np.stack([-c.update(e) for c, e in zip(leaky, estimate, strict=True)])
         np.testing.assert_allclose(trainer._pool["command"].numpy(), expected, rtol=1e-4, atol=1e-6)
         without = np.stack([-c.update(e) for c, e in zip(leak_free, estimate, strict=True)])
-    # By the third frame the leak has taken a visible share of the command.
-    gap = np.linalg.norm(trainer._pool["command"].numpy() - without, axis=1) / np.linalg.norm(without, axis=1)
+    # By the third frame the leak has taken a visible share of the leaky modes' command.
+    leaky_modes = per_mode > 0
+    command = trainer._pool["command"].numpy()[:, leaky_modes]
+    gap = np.linalg.norm(command - without[:, leaky_modes], axis=1) / np.linalg.norm(without[:, leaky_modes], axis=1)
     assert np.all(gap > 0.05)
 
 
@@ -304,6 +312,10 @@ def test_the_loop_leak_option_is_checked():
     assert "8 loops run by the network itself (gain 0.5, wind 5,10 m/s at 250 Hz" in _stage_line(
         windy.stages[2].to_dict()
     )
+    leaky = with_overrides(paper_recipe(), loop_pool=8, loop_leak=0.02, loop_leak_from_order=4)
+    assert "(gain 0.5, leak 0.02 from radial order 4, each renewed" in _stage_line(leaky.stages[2].to_dict())
+    with pytest.raises(ValueError, match="--loop-leak-from-order 0: give a radial order >= 1"):
+        with_overrides(paper_recipe(), loop_leak_from_order=0)
     assert with_overrides(paper_recipe(), loop_wind_m_s=[0.0]).stages[2].loop_wind_m_s == ()
     half = with_overrides(paper_recipe(), loop_pool=8, loop_wind_m_s=[5.0], loop_wind_fraction=0.5)
     assert "wind 5 m/s at 250 Hz in 50% of them, each renewed" in _stage_line(half.stages[2].to_dict())

@@ -35,7 +35,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from benchctl.loop.controller import Integrator
+from benchctl.loop.controller import Integrator, modal_leak
 from benchctl.loop.safety import DivergenceMonitor
 from benchctl.loop.settings import LoopSettings
 from benchctl.loop.truth import WavefrontTruth
@@ -114,7 +114,8 @@ class LoopExecutor:
         self.psf_reference = psf_reference.astype(np.float64)
         self.nm_per_rad = nm_per_rad(wavelength_m)
         clip = slm_modes.nyquist_limit_rad() if settings.clip_rad is None else settings.clip_rad
-        self.controller = Integrator(slm_modes.n_modes, settings.gain, settings.leak, clip)
+        leak = modal_leak(slm_modes.n_modes, settings.leak, settings.leak_from_order)
+        self.controller = Integrator(slm_modes.n_modes, settings.gain, leak, clip)
         self.safety = DivergenceMonitor(
             settings.divergence_residual_ratio,
             settings.divergence_strehl_ratio,

@@ -45,6 +45,13 @@ class LoopSettings(_Strict):
     )
     gain: float = Field(0.5, gt=0, le=1, description="integrator gain (0 < g <= 1)")
     leak: float = Field(0.0, ge=0, lt=1, description="integrator leak per frame (0 <= leak < 1)")
+    leak_from_order: int = Field(
+        1,
+        ge=1,
+        le=100,
+        description="the leak acts on the modes of this radial order and above (1: every mode, "
+        "tip/tilt included); the lower orders integrate without it",
+    )
     rim_filter_energy: float | None = Field(
         0.95,
         gt=0.5,

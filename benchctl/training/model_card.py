@@ -75,7 +75,8 @@ def _stage_line(s: dict) -> str:
         wind = s.get("loop_wind_m_s")
         loop = [f"gain {s['loop_gain']:g}"]
         if s.get("loop_leak"):
-            loop.append(f"leak {s['loop_leak']:g}")
+            first = s.get("loop_leak_from_order", 1)
+            loop.append(f"leak {s['loop_leak']:g}" + (f" from radial order {first}" if first > 1 else ""))
         if wind:
             share = s.get("loop_wind_fraction", 1.0)
             loop.append(

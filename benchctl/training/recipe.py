@@ -31,8 +31,9 @@ class Stage:
     the low orders as turbulence is, not only what the network misreads.
 
     ``loop_pool`` > 0 replaces those draws with that many frozen-turbulence loops run by the
-    network being trained (integrator gain ``loop_gain``, leak ``loop_leak`` per frame, as the
-    loop's controller; with ``loop_wind_m_s`` the turbulence of ``loop_wind_fraction`` of them
+    network being trained (integrator gain ``loop_gain``, leak ``loop_leak`` per frame on the radial
+    orders from ``loop_leak_from_order`` up, as the loop's controller; with ``loop_wind_m_s`` the
+    turbulence of ``loop_wind_fraction`` of them
     moves, the others' stays frozen: one or two frozen-flow layers at those speeds, each toward
     a random direction, a frame every 1/``loop_rate_hz``, as the bench's sequences): each batch
     advances the next batch-size of them by one frame and trains on the frames they show, so the network learns
@@ -60,6 +61,7 @@ class Stage:
     loop_gain: float = 0.5
     loop_lifetime: int = 40
     loop_leak: float = 0.0
+    loop_leak_from_order: int = 1
     loop_wind_m_s: tuple[float, ...] = ()
     loop_rate_hz: float = 250.0
     loop_wind_fraction: float = 1.0
@@ -134,6 +136,7 @@ def with_overrides(
     loop_pool: int | None = None,
     loop_lifetime: int | None = None,
     loop_leak: float | None = None,
+    loop_leak_from_order: int | None = None,
     loop_wind_m_s: list[float] | None = None,
     loop_rate_hz: float | None = None,
     loop_wind_fraction: float | None = None,
@@ -146,6 +149,7 @@ def with_overrides(
     included); ``r0``: stage → (min, max) of its r0 at 550 nm, m (its pool loops' included);
     ``only``: keep these stages; ``residual_scale_min`` / ``open_loop_fraction`` /
     ``independent_error_fraction`` / ``loop_pool`` / ``loop_lifetime`` / ``loop_leak`` /
+    ``loop_leak_from_order`` /
     ``loop_wind_m_s`` (``[]`` or ``[0]``: frozen) / ``loop_rate_hz`` / ``loop_wind_fraction``: of every closed-loop
     stage; ``mode_weight_power``: of every stage."""
     stages = list(recipe.stages)
@@ -174,6 +178,8 @@ def with_overrides(
         raise ValueError(f"--loop-lifetime {loop_lifetime}: give a whole number of frames, at least 1")
     if loop_leak is not None and not 0 <= loop_leak < 1:
         raise ValueError(f"--loop-leak {loop_leak:g}: give a leak per frame in [0, 1), as loop.leak")
+    if loop_leak_from_order is not None and loop_leak_from_order < 1:
+        raise ValueError(f"--loop-leak-from-order {loop_leak_from_order}: give a radial order >= 1 (1: tip/tilt)")
     if loop_wind_m_s is not None:
         if any(v < 0 for v in loop_wind_m_s) or len(loop_wind_m_s) > 2:
             raise ValueError(
@@ -189,6 +195,7 @@ def with_overrides(
         "loop_pool": loop_pool,
         "loop_lifetime": loop_lifetime,
         "loop_leak": loop_leak,
+        "loop_leak_from_order": loop_leak_from_order,
         "loop_wind_m_s": loop_wind_m_s,
         "loop_rate_hz": loop_rate_hz,
         "loop_wind_fraction": loop_wind_fraction,

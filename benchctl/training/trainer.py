@@ -372,6 +372,13 @@ class Trainer:
             "life": life,
         }
 
+    def _pool_leak(self, s: Stage) -> torch.Tensor:
+        """(n_modes,) the pool loops' leak per frame, as the loop's controller applies it."""
+        from benchctl.loop.controller import modal_leak
+
+        leak = modal_leak(self.generator.n_modes, s.loop_leak, s.loop_leak_from_order)
+        return torch.as_tensor(leak, device=self.device)
+
     def _loop_pool_batch(self, s: Stage, stage: int, step: int, b: int):
         """The next ``b`` of the pool's loops, one frame on: their network inputs and in-band
         residuals (the labels); then each loop integrates the network's estimate. The loops'
@@ -401,7 +408,7 @@ class Trainer:
         self.model.eval()
         with torch.no_grad():
             estimate = self.model(inputs).float()
-        command = (1.0 - s.loop_leak) * command + s.loop_gain * estimate
+        command = (1.0 - self._pool_leak(s)) * command + s.loop_gain * estimate
         pool["command"][index] = command
         # A loop that has run away (residual above its open-loop phase) ends with this frame.
         runaway = (labels - command).norm(dim=1) > labels.norm(dim=1)

@@ -13,7 +13,8 @@ the compact loop with recording (D/r0 = 10, frozen), GCViT and linear non-modula
 alternating in pairs in one run. Other network checkpoints given with ``--network LABEL=FILE``
 (repeatable) join the frozen comparison and the sequences under their label: a CNN (the
 paper's "CNNs err at the pupil border") or another training of the GCViT. ``--leak L`` gives
-every frozen and sequence run the same integrator leak (default 0, the paper's loop). JSON:
+every frozen and sequence run the same integrator leak (default 0, the paper's loop), on the
+radial orders from ``--leak-from-order N`` up (default 1: every mode). JSON:
 benchmarks/results/gcvit_closed_loop.json; PNG beside it.
 """
 
@@ -35,13 +36,18 @@ from _common import RESULTS_DIR, format_table, machine_description, write_json
 D_M = 1.5
 
 
-def _config(folder: Path, modulation: float, leak: float) -> Path:
+def _config(folder: Path, modulation: float, leak: float, leak_from_order: int) -> Path:
     from benchctl.config import write_sim_variant
 
-    path = folder / f"sim-mod{modulation:g}-leak{leak:g}.yaml"
-    # Every estimator with the same leak, by default none (the paper's; the sim bench's 0.01 is
-    # for its GCViT): the comparison is of the estimators, not of the leak.
-    return write_sim_variant(path, {"simulation.modulation_lambda_over_d": modulation, "loop.leak": leak})
+    path = folder / f"sim-mod{modulation:g}-leak{leak:g}-from{leak_from_order}.yaml"
+    # Every estimator with the same leak, by default none (the paper's; the sim bench's is for
+    # its GCViT): the comparison is of the estimators, not of the leak.
+    overrides = {
+        "simulation.modulation_lambda_over_d": modulation,
+        "loop.leak": leak,
+        "loop.leak_from_order": leak_from_order,
+    }
+    return write_sim_variant(path, overrides)
 
 
 def run_case(
@@ -58,12 +64,13 @@ def run_case(
     record=False,
     seed=1,
     leak=0.0,
+    leak_from_order=1,
 ) -> dict:
     from benchctl.closed_loop_session import LoopRequest, run_session
 
     request = LoopRequest(
         r0_550_m=D_M / d_over_r0,
-        config=_config(folder, modulation, leak),
+        config=_config(folder, modulation, leak, leak_from_order),
         reconstructor=reconstructor,
         checkpoint=checkpoint,
         frames=frames,
@@ -88,6 +95,7 @@ def run_case(
         "snr": snr,
         "wind": wind,
         "leak": leak,
+        "leak_from_order": leak_from_order,
         "state": r.state,
         "frames_run": r.frames_run,
         "strehl_mean": float(np.mean(r.strehl[closed])) if r.frames_run > close_at else None,
@@ -102,12 +110,24 @@ def run_case(
     }
 
 
-def frozen(folder: Path, frames: int, networks: dict[str, Path], leak: float = 0.0) -> list[dict]:
+def frozen(
+    folder: Path, frames: int, networks: dict[str, Path], leak: float = 0.0, leak_from_order: int = 1
+) -> list[dict]:
     cases = [("gcvit", "gcvit", None), ("linear", "linear", None), ("truth", "truth", None)]
     cases += [(label, "gcvit", path) for label, path in networks.items()]
     rows = []
     for label, name, checkpoint in cases:
-        row = run_case(folder, 75.0, name, frames, 20, wind=[0.0], checkpoint=checkpoint, leak=leak)
+        row = run_case(
+            folder,
+            75.0,
+            name,
+            frames,
+            20,
+            wind=[0.0],
+            checkpoint=checkpoint,
+            leak=leak,
+            leak_from_order=leak_from_order,
+        )
         row["label"] = label
         rows.append(row)
         print(
@@ -116,7 +136,9 @@ def frozen(folder: Path, frames: int, networks: dict[str, Path], leak: float = 0
     return rows
 
 
-def sequences(folder: Path, frames: int, d_values, snrs, networks: dict[str, Path], leak: float = 0.0) -> list[dict]:
+def sequences(
+    folder: Path, frames: int, d_values, snrs, networks: dict[str, Path], leak: float = 0.0, leak_from_order: int = 1
+) -> list[dict]:
     estimators = [("gcvit", "gcvit", 0.0, None)]
     estimators += [(label, "gcvit", 0.0, path) for label, path in networks.items()]
     estimators += [(f"linear {m:g} λ/D", "linear", m, None) for m in (0.0, 3.0, 5.0, 12.0)]
@@ -125,7 +147,18 @@ def sequences(folder: Path, frames: int, d_values, snrs, networks: dict[str, Pat
     for d in d_values:
         for snr in snrs:
             for label, name, m, checkpoint in estimators:
-                row = run_case(folder, d, name, frames, 100, modulation=m, snr=snr, checkpoint=checkpoint, leak=leak)
+                row = run_case(
+                    folder,
+                    d,
+                    name,
+                    frames,
+                    100,
+                    modulation=m,
+                    snr=snr,
+                    checkpoint=checkpoint,
+                    leak=leak,
+                    leak_from_order=leak_from_order,
+                )
                 row["label"] = label
                 rows.append(row)
                 print(f"  D/r0 {d:g} SNR {snr:g} {row['label']}: SR {row['strehl_mean']}", flush=True)
@@ -154,6 +187,10 @@ def plot(rows: list[dict], path: Path) -> None:
     frozen_rows = [r for r in rows if r.get("part") == "frozen"]
     if not frozen_rows:
         return
+    first = frozen_rows[0]
+    leak = f"{first.get('leak', 0.0):g}"
+    if first.get("leak_from_order", 1) > 1:
+        leak += f" from radial order {first['leak_from_order']}"
     fig, ax = plt.subplots(figsize=(7, 4))
     for r in frozen_rows:
         ax.plot([np.nan if x is None else x for x in r["residual_nm"]], label=r["label"])
@@ -164,8 +201,7 @@ def plot(rows: list[dict], path: Path) -> None:
         yscale="log",
         xlabel="frame",
         ylabel="residual (nm rms, full pupil)",
-        title=f"frozen turbulence, D/r0 = 75, no noise, leak {frozen_rows[0].get('leak', 0.0):g}\n"
-        "compact preset, non-modulated PyWFS",
+        title=f"frozen turbulence, D/r0 = 75, no noise, leak {leak}\ncompact preset, non-modulated PyWFS",
     )
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
@@ -190,6 +226,13 @@ def main(argv=None) -> int:
         help="integrator leak of every frozen and sequence run (default 0: the paper's)",
     )
     parser.add_argument(
+        "--leak-from-order",
+        type=int,
+        default=1,
+        metavar="N",
+        help="the leak acts on radial orders N and above (default 1: every mode)",
+    )
+    parser.add_argument(
         "--network",
         action="append",
         default=[],
@@ -200,6 +243,8 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     if not 0 <= args.leak < 1:
         parser.error(f"--leak {args.leak:g}: give an integrator leak per frame in [0, 1)")
+    if args.leak_from_order < 1:
+        parser.error(f"--leak-from-order {args.leak_from_order}: give a radial order >= 1 (1: tip/tilt)")
     networks = {}
     for item in args.network:
         label, sep, path = item.partition("=")
@@ -213,8 +258,10 @@ def main(argv=None) -> int:
         folder = Path(tmp)
         for part in args.part:
             new = {
-                "frozen": lambda: frozen(folder, args.frames, networks, args.leak),
-                "sequences": lambda: sequences(folder, args.frames, args.d_over_r0, args.snr, networks, args.leak),
+                "frozen": lambda: frozen(folder, args.frames, networks, args.leak, args.leak_from_order),
+                "sequences": lambda: sequences(
+                    folder, args.frames, args.d_over_r0, args.snr, networks, args.leak, args.leak_from_order
+                ),
                 "rate": lambda: rate(folder, args.frames, args.pairs),
             }[part]()
             command = " ".join([Path(sys.argv[0]).name, *sys.argv[1:]])

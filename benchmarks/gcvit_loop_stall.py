@@ -122,6 +122,7 @@ def run_twin(args: argparse.Namespace, recording: Path) -> TwinRun:
         checkpoint=args.checkpoint,
         gain=args.gain,
         leak=args.leak,
+        leak_from_order=1,  # on every mode, as the generator's loops (e) below
         frames=args.frames,
         close_at=args.close_at,
         wind_m_s=args.wind,
@@ -644,7 +645,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--wind", type=float, nargs="+", default=[0.0], help="layer speeds, m/s, of the twin (default 0: frozen)"
     )
-    parser.add_argument("--leak", type=float, default=0.01, help="integrator leak per frame (default 0.01)")
+    parser.add_argument("--leak", type=float, default=0.01, help="integrator leak per frame, every mode (default 0.01)")
     parser.add_argument("--gain", type=float, default=0.5, help="integrator gain (default 0.5)")
     parser.add_argument("--frames", type=int, default=300, help="frames of the twin's run (default 300)")
     parser.add_argument("--close-at", type=int, default=20, help="frame the twin's loop closes at (default 20)")

@@ -13,6 +13,8 @@ the command, without recording. Cases:
 ``frozen``   the same at ``--wind 0`` (r0 6 and 20 cm, seed 1): the outer ring against the inner
              pupil after 1000 frames.
 ``no leak``  r0 = 6 cm with ``--leak 0``, wind and frozen: what the leak holds.
+``leak on every mode`` r0 = 6 cm with ``--leak 0.01 --leak-from-order 1``, wind and frozen: the
+             loop before the leak was taken off radial orders 1-3.
 ``snr``      r0 = 10 cm (D/r0 = 15) with ``--snr 1.41`` and ``--snr 0.57``: a dim source.
 ``modulated`` ``--config sim-modulated --wind 0`` at r0 = 6 cm: the linear 3 λ/D loop, whose
              outer ring the sensor sees less well than the inner pupil.
@@ -102,6 +104,7 @@ def run_case(
     seed: int,
     wind_m_s,
     leak,
+    leak_from_order,
     wavelength_m: float,
     grid: _ModelGrid,
     checkpoint: Path | None = None,
@@ -116,6 +119,7 @@ def run_case(
         config=config,
         wind_m_s=wind_m_s,
         leak=leak,
+        leak_from_order=leak_from_order,
         seed=seed,
         record=False,
         checkpoint=checkpoint,
@@ -145,6 +149,7 @@ def run_case(
         "seed": seed,
         "wind_m_s": wind_m_s,
         "leak": leak,
+        "leak_from_order": leak_from_order,
         "snr": snr,
         "config": config or "sim",
         "reconstructor": s.get("reconstructor"),
@@ -171,11 +176,16 @@ def run_case(
     }
 
 
-def cases(seeds: list[int]) -> list[tuple[str, float, int, list[float] | None, float | None, float | None]]:
-    """(case, r0 cm, seed, wind (None: the config's), leak (None: the config's), SNR (None: noiseless))."""
-    out = [("default", r0, seed, None, None, None) for r0 in (6.0, 20.0, 50.0) for seed in seeds]
+Case = tuple[str, float, int, list[float] | None, tuple[float, int] | None, float | None]
+
+
+def cases(seeds: list[int]) -> list[Case]:
+    """(case, r0 cm, seed, wind (None: the config's), (leak, its first radial order) (None: the
+    config's), SNR (None: noiseless))."""
+    out: list[Case] = [("default", r0, seed, None, None, None) for r0 in (6.0, 20.0, 50.0) for seed in seeds]
     out += [("frozen", r0, 1, [0.0], None, None) for r0 in (6.0, 20.0)]
-    out += [("no leak", 6.0, 1, None, 0.0, None), ("no leak", 6.0, 1, [0.0], 0.0, None)]
+    out += [("no leak", 6.0, 1, wind, (0.0, 1), None) for wind in (None, [0.0])]
+    out += [("leak on every mode", 6.0, 1, wind, (0.01, 1), None) for wind in (None, [0.0])]
     out += [("snr", 10.0, 1, None, None, snr) for snr in (1.41, 0.57)]
     out += [("modulated", 6.0, 1, [0.0], None, None)]
     return out
@@ -203,7 +213,10 @@ def main(argv=None) -> int:
         os.chdir(tmp)  # the calibration goes under this run's own benchctl-data/
         todo = cases(args.seeds)
         for n, (case, r0, seed, wind, leak, snr) in enumerate(todo, 1):
-            rows.append(run_case(loaded, case, r0, seed, wind, leak, wavelength_m, grid, checkpoint, snr))
+            leak_rate, leak_from_order = leak if leak is not None else (None, None)
+            rows.append(
+                run_case(loaded, case, r0, seed, wind, leak_rate, leak_from_order, wavelength_m, grid, checkpoint, snr)
+            )
             r = rows[-1]
             print(
                 f"  [{n}/{len(todo)}] {case} r0 {r0:g} cm seed {seed}: {r['state']} at {r['frames_run']}, "
@@ -232,6 +245,8 @@ def main(argv=None) -> int:
         "seeds": args.seeds,
         "wavelength_m": wavelength_m,
         "inner_light_fraction": grid.inner_share,
+        "config_leak": config.loop.leak,
+        "config_leak_from_order": config.loop.leak_from_order,
         "checkpoint": None if checkpoint is None else str(args.checkpoint),
     }
     write_json(out, "main_command", rows, settings, machine=machine)

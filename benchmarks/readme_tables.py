@@ -307,7 +307,7 @@ def gcvit_closed_loop(results: Results) -> str:
     loops = [r for r in runs if r["part"] != "rate"]
     commands = ", ".join(f"`{c}`" for c in dict.fromkeys(r["command"] for r in loops))
     frames = max(r["frames_run"] for r in loops)
-    leaks = "/".join(f"{v:g}" for v in sorted({r.get("leak", 0.0) for r in loops}))
+    leaks = "/".join(sorted({_leak_text(r.get("leak", 0.0), r.get("leak_from_order", 1)) for r in loops}))
     note = (
         f"Gain 0.5, leak {leaks}, {frames} frames a run (fewer where the divergence safety opened the loop), "
         "full-pupil residual (nm rms) over the closed frames; frozen: closed at frame 20, "
@@ -345,6 +345,11 @@ def main_command_previous(results: Results) -> str:
     return _main_command_table(results, "main_command_previous")
 
 
+def _leak_text(leak: float, from_order: int) -> str:
+    """A leak per frame and the first radial order it acts on, as the tables write it."""
+    return f"{leak:g}" if leak == 0 or from_order == 1 else f"{leak:g} from order {from_order}"
+
+
 def _main_command_table(results: Results, stem: str) -> str:
     def nm(value: float | None) -> str:
         return "—" if value is None else f"{value:.0f}"
@@ -359,7 +364,12 @@ def _main_command_table(results: Results, stem: str) -> str:
         if x.get("snr") is not None:
             wind += f", SNR {x['snr']:g}"
         config = x.get("config", "sim")
-        leak = ("0.01" if config == "sim" else "0") if x["leak"] is None else f"{x['leak']:g}"
+        if x["leak"] is not None:
+            leak = _leak_text(x["leak"], x.get("leak_from_order") or 1)
+        elif config != "sim":
+            leak = "0"
+        else:  # the sim config's; tables measured before it was recorded had 0.01 on every mode
+            leak = _leak_text(r["settings"].get("config_leak", 0.01), r["settings"].get("config_leak_from_order", 1))
         end = end_state(x["state"], x["frames_run"])
 
         rows.append(
@@ -405,6 +415,48 @@ def _main_command_table(results: Results, stem: str) -> str:
         "full and inner residuals and the flat pupil's light weights; Maréchal: exp(−(2πσ/λ)²) at "
         f"λ = {lam_nm:.0f} nm; × core: times the peak's loss to the phase varying inside each model pixel "
         "(the 209-mode fitting residual's coherence over the run's first screen). " + source(results, stem)
+    )
+    return markdown_table(headers, rows) + "\n\n" + note
+
+
+@table("modal_leak")
+def modal_leak(results: Results) -> str:
+    r = results["modal_leak"]
+    groups: dict[tuple[float, int], list[dict]] = {}
+    for row in r["results"]:
+        groups.setdefault((row["leak"], row["leak_from_order"]), []).append(row)
+    rows = []
+    for (leak, first), group in groups.items():
+
+        def mean(key: str, runs: list[dict] = group) -> str:
+            return f"{statistics.mean(g[key] for g in runs):.0f}"
+
+        rows.append(
+            [
+                _leak_text(leak, first) if first > 1 else f"{leak:g} on every mode",
+                " / ".join(f"{g['residual_nm']:.0f}" for g in group),
+                mean("residual_last50_nm"),
+                mean("fitting_nm"),
+                mean("tip_tilt_nm"),
+                mean("in_band_low_orders_nm"),
+                mean("in_band_high_orders_nm"),
+            ]
+        )
+    headers = [
+        "leak",
+        "residual nm, seed " + " / ".join(str(s) for s in r["settings"]["seeds"]),
+        "last 50 frames nm",
+        "fitting nm",
+        "tip/tilt nm",
+        "orders 1–3 nm",
+        "orders 4–19 nm",
+    ]
+    note = (
+        f"Frozen r0 = {r['settings']['r0_m'] * 100:g} cm, the `sim` bench and its GCViT, gain 0.5, "
+        f"{r['settings']['frames']} frames closed at frame 100. Residual: full pupil, light-weighted, mean over the "
+        "closed frames; the other columns are means over the seeds, the last three of the in-band residual's rms "
+        "over the settled frames (from frame 150) in those radial orders. PNG: `benchmarks/results/modal_leak.png`. "
+        + source(results, "modal_leak")
     )
     return markdown_table(headers, rows) + "\n\n" + note
 

@@ -10,7 +10,7 @@ linear loop lets its phase drift there over hundreds of frames, while the inner 
 the fitting residual. The drift runs along combinations of the 209 modes whose phase lies in
 the outer rim of the pupil: the sensor sees them around a flat wavefront but hardly in closed
 loop, while the uncorrected turbulence keeps a constant estimate along them, which the
-integrator integrates; the sim configs' leak of 0.01 bounds it. The figures are measured by
+integrator integrates; a leak bounds it, the rim filter removes it. The figures are measured by
 benchmarks/pupil_rim.py (benchmarks/results/pupil_rim.json: diagnosis, remedies) and
 benchmarks/preset_sampling.py (preset_sampling.json: full_pupil_nm_199), tabulated in the
 README's "Pupil rim"; the full-pupil figures are printed here for the record.

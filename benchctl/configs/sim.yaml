@@ -65,10 +65,12 @@ loop:
                                # shipped in the package reads the non-modulated PyWFS image
     checkpoint: null           # its model file, relative to this file; null: the estimator's default
   gain: 0.5                    # integrator gain (the paper's simulations)
-  leak: 0.01                   # integrator leak per frame: the GCViT's loop settles where the network
-                               # reads almost none of the residual left and, without a leak, drifts
+  leak: 0.02                   # integrator leak per frame: the GCViT's loop settles where the network
+                               # reads almost none of the high orders left and, without a leak, drifts
                                # there until the safety opens it (README, "The GCViT estimator";
                                # benchmarks/results/gcvit_loop_stall.json); the linear loop needs none
+  leak_from_order: 4           # ... on radial orders 4 and up only: orders 1-3, which the network reads
+                               # well, integrate without it, so tip/tilt keeps no (leak/gain)·command error
   rim_filter_energy: 0.95      # linear reconstructor: leave out the command directions with > 95 % of
                                # their energy in the outermost ring of model pixels, which the sensor
                                # sees around a flat wavefront but not in closed loop, so they drift

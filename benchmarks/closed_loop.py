@@ -13,7 +13,7 @@ sampled at 250 Hz, D/r0 = 15 and 150 (r0 = 10 cm and 1 cm at 550 nm, D = 1.5 m),
 modulation 0, 3, 5, 12 λ/D, WFS SNR 9.04, 1.41, 0.57 (the paper's definition; the source
 magnitude that gives it is solved for), gain 0.5, loop closed at frame 100, compact preset,
 linear reconstructor from a noiseless push-pull calibration of each modulation, no integrator
-leak (the sim bench's 0.01 is for its GCViT) and the paper's one-frame loop delay. Columns:
+leak (the sim bench's is for its GCViT) and the paper's one-frame loop delay. Columns:
 mean Strehl and mean residual over frames 100 … end (a run the divergence safety opens is
 averaged up to where it stopped, and says so). PNG: benchmarks/results/closed_loop_strehl.png.
 

@@ -133,7 +133,12 @@ def config(folder: Path, modulation: float, rim_filter: float | None, leak: floa
 
     return write_sim_variant(
         folder / f"sim-mod{modulation:g}-rim{rim_filter}-leak{leak:g}.yaml",
-        {"simulation.modulation_lambda_over_d": modulation, "loop.rim_filter_energy": rim_filter, "loop.leak": leak},
+        {
+            "simulation.modulation_lambda_over_d": modulation,
+            "loop.rim_filter_energy": rim_filter,
+            "loop.leak": leak,
+            "loop.leak_from_order": 1,  # on every mode: the rim's directions mix all orders
+        },
     )
 
 

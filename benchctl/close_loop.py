@@ -81,6 +81,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="FILE",
         help="the estimator's model file (default: the config's loop.reconstructor.checkpoint)",
     )
+    parser.add_argument(
+        "--symmetry-average",
+        type=int,
+        choices=(1, 2, 4, 8),
+        metavar="K",
+        help="network estimator: average its estimate over K of the pyramid's symmetries (1, 2, 4 or 8; "
+        "default: the config's loop.reconstructor.symmetry_average)",
+    )
     parser.add_argument("--gain", type=number_in(1e-6, 1.0), help="integrator gain (default: the config's)")
     parser.add_argument("--leak", type=number_in(0.0, 0.999), help="integrator leak per frame")
     parser.add_argument(
@@ -153,6 +161,7 @@ def run(args: argparse.Namespace) -> int:
         config=args.config,
         reconstructor=args.reconstructor,
         checkpoint=args.checkpoint,
+        symmetry_average=args.symmetry_average,
         gain=args.gain,
         leak=args.leak,
         leak_from_order=args.leak_from_order,

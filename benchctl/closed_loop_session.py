@@ -40,6 +40,7 @@ class LoopRequest:
     config: str | Path | None = None
     reconstructor: str | None = None  # None: the config's loop.reconstructor.name
     checkpoint: Path | None = None
+    symmetry_average: int | None = None  # None: the config's loop.reconstructor.symmetry_average
     gain: float | None = None
     leak: float | None = None
     leak_from_order: int | None = None
@@ -65,12 +66,17 @@ class LoopRequest:
         if self.wind_m_s is not None and len(self.wind_m_s) != len(loop.wind_directions_deg):
             directions = [0.0] * len(self.wind_m_s)  # another number of layers: each along x
         reconstructor = None
-        if self.reconstructor is not None or self.checkpoint is not None:
+        if self.reconstructor is not None or self.checkpoint is not None or self.symmetry_average is not None:
             name = self.reconstructor or loop.reconstructor.name
             # The config's checkpoint belongs to the config's reconstructor.
             kept = loop.reconstructor.checkpoint if name == loop.reconstructor.name else None
             checkpoint = str(self.checkpoint) if self.checkpoint is not None else kept
-            reconstructor = {"name": name, "checkpoint": checkpoint}
+            reconstructor = {
+                **loop.reconstructor.model_dump(),
+                "name": name,
+                "checkpoint": checkpoint,
+                **({} if self.symmetry_average is None else {"symmetry_average": self.symmetry_average}),
+            }
         return loop.with_overrides(
             reconstructor=reconstructor,
             gain=self.gain,
@@ -219,7 +225,7 @@ def _run_session(request: LoopRequest, log, progress: bool, on_frame, stop: Stop
                     preset=plan.preset,
                     simulated=simulated,
                     truth=truth,
-                    config=cfg,
+                    config=cfg.model_copy(update={"loop": settings}),  # the loop as it runs, overrides in
                 ),
             )
             bar = Progress(frames, "close-loop") if progress else None
@@ -423,6 +429,7 @@ def _metadata(loaded, cal, request, settings, spec, plan, rec_name) -> dict:
         "gain": settings.gain,
         "leak": settings.leak,
         "leak_from_order": settings.leak_from_order,
+        "symmetry_average": settings.reconstructor.symmetry_average,
         "r0_m": request.r0_550_m,
         "close_frame": settings.close_at_frame,
         "frames": settings.frames,

@@ -31,6 +31,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="SNR",
         help="noise levels: 'none' (noiseless) or the paper's SNR (default none 7 1.41 0.7)",
     )
+    parser.add_argument(
+        "--symmetry-average",
+        type=int,
+        nargs="+",
+        choices=(1, 2, 4, 8),
+        default=[1],
+        metavar="K",
+        help="evaluate each network alone (1) and/or averaged over K of the pyramid's symmetries, a row "
+        "each (1, 2, 4 or 8; default 1)",
+    )
     parser.add_argument("--samples", type=int, help="use only the first N samples")
     parser.add_argument("--out", type=Path, help="output folder (default benchctl-data/evaluation)")
     parser.add_argument("--json", action="store_true", help="print the table as one JSON object")
@@ -52,7 +62,15 @@ def run(args: argparse.Namespace) -> int:
     except ValueError:
         raise ValueError(f"--snrs takes 'none' or numbers, got {' '.join(args.snrs)}") from None
     table, maps = evaluate(
-        meta, frames, labels, r0, models, tuple(args.modulations), snrs, log=lambda line: print(line, file=sys.stderr)
+        meta,
+        frames,
+        labels,
+        r0,
+        models,
+        tuple(args.modulations),
+        snrs,
+        log=lambda line: print(line, file=sys.stderr),
+        symmetries=tuple(dict.fromkeys(args.symmetry_average)),
     )
     paths = write(table, maps, args.out or Path.cwd() / "benchctl-data" / "evaluation")
     if args.json:

@@ -45,19 +45,21 @@ def bench_optics(context: ReconstructorContext) -> OpticsSpec:
 
 
 class NetworkReconstructor:
-    """``estimate(frame)``: network input (F, F) → (n_modes,) float32 rad rms, on the fastest
-    inference backend installed that agrees with eager (checked in ``warm_up``)."""
+    """``estimate(frame)``: network input (F, F) → (n_modes,) float32 rad rms, averaged over
+    ``symmetries`` of the pyramid's symmetries, on the fastest inference backend installed that
+    agrees with eager (checked in ``warm_up``)."""
 
     input_kind = "model_frame"
 
-    def __init__(self, net, metadata: dict, name: str, checkpoint: Path):
+    def __init__(self, net, metadata: dict, name: str, checkpoint: Path, symmetries: int = 1):
         from benchctl.networks.inference import NetworkEstimator, best_backend
 
         self.name, self.checkpoint, self._net, self._metadata = name, checkpoint, net, metadata
+        self.symmetries = symmetries
         self.n_modes = int(metadata["config"]["n_outputs"])
         backend = best_backend()
         try:
-            self._estimator = NetworkEstimator(net, metadata, backend=backend)
+            self._estimator = NetworkEstimator(net, metadata, backend=backend, symmetries=symmetries)
         except Exception as exc:  # an exporter or runtime that cannot take this network: eager always can
             self._fall_back(backend, exc)
 
@@ -70,7 +72,7 @@ class NetworkReconstructor:
             RuntimeWarning,
             stacklevel=3,
         )
-        self._estimator = NetworkEstimator(self._net, self._metadata, backend="eager")
+        self._estimator = NetworkEstimator(self._net, self._metadata, backend="eager", symmetries=self.symmetries)
 
     @property
     def backend(self) -> str:
@@ -105,4 +107,4 @@ def gcvit(context: ReconstructorContext) -> NetworkReconstructor:
         net, meta = load_network(path)
     except CheckpointError as exc:
         raise ReconstructorError(str(exc)) from None
-    return NetworkReconstructor(net, meta, "gcvit", path)
+    return NetworkReconstructor(net, meta, "gcvit", path, context.config.loop.reconstructor.symmetry_average)

@@ -40,12 +40,28 @@ def recorded_calibration(reader: SessionReader) -> Calibration:
         return load_calibration(path)
 
 
+def recorded_symmetry_average(reader: SessionReader, name: str) -> int:
+    """The symmetry average the recorded loop ran ``name`` with (1 where it ran another
+    estimator, or was recorded before the setting existed)."""
+    loop = reader.metadata.get("loop") or {}
+    recorded = loop.get("reconstructor") or {}
+    return int(recorded.get("symmetry_average", 1)) if recorded.get("name") == name else 1
+
+
 def recorded_reconstructor(
-    reader: SessionReader, name: str, checkpoint: Path | None = None, calibration: Calibration | None = None
+    reader: SessionReader,
+    name: str,
+    checkpoint: Path | None = None,
+    calibration: Calibration | None = None,
+    symmetry_average: int | None = None,
 ) -> Reconstructor:
-    """Reconstructor ``name`` built for the recorded bench (no ground truth: a replay has none)."""
+    """Reconstructor ``name`` built for the recorded bench (no ground truth: a replay has none),
+    averaging over ``symmetry_average`` symmetries (None: as the recorded loop did)."""
     cal = calibration if calibration is not None else recorded_calibration(reader)
     config = BenchConfig.model_validate(reader.metadata["config"])
+    k = recorded_symmetry_average(reader, name) if symmetry_average is None else symmetry_average
+    loop = config.loop.with_overrides(reconstructor={**config.loop.reconstructor.model_dump(), "symmetry_average": k})
+    config = config.model_copy(update={"loop": loop})
     context = ReconstructorContext(
         calibration=cal,
         checkpoint=checkpoint,
@@ -93,7 +109,9 @@ def recorded_truth_modes(reader: SessionReader) -> dict[int, np.ndarray]:
     return modes
 
 
-def reestimation_summary(reader: SessionReader, name: str, checkpoint: Path | None = None) -> dict:
+def reestimation_summary(
+    reader: SessionReader, name: str, checkpoint: Path | None = None, symmetry_average: int | None = None
+) -> dict:
     """``reconstructor``, ``frames`` re-estimated, and ``difference_nm_mean``: the mean over
     frames of the wavefront rms (nm; the modes are orthonormal, so the norm of the modal
     difference) between the new estimate and the one the loop recorded. On a simulated session
@@ -101,7 +119,7 @@ def reestimation_summary(reader: SessionReader, name: str, checkpoint: Path | No
     ``truth_error_nm_mean`` (the new estimates) and ``recorded_truth_error_nm_mean`` (the
     loop's), over the frames that have both."""
     cal = recorded_calibration(reader)
-    rec = recorded_reconstructor(reader, name, checkpoint, cal)
+    rec = recorded_reconstructor(reader, name, checkpoint, cal, symmetry_average)
     nm = nm_per_rad(float(reader.metadata["wavelength_m"]))
     truth = recorded_truth_modes(reader)
     frames, differences, new_errors, recorded_errors = 0, [], [], []
@@ -116,6 +134,7 @@ def reestimation_summary(reader: SessionReader, name: str, checkpoint: Path | No
                 recorded_errors.append(float(np.linalg.norm(recorded - true)) * nm)
     summary = {
         "reconstructor": name,
+        "symmetry_average": getattr(rec, "symmetries", 1),
         "frames": frames,
         "difference_nm_mean": float(np.mean(differences)) if differences else None,
     }

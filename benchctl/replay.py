@@ -17,6 +17,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="estimate the recorded WFS frames again with this installed reconstructor",
     )
     parser.add_argument("--checkpoint", type=Path, metavar="FILE", help="model file of that reconstructor")
+    parser.add_argument(
+        "--symmetry-average",
+        type=int,
+        choices=(1, 2, 4, 8),
+        metavar="K",
+        help="network reconstructor: average over K of the pyramid's symmetries (1, 2, 4 or 8; default: "
+        "as the recorded loop did where it ran the same reconstructor, else 1)",
+    )
     parser.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     parser.add_argument(
         "--plots",
@@ -36,15 +44,18 @@ def run(args: argparse.Namespace) -> int:
     problem = not_a_file(args.file, "session file")
     if problem is not None:
         raise (FileNotFoundError if not args.file.exists() else ValueError)(problem)
-    if args.checkpoint is not None and args.reconstructor is None:
-        raise ValueError("--checkpoint needs --reconstructor NAME (the reconstructor that reads it)")
+    if args.reconstructor is None and (args.checkpoint is not None or args.symmetry_average is not None):
+        option = "--checkpoint" if args.checkpoint is not None else "--symmetry-average"
+        raise ValueError(f"{option} needs --reconstructor NAME (the reconstructor that reads it)")
     with SessionReader(args.file) as reader:
         series = read_series(reader)
         summary = summary_of(series, reader)
         if args.reconstructor is not None:
             from benchctl.reestimation import reestimation_summary
 
-            summary["reestimation"] = reestimation_summary(reader, args.reconstructor, args.checkpoint)
+            summary["reestimation"] = reestimation_summary(
+                reader, args.reconstructor, args.checkpoint, args.symmetry_average
+            )
     recovered = recovery_warning(args.file, summary, reader)
     if recovered:
         print(f"benchctl: warning: {recovered}", file=sys.stderr)

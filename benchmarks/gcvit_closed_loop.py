@@ -67,7 +67,10 @@ def run_case(
     leak_from_order=1,
 ) -> dict:
     from benchctl.closed_loop_session import LoopRequest, run_session
+    from benchctl.config import load_config
 
+    # The variants keep the sim config's network settings: its symmetry average, recorded per row.
+    symmetries = load_config(None).config.loop.reconstructor.symmetry_average if reconstructor == "gcvit" else None
     request = LoopRequest(
         r0_550_m=D_M / d_over_r0,
         config=_config(folder, modulation, leak, leak_from_order),
@@ -96,6 +99,7 @@ def run_case(
         "wind": wind,
         "leak": leak,
         "leak_from_order": leak_from_order,
+        "symmetry_average": symmetries,
         "state": r.state,
         "frames_run": r.frames_run,
         "strehl_mean": float(np.mean(r.strehl[closed])) if r.frames_run > close_at else None,

@@ -10,11 +10,13 @@ its gain, leak, wind and 1000 frames closed at frame 100), through the same sess
 the command, without recording. Cases:
 
 ``default``  r0 = 6, 20 and 50 cm, the config's wind, seeds 1-3: how the plain command ends.
-``frozen``   the same at ``--wind 0`` (r0 6 and 20 cm, seed 1): the outer ring against the inner
-             pupil after 1000 frames.
+``frozen``   the same at ``--wind 0`` (r0 6 cm at every seed, 20 cm at seed 1): the outer ring
+             against the inner pupil, and the last 50 frames against the fitting residual.
 ``no leak``  r0 = 6 cm with ``--leak 0``, wind and frozen: what the leak holds.
 ``leak on every mode`` r0 = 6 cm with ``--leak 0.01 --leak-from-order 1``, wind and frozen: the
              loop before the leak was taken off radial orders 1-3.
+``symmetries`` r0 = 6 cm with ``--symmetry-average 1`` and ``4``, wind and frozen: the network's
+             estimate alone and averaged over four of the pyramid's symmetries (the config's: two).
 ``snr``      r0 = 10 cm (D/r0 = 15) with ``--snr 1.41`` and ``--snr 0.57``: a dim source.
 ``modulated`` ``--config sim-modulated --wind 0`` at r0 = 6 cm: the linear 3 λ/D loop, whose
              outer ring the sensor sees less well than the inner pupil.
@@ -109,6 +111,7 @@ def run_case(
     grid: _ModelGrid,
     checkpoint: Path | None = None,
     snr: float | None = None,
+    symmetries: int | None = None,
 ) -> dict:
     from benchctl.closed_loop_session import LoopRequest, run_session
 
@@ -124,6 +127,7 @@ def run_case(
         record=False,
         checkpoint=checkpoint,
         snr=snr,
+        symmetry_average=None if config else symmetries,
     )
     started = time.perf_counter()
     outcome = run_session(request, log=lambda *a: None)
@@ -151,6 +155,7 @@ def run_case(
         "leak": leak,
         "leak_from_order": leak_from_order,
         "snr": snr,
+        "symmetry_average": None if config else (symmetries or loaded.config.loop.reconstructor.symmetry_average),
         "config": config or "sim",
         "reconstructor": s.get("reconstructor"),
         "state": r.state,
@@ -176,18 +181,20 @@ def run_case(
     }
 
 
-Case = tuple[str, float, int, list[float] | None, tuple[float, int] | None, float | None]
+Case = tuple[str, float, int, list[float] | None, tuple[float, int] | None, float | None, int | None]
 
 
 def cases(seeds: list[int]) -> list[Case]:
     """(case, r0 cm, seed, wind (None: the config's), (leak, its first radial order) (None: the
-    config's), SNR (None: noiseless))."""
-    out: list[Case] = [("default", r0, seed, None, None, None) for r0 in (6.0, 20.0, 50.0) for seed in seeds]
-    out += [("frozen", r0, 1, [0.0], None, None) for r0 in (6.0, 20.0)]
-    out += [("no leak", 6.0, 1, wind, (0.0, 1), None) for wind in (None, [0.0])]
-    out += [("leak on every mode", 6.0, 1, wind, (0.01, 1), None) for wind in (None, [0.0])]
-    out += [("snr", 10.0, 1, None, None, snr) for snr in (1.41, 0.57)]
-    out += [("modulated", 6.0, 1, [0.0], None, None)]
+    config's), SNR (None: noiseless), symmetry average (None: the config's))."""
+    out: list[Case] = [("default", r0, seed, None, None, None, None) for r0 in (6.0, 20.0, 50.0) for seed in seeds]
+    out += [("frozen", 6.0, seed, [0.0], None, None, None) for seed in seeds]
+    out += [("frozen", 20.0, 1, [0.0], None, None, None)]
+    out += [("no leak", 6.0, 1, wind, (0.0, 1), None, None) for wind in (None, [0.0])]
+    out += [("leak on every mode", 6.0, 1, wind, (0.01, 1), None, None) for wind in (None, [0.0])]
+    out += [("symmetries", 6.0, 1, wind, None, None, k) for k in (1, 4) for wind in (None, [0.0])]
+    out += [("snr", 10.0, 1, None, None, snr, None) for snr in (1.41, 0.57)]
+    out += [("modulated", 6.0, 1, [0.0], None, None, None)]
     return out
 
 
@@ -212,10 +219,23 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         os.chdir(tmp)  # the calibration goes under this run's own benchctl-data/
         todo = cases(args.seeds)
-        for n, (case, r0, seed, wind, leak, snr) in enumerate(todo, 1):
+        for n, (case, r0, seed, wind, leak, snr, symmetries) in enumerate(todo, 1):
             leak_rate, leak_from_order = leak if leak is not None else (None, None)
             rows.append(
-                run_case(loaded, case, r0, seed, wind, leak_rate, leak_from_order, wavelength_m, grid, checkpoint, snr)
+                run_case(
+                    loaded,
+                    case,
+                    r0,
+                    seed,
+                    wind,
+                    leak_rate,
+                    leak_from_order,
+                    wavelength_m,
+                    grid,
+                    checkpoint,
+                    snr,
+                    symmetries,
+                )
             )
             r = rows[-1]
             print(
@@ -233,6 +253,8 @@ def main(argv=None) -> int:
         ("strehl_closed", "SR closed"),
         ("strehl_integrated", "SR integrated"),
         ("residual_full_nm", "full nm"),
+        ("residual_full_last50_nm", "full nm (last 50)"),
+        ("fitting_nm", "fitting nm"),
         ("residual_inner_nm", "inner nm"),
         ("residual_ring_last50_nm", "ring nm (last 50)"),
         ("marechal_full", "Maréchal full"),
@@ -247,6 +269,7 @@ def main(argv=None) -> int:
         "inner_light_fraction": grid.inner_share,
         "config_leak": config.loop.leak,
         "config_leak_from_order": config.loop.leak_from_order,
+        "config_symmetry_average": config.loop.reconstructor.symmetry_average,
         "checkpoint": None if checkpoint is None else str(args.checkpoint),
     }
     write_json(out, "main_command", rows, settings, machine=machine)

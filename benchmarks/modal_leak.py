@@ -182,7 +182,11 @@ def main(argv=None) -> int:
         ("in_band_high_orders_nm", "orders 4+ nm"),
     ]
     print(format_table(summary, columns))
-    write_json(out, "modal_leak", rows, {"seeds": args.seeds, "r0_m": args.r0, "frames": args.frames}, machine=machine)
+    from benchctl.config import load_config
+
+    symmetries = load_config(None).config.loop.reconstructor.symmetry_average
+    settings = {"seeds": args.seeds, "r0_m": args.r0, "frames": args.frames, "gcvit_symmetry_average": symmetries}
+    write_json(out, "modal_leak", rows, settings, machine=machine)
     plot(rows, out.with_suffix(".png"))
     print(f"written: {out}")
     return 0

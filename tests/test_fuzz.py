@@ -71,6 +71,7 @@ CLOSE_LOOP_OPTIONS = (
     "--gain",
     "--leak",
     "--leak-from-order",
+    "--symmetry-average",
     "--frames",
     "--close-at",
     "--snr",

@@ -96,6 +96,19 @@ def test_gcvit_corrects_frozen_turbulence_and_replay_reestimates(calibrated):
     assert reestimation["frames"] >= 59
     assert reestimation["difference_nm_mean"] < 0.01
     assert reestimation["truth_error_nm_mean"] == pytest.approx(reestimation["recorded_truth_error_nm_mean"], rel=1e-4)
+    # ... averaged over the symmetries the recording says the loop used (the sim config's two);
+    # the network alone gives other estimates of the same frames.
+    from sessions.reader import SessionReader
+
+    with SessionReader(calibrated / "gcvit.mcap") as reader:
+        assert reader.metadata["symmetry_average"] == 2
+    assert reestimation["symmetry_average"] == 2
+    alone = _benchctl(
+        "replay", "gcvit.mcap", "--reconstructor", "gcvit", "--symmetry-average", "1", "--json", cwd=calibrated
+    )
+    assert alone.returncode == 0, alone.stderr
+    alone = json.loads(alone.stdout)["reestimation"]
+    assert alone["symmetry_average"] == 1 and alone["difference_nm_mean"] > 1.0
     # Open-loop frames of the linear run read again by the network: against the true residual
     # its estimates are far closer than the non-modulated linear ones. Held out (README Table 1,
     # D/r0 15-30, noiseless) the network's per-mode error is 15 ± 8 nm against the linear

@@ -64,6 +64,9 @@ loop:
     name: gcvit                # the estimator (installed: linear, gcvit, truth, plugins'): the GCViT
                                # shipped in the package reads the non-modulated PyWFS image
     checkpoint: null           # its model file, relative to this file; null: the estimator's default
+    symmetry_average: 2        # the GCViT's estimate averaged with its estimate of the frame turned by 180°
+                               # (the pyramid's symmetry): frozen r0 = 6 cm 78 -> 74 nm for twice the
+                               # network's time; 4 adds the two mirrors (README, "Symmetry averaging")
   gain: 0.5                    # integrator gain (the paper's simulations)
   leak: 0.02                   # integrator leak per frame: the GCViT's loop settles where the network
                                # reads almost none of the high orders left and, without a leak, drifts

@@ -37,6 +37,12 @@ class ReconstructorSettings(_Strict):
         min_length=1,
         description="the estimator's model file, relative to the config file's folder; null: its default",
     )
+    symmetry_average: Literal[1, 2, 4, 8] = Field(
+        1,
+        description="network estimators (gcvit): average the estimate over this many of the pyramid's "
+        "symmetries (1: none; 2: 180° rotation; 4: the mirrors in x and y; 8: every rotation and mirror "
+        "of the square), the frames run as one batch; the other estimators ignore it",
+    )
 
 
 class LoopSettings(_Strict):

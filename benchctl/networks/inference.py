@@ -6,7 +6,8 @@
 torch.onnx and run by ONNX Runtime's CPU provider: ``benchmarks/inference.py`` measures it the
 fastest at batch 1 on a CPU) — each checked against eager at warm-up to 1e-4 of the output
 rms, so a backend that computes something else is never used. One intra-op thread by
-default (``threads``).
+default (``threads``). ``symmetries`` K > 1 averages the estimate over K of the pyramid's
+symmetries (``benchctl.networks.symmetry``), the K frames run as one batch.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from benchctl.networks.checkpoint import CheckpointError, load_checkpoint
+from benchctl.networks.symmetry import symmetrised
 
 BACKENDS = ("eager", "channels-last", "compile", "onnxruntime")
 AGREEMENT = 1e-4  # of the output rms
@@ -46,7 +48,9 @@ def load_network(path: Path, device="cpu"):
 class NetworkEstimator:
     """Batch-1 estimation with a network; ``backend`` one of ``BACKENDS``."""
 
-    def __init__(self, net, metadata: dict, backend: str = "eager", device="cpu", threads: int | None = 1):
+    def __init__(
+        self, net, metadata: dict, backend: str = "eager", device="cpu", threads: int | None = 1, symmetries: int = 1
+    ):
         import torch
 
         self._threads = threads or 1
@@ -63,7 +67,9 @@ class NetworkEstimator:
         self._pad = (p - f) // 2
         self._frame_px = f
         self._input = torch.zeros((1, 1, p, p), device=self.device)
-        self._eager = net
+        self.symmetries = symmetries
+        net = symmetrised(net, symmetries, output_basis(metadata)) if symmetries != 1 else net
+        self._eager = net.to(self.device)
         self._net = self._prepare(net, backend)
 
     def _prepare(self, net, backend: str):
@@ -107,6 +113,14 @@ class NetworkEstimator:
                     f"inference backend {self.backend!r} disagrees with eager by {err:.1e} of the "
                     f"output rms (limit {AGREEMENT:g})"
                 )
+
+
+def output_basis(metadata: dict):
+    """The modal basis (ZernikeBasis) a network's outputs are coefficients of, from its metadata."""
+    from benchctl.optics.zernike import zernike_basis
+
+    basis = metadata["modal_basis"]
+    return zernike_basis(int(basis["grid_px"]), j_max=int(basis["j_max"]), j_min=int(basis["j_min"]))
 
 
 def best_backend() -> str:

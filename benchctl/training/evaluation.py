@@ -62,12 +62,15 @@ def evaluate(
     snrs=(None, 7.0, 1.41, 0.7),
     batch: int = 64,
     log=print,
+    symmetries=(1,),
 ) -> tuple[dict, dict[str, np.ndarray]]:
     """Table 1 as a dict: ``rows`` (one per estimator) with errors per SNR label and D/r0 bin
     and where in the pupil the noiseless error falls (``pupil_error``: border and inner rms,
-    nm); and each estimator's ``pupil_error_map`` by name."""
+    nm); and each estimator's ``pupil_error_map`` by name. Each network is a row for each
+    symmetry average in ``symmetries`` (``benchctl.networks.symmetry``; 1: the network alone)."""
     from benchctl.networks.gcvit import parameter_count
-    from benchctl.networks.inference import NetworkEstimator, load_network
+    from benchctl.networks.inference import NetworkEstimator, load_network, output_basis
+    from benchctl.networks.symmetry import symmetrised
     from benchctl.optics.signals import network_frame, normalized_frame
     from benchctl.optics.zernike import zernike_basis
 
@@ -94,24 +97,28 @@ def evaluate(
         }
     )
     reference = frames_reference(spec) if models else None
-    for name, path in models.items():
+    runs = [(name, path, k) for name, path in models.items() for k in symmetries]
+    for model_name, path, k in runs:
+        name = model_name if k == 1 else f"{model_name}, {k} symmetries"
         net, net_meta = load_network(path)
         if net_meta.get("optics_hash") != spec.optics_hash():
             raise ValueError(
                 f"{path}: trained for optics {net_meta.get('optics_hash')}, the dataset is "
                 f"{spec.optics_hash()}; evaluate it on a dataset of its own optics"
             )
+        averaged = symmetrised(net, k, output_basis(net_meta)) if k != 1 else net
         errors, pupil_error = {}, {}
         for snr in snrs:
             x = network_frame(noisy(frames, snr, NOISE_SEED), reference)
-            est = _batched(net, x, net_meta["input"], batch)
+            est = _batched(averaged, x, net_meta["input"], batch)
             errors[_label(snr)] = binned(per_mode_error_nm(est, labels, wavelength), d_r0)
             if snr is None:
                 pupil_error = where_in_pupil(name, est)
-        estimator = NetworkEstimator(net, net_meta)
+        estimator = NetworkEstimator(net, net_meta, symmetries=k)
         rows.append(
             {
                 "estimator": name,
+                "symmetry_average": k,
                 "parameters": parameter_count(net.backbone),
                 "latency_ms": _latency_ms(lambda e=estimator, f=x[0]: e.estimate(f)),
                 "errors": errors,

@@ -162,6 +162,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "loop.leak_from_order (default 1: every mode)",
     )
     parser.add_argument(
+        "--loop-symmetry-average",
+        type=int,
+        metavar="K",
+        help="with --loop-pool: the pool loops average the network's estimate over K of the pyramid's "
+        "symmetries (1, 2, 4 or 8), as the loop's loop.reconstructor.symmetry_average (default 1: the network alone)",
+    )
+    parser.add_argument(
         "--loop-wind",
         type=wind_speeds,
         metavar="SPEEDS",
@@ -228,6 +235,7 @@ def recipe_from_args(args: argparse.Namespace):
         loop_lifetime=args.loop_lifetime,
         loop_leak=args.loop_leak,
         loop_leak_from_order=args.loop_leak_from_order,
+        loop_symmetry_average=args.loop_symmetry_average,
         loop_wind_m_s=args.loop_wind,
         loop_rate_hz=args.loop_rate,
         loop_wind_fraction=args.loop_wind_fraction,

@@ -278,6 +278,28 @@ def test_a_leaky_pool_loop_follows_the_loop_controller(tmp_path, first_order):
     assert np.all(gap > 0.05)
 
 
+def test_pool_loops_average_the_estimate_over_the_symmetries_the_bench_loop_does(tmp_path):
+    # With --loop-symmetry-average 2 a pool loop integrates the network's estimate averaged with
+    # its estimate of the frame turned by 180°, as the sim bench's loop does: its first command
+    # is the gain times that average, not the network's estimate alone.
+    from dataclasses import replace
+
+    from benchctl.gcvit_reconstructor import packaged_model
+    from benchctl.networks.symmetry import symmetrised
+
+    recipe = _tiny_recipe(2, batch=4, closed_loop=True)
+    stage = replace(recipe.stages[0], loop_pool=4, loop_lifetime=100, loop_gain=0.5, loop_symmetry_average=2)
+    trainer = Trainer(tmp_path, OpticsSpec(), replace(recipe, stages=(stage,)), "gcvit-narrow", 96)
+    trainer.initialise_from(packaged_model("compact", 0.0))
+    inputs, _ = trainer._loop_pool_batch(stage, 0, 0, 4)
+    model = trainer.model.eval()
+    with torch.no_grad():
+        averaged = symmetrised(model, 2, trainer.generator.basis)(inputs).float()
+        alone = model(inputs).float()
+    torch.testing.assert_close(trainer._pool["command"], 0.5 * averaged, rtol=1e-4, atol=1e-6)
+    assert float((averaged - alone).norm()) > 1e-3 * float(alone.norm())
+
+
 def test_a_pool_loop_with_wind_shows_its_turbulence_one_frame_on(tmp_path):
     # With --loop-wind a pool loop's next frame is its flow one frame on, less its command:
     # the labels are that phase's modes minus the command, not the first frame's.
@@ -316,6 +338,10 @@ def test_the_loop_leak_option_is_checked():
     assert "(gain 0.5, leak 0.02 from radial order 4, each renewed" in _stage_line(leaky.stages[2].to_dict())
     with pytest.raises(ValueError, match="--loop-leak-from-order 0: give a radial order >= 1"):
         with_overrides(paper_recipe(), loop_leak_from_order=0)
+    with pytest.raises(ValueError, match="--loop-symmetry-average 3: give 1, 2, 4 or 8"):
+        with_overrides(paper_recipe(), loop_symmetry_average=3)
+    averaged = with_overrides(paper_recipe(), loop_pool=8, loop_symmetry_average=2)
+    assert "the estimate averaged over 2 symmetries" in _stage_line(averaged.stages[2].to_dict())
     assert with_overrides(paper_recipe(), loop_wind_m_s=[0.0]).stages[2].loop_wind_m_s == ()
     half = with_overrides(paper_recipe(), loop_pool=8, loop_wind_m_s=[5.0], loop_wind_fraction=0.5)
     assert "wind 5 m/s at 250 Hz in 50% of them, each renewed" in _stage_line(half.stages[2].to_dict())

@@ -77,6 +77,8 @@ def _stage_line(s: dict) -> str:
         if s.get("loop_leak"):
             first = s.get("loop_leak_from_order", 1)
             loop.append(f"leak {s['loop_leak']:g}" + (f" from radial order {first}" if first > 1 else ""))
+        if s.get("loop_symmetry_average", 1) > 1:
+            loop.append(f"the estimate averaged over {s['loop_symmetry_average']} symmetries")
         if wind:
             share = s.get("loop_wind_fraction", 1.0)
             loop.append(

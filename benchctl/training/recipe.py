@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from dataclasses import MISSING, asdict, dataclass, field, fields, replace
 
+from benchctl.networks.symmetry import SYMMETRY_SETS
 from benchctl.training.generator import SampleRange
 
 STAGE_NAMES = ("open-loop-strong", "open-loop-full", "closed-loop", "noise")
@@ -32,7 +33,9 @@ class Stage:
 
     ``loop_pool`` > 0 replaces those draws with that many frozen-turbulence loops run by the
     network being trained (integrator gain ``loop_gain``, leak ``loop_leak`` per frame on the radial
-    orders from ``loop_leak_from_order`` up, as the loop's controller; with ``loop_wind_m_s`` the
+    orders from ``loop_leak_from_order`` up, as the loop's controller; its estimate averaged over
+    ``loop_symmetry_average`` of the pyramid's symmetries, as loop.reconstructor.symmetry_average;
+    with ``loop_wind_m_s`` the
     turbulence of ``loop_wind_fraction`` of them
     moves, the others' stays frozen: one or two frozen-flow layers at those speeds, each toward
     a random direction, a frame every 1/``loop_rate_hz``, as the bench's sequences): each batch
@@ -62,6 +65,7 @@ class Stage:
     loop_lifetime: int = 40
     loop_leak: float = 0.0
     loop_leak_from_order: int = 1
+    loop_symmetry_average: int = 1
     loop_wind_m_s: tuple[float, ...] = ()
     loop_rate_hz: float = 250.0
     loop_wind_fraction: float = 1.0
@@ -137,6 +141,7 @@ def with_overrides(
     loop_lifetime: int | None = None,
     loop_leak: float | None = None,
     loop_leak_from_order: int | None = None,
+    loop_symmetry_average: int | None = None,
     loop_wind_m_s: list[float] | None = None,
     loop_rate_hz: float | None = None,
     loop_wind_fraction: float | None = None,
@@ -149,7 +154,7 @@ def with_overrides(
     included); ``r0``: stage → (min, max) of its r0 at 550 nm, m (its pool loops' included);
     ``only``: keep these stages; ``residual_scale_min`` / ``open_loop_fraction`` /
     ``independent_error_fraction`` / ``loop_pool`` / ``loop_lifetime`` / ``loop_leak`` /
-    ``loop_leak_from_order`` /
+    ``loop_leak_from_order`` / ``loop_symmetry_average`` /
     ``loop_wind_m_s`` (``[]`` or ``[0]``: frozen) / ``loop_rate_hz`` / ``loop_wind_fraction``: of every closed-loop
     stage; ``mode_weight_power``: of every stage."""
     stages = list(recipe.stages)
@@ -180,6 +185,11 @@ def with_overrides(
         raise ValueError(f"--loop-leak {loop_leak:g}: give a leak per frame in [0, 1), as loop.leak")
     if loop_leak_from_order is not None and loop_leak_from_order < 1:
         raise ValueError(f"--loop-leak-from-order {loop_leak_from_order}: give a radial order >= 1 (1: tip/tilt)")
+    if loop_symmetry_average is not None and loop_symmetry_average not in SYMMETRY_SETS:
+        raise ValueError(
+            f"--loop-symmetry-average {loop_symmetry_average}: give 1, 2, 4 or 8, "
+            "as loop.reconstructor.symmetry_average"
+        )
     if loop_wind_m_s is not None:
         if any(v < 0 for v in loop_wind_m_s) or len(loop_wind_m_s) > 2:
             raise ValueError(
@@ -196,6 +206,7 @@ def with_overrides(
         "loop_lifetime": loop_lifetime,
         "loop_leak": loop_leak,
         "loop_leak_from_order": loop_leak_from_order,
+        "loop_symmetry_average": loop_symmetry_average,
         "loop_wind_m_s": loop_wind_m_s,
         "loop_rate_hz": loop_rate_hz,
         "loop_wind_fraction": loop_wind_fraction,

@@ -109,6 +109,7 @@ class Trainer:
         self.history: list[dict] = []
         self._ddp = None
         self._pool: dict | None = None  # the closed-loop stage's own loops (loop_pool), per rank
+        self._pool_estimators: dict = {}  # symmetry average -> the model as the pool loops run it
 
     # -- state -------------------------------------------------------------------------------
     @property
@@ -379,6 +380,13 @@ class Trainer:
         leak = modal_leak(self.generator.n_modes, s.loop_leak, s.loop_leak_from_order)
         return torch.as_tensor(leak, device=self.device)
 
+    def _pool_estimator(self, s: Stage):
+        """The network as the pool loops run it: averaged over ``loop_symmetry_average`` of the
+        pyramid's symmetries, as the loop's estimator (the model itself for 1)."""
+        from benchctl.networks.symmetry import symmetrised
+
+        return symmetrised(self.model, s.loop_symmetry_average, self.generator.basis)
+
     def _loop_pool_batch(self, s: Stage, stage: int, step: int, b: int):
         """The next ``b`` of the pool's loops, one frame on: their network inputs and in-band
         residuals (the labels); then each loop integrates the network's estimate. The loops'
@@ -407,7 +415,7 @@ class Trainer:
         inputs = self.generator.network_input(self.generator.with_noise(frames, s.ranges, gen))
         self.model.eval()
         with torch.no_grad():
-            estimate = self.model(inputs).float()
+            estimate = self._pool_estimator(s)(inputs).float()
         command = (1.0 - self._pool_leak(s)) * command + s.loop_gain * estimate
         pool["command"][index] = command
         # A loop that has run away (residual above its open-loop phase) ends with this frame.

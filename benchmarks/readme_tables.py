@@ -283,6 +283,16 @@ def gcvit_table1(results: Results) -> str:
     return markdown(shown).strip() + "\n\n" + source(results, "gcvit_evaluation")
 
 
+@table("gcvit_table1_symmetry")
+def gcvit_table1_symmetry(results: Results) -> str:
+    """The shipped network alone and averaged over the pyramid's symmetries, on Table 1's samples."""
+    from benchctl.training.evaluation import markdown
+
+    table = results["gcvit_evaluation_symmetry"]["results"]
+    shown = {**table, "snrs": [s for s in table["snrs"] if s in ("noiseless", "SNR 1.41")]}
+    return markdown(shown).strip() + "\n\n" + source(results, "gcvit_evaluation_symmetry")
+
+
 @table("gcvit_closed_loop")
 def gcvit_closed_loop(results: Results) -> str:
     rows = []
@@ -371,6 +381,8 @@ def _main_command_table(results: Results, stem: str) -> str:
         else:  # the sim config's; tables measured before it was recorded had 0.01 on every mode
             leak = _leak_text(r["settings"].get("config_leak", 0.01), r["settings"].get("config_leak_from_order", 1))
         end = end_state(x["state"], x["frames_run"])
+        # Tables measured before the setting existed ran the network alone.
+        symmetries = x.get("symmetry_average", r["settings"].get("config_symmetry_average", 1))
 
         rows.append(
             [
@@ -379,10 +391,13 @@ def _main_command_table(results: Results, stem: str) -> str:
                 str(x["seed"]),
                 wind,
                 leak,
+                str(symmetries) if x["reconstructor"] == "gcvit" and symmetries is not None else "—",
                 end,
                 sr(x["strehl_open"]),
                 sr(x["strehl_closed"]),
                 nm(x["residual_full_nm"]),
+                nm(x["residual_full_last50_nm"]),
+                nm(x["fitting_nm"]),
                 nm(x["residual_inner_nm"]),
                 nm(x["residual_ring_last50_nm"]),
                 sr(x["marechal_full"]),
@@ -396,10 +411,13 @@ def _main_command_table(results: Results, stem: str) -> str:
         "seed",
         "wind, noise",
         "leak",
+        "symmetries",
         "end",
         "SR open",
         "SR closed",
         "full nm",
+        "full nm, last 50 frames",
+        "fitting nm",
         "inner nm",
         "ring nm, last 50 frames",
         "Maréchal full",
@@ -410,7 +428,8 @@ def _main_command_table(results: Results, stem: str) -> str:
     checkpoint = r["settings"].get("checkpoint")
     network = f"The `sim` rows' network: `--checkpoint {checkpoint}`. " if checkpoint else ""
     note = network + (
-        "The packaged configs as a user gets them (gain 0.5, 1000 frames closed at frame 100), no recording. "
+        "The packaged configs as a user gets them (gain 0.5, 1000 frames closed at frame 100), no recording; "
+        "symmetries: the network's estimate averaged over that many of the pyramid's symmetries. "
         "Residuals: light-weighted rms, means over the closed frames; the ring (0.9 R < r < R) from the "
         "full and inner residuals and the flat pupil's light weights; Maréchal: exp(−(2πσ/λ)²) at "
         f"λ = {lam_nm:.0f} nm; × core: times the peak's loss to the phase varying inside each model pixel "
@@ -457,6 +476,42 @@ def modal_leak(results: Results) -> str:
         "closed frames; the other columns are means over the seeds, the last three of the in-band residual's rms "
         "over the settled frames (from frame 150) in those radial orders. PNG: `benchmarks/results/modal_leak.png`. "
         + source(results, "modal_leak")
+    )
+    return markdown_table(headers, rows) + "\n\n" + note
+
+
+@table("symmetry_average")
+def symmetry_average(results: Results) -> str:
+    r = results["symmetry_average"]
+    latency = {(x["backend"], x["symmetries"]): x["latency_ms"] for x in r["results"] if x["part"] == "latency"}
+    backends = list(dict.fromkeys(b for b, _ in latency))
+    loops: dict[int, list[dict]] = {}
+    for x in r["results"]:
+        if x["part"] == "loop":
+            loops.setdefault(x["symmetries"], []).append(x)
+    rows = []
+    for k in sorted({k for _, k in latency}):
+        runs = loops.get(k, [])
+        rows.append(
+            [
+                str(k),
+                *(f"{latency[(b, k)]:.1f}" if (b, k) in latency else "—" for b in backends),
+                " / ".join(f"{x['loop_rate_hz']:.0f}" for x in runs) or "—",
+                " / ".join(str(x["dropped_frames"]) for x in runs) or "—",
+                f"{runs[0]['residual_nm']:.1f} ({strehl(runs[0]['strehl'])})" if runs else "—",
+            ]
+        )
+    headers = [
+        "symmetries K",
+        *(f"batch-1 ms, {b}" for b in backends),
+        "loop frames/s with recording, passes",
+        "dropped frames",
+        "r0 6 cm residual nm (SR)",
+    ]
+    note = (
+        "The shipped GCViT through the loop's estimator on one thread; the loop is `benchctl close-loop --r0 6cm "
+        f"--symmetry-average K` on the `sim` bench, {r['settings']['frames']} frames, recording on, the K in turn "
+        "and in reverse on the next pass. " + source(results, "symmetry_average")
     )
     return markdown_table(headers, rows) + "\n\n" + note
 

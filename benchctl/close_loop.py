@@ -17,6 +17,7 @@ import sys
 from pathlib import Path
 
 from benchctl.loop.stop import exit_status
+from benchctl.networks.symmetry import SYMMETRY_SETS
 from benchctl.optics.units import (
     argparse_type,
     number_in,
@@ -84,7 +85,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--symmetry-average",
         type=int,
-        choices=(1, 2, 4, 8),
+        choices=tuple(SYMMETRY_SETS),
         metavar="K",
         help="network estimator: average its estimate over K of the pyramid's symmetries (1, 2, 4 or 8; "
         "default: the config's loop.reconstructor.symmetry_average)",

@@ -7,6 +7,8 @@ import json
 import sys
 from pathlib import Path
 
+from benchctl.networks.symmetry import SYMMETRY_SETS
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dataset", type=Path, required=True, help="held-out set folder ('benchctl dataset')")
@@ -35,7 +37,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--symmetry-average",
         type=int,
         nargs="+",
-        choices=(1, 2, 4, 8),
+        choices=tuple(SYMMETRY_SETS),
         default=[1],
         metavar="K",
         help="evaluate each network alone (1) and/or averaged over K of the pyramid's symmetries, a row "

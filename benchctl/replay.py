@@ -8,6 +8,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from benchctl.networks.symmetry import SYMMETRY_SETS
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("file", type=Path, help="an .mcap session written by 'benchctl close-loop'")
@@ -20,7 +22,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--symmetry-average",
         type=int,
-        choices=(1, 2, 4, 8),
+        choices=tuple(SYMMETRY_SETS),
         metavar="K",
         help="network reconstructor: average over K of the pyramid's symmetries (1, 2, 4 or 8; default: "
         "as the recorded loop did where it ran the same reconstructor, else 1)",

@@ -155,3 +155,30 @@ def test_averaging_lowers_the_networks_error_on_generated_frames(shipped):
         alone = ((net(x) - labels) ** 2).mean().sqrt()
         four = ((symmetrised(net, 4, output_basis(meta))(x) - labels) ** 2).mean().sqrt()
     assert four < 0.99 * alone
+
+
+@pytest.mark.parametrize(
+    ("loop", "name", "want"),
+    [
+        ({"reconstructor": {"name": "gcvit", "checkpoint": None, "symmetry_average": 4}}, "gcvit", 4),
+        ({"reconstructor": {"name": "gcvit", "checkpoint": None}}, "gcvit", 1),  # recorded before the setting
+        ({"reconstructor": {"name": "linear", "checkpoint": None, "symmetry_average": 2}}, "gcvit", 1),
+        (None, "gcvit", 1),
+    ],
+)
+def test_replay_re_estimates_with_the_symmetries_the_recorded_loop_used(loop, name, want):
+    from types import SimpleNamespace
+
+    from benchctl.reestimation import recorded_symmetry_average
+
+    assert recorded_symmetry_average(SimpleNamespace(metadata={"loop": loop}), name) == want
+
+
+def test_the_config_takes_the_symmetry_sets_the_estimator_has():
+    from typing import get_args
+
+    from benchctl.loop.settings import ReconstructorSettings
+
+    field = ReconstructorSettings.model_fields["symmetry_average"]
+    assert set(get_args(field.annotation)) == set(SYMMETRY_SETS)
+    assert all(len(SYMMETRY_SETS[k]) == k and SYMMETRY_SETS[k][0] == "identity" for k in SYMMETRY_SETS)

@@ -242,7 +242,7 @@ def _run_session(request: LoopRequest, log, progress: bool, on_frame, stop: Stop
             stop.loop_starts()
             try:
                 if request.record:
-                    metadata = _metadata(loaded, cal, request, settings, spec, plan, rec_name)
+                    metadata = _metadata(loaded, cal, request, settings, spec, plan, rec_name, reconstructor)
                     recording = _Recording.open(request, loaded, rec_name, metadata)
                     if request.live is not None:
                         log(
@@ -285,7 +285,9 @@ def _run_session(request: LoopRequest, log, progress: bool, on_frame, stop: Stop
         close_error = str(exc)
         if result.state == "completed":
             result.state, result.reason = "fault", close_error
-    summary = live_summary(result, request, settings, psf_reference, rec_name)
+    summary = live_summary(
+        result, request, settings, psf_reference, rec_name, getattr(reconstructor, "symmetries", None)
+    )
     if close_error is not None:
         summary["close_error"] = close_error
     return SessionOutcome(result, summary, recording.path if recording else None, Path(cal_path))
@@ -415,7 +417,7 @@ def _psf_reference(bench) -> np.ndarray:
     return np.asarray(bench.science_camera.psf_reference(), np.float64)
 
 
-def _metadata(loaded, cal, request, settings, spec, plan, rec_name) -> dict:
+def _metadata(loaded, cal, request, settings, spec, plan, rec_name, reconstructor) -> dict:
     import mcap
 
     import benchctl
@@ -429,7 +431,7 @@ def _metadata(loaded, cal, request, settings, spec, plan, rec_name) -> dict:
         "gain": settings.gain,
         "leak": settings.leak,
         "leak_from_order": settings.leak_from_order,
-        "symmetry_average": settings.reconstructor.symmetry_average,
+        "symmetry_average": getattr(reconstructor, "symmetries", None),  # None: not a network
         "r0_m": request.r0_550_m,
         "close_frame": settings.close_at_frame,
         "frames": settings.frames,
@@ -452,7 +454,12 @@ def _metadata(loaded, cal, request, settings, spec, plan, rec_name) -> dict:
 
 
 def live_summary(
-    result: LoopResult, request: LoopRequest, settings: LoopSettings, psf_reference: np.ndarray, reconstructor: str
+    result: LoopResult,
+    request: LoopRequest,
+    settings: LoopSettings,
+    psf_reference: np.ndarray,
+    reconstructor: str,
+    symmetries: int | None = None,
 ) -> dict:
     """The replay summary's fields, from the values the loop computed as it ran."""
     closed = result.closed_at
@@ -466,6 +473,7 @@ def live_summary(
         "closed_at": closed,
         "r0_m": request.r0_550_m,
         "reconstructor": reconstructor,
+        "symmetry_average": symmetries,
         "gain": settings.gain,
         "strehl_mean_open": float(np.mean(opened)) if opened else None,
         "strehl_mean_closed": float(np.mean(strehl)) if strehl else None,

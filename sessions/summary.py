@@ -48,6 +48,7 @@ def summary_of(series: SessionSeries, reader: SessionReader) -> dict[str, Any]:
         "closed_at": series.closed_at,
         "r0_m": _metadata(reader, "r0_m"),
         "reconstructor": _metadata(reader, "reconstructor"),
+        "symmetry_average": reader.metadata.get("symmetry_average"),  # absent before the setting existed
         "gain": _metadata(reader, "gain"),
         "strehl_mean_open": _mean(series.strehl[~closed_sr]),
         "strehl_mean_closed": _mean(series.strehl[closed_sr]),

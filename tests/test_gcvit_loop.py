@@ -102,6 +102,10 @@ def test_gcvit_corrects_frozen_turbulence_and_replay_reestimates(calibrated):
 
     with SessionReader(calibrated / "gcvit.mcap") as reader:
         assert reader.metadata["symmetry_average"] == 2
+    with SessionReader(calibrated / "linear.mcap") as reader:
+        assert reader.metadata["symmetry_average"] is None  # the setting is the network's
+    assert gcvit["symmetry_average"] == 2 and linear["symmetry_average"] is None
+    assert json.loads(replay.stdout)["symmetry_average"] == 2
     assert reestimation["symmetry_average"] == 2
     alone = _benchctl(
         "replay", "gcvit.mcap", "--reconstructor", "gcvit", "--symmetry-average", "1", "--json", cwd=calibrated

@@ -318,8 +318,13 @@ def gcvit_closed_loop(results: Results) -> str:
     commands = ", ".join(f"`{c}`" for c in dict.fromkeys(r["command"] for r in loops))
     frames = max(r["frames_run"] for r in loops)
     leaks = "/".join(sorted({_leak_text(r.get("leak", 0.0), r.get("leak_from_order", 1)) for r in loops}))
+    # Runs measured before the setting existed ran each network alone.
+    averaged = sorted({r.get("symmetry_average") or 1 for r in loops if r["reconstructor"] == "gcvit"})
+    symmetries = "/".join(map(str, averaged))
     note = (
-        f"Gain 0.5, leak {leaks}, {frames} frames a run (fewer where the divergence safety opened the loop), "
+        f"Gain 0.5, leak {leaks}, every network's estimate averaged over {symmetries} of the pyramid's "
+        f"symmetries (1: the network alone), {frames} frames a run (fewer where the divergence safety opened "
+        "the loop), "
         "full-pupil residual (nm rms) over the closed frames; frozen: closed at frame 20, "
         f"sequences: the paper's wind, closed at frame 100. Source: `benchmarks/results/gcvit_closed_loop.json` "
         f"({commands})."

@@ -134,7 +134,7 @@ def reestimation_summary(
                 recorded_errors.append(float(np.linalg.norm(recorded - true)) * nm)
     summary = {
         "reconstructor": name,
-        "symmetry_average": getattr(rec, "symmetries", 1),
+        "symmetry_average": getattr(rec, "symmetries", None),  # None: not a network
         "frames": frames,
         "difference_nm_mean": float(np.mean(differences)) if differences else None,
     }

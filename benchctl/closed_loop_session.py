@@ -228,6 +228,7 @@ def _run_session(request: LoopRequest, log, progress: bool, on_frame, stop: Stop
                     config=cfg.model_copy(update={"loop": settings}),  # the loop as it runs, overrides in
                 ),
             )
+            symmetries = getattr(reconstructor, "symmetries", None)  # None: not a network
             bar = Progress(frames, "close-loop") if progress else None
 
             def each_frame(k, telemetry):
@@ -242,7 +243,7 @@ def _run_session(request: LoopRequest, log, progress: bool, on_frame, stop: Stop
             stop.loop_starts()
             try:
                 if request.record:
-                    metadata = _metadata(loaded, cal, request, settings, spec, plan, rec_name, reconstructor)
+                    metadata = _metadata(loaded, cal, request, settings, spec, plan, rec_name, symmetries)
                     recording = _Recording.open(request, loaded, rec_name, metadata)
                     if request.live is not None:
                         log(
@@ -285,9 +286,7 @@ def _run_session(request: LoopRequest, log, progress: bool, on_frame, stop: Stop
         close_error = str(exc)
         if result.state == "completed":
             result.state, result.reason = "fault", close_error
-    summary = live_summary(
-        result, request, settings, psf_reference, rec_name, getattr(reconstructor, "symmetries", None)
-    )
+    summary = live_summary(result, request, settings, psf_reference, rec_name, symmetries)
     if close_error is not None:
         summary["close_error"] = close_error
     return SessionOutcome(result, summary, recording.path if recording else None, Path(cal_path))
@@ -417,7 +416,7 @@ def _psf_reference(bench) -> np.ndarray:
     return np.asarray(bench.science_camera.psf_reference(), np.float64)
 
 
-def _metadata(loaded, cal, request, settings, spec, plan, rec_name, reconstructor) -> dict:
+def _metadata(loaded, cal, request, settings, spec, plan, rec_name, symmetries) -> dict:
     import mcap
 
     import benchctl
@@ -431,7 +430,7 @@ def _metadata(loaded, cal, request, settings, spec, plan, rec_name, reconstructo
         "gain": settings.gain,
         "leak": settings.leak,
         "leak_from_order": settings.leak_from_order,
-        "symmetry_average": getattr(reconstructor, "symmetries", None),  # None: not a network
+        "symmetry_average": symmetries,
         "r0_m": request.r0_550_m,
         "close_frame": settings.close_at_frame,
         "frames": settings.frames,

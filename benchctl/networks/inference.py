@@ -68,7 +68,7 @@ class NetworkEstimator:
         self._frame_px = f
         self._input = torch.zeros((1, 1, p, p), device=self.device)
         self.symmetries = symmetries
-        net = symmetrised(net, symmetries, output_basis(metadata)) if symmetries != 1 else net
+        net = averaged_network(net, metadata, symmetries)
         self._eager = net.to(self.device)
         self._net = self._prepare(net, backend)
 
@@ -121,6 +121,13 @@ def output_basis(metadata: dict):
 
     basis = metadata["modal_basis"]
     return zernike_basis(int(basis["grid_px"]), j_max=int(basis["j_max"]), j_min=int(basis["j_min"]))
+
+
+def averaged_network(net, metadata: dict, symmetries: int):
+    """``net`` averaged over ``symmetries`` of the pyramid's symmetries in the output basis its
+    metadata names (``benchctl.networks.symmetry.symmetrised``); ``net`` itself for 1, without
+    building the basis."""
+    return net if symmetries == 1 else symmetrised(net, symmetries, output_basis(metadata))
 
 
 def best_backend() -> str:

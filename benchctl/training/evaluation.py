@@ -69,8 +69,7 @@ def evaluate(
     nm); and each estimator's ``pupil_error_map`` by name. Each network is a row for each
     symmetry average in ``symmetries`` (``benchctl.networks.symmetry``; 1: the network alone)."""
     from benchctl.networks.gcvit import parameter_count
-    from benchctl.networks.inference import NetworkEstimator, load_network, output_basis
-    from benchctl.networks.symmetry import symmetrised
+    from benchctl.networks.inference import NetworkEstimator, averaged_network, load_network
     from benchctl.optics.signals import network_frame, normalized_frame
     from benchctl.optics.zernike import zernike_basis
 
@@ -106,7 +105,7 @@ def evaluate(
                 f"{path}: trained for optics {net_meta.get('optics_hash')}, the dataset is "
                 f"{spec.optics_hash()}; evaluate it on a dataset of its own optics"
             )
-        averaged = symmetrised(net, k, output_basis(net_meta)) if k != 1 else net
+        averaged = averaged_network(net, net_meta, k)
         errors, pupil_error = {}, {}
         for snr in snrs:
             x = network_frame(noisy(frames, snr, NOISE_SEED), reference)

@@ -385,7 +385,10 @@ class Trainer:
         pyramid's symmetries, as the loop's estimator (the model itself for 1)."""
         from benchctl.networks.symmetry import symmetrised
 
-        return symmetrised(self.model, s.loop_symmetry_average, self.generator.basis)
+        k = s.loop_symmetry_average
+        if k not in self._pool_estimators:  # the modal maps once a run; the wrapper holds the live model
+            self._pool_estimators[k] = symmetrised(self.model, k, self.generator.basis)
+        return self._pool_estimators[k]
 
     def _loop_pool_batch(self, s: Stage, stage: int, step: int, b: int):
         """The next ``b`` of the pool's loops, one frame on: their network inputs and in-band

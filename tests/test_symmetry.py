@@ -37,11 +37,11 @@ def test_the_twin_pyramid_frame_of_a_transformed_phase_is_the_transformed_frame(
     gen = WFSDataGenerator(OpticsSpec(preset="compact", modulation_lambda_over_d=0.0), 96)
     phase, _ = gen.phases(torch.tensor([0.06, 0.15]), torch.Generator().manual_seed(2))
     frames = gen.frames_of_phase(phase, misregister=False)
-    signal = (frames - gen.reference).abs().max()
+    peak = frames.abs().max()
     for name in ALL:
         op = frame_op(name)
         moved = gen.frames_of_phase(op(phase), misregister=False)
-        assert (moved - op(frames)).abs().max() < 1e-2 * signal, name
+        assert (moved - op(frames)).abs().max() < 1e-4 * peak, name  # 3-4e-5 measured
 
 
 def _parity(name: str, j: int) -> float:

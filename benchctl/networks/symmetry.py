@@ -2,7 +2,7 @@
 
 An ideal four-sided pyramid WFS is symmetric under the eight rotations and reflections of the
 square (the dihedral group D4): the frame of a mirrored or rotated phase is the frame of the
-phase, mirrored or rotated the same way (the twin's to 5e-5 of its peak; ``tests/test_symmetry.py``).
+phase, mirrored or rotated the same way (the twin's within 1e-4 of its peak; ``tests/test_symmetry.py``).
 A Zernike mode goes under each of them to ± itself or ± its sine/cosine partner, so the
 network's estimate from a transformed frame, mapped back, is another estimate of the same
 phase. A trained network is equivariant only approximately; the mean of K such estimates is

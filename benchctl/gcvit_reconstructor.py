@@ -52,14 +52,20 @@ class NetworkReconstructor:
     input_kind = "model_frame"
 
     def __init__(self, net, metadata: dict, name: str, checkpoint: Path, symmetries: int = 1):
-        from benchctl.networks.inference import NetworkEstimator, best_backend
+        from benchctl.networks.inference import NetworkEstimator, averaged_network, best_backend
 
+        try:
+            net = averaged_network(net, metadata, symmetries)
+        except ValueError as exc:  # a basis without the square's symmetry: no backend can help
+            raise ReconstructorError(
+                f"{checkpoint}: {exc}; set loop.reconstructor.symmetry_average: 1 for this network"
+            ) from None
         self.name, self.checkpoint, self._net, self._metadata = name, checkpoint, net, metadata
         self.symmetries = symmetries
         self.n_modes = int(metadata["config"]["n_outputs"])
         backend = best_backend()
         try:
-            self._estimator = NetworkEstimator(net, metadata, backend=backend, symmetries=symmetries)
+            self._estimator = NetworkEstimator(net, metadata, backend=backend)
         except Exception as exc:  # an exporter or runtime that cannot take this network: eager always can
             self._fall_back(backend, exc)
 
@@ -72,7 +78,7 @@ class NetworkReconstructor:
             RuntimeWarning,
             stacklevel=3,
         )
-        self._estimator = NetworkEstimator(self._net, self._metadata, backend="eager", symmetries=self.symmetries)
+        self._estimator = NetworkEstimator(self._net, self._metadata, backend="eager")
 
     @property
     def backend(self) -> str:

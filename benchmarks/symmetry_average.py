@@ -30,7 +30,7 @@ from _common import RESULTS_DIR, format_table, machine_description, time_call, w
 
 def latency(ks: list[int]) -> list[dict]:
     from benchctl.gcvit_reconstructor import packaged_model
-    from benchctl.networks.inference import NetworkEstimator, best_backend, load_network
+    from benchctl.networks.inference import NetworkEstimator, averaged_network, best_backend, load_network
 
     net, meta = load_network(packaged_model("compact", 0.0))
     frame_px = meta["input"]["frame_px"]
@@ -38,7 +38,7 @@ def latency(ks: list[int]) -> list[dict]:
     rows = []
     for backend in dict.fromkeys([best_backend(), "eager"]):
         for k in ks:
-            estimator = NetworkEstimator(net, meta, backend=backend, symmetries=k)
+            estimator = NetworkEstimator(averaged_network(net, meta, k), meta, backend=backend)
             estimator.warm_up()
             t = time_call(lambda e=estimator: e.estimate(frame), repeats=30, min_time_s=1.0)
             rows.append({"part": "latency", "backend": backend, "symmetries": k, "latency_ms": 1e3 * t["median_s"]})

@@ -3,12 +3,14 @@ pyramid is, the modes map by the Zernikes' parities, and the average is exactly 
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
 torch = pytest.importorskip("torch")
 
-from benchctl.networks.inference import NetworkEstimator, load_network, output_basis  # noqa: E402
+from benchctl.networks.inference import NetworkEstimator, averaged_network, load_network, output_basis  # noqa: E402
 from benchctl.networks.symmetry import SYMMETRY_SETS, frame_op, modal_map, symmetrised  # noqa: E402
 from benchctl.optics.zernike import noll_to_nm, zernike_basis  # noqa: E402
 
@@ -127,10 +129,10 @@ def test_one_symmetry_is_the_network_itself_and_others_are_refused(basis):
 def test_the_loops_estimator_averages_on_every_backend_as_eager_does(shipped):
     net, meta = shipped
     frame = (np.random.default_rng(1).standard_normal((80, 80)) * 1e-4).astype(np.float32)
-    eager = NetworkEstimator(net, meta, backend="eager", symmetries=2)
-    onnx = NetworkEstimator(net, meta, backend="onnxruntime", symmetries=2)
-    onnx.warm_up()  # checks agreement with eager to 1e-4 of the output rms
     want = symmetrised(net, 2, output_basis(meta))
+    eager = NetworkEstimator(averaged_network(net, meta, 2), meta, backend="eager")
+    onnx = NetworkEstimator(averaged_network(net, meta, 2), meta, backend="onnxruntime")
+    onnx.warm_up()  # checks agreement with eager to 1e-4 of the output rms
     x = torch.zeros((1, 1, 96, 96))
     x[0, 0, 8:88, 8:88] = torch.from_numpy(frame)
     with torch.no_grad():
@@ -182,3 +184,16 @@ def test_the_config_takes_the_symmetry_sets_the_estimator_has():
     field = ReconstructorSettings.model_fields["symmetry_average"]
     assert set(get_args(field.annotation)) == set(SYMMETRY_SETS)
     assert all(len(SYMMETRY_SETS[k]) == k and SYMMETRY_SETS[k][0] == "identity" for k in SYMMETRY_SETS)
+
+
+def test_a_network_whose_basis_lacks_the_symmetry_is_refused_as_a_reconstructor(basis):
+    # A network trained for a basis cut inside a radial order (here after coma's sine term) cannot
+    # be averaged over the transposes: the loop refuses it with one line before any backend is
+    # tried, naming the setting that runs it alone.
+    from benchctl.gcvit_reconstructor import NetworkReconstructor
+    from benchctl.reconstructors import ReconstructorError
+
+    metadata = {"modal_basis": {"grid_px": 32, "j_min": 2, "j_max": 7}, "config": {"n_outputs": 6}}
+    with pytest.raises(ReconstructorError, match=r"not closed under transpose.*symmetry_average: 1") as info:
+        NetworkReconstructor(_Tiny(6, 24), metadata, "gcvit", Path("cut.safetensors"), symmetries=8)
+    assert "\n" not in str(info.value)

@@ -6,8 +6,8 @@
 torch.onnx and run by ONNX Runtime's CPU provider: ``benchmarks/inference.py`` measures it the
 fastest at batch 1 on a CPU) — each checked against eager at warm-up to 1e-4 of the output
 rms, so a backend that computes something else is never used. One intra-op thread by
-default (``threads``). ``symmetries`` K > 1 averages the estimate over K of the pyramid's
-symmetries (``benchctl.networks.symmetry``), the K frames run as one batch.
+default (``threads``). A network averaged over the pyramid's symmetries (``averaged_network``)
+runs the same way, its K frames one batch.
 """
 
 from __future__ import annotations
@@ -48,9 +48,7 @@ def load_network(path: Path, device="cpu"):
 class NetworkEstimator:
     """Batch-1 estimation with a network; ``backend`` one of ``BACKENDS``."""
 
-    def __init__(
-        self, net, metadata: dict, backend: str = "eager", device="cpu", threads: int | None = 1, symmetries: int = 1
-    ):
+    def __init__(self, net, metadata: dict, backend: str = "eager", device="cpu", threads: int | None = 1):
         import torch
 
         self._threads = threads or 1
@@ -67,8 +65,6 @@ class NetworkEstimator:
         self._pad = (p - f) // 2
         self._frame_px = f
         self._input = torch.zeros((1, 1, p, p), device=self.device)
-        self.symmetries = symmetries
-        net = averaged_network(net, metadata, symmetries)
         self._eager = net.to(self.device)
         self._net = self._prepare(net, backend)
 

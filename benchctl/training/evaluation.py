@@ -113,7 +113,7 @@ def evaluate(
             errors[_label(snr)] = binned(per_mode_error_nm(est, labels, wavelength), d_r0)
             if snr is None:
                 pupil_error = where_in_pupil(name, est)
-        estimator = NetworkEstimator(net, net_meta, symmetries=k)
+        estimator = NetworkEstimator(averaged, net_meta)
         rows.append(
             {
                 "estimator": name,

@@ -51,7 +51,7 @@ class NetworkReconstructor:
 
     input_kind = "model_frame"
 
-    def __init__(self, net, metadata: dict, name: str, checkpoint: Path, symmetries: int = 1):
+    def __init__(self, net, metadata: dict, name: str, checkpoint: Path, symmetries: int = 1, device: str = "cpu"):
         from benchctl.networks.inference import NetworkEstimator, averaged_network, best_backend
 
         try:
@@ -61,11 +61,11 @@ class NetworkReconstructor:
                 f"{checkpoint}: {exc}; set loop.reconstructor.symmetry_average: 1 for this network"
             ) from None
         self.name, self.checkpoint, self._net, self._metadata = name, checkpoint, net, metadata
-        self.symmetries = symmetries
+        self.symmetries, self.device = symmetries, device
         self.n_modes = int(metadata["config"]["n_outputs"])
-        backend = best_backend()
+        backend = best_backend(device)
         try:
-            self._estimator = NetworkEstimator(net, metadata, backend=backend)
+            self._estimator = NetworkEstimator(net, metadata, backend=backend, device=device)
         except Exception as exc:  # an exporter or runtime that cannot take this network: eager always can
             self._fall_back(backend, exc)
 
@@ -78,7 +78,7 @@ class NetworkReconstructor:
             RuntimeWarning,
             stacklevel=3,
         )
-        self._estimator = NetworkEstimator(self._net, self._metadata, backend="eager")
+        self._estimator = NetworkEstimator(self._net, self._metadata, backend="eager", device=self.device)
 
     @property
     def backend(self) -> str:
@@ -99,6 +99,8 @@ def gcvit(context: ReconstructorContext) -> NetworkReconstructor:
     """Factory of the ``benchctl.reconstructors`` entry point ``gcvit``."""
     from benchctl.networks.inference import load_network
 
+    settings = context.config.loop.reconstructor
+    device = inference_device(settings.device)
     spec = bench_optics(context)
     path = (
         Path(context.checkpoint) if context.checkpoint else packaged_model(spec.preset, spec.modulation_lambda_over_d)
@@ -110,7 +112,24 @@ def gcvit(context: ReconstructorContext) -> NetworkReconstructor:
             spec.optics_hash(),
             f"{spec.preset}, modulation {spec.modulation_lambda_over_d:g} λ/D",
         )
-        net, meta = load_network(path)
+        net, meta = load_network(path, device)
     except CheckpointError as exc:
         raise ReconstructorError(str(exc)) from None
-    return NetworkReconstructor(net, meta, "gcvit", path, context.config.loop.reconstructor.symmetry_average)
+    return NetworkReconstructor(net, meta, "gcvit", path, settings.symmetry_average, device)
+
+
+def inference_device(device: str) -> str:
+    """``device`` (loop.reconstructor.device) where this torch can run on it, else a
+    ReconstructorError naming the setting and the fix."""
+    import torch
+
+    if device.startswith("cuda"):
+        index = int(device.partition(":")[2] or 0)
+        if not torch.cuda.is_available() or index >= torch.cuda.device_count():
+            raise ReconstructorError(
+                f"loop.reconstructor.device: {device}, but this torch ({torch.__version__}) sees "
+                f"{torch.cuda.device_count() if torch.cuda.is_available() else 'no'} CUDA device(s); "
+                "set device: cpu, or install torch for this machine's CUDA "
+                "(README, 'torch on CPU-only and GPU machines')"
+            )
+    return device

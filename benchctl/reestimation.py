@@ -56,11 +56,20 @@ def recorded_reconstructor(
     symmetry_average: int | None = None,
 ) -> Reconstructor:
     """Reconstructor ``name`` built for the recorded bench (no ground truth: a replay has none),
-    averaging over ``symmetry_average`` symmetries (None: as the recorded loop did)."""
+    averaging over ``symmetry_average`` symmetries (None: as the recorded loop did), on the
+    recorded loop's inference device where this machine has it, else on the CPU (a recording
+    made with a GPU replays anywhere)."""
     cal = calibration if calibration is not None else recorded_calibration(reader)
     config = BenchConfig.model_validate(reader.metadata["config"])
     k = recorded_symmetry_average(reader, name) if symmetry_average is None else symmetry_average
-    loop = config.loop.with_overrides(reconstructor={**config.loop.reconstructor.model_dump(), "symmetry_average": k})
+    device = config.loop.reconstructor.device
+    if device.startswith("cuda"):
+        import torch
+
+        device = device if torch.cuda.is_available() else "cpu"
+    loop = config.loop.with_overrides(
+        reconstructor={**config.loop.reconstructor.model_dump(), "symmetry_average": k, "device": device}
+    )
     config = config.model_copy(update={"loop": loop})
     context = ReconstructorContext(
         calibration=cal,

@@ -96,6 +96,9 @@ def machine_description(extra_packages: Sequence[str] = ()) -> dict[str, Any]:
 
         threads["torch_num_threads"] = torch.get_num_threads()
         threads["torch_num_interop_threads"] = torch.get_num_interop_threads()
+        if torch.cuda.is_available():
+            packages["cuda"] = torch.version.cuda
+            packages["gpus"] = [torch.cuda.get_device_name(i) for i in range(torch.cuda.device_count())]
     try:
         load = [round(x, 2) for x in os.getloadavg()]
     except OSError:

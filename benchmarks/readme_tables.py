@@ -671,6 +671,7 @@ def inference(results: Results) -> str:
             r["network"],
             f"{r['parameters_m']:.2f} M",
             r["backend"],
+            r.get("device", "cpu"),
             str(r["threads"]),
             sig(r["latency_ms"]),
             f"{r['speedup_vs_eager']:.2f}×",
@@ -679,8 +680,39 @@ def inference(results: Results) -> str:
         ]
         for r in results["inference"]["results"]
     ]
-    headers = ["preset", "network", "params", "backend", "threads", "batch-1 ms", "vs eager", "batch-64 /s", "rms diff"]
+    headers = [
+        "preset",
+        "network",
+        "params",
+        "backend",
+        "device",
+        "threads",
+        "batch-1 ms",
+        "vs eager",
+        "batch-64 /s",
+        "rms diff",
+    ]
     return markdown_table(headers, rows) + "\n\n" + source(results, "inference")
+
+
+@table("training_throughput")
+def training_throughput(results: Results) -> str:
+    rows = [
+        [
+            r["preset"],
+            r["network"],
+            r["kind"],
+            r["device"],
+            str(r["batch"]),
+            sig(r["data_ms"]),
+            sig(r["step_ms"]),
+            sig(r["samples_per_s"]),
+            f"{r['data_share']:.0%}",
+        ]
+        for r in results["training_throughput"]["results"]
+    ]
+    headers = ["preset", "network", "batches", "device", "batch", "data ms", "step ms", "samples/s", "data share"]
+    return markdown_table(headers, rows) + "\n\n" + source(results, "training_throughput")
 
 
 # -- the README ---------------------------------------------------------------------------------

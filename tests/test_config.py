@@ -200,6 +200,11 @@ def test_the_symmetry_average_is_a_subgroup_size(tmp_path):
     assert "loop.reconstructor.symmetry_average: input should be 1, 2, 4 or 8 (got 3)" in message
 
 
+def test_the_estimators_device_is_a_torch_device(tmp_path):
+    message = error_of(tmp_path, MINIMAL + "loop:\n  reconstructor:\n    device: gpu\n")
+    assert "loop.reconstructor.device:" in message and "(got 'gpu')" in message
+
+
 def test_missing_required_key(tmp_path):
     message = error_of(tmp_path, MINIMAL.replace("name: test\n", ""))
     assert ": name: required key is missing; add it (bench name" in message

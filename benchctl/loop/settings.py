@@ -43,6 +43,12 @@ class ReconstructorSettings(_Strict):
         "symmetries (1: none; 2: 180° rotation; 4: the mirrors in x and y; 8: every rotation and mirror "
         "of the square), the frames run as one batch; the other estimators ignore it",
     )
+    device: str = Field(
+        "cpu",
+        pattern=r"^(cpu|cuda(:[0-9]+)?)$",
+        description="network estimators (gcvit): the torch device the network runs on: cpu (ONNX Runtime), "
+        "or cuda / cuda:N (a GPU, the forward pass replayed as a CUDA graph); the other estimators ignore it",
+    )
 
 
 class LoopSettings(_Strict):

@@ -4,10 +4,13 @@
 (``optics.signals.network_frame``) → (n_modes,) float32 rad rms. Backends: ``eager``,
 ``channels-last``, ``compile`` (torch.compile), ``onnxruntime`` (the network exported with
 torch.onnx and run by ONNX Runtime's CPU provider: ``benchmarks/inference.py`` measures it the
-fastest at batch 1 on a CPU) — each checked against eager at warm-up to 1e-4 of the output
-rms, so a backend that computes something else is never used. One intra-op thread by
-default (``threads``). A network averaged over the pyramid's symmetries (``averaged_network``)
-runs the same way, its K frames one batch.
+fastest at batch 1 on a CPU; CPU only), ``half`` (weights and input in float16 on a GPU,
+bfloat16 on a CPU) and ``cuda-graph`` (the batch-1 forward captured once as a CUDA graph and
+replayed per frame: one launch instead of one per kernel; CUDA only) — each checked against
+eager float32 at warm-up to 1e-4 of the output rms, so a backend that computes something else
+is never used (half precision, about 1e-3 apart, is measured by the benchmark and refused by
+that rule). One intra-op thread by default (``threads``). A network averaged over the
+pyramid's symmetries (``averaged_network``) runs the same way, its K frames one batch.
 """
 
 from __future__ import annotations
@@ -19,7 +22,8 @@ import numpy as np
 from benchctl.networks.checkpoint import CheckpointError, load_checkpoint
 from benchctl.networks.symmetry import symmetrised
 
-BACKENDS = ("eager", "channels-last", "compile", "onnxruntime")
+BACKENDS = ("eager", "channels-last", "compile", "onnxruntime", "half", "cuda-graph")
+CPU_ONLY, CUDA_ONLY = ("onnxruntime",), ("cuda-graph",)
 AGREEMENT = 1e-4  # of the output rms
 
 
@@ -60,6 +64,10 @@ class NetworkEstimator:
         if backend not in BACKENDS:
             raise ValueError(f"unknown inference backend {backend!r}; choose one of {', '.join(BACKENDS)}")
         self.metadata, self.backend, self.device = metadata, backend, torch.device(device)
+        if backend in CPU_ONLY and self.device.type != "cpu":
+            raise ValueError(f"inference backend {backend!r} runs on the CPU, not on {self.device}")
+        if backend in CUDA_ONLY and self.device.type != "cuda":
+            raise ValueError(f"inference backend {backend!r} needs a CUDA device, not {self.device}")
         self.n_modes = int(metadata["config"]["n_outputs"])
         p, f = metadata["input"]["input_px"], metadata["input"]["frame_px"]
         self._pad = (p - f) // 2
@@ -78,6 +86,14 @@ class NetworkEstimator:
             return torch.compile(net, dynamic=False)
         if backend == "onnxruntime":
             return onnx_runner(net, self._input, self._threads)
+        if backend == "half":
+            import copy
+
+            dtype = torch.float16 if self.device.type == "cuda" else torch.bfloat16
+            self._input = self._input.to(dtype)
+            return copy.deepcopy(net).to(dtype)
+        if backend == "cuda-graph":
+            return cuda_graph_runner(net, self._input)
         return net
 
     def estimate(self, frame: np.ndarray) -> np.ndarray:
@@ -98,7 +114,7 @@ class NetworkEstimator:
         got = self.estimate(frame)
         if self.backend != "eager":
             with torch.inference_mode():
-                x = torch.zeros_like(self._input).contiguous()
+                x = torch.zeros(self._input.shape, device=self.device)
                 x[0, 0, self._pad : self._pad + self._frame_px, self._pad : self._pad + self._frame_px] = (
                     torch.from_numpy(frame)
                 )
@@ -126,12 +142,39 @@ def averaged_network(net, metadata: dict, symmetries: int):
     return net if symmetries == 1 else symmetrised(net, symmetries, output_basis(metadata))
 
 
-def best_backend() -> str:
-    """``onnxruntime`` where it and ``onnx`` import (both are dependencies; a trimmed install
-    may lack them), else ``eager``."""
+def best_backend(device="cpu") -> str:
+    """The loop's backend on ``device``: ``cuda-graph`` on a GPU; on a CPU ``onnxruntime`` where
+    it and ``onnx`` import (both are dependencies; a trimmed install may lack them), else
+    ``eager``."""
     import importlib.util
 
+    import torch
+
+    if torch.device(device).type == "cuda":
+        return "cuda-graph"
     return "onnxruntime" if importlib.util.find_spec("onnxruntime") and importlib.util.find_spec("onnx") else "eager"
+
+
+def cuda_graph_runner(net, static_input):
+    """A callable running ``net`` on ``static_input`` (a CUDA tensor the caller fills in place) as
+    one captured CUDA graph; it returns the graph's own output tensor, rewritten by each call."""
+    import torch
+
+    stream = torch.cuda.Stream(static_input.device)
+    stream.wait_stream(torch.cuda.current_stream(static_input.device))
+    with torch.inference_mode(), torch.cuda.stream(stream):
+        for _ in range(3):  # cuDNN picks its kernels and the allocator warms before capture
+            net(static_input)
+    torch.cuda.current_stream(static_input.device).wait_stream(stream)
+    graph = torch.cuda.CUDAGraph()
+    with torch.inference_mode(), torch.cuda.graph(graph):
+        output = net(static_input)
+
+    def run(_x):
+        graph.replay()
+        return output
+
+    return run
 
 
 def onnx_runner(net, example, threads: int):

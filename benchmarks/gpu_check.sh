@@ -9,6 +9,13 @@
 #   benchmarks/gpu_check.sh wheels   # on a machine with the package registry: the pure-Python
 #                                    # dependencies a bare PyTorch image lacks, as wheels in .whl/
 #   benchmarks/gpu_check.sh          # on the GPU machine, from the repository root
+#   benchmarks/gpu_check.sh train [TRAIN OPTIONS]
+#                                    # instead: `benchctl train` on the GPU, from the shipped
+#                                    # compact model unless the options say otherwise: SAMPLES
+#                                    # (default 600000; size it to what the throughput above gives
+#                                    # in the time at hand) stopped after MINUTES (default 6) if
+#                                    # not done; the exported model, log.csv and loss.png go to
+#                                    # $OUT/gpu-run (the full state is too big to bring back)
 #
 # The GPU machine needs Python with a CUDA build of torch (and pytest); what else benchctl
 # imports is installed from .whl/ where that folder exists, next to the image's own packages.
@@ -35,6 +42,21 @@ if [ -d .whl ]; then
 fi
 # the entry points (reconstructors, drivers) need the package installed; nothing is fetched
 python3 -m pip install -q --no-index --no-deps --no-build-isolation -e . >"$OUT/gpu_install.log" 2>&1
+if [ "${1:-}" = "train" ]; then
+  shift
+  [ $# -gt 0 ] || set -- --init-from benchctl/models/compact-mod0-gcvit.safetensors --stages closed-loop \
+    --stage-samples closed-loop="${SAMPLES:-600000}" --lr closed-loop=1e-4 --batch-size 256 --loop-pool 1024 \
+    --loop-lifetime 120 --loop-leak 0.02 --loop-leak-from-order 4 --loop-symmetry-average 2 \
+    --loop-wind 5,10m/s --loop-wind-fraction 0.5 --open-loop-fraction 0.5 --mode-weighting 0.5 \
+    --snr closed-loop=0.5:10
+  python3 -m benchctl train --device cuda --no-progress --max-minutes "${MINUTES:-6}" --checkpoint-minutes 2 \
+    --out /tmp/gpu-run "$@" 2>&1 | tee "$OUT/gpu_train.log"
+  # a run stopped by its wall-time budget saved its state and exported its model, as at its end
+  mkdir -p "$OUT/gpu-run"
+  for f in model.safetensors log.csv loss.png; do cp "/tmp/gpu-run/$f" "$OUT/gpu-run/" || true; done
+  ls -l "$OUT/gpu-run"
+  exit 0
+fi
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT/gpu.txt"
 python3 -c "import torch; print('torch', torch.__version__, 'cuda', torch.version.cuda, torch.cuda.get_device_name())" | tee -a "$OUT/gpu.txt"
 

@@ -9,8 +9,9 @@ bfloat16 on a CPU) and ``cuda-graph`` (the batch-1 forward captured once as a CU
 replayed per frame: one launch instead of one per kernel; CUDA only) — each checked against
 eager float32 at warm-up to 1e-4 of the output rms, so a backend that computes something else
 is never used (half precision, 1e-3 to 1e-2 of the output rms apart, is measured by the
-benchmark and refused by that rule). One intra-op thread by default (``threads``). A network averaged over the
-pyramid's symmetries (``averaged_network``) runs the same way, its K frames one batch.
+benchmark and refused by that rule). One intra-op thread by default (``threads``). A network
+averaged over the pyramid's symmetries (``averaged_network``) runs the same way, its K frames
+one batch.
 """
 
 from __future__ import annotations

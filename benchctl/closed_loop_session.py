@@ -277,7 +277,7 @@ def _run_session(request: LoopRequest, log, progress: bool, on_frame, stop: Stop
                 if bar is not None:
                     bar.close()
                 if recording is not None:
-                    recording.finish(result, settings, log)
+                    recording.finish(result, settings, log, getattr(reconstructor, "backend", None))
     except DeviceError as exc:
         if result is None:
             raise
@@ -287,6 +287,7 @@ def _run_session(request: LoopRequest, log, progress: bool, on_frame, stop: Stop
         if result.state == "completed":
             result.state, result.reason = "fault", close_error
     summary = live_summary(result, request, settings, psf_reference, rec_name, symmetries)
+    summary["estimator_backend"] = getattr(reconstructor, "backend", None)
     if close_error is not None:
         summary["close_error"] = close_error
     return SessionOutcome(result, summary, recording.path if recording else None, Path(cal_path))
@@ -340,13 +341,13 @@ class _Recording:
             return cls(writer, path, path, False)
         raise FileExistsError(f"{folder}: 999 recordings named {stem}*.mcap already; give --out")
 
-    def finish(self, result: LoopResult | None, settings: LoopSettings, log) -> None:
+    def finish(self, result: LoopResult | None, settings: LoopSettings, log, backend: str | None = None) -> None:
         """Write the end state, finalise the file and publish it. A run stopped before its
         first frame leaves no recording: it holds nothing to replay."""
         writer = self.writer
         try:
             if result is not None:
-                writer.write_metadata(END_STATE, end_state(result, settings))
+                writer.write_metadata(END_STATE, end_state(result, settings, backend))
         finally:
             writer.close()
         _report_drops(writer.stats, self.path, log)
@@ -358,8 +359,10 @@ class _Recording:
             publish(self.tmp, self.path, force=True)
 
 
-def end_state(result: LoopResult, settings: LoopSettings) -> dict:
-    """The ``benchctl.end`` record (``sessions.schemas.END_STATE``) of a run."""
+def end_state(result: LoopResult, settings: LoopSettings, backend: str | None = None) -> dict:
+    """The ``benchctl.end`` record (``sessions.schemas.END_STATE``) of a run; ``backend``: the
+    inference backend a network estimator ran on, as it stood after its warm-up's check (None
+    for one that is not a network)."""
     return {
         "state": result.state,
         "reason": result.reason,
@@ -373,6 +376,7 @@ def end_state(result: LoopResult, settings: LoopSettings) -> dict:
         "dropped_frames": result.dropped_frames,
         "fault_counts": fault_counts(result.faults),
         "faults": result.faults[:MAX_FAULTS_RECORDED],
+        "estimator_backend": backend,
     }
 
 

@@ -67,6 +67,7 @@ def summary_of(series: SessionSeries, reader: SessionReader) -> dict[str, Any]:
         "state": end.get("state", "unknown"),
         "reason": end.get("reason", "the recording has no end state: it was cut short (crash, kill, power loss)"),
         "faults": end.get("fault_counts", {}),
+        "estimator_backend": end.get("estimator_backend"),
         "damage": reader.damage_report(),
     }
 

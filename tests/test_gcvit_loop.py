@@ -105,6 +105,12 @@ def test_gcvit_corrects_frozen_turbulence_and_replay_reestimates(calibrated):
     with SessionReader(calibrated / "linear.mcap") as reader:
         assert reader.metadata["symmetry_average"] is None  # the setting is the network's
     assert gcvit["symmetry_average"] == 2 and linear["symmetry_average"] is None
+    # how the network ran is in the recording's end state and both summaries (the loop's
+    # backend on a CPU: ONNX Runtime, where its start-up check agreed with eager torch)
+    with SessionReader(calibrated / "gcvit.mcap") as reader:
+        assert reader.end_state["estimator_backend"] == "onnxruntime"
+    assert gcvit["estimator_backend"] == "onnxruntime" and linear["estimator_backend"] is None
+    assert json.loads(replay.stdout)["estimator_backend"] == "onnxruntime"
     assert json.loads(replay.stdout)["symmetry_average"] == 2
     assert reestimation["symmetry_average"] == 2
     alone = _benchctl(

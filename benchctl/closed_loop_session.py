@@ -274,10 +274,11 @@ def _run_session(request: LoopRequest, log, progress: bool, on_frame, stop: Stop
                     result = executor.run()
             finally:
                 stop.shutting_down()
+                backend = getattr(reconstructor, "backend", None)  # after its warm-up: a fall-back shows
                 if bar is not None:
                     bar.close()
                 if recording is not None:
-                    recording.finish(result, settings, log, getattr(reconstructor, "backend", None))
+                    recording.finish(result, settings, log, backend)
     except DeviceError as exc:
         if result is None:
             raise
@@ -286,8 +287,7 @@ def _run_session(request: LoopRequest, log, progress: bool, on_frame, stop: Stop
         close_error = str(exc)
         if result.state == "completed":
             result.state, result.reason = "fault", close_error
-    summary = live_summary(result, request, settings, psf_reference, rec_name, symmetries)
-    summary["estimator_backend"] = getattr(reconstructor, "backend", None)
+    summary = live_summary(result, request, settings, psf_reference, rec_name, symmetries, backend)
     if close_error is not None:
         summary["close_error"] = close_error
     return SessionOutcome(result, summary, recording.path if recording else None, Path(cal_path))
@@ -463,6 +463,7 @@ def live_summary(
     psf_reference: np.ndarray,
     reconstructor: str,
     symmetries: int | None = None,
+    backend: str | None = None,
 ) -> dict:
     """The replay summary's fields, from the values the loop computed as it ran."""
     closed = result.closed_at
@@ -497,4 +498,5 @@ def live_summary(
         "state": result.state,
         "reason": result.reason,
         "faults": fault_counts(result.faults),
+        "estimator_backend": backend,
     }

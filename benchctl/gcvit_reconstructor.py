@@ -123,13 +123,13 @@ def inference_device(device: str) -> str:
     ReconstructorError naming the setting and the fix."""
     import torch
 
-    if device.startswith("cuda"):
-        index = int(device.partition(":")[2] or 0)
-        if not torch.cuda.is_available() or index >= torch.cuda.device_count():
-            raise ReconstructorError(
-                f"loop.reconstructor.device: {device}, but this torch ({torch.__version__}) sees "
-                f"{torch.cuda.device_count() if torch.cuda.is_available() else 'no'} CUDA device(s); "
-                "set device: cpu, or install torch for this machine's CUDA "
-                "(README, 'torch on CPU-only and GPU machines')"
-            )
+    from benchctl.networks.inference import torch_sees
+
+    if not torch_sees(device):
+        raise ReconstructorError(
+            f"loop.reconstructor.device: {device}, but this torch ({torch.__version__}) sees "
+            f"{torch.cuda.device_count() if torch.cuda.is_available() else 'no'} CUDA device(s); "
+            "set device: cpu, or install torch for this machine's CUDA "
+            "(README, 'torch on CPU-only and GPU machines')"
+        )
     return device

@@ -63,10 +63,10 @@ def recorded_reconstructor(
     config = BenchConfig.model_validate(reader.metadata["config"])
     k = recorded_symmetry_average(reader, name) if symmetry_average is None else symmetry_average
     device = config.loop.reconstructor.device
-    if device.startswith("cuda"):
-        import torch
+    if device != "cpu":
+        from benchctl.networks.inference import torch_sees
 
-        device = device if torch.cuda.is_available() else "cpu"
+        device = device if torch_sees(device) else "cpu"
     loop = config.loop.with_overrides(
         reconstructor={**config.loop.reconstructor.model_dump(), "symmetry_average": k, "device": device}
     )

@@ -50,7 +50,7 @@ def _runner(name: str, net, x, threads: int):
     """A callable running backend ``name`` of ``net`` on ``x``'s shape, → host array."""
     import torch
 
-    from benchctl.networks.inference import cuda_graph_runner, onnx_runner
+    from benchctl.networks.inference import cuda_graph_runner, half_dtype, onnx_runner
 
     host = lambda out: out if isinstance(out, np.ndarray) else out.float().cpu().numpy()  # noqa: E731
     if name == "onnxruntime":
@@ -63,7 +63,7 @@ def _runner(name: str, net, x, threads: int):
         model = torch.compile(copy.deepcopy(net), dynamic=False)
         return lambda t: host(model(t))
     if name == "half":
-        dtype = torch.float16 if x.is_cuda else torch.bfloat16
+        dtype = half_dtype(x.device)
         model = copy.deepcopy(net).to(dtype)
         return lambda t: host(model(t.to(dtype)))
     if name == "cuda-graph":

@@ -90,7 +90,7 @@ class NetworkEstimator:
         if backend == "half":
             import copy
 
-            dtype = torch.float16 if self.device.type == "cuda" else torch.bfloat16
+            dtype = half_dtype(self.device)
             self._input = self._input.to(dtype)
             return copy.deepcopy(net).to(dtype)
         if backend == "cuda-graph":
@@ -141,6 +141,23 @@ def averaged_network(net, metadata: dict, symmetries: int):
     metadata names (``benchctl.networks.symmetry.symmetrised``); ``net`` itself for 1, without
     building the basis."""
     return net if symmetries == 1 else symmetrised(net, symmetries, output_basis(metadata))
+
+
+def torch_sees(device: str) -> bool:
+    """Whether this torch can run on ``device`` ('cpu', 'cuda' or 'cuda:N')."""
+    import torch
+
+    if not device.startswith("cuda"):
+        return True
+    return torch.cuda.is_available() and int(device.partition(":")[2] or 0) < torch.cuda.device_count()
+
+
+def half_dtype(device):
+    """The half-precision dtype of the ``half`` backend on ``device``: float16 on a GPU,
+    bfloat16 on a CPU (whose float16 kernels are few and slow)."""
+    import torch
+
+    return torch.float16 if torch.device(device).type == "cuda" else torch.bfloat16
 
 
 def best_backend(device="cpu") -> str:

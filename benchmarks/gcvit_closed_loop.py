@@ -67,10 +67,7 @@ def run_case(
     leak_from_order=1,
 ) -> dict:
     from benchctl.closed_loop_session import LoopRequest, run_session
-    from benchctl.config import load_config
 
-    # The variants keep the sim config's network settings: its symmetry average, recorded per row.
-    symmetries = load_config(None).config.loop.reconstructor.symmetry_average if reconstructor == "gcvit" else None
     request = LoopRequest(
         r0_550_m=D_M / d_over_r0,
         config=_config(folder, modulation, leak, leak_from_order),
@@ -99,13 +96,13 @@ def run_case(
         "wind": wind,
         "leak": leak,
         "leak_from_order": leak_from_order,
-        "symmetry_average": symmetries,
+        "symmetry_average": s["symmetry_average"],  # the run's own: the sim config's for the GCViT, None else
         "state": r.state,
         "frames_run": r.frames_run,
         "strehl_mean": float(np.mean(r.strehl[closed])) if r.frames_run > close_at else None,
         "residual_nm_mean": float(np.mean(residual)) if residual else None,
         "residual_nm_last50": float(np.mean(residual[-50:])) if residual else None,
-        "residual_inner_nm_mean": s.get("residual_rms_nm_inner_mean_closed"),
+        "residual_inner_nm_mean": s.get("residual_inner_rms_nm_mean_closed"),
         "fitting_nm": r.fitting_residual_nm,
         "open_loop_nm": r.open_loop_residual_nm,
         "loop_rate_hz": s.get("loop_rate_hz"),

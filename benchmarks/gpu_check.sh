@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The GPU measurements in one short run (about 6 minutes on one H100): the CUDA tests of the
+# The GPU measurements in one short run (its length not yet measured; budget 10 minutes): the CUDA tests of the
 # inference paths (CUDA graph, float16), benchmarks/inference.py on the GPU for both presets
 # (batch-1 latency and batch-64 throughput per backend) and benchmarks/training_throughput.py
 # (samples/s and the generator's share of each step, compact and paper presets, batch 32 and
